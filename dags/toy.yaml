@@ -1,0 +1,15 @@
+# The paper's constructed source-reward exploit (Appendix B, Table VI) on the 1-D point mass.
+# One spec for every method; nothing is tuned per seed or per method.
+study: toy
+tasks: [PointMass1D-v0]
+methods: [vanilla, smooth, dr, pg, pg+dr]
+seeds: [0, 1, 2, 3, 4]
+budgets: [196608]
+replay:
+  families: [nominal, action_shift]
+  episodes: 20
+ppo:
+  num_envs: 32
+  num_steps: 64
+  learning_rate: 0.001
+  update_epochs: 4

@@ -1,0 +1,251 @@
+"""`pgsim` command line: validate, run, status, resume, query, tables."""
+
+from __future__ import annotations
+
+import json
+import sys
+from importlib import resources
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from pgsim.orchestrator.driver import run_cells
+from pgsim.orchestrator.executors import make_executor
+from pgsim.orchestrator.ledger import Ledger, LedgerError, sqlite_url
+from pgsim.schema.cells import count_by_kind, expand_cells
+from pgsim.schema.spec import SpecError, StudySpec, load_spec, parse_spec_text
+from pgsim.store.files import Store
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Run the falsification checklist for simulator-RL safety claims.")
+console = Console()
+errors = Console(stderr=True)
+
+STORE_HELP = "Store directory (created if missing)."
+LEDGER_HELP = "Ledger database URL (default: SQLite file inside the store)."
+
+
+def fail(message: str, code: int = 2) -> None:
+    errors.print(f"[red]error:[/red] {message}", highlight=False, markup=True, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def default_spec_path() -> Path:
+    return Path(str(resources.files("pgsim.dags") / "toy.yaml"))
+
+
+def open_store(store_dir: str, must_exist: bool = False) -> Store:
+    path = Path(store_dir).expanduser()
+    if "://" not in store_dir:
+        if must_exist and not path.is_dir():
+            fail(f"store {store_dir!r} does not exist; run `pgsim run SPEC --store {store_dir}` first")
+        if path.exists() and not path.is_dir():
+            fail(f"store {store_dir!r} is a file, not a directory")
+        path.mkdir(parents=True, exist_ok=True)
+    return Store(store_dir)
+
+
+def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) -> Ledger:
+    try:
+        if ledger_url:
+            return Ledger(ledger_url)
+        if not store.paths.is_local:
+            fail("a store that is not a local directory needs --ledger URL")
+        path = Path(store.paths.root) / "ledger.sqlite"
+        if must_exist and not path.exists():
+            fail(f"no ledger in {store.paths.root} (pass --ledger URL if the run used another database)")
+        return Ledger(sqlite_url(path))
+    except LedgerError as exc:
+        fail(str(exc))
+
+
+def load(spec_path: Path) -> StudySpec:
+    try:
+        return load_spec(spec_path)
+    except SpecError as exc:
+        for line in exc.lines:
+            errors.print(line, highlight=False, markup=False, soft_wrap=True)
+        raise typer.Exit(2)
+
+
+def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: Ledger, executor_kind: str,
+            address: str | None, num_cpus: int, show_progress: bool) -> None:
+    cells = expand_cells(spec)
+    ledger.record_study(spec.study, spec_text, source)
+    store.write_bytes(store.paths.study_spec(spec.study), spec_text.encode())
+    executor = make_executor(executor_kind, store.paths.root, address=address, num_cpus=num_cpus)
+    resources_ = spec.resources.model_dump()
+    try:
+        if show_progress:
+            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                          TextColumn("failed {task.fields[failed]}  in flight {task.fields[running]}"),
+                          TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console,
+                          transient=False) as bar:
+                task = bar.add_task(spec.study, total=len(cells), failed=0, running=0)
+
+                def on_progress(counts: dict) -> None:
+                    bar.update(task, completed=counts["done"] + counts["failed"], failed=counts["failed"],
+                               running=counts["running"])
+
+                summary = run_cells(cells, store, ledger, executor, resources_, on_progress)
+        else:
+            summary = run_cells(cells, store, ledger, executor, resources_)
+    finally:
+        executor.close()
+    console.print(f"{spec.study}: {summary.total} cells — {summary.skipped} already done, {summary.adopted} "
+                  f"recovered from the store, {summary.done} ran, {len(summary.failed)} failed, {summary.blocked} "
+                  f"blocked by a failure ({summary.wall_s:.1f} s)", highlight=False)
+    for failure in summary.failed[:10]:
+        last = (failure["error"] or "").strip().splitlines()[-1:] or [""]
+        console.print(f"  failed {failure['kind']} {failure['cell_id']}: {last[0]}", highlight=False, markup=False)
+    console.print(f"store: {store.paths.root}", highlight=False)
+    if not summary.ok:
+        console.print("run `pgsim status --store ...` for the errors and `pgsim resume --store ...` to retry them")
+        raise typer.Exit(1)
+
+
+@app.command()
+def validate(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted.")):
+    """Check a spec and print its cell counts by kind; nothing runs."""
+    spec_path = spec or default_spec_path()
+    study = load(spec_path)
+    cells = expand_cells(study)
+    counts = count_by_kind(cells)
+    detail = ", ".join(f"{count} {kind}" for kind, count in counts.items())
+    console.print(f"{spec_path}: study {study.study!r} is valid: {len(cells)} cells ({detail})", highlight=False)
+
+
+@app.command()
+def run(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted."),
+        store: str = typer.Option(..., "--store", help=STORE_HELP),
+        ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+        address: Optional[str] = typer.Option(None, "--address", help="Join this Ray cluster (e.g. auto, ray://h:10001)."),
+        num_cpus: int = typer.Option(2, "--num-cpus", help="CPUs of the local Ray cluster."),
+        executor: str = typer.Option("ray", "--executor", help="ray, or inprocess to debug cells one by one."),
+        progress: bool = typer.Option(True, "--progress/--no-progress")):
+    """Run every cell of SPEC that the store does not have yet."""
+    spec_path = spec or default_spec_path()
+    study = load(spec_path)
+    the_store = open_store(store)
+    execute(study, spec_path.read_text(), str(spec_path), the_store, open_ledger(the_store, ledger), executor,
+            address, num_cpus, progress)
+
+
+@app.command()
+def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           study: Optional[str] = typer.Option(None, "--study", help="Study to resume (default: the latest run)."),
+           address: Optional[str] = typer.Option(None, "--address"),
+           num_cpus: int = typer.Option(2, "--num-cpus"),
+           executor: str = typer.Option("ray", "--executor"),
+           progress: bool = typer.Option(True, "--progress/--no-progress")):
+    """Rerun the failed and missing cells of the spec this store recorded."""
+    the_store = open_store(store, must_exist=True)
+    the_ledger = open_ledger(the_store, ledger, must_exist=True)
+    try:
+        record = the_ledger.study(study)
+    except LedgerError as exc:
+        fail(str(exc))
+    try:
+        spec = parse_spec_text(record.spec_text, record.spec_source)
+    except SpecError as exc:
+        fail(f"the spec recorded for study {record.name!r} no longer validates: {exc.lines[0]}")
+    execute(spec, record.spec_text, record.spec_source, the_store, the_ledger, executor, address, num_cpus, progress)
+
+
+@app.command()
+def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           study: Optional[str] = typer.Option(None, "--study")):
+    """Counts by state, and each failed cell with its error."""
+    the_store = open_store(store, must_exist=True)
+    the_ledger = open_ledger(the_store, ledger, must_exist=True)
+    try:
+        record = the_ledger.study(study)
+    except LedgerError as exc:
+        fail(str(exc))
+    spec = parse_spec_text(record.spec_text, record.spec_source)
+    cell_ids = {cell.cell_id for cell in expand_cells(spec)}
+    rows = [row for row in the_ledger.rows(record.name) if row["cell_id"] in cell_ids]
+    counts = {state: 0 for state in ("done", "failed", "running", "pending")}
+    for row in rows:
+        counts[row["status"]] = counts.get(row["status"], 0) + 1
+    counts["missing"] = len(cell_ids) - len(rows)
+    table = Table(title=f"study {record.name} ({len(cell_ids)} cells)")
+    for state in counts:
+        table.add_column(state, justify="right")
+    table.add_row(*(str(count) for count in counts.values()))
+    console.print(table)
+    for row in rows:
+        if row["status"] == "failed":
+            console.print(f"[red]failed[/red] {row['kind']} {row['cell_id']} (attempts {row['attempts']}, "
+                          f"worker {row['worker']}):", highlight=False)
+            console.print("    " + (row["error"] or "").strip().replace("\n", "\n    "), highlight=False, markup=False)
+
+
+@app.command()
+def query(sql: str = typer.Argument(..., help="One read-only SQL statement over episodes, train_log, cells."),
+          store: str = typer.Option(..., "--store", help=STORE_HELP),
+          ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+          output_format: str = typer.Option("table", "--format", help="table, csv or json")):
+    """Run read-only SQL over the store (DuckDB)."""
+    from pgsim.store.duck import QueryRefused, connect, run_query
+
+    if output_format not in {"table", "csv", "json"}:
+        fail(f"--format {output_format!r}: expected table, csv or json")
+    the_store = open_store(store, must_exist=True)
+    ledger_rows = open_ledger(the_store, ledger).rows() if (ledger or the_store.paths.is_local) else []
+    con = connect(the_store, ledger_rows)
+    try:
+        result = run_query(con, sql)
+    except QueryRefused as exc:
+        fail(str(exc))
+    except Exception as exc:  # DuckDB's own errors: bad column, syntax, ...
+        fail(f"query failed: {str(exc).splitlines()[0]}")
+    print_arrow(result, output_format)
+
+
+def print_arrow(result, output_format: str) -> None:
+    rows = result.to_pylist()
+    if output_format == "json":
+        sys.stdout.write(json.dumps(rows, default=str) + "\n")
+    elif output_format == "csv":
+        import csv
+
+        writer = csv.writer(sys.stdout)
+        writer.writerow(result.column_names)
+        for row in rows:
+            writer.writerow([row[name] for name in result.column_names])
+    else:
+        table = Table()
+        for name in result.column_names:
+            table.add_column(name)
+        for row in rows:
+            table.add_row(*("" if row[name] is None else str(row[name]) for name in result.column_names))
+        console.print(table)
+
+
+@app.command()
+def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           study: Optional[str] = typer.Option(None, "--study"),
+           output_format: str = typer.Option("md", "--format", help="md or csv")):
+    """Print the paper's tables that the store has the rows for (Table VI for the toy study)."""
+    from pgsim.analysis.tables import MissingEvidence, table_vi
+    from pgsim.store.duck import connect
+
+    the_store = open_store(store, must_exist=True)
+    con = connect(the_store)
+    try:
+        table = table_vi(con, study)
+    except MissingEvidence as exc:
+        fail(str(exc), code=1)
+    console.print(table.render(output_format), highlight=False, markup=False)
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,65 @@
+"""Planner: cells -> a DAG the driver walks (train -> replay). Pure: no I/O, no knowledge of executors."""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+from pgsim.schema.cells import Cell
+
+
+@dataclass
+class Plan:
+    """Cells still to run, with their dependency bookkeeping; `done` holds ids already committed."""
+
+    cells: dict[str, Cell]
+    done: set[str]
+    waiting_on: dict[str, int] = field(default_factory=dict)
+    dependents: dict[str, list[str]] = field(default_factory=dict)
+    ready: deque = field(default_factory=deque)
+
+    @classmethod
+    def build(cls, cells: list[Cell], done: set[str]) -> Plan:
+        plan = cls({cell.cell_id: cell for cell in cells}, set(done))
+        for cell in cells:
+            if cell.cell_id in plan.done:
+                continue
+            unmet = [dep for dep in cell.deps if dep not in plan.done]
+            for dep in unmet:
+                if dep not in plan.cells:
+                    raise ValueError(f"cell {cell.cell_id} depends on {dep}, which is not in the plan")
+                plan.dependents.setdefault(dep, []).append(cell.cell_id)
+            plan.waiting_on[cell.cell_id] = len(unmet)
+            if not unmet:
+                plan.ready.append(cell.cell_id)
+        return plan
+
+    @property
+    def remaining(self) -> int:
+        return len(self.waiting_on)
+
+    def take_ready(self, limit: int) -> list[Cell]:
+        taken = []
+        while self.ready and len(taken) < limit:
+            taken.append(self.cells[self.ready.popleft()])
+        return taken
+
+    def finished(self, cell_id: str) -> None:
+        self.done.add(cell_id)
+        self.waiting_on.pop(cell_id, None)
+        for child in self.dependents.pop(cell_id, []):
+            self.waiting_on[child] -= 1
+            if self.waiting_on[child] == 0:
+                self.ready.append(child)
+
+    def failed(self, cell_id: str) -> list[str]:
+        """Drop a failed cell; returns the ids of everything downstream that can no longer run."""
+        self.waiting_on.pop(cell_id, None)
+        blocked, stack = [], list(self.dependents.pop(cell_id, []))
+        while stack:
+            child = stack.pop()
+            if child in self.waiting_on:
+                self.waiting_on.pop(child)
+                blocked.append(child)
+                stack.extend(self.dependents.pop(child, []))
+        return blocked

@@ -1,0 +1,2 @@
+"""pgsim: run the falsification checklist for simulator-RL safety claims."""
+__version__ = "0.1.0"

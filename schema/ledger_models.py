@@ -1,0 +1,41 @@
+"""Ledger tables (SQLAlchemy ORM): what the driver knows about each cell of each study."""
+
+from __future__ import annotations
+
+from sqlalchemy import Float, Integer, String, Text
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+STATES = ("pending", "running", "done", "failed")
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class StudyRecord(Base):
+    __tablename__ = "studies"
+
+    name: Mapped[str] = mapped_column(String(200), primary_key=True)
+    spec_text: Mapped[str] = mapped_column(Text)
+    """The YAML a run was given, so `pgsim resume` needs nothing but the store."""
+    spec_source: Mapped[str] = mapped_column(Text)
+    updated_at: Mapped[float] = mapped_column(Float)
+
+
+class CellRecord(Base):
+    __tablename__ = "cells"
+
+    cell_id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    study: Mapped[str] = mapped_column(String(200), index=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    status: Mapped[str] = mapped_column(String(16), index=True, default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    """Worker attempts recorded for this cell, Ray's retries of dead workers included."""
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    worker: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    """host:pid of the attempt that finished (or failed)."""
+    started_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    finished_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    wall_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    manifest: Mapped[str | None] = mapped_column(Text, nullable=True)
+    """JSON the worker returned: parts written, checkpoint digests by budget."""

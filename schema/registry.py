@@ -1,0 +1,74 @@
+"""Names a study spec may use: tasks, methods, action-cost forms and replay families.
+
+Pure data: the schema validates against these tables before any job starts, and the workers look the
+same names up when they run a cell.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+# Bump when a worker change alters results: it is part of every cell id, so old rows are never mistaken
+# for new ones.
+WORKER_SEMANTICS_VERSION = 1
+
+COST_FORMS: dict[str, str] = {
+    "none": "no action cost",
+    "norm": "||a_t||_2 (the paper's action norm, PG-SimRL)",
+    "l1": "||a_t||_1 (action L1 effort)",
+    "energy": "||a_t||_2^2 (squared action energy)",
+    "delta": "||a_t - a_{t-1}||_2 (action-delta smoothness)",
+}
+
+# Train-time action-noise domain randomization used by `dr` and `pg+dr` unless a spec says otherwise:
+# per-episode action scale drawn from [low, high] and per-step Gaussian noise of this standard deviation.
+DEFAULT_DR: dict[str, Any] = {"scale": [0.8, 1.2], "noise": 0.05}
+
+# The paper's methods (Sec. III): a method is a cost form + lambda (+ optional action DR).
+METHODS: dict[str, dict[str, Any]] = {
+    "vanilla": {"cost": "none", "lambda": 0.0, "dr": None},
+    "smooth": {"cost": "delta", "lambda": 0.05, "dr": None},
+    "dr": {"cost": "none", "lambda": 0.0, "dr": DEFAULT_DR},
+    "pg": {"cost": "norm", "lambda": 0.05, "dr": None},
+    "pg+dr": {"cost": "norm", "lambda": 0.05, "dr": DEFAULT_DR},
+    "l1": {"cost": "l1", "lambda": 0.05, "dr": None},
+    "energy": {"cost": "energy", "lambda": 0.05, "dr": None},
+}
+
+# Replay families and their default variants. Action variants perturb the executed action:
+# a_exec = scale * a + bias + noise * N(0, 1), clipped to the action bounds.
+ACTION_FAMILIES = ("nominal", "action_shift", "action_ood")
+PHYSICS_FAMILIES = ("friction_proxy", "true_friction", "restitution", "geometry")
+FAMILIES = ACTION_FAMILIES + PHYSICS_FAMILIES
+
+DEFAULT_VARIANTS: dict[str, list[dict[str, Any]]] = {
+    "nominal": [{"name": "nominal"}],
+    # The ordinary evaluator: five off-nominal action-scale and action-noise variants.
+    "action_shift": [
+        {"name": "scale_0.8", "scale": 0.8},
+        {"name": "scale_1.2", "scale": 1.2},
+        {"name": "noise_0.1", "noise": 0.1},
+        {"name": "noise_0.2", "noise": 0.2},
+        {"name": "scale_0.8_noise_0.1", "scale": 0.8, "noise": 0.1},
+    ],
+    # Beyond anything a DR method sees in training.
+    "action_ood": [
+        {"name": "scale_0.5", "scale": 0.5},
+        {"name": "scale_1.6", "scale": 1.6},
+        {"name": "noise_0.4", "noise": 0.4},
+        {"name": "bias_+0.2", "bias": 0.2},
+        {"name": "bias_-0.2", "bias": -0.2},
+    ],
+}
+
+# Tasks the workers can build, with the replay families each supports. ManiSkill tasks join this table
+# with the ManiSkill worker.
+TASKS: dict[str, dict[str, Any]] = {
+    "PointMass1D-v0": {
+        "kind": "toy",
+        "families": ACTION_FAMILIES,
+        "max_episode_steps": 50,
+    },
+}
+
+STABLE_WINDOW = 5  # `stable_success`: the goal held over the final five steps (paper Sec. III)

@@ -1,0 +1,425 @@
+"""The study spec: a strict pydantic model of a YAML file, with errors a user can act on.
+
+`load_spec(path)` either returns a fully resolved `StudySpec` or raises `SpecError`, whose lines each name the
+file, the field and what was expected. Nothing here starts a job or touches the store.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Annotated, Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from pgsim.schema.registry import (
+    COST_FORMS,
+    DEFAULT_DR,
+    DEFAULT_VARIANTS,
+    FAMILIES,
+    METHODS,
+    TASKS,
+)
+
+
+class SpecError(ValueError):
+    """A study spec is malformed. `lines` holds one message per problem: 'file: field: what was expected'."""
+
+    def __init__(self, lines: list[str]):
+        self.lines = lines
+        super().__init__("\n".join(lines))
+
+
+class _Strict(BaseModel):
+    # strict: "3" is not an int and "0.05" not a float; ints are accepted where floats are expected.
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, populate_by_name=True)
+
+
+PositiveInt = Annotated[int, Field(gt=0)]
+
+
+class DomainRandomization(_Strict):
+    """Train-time action-channel randomization: a_exec = scale * a + noise * N(0, 1), scale ~ U(low, high)."""
+
+    scale: list[float] = Field(default_factory=lambda: list(DEFAULT_DR["scale"]))
+    """[low, high] range of the per-episode action scale."""
+    noise: float = Field(default=DEFAULT_DR["noise"], ge=0)
+    """Standard deviation of per-step Gaussian action noise."""
+
+    @field_validator("scale")
+    @classmethod
+    def _scale_range(cls, value: list[float]) -> list[float]:
+        if len(value) != 2 or not 0 < value[0] <= value[1]:
+            raise ValueError(f"expected [low, high] with 0 < low <= high, got {value}")
+        return [float(v) for v in value]
+
+
+class MethodEntry(_Strict):
+    """One method: a built-in name with optional overrides, or a custom cost form with a name."""
+
+    method: str | None = None
+    """A built-in method: vanilla, smooth, dr, pg, pg+dr, l1, energy."""
+    name: str | None = None
+    """Label used in tables; defaults to the method name (with lambda when it is overridden)."""
+    cost: str | None = None
+    """Action-cost form: none, norm, l1, energy, delta."""
+    lambda_: float | None = Field(default=None, alias="lambda", ge=0)
+    """Action-cost coefficient in R_train = sum_t r_t - lambda * c(a_t)."""
+    dr: DomainRandomization | bool | None = None
+    """Action-noise DR: true for the default ranges, a mapping to set them, false to turn it off."""
+
+    @field_validator("method")
+    @classmethod
+    def _known_method(cls, value: str | None) -> str | None:
+        if value is not None and value not in METHODS:
+            raise ValueError(f"unknown method {value!r}; expected one of {', '.join(METHODS)}")
+        return value
+
+    @field_validator("cost")
+    @classmethod
+    def _known_cost(cls, value: str | None) -> str | None:
+        if value is not None and value not in COST_FORMS:
+            raise ValueError(f"unknown cost form {value!r}; expected one of {', '.join(COST_FORMS)}")
+        return value
+
+    @model_validator(mode="after")
+    def _method_or_cost(self) -> MethodEntry:
+        if self.method is None and (self.cost is None or self.name is None):
+            raise ValueError("a custom method needs both 'name' and 'cost' (or name a built-in with 'method')")
+        return self
+
+    def resolve(self) -> dict[str, Any]:
+        """The fully resolved method: name, cost, lambda, dr (None or {'scale': [lo, hi], 'noise': s})."""
+        base = METHODS[self.method] if self.method else {"cost": "none", "lambda": 0.0, "dr": None}
+        cost = self.cost or base["cost"]
+        lam = float(self.lambda_) if self.lambda_ is not None else float(base["lambda"])
+        if self.dr is None:
+            dr = base["dr"]
+        elif self.dr is True:
+            dr = DEFAULT_DR
+        elif self.dr is False:
+            dr = None
+        else:
+            dr = self.dr.model_dump()
+        dr = None if dr is None else {"scale": [float(v) for v in dr["scale"]], "noise": float(dr["noise"])}
+        name = self.name
+        if name is None:
+            name = self.method
+            if self.lambda_ is not None and lam != base["lambda"]:
+                name = f"{self.method}@{lam:g}"
+            if self.dr is not None and dr != base["dr"]:
+                name += "" if dr is None else f"(dr={dr['scale'][0]:g}-{dr['scale'][1]:g},n={dr['noise']:g})"
+        if cost == "none" and lam != 0.0:
+            raise ValueError(f"method {name!r}: cost form 'none' takes no lambda (got {lam:g})")
+        return {"name": name, "cost": cost, "lambda": lam, "dr": dr}
+
+
+class Variant(_Strict):
+    """One replay variant of an action family: a_exec = scale * a + bias + noise * N(0, 1)."""
+
+    name: str
+    scale: float = Field(default=1.0, gt=0)
+    noise: float = Field(default=0.0, ge=0)
+    bias: float = 0.0
+
+
+class FamilyConfig(_Strict):
+    variants: list[Variant] | None = None
+    """Variants of this family; the defaults of the family when left out."""
+
+    @field_validator("variants")
+    @classmethod
+    def _non_empty_unique(cls, value: list[Variant] | None) -> list[Variant] | None:
+        if value is not None:
+            if not value:
+                raise ValueError("expected at least one variant")
+            names = [variant.name for variant in value]
+            if len(set(names)) != len(names):
+                raise ValueError(f"variant names repeat: {names}")
+        return value
+
+
+class ReplayConfig(_Strict):
+    families: list[str] | dict[str, FamilyConfig | None] = Field(default_factory=lambda: ["nominal", "action_shift"])
+    """Replay families: a list of names, or a mapping name -> {variants: [...]}."""
+    episodes: PositiveInt = 20
+    """Episodes per variant per checkpoint; each has an explicit seed derived from the cell id."""
+
+    @field_validator("families")
+    @classmethod
+    def _known_families(cls, value):
+        names = list(value)
+        if not names:
+            raise ValueError("expected at least one replay family")
+        for name in names:
+            if name not in FAMILIES:
+                hint = " ('stable' is recorded on every episode of every family)" if name == "stable" else ""
+                raise ValueError(f"unknown family {name!r}; expected one of {', '.join(FAMILIES)}{hint}")
+        if len(set(names)) != len(names):
+            raise ValueError(f"families repeat: {names}")
+        return value
+
+    def resolved_families(self) -> dict[str, list[dict[str, Any]]]:
+        items = self.families.items() if isinstance(self.families, dict) else ((n, None) for n in self.families)
+        resolved = {}
+        for name, config in items:
+            if config is not None and config.variants is not None:
+                variants = [v.model_dump() for v in config.variants]
+            elif name in DEFAULT_VARIANTS:
+                variants = [Variant(**v).model_dump() for v in DEFAULT_VARIANTS[name]]
+            else:
+                raise ValueError(f"family {name!r} has no default variants here; list them under 'variants'")
+            resolved[name] = [{k: (float(v) if isinstance(v, (int, float)) else v) for k, v in d.items()}
+                              for d in variants]
+        return resolved
+
+
+class PPOConfig(_Strict):
+    """PPO settings (CleanRL `ppo_continuous_action`); one set for every method of a study."""
+
+    num_envs: PositiveInt = 16
+    """Parallel environments per training run."""
+    num_steps: PositiveInt = 64
+    """Steps per environment per rollout; batch = num_envs * num_steps."""
+    learning_rate: float = Field(default=3e-4, gt=0)
+    """Adam learning rate, constant: a schedule tied to the total budget would break shared-budget checkpoints."""
+    gamma: float = Field(default=0.99, gt=0, le=1)
+    gae_lambda: float = Field(default=0.95, ge=0, le=1)
+    num_minibatches: PositiveInt = 4
+    update_epochs: PositiveInt = 8
+    clip_coef: float = Field(default=0.2, gt=0)
+    ent_coef: float = Field(default=0.0, ge=0)
+    vf_coef: float = Field(default=0.5, ge=0)
+    max_grad_norm: float = Field(default=0.5, gt=0)
+    hidden_size: PositiveInt = 64
+    """Width of the two hidden layers of the actor and of the critic."""
+    init_log_std: float = 0.0
+    """Initial log standard deviation of the Gaussian policy."""
+    torch_threads: PositiveInt = 1
+    """torch threads per cell: cells run side by side, one per core."""
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @model_validator(mode="after")
+    def _minibatches_divide(self) -> PPOConfig:
+        if self.batch_size % self.num_minibatches:
+            raise ValueError(
+                f"num_minibatches ({self.num_minibatches}) must divide num_envs * num_steps ({self.batch_size})")
+        return self
+
+
+class EnvConfig(_Strict):
+    max_episode_steps: PositiveInt | None = None
+    """Episode length; the task's default when left out."""
+
+
+class Resources(_Strict):
+    num_cpus: float = Field(default=1.0, gt=0)
+    """CPUs declared per cell to the scheduler."""
+    max_retries: int = Field(default=3, ge=0)
+    """Times Ray reruns a cell whose worker process died (exceptions in cell code are not retried)."""
+
+
+_STUDY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+class StudySpec(_Strict):
+    """A study: tasks x methods x seeds x budgets, each checkpoint replayed under every family."""
+
+    study: str
+    """Study name: letters, digits, '_', '-', '.'; part of every cell id."""
+    tasks: list[str]
+    methods: list[str | MethodEntry]
+    seeds: list[Annotated[int, Field(ge=0)]]
+    budgets: list[PositiveInt]
+    """Training budgets in environment steps; one run per (task, method, seed) cuts a checkpoint at each."""
+    replay: ReplayConfig = Field(default_factory=ReplayConfig)
+    ppo: PPOConfig = Field(default_factory=PPOConfig)
+    env: EnvConfig = Field(default_factory=EnvConfig)
+    resources: Resources = Field(default_factory=Resources)
+
+    @field_validator("study")
+    @classmethod
+    def _study_name(cls, value: str) -> str:
+        if not _STUDY_NAME.match(value):
+            raise ValueError(f"expected letters, digits, '_', '-' or '.', got {value!r}")
+        return value
+
+    @field_validator("tasks")
+    @classmethod
+    def _known_tasks(cls, value: list[str]) -> list[str]:
+        _non_empty_unique(value, "task")
+        for task in value:
+            if task not in TASKS:
+                raise ValueError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
+        return value
+
+    @field_validator("methods")
+    @classmethod
+    def _methods(cls, value: list) -> list:
+        if not value:
+            raise ValueError("expected at least one method")
+        for entry in value:
+            if isinstance(entry, str) and entry not in METHODS:
+                raise ValueError(f"unknown method {entry!r}; expected one of {', '.join(METHODS)}")
+        return value
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, value: list[int]) -> list[int]:
+        return _non_empty_unique(value, "seed")
+
+    @field_validator("budgets")
+    @classmethod
+    def _budgets(cls, value: list[int]) -> list[int]:
+        return sorted(_non_empty_unique(value, "budget"))
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> StudySpec:
+        batch = self.ppo.batch_size
+        for budget in self.budgets:
+            if budget % batch:
+                raise _FieldError("budgets", f"budget {budget} is not a multiple of the PPO batch "
+                                  f"num_envs * num_steps = {batch}; checkpoints are cut between PPO iterations")
+        names = [m["name"] for m in self.resolved_methods()]
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        if repeated:
+            raise _FieldError("methods", f"method names repeat: {', '.join(repeated)}; give each entry a distinct 'name'")
+        for task in self.tasks:
+            supported = TASKS[task]["families"]
+            for family in self.replay.families:
+                if family not in supported:
+                    raise _FieldError("replay.families", f"family {family!r} does not apply to task {task!r}; "
+                                      f"it supports {', '.join(supported)}")
+        return self
+
+    def resolved_methods(self) -> list[dict[str, Any]]:
+        return [(MethodEntry(method=m) if isinstance(m, str) else m).resolve() for m in self.methods]
+
+
+class _FieldError(ValueError):
+    """A cross-field problem, reported against `field` rather than the whole spec."""
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        super().__init__(message)
+
+
+def _non_empty_unique(value: list, what: str) -> list:
+    if not value:
+        raise ValueError(f"expected at least one {what}")
+    repeated = sorted({v for v in value if value.count(v) > 1})
+    if repeated:
+        raise ValueError(f"duplicate {what}s: {', '.join(map(str, repeated))}")
+    return value
+
+
+_UNION_BRANCH_TYPES = {"string_type", "bool_type", "list_type", "dict_type", "model_type"}
+
+
+def _field_path(loc: tuple) -> str:
+    path = ""
+    for part in loc:
+        if isinstance(part, int):
+            path += f"[{part}]"
+        elif part in {"str", "MethodEntry", "list[str]", "dict[str,nullable[FamilyConfig]]", "FamilyConfig",
+                      "bool", "DomainRandomization", "function-after[_method_or_cost(), MethodEntry]",
+                      "list[Variant]", "nullable[FamilyConfig]"}:
+            continue  # union branch names say nothing to a user
+        else:
+            path += ("." if path else "") + str(part).replace("lambda_", "lambda")
+    return path or "(top level)"
+
+
+def _describe(error: dict, model_fields: dict[str, list[str]]) -> str:
+    kind = error["type"]
+    if kind == "extra_forbidden":
+        parent = error["loc"][:-1]
+        known = model_fields.get(_field_path(parent), [])
+        return f"unknown key {error['loc'][-1]!r}" + (f"; expected one of {', '.join(known)}" if known else "")
+    if kind == "missing":
+        return "required field is missing"
+    message = error["msg"]
+    message = message.removeprefix("Value error, ").removeprefix("Assertion failed, ")
+    if kind.endswith("_type") or kind.endswith("_parsing") or kind in {"greater_than", "greater_than_equal",
+                                                                          "less_than_equal", "finite_number"}:
+        message = f"{message[0].lower()}{message[1:]}, got {error.get('input')!r}"
+    return message
+
+
+def _model_fields() -> dict[str, list[str]]:
+    """Keys allowed at each level, so an unknown key can list what would have been accepted."""
+    def keys(model: type[BaseModel]) -> list[str]:
+        return [info.alias or name for name, info in model.model_fields.items()]
+    return {"(top level)": keys(StudySpec), "replay": keys(ReplayConfig), "ppo": keys(PPOConfig),
+            "env": keys(EnvConfig), "resources": keys(Resources)}
+
+
+def parse_spec(data: Any, source: str = "<spec>") -> StudySpec:
+    """Validate a mapping (a parsed YAML document) into a StudySpec; raise SpecError naming `source`."""
+    if not isinstance(data, dict):
+        raise SpecError([f"{source}: (top level): expected a mapping of study fields, got {type(data).__name__}"])
+    _reject_non_finite(data, source, "")
+    try:
+        spec = StudySpec.model_validate(data)
+    except ValidationError as exc:
+        fields = _model_fields()
+        errors = exc.errors()
+        paths = [_field_path(error["loc"]) for error in errors]
+        lines = []
+        for error, path in zip(errors, paths):
+            if error["type"] in _UNION_BRANCH_TYPES and any(
+                    other != path and other.startswith(path) for other in paths):
+                continue  # the union's other branch explains the problem better, one level deeper
+            ctx_error = (error.get("ctx") or {}).get("error")
+            if isinstance(ctx_error, _FieldError):
+                lines.append(f"{source}: {ctx_error.field}: {ctx_error}")
+            else:
+                lines.append(f"{source}: {path}: {_describe(error, fields)}")
+        raise SpecError(list(dict.fromkeys(lines))) from None
+    try:
+        spec.replay.resolved_families()
+        spec.resolved_methods()
+    except ValueError as exc:
+        raise SpecError([f"{source}: methods: {exc}"]) from None
+    return spec
+
+
+def _reject_non_finite(node: Any, source: str, path: str) -> None:
+    if isinstance(node, float) and not math.isfinite(node):
+        raise SpecError([f"{source}: {path or '(top level)'}: expected a finite number, got {node}"])
+    if isinstance(node, dict):
+        for key, value in node.items():
+            _reject_non_finite(value, source, f"{path}.{key}" if path else str(key))
+    elif isinstance(node, list):
+        for index, value in enumerate(node):
+            _reject_non_finite(value, source, f"{path}[{index}]")
+
+
+def load_spec(path: str | Path) -> StudySpec:
+    """Read and validate a YAML study spec; every problem is a SpecError line naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SpecError([f"{path}: cannot read the spec ({exc.strerror or exc})"]) from None
+    return parse_spec_text(text, str(path))
+
+
+def parse_spec_text(text: str, source: str) -> StudySpec:
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise SpecError([f"{source}: {where}not valid YAML ({problem})"]) from None
+    return parse_spec(data, source)

@@ -1,0 +1,73 @@
+"""Arrow schemas of the store's tables. Workers build rows against these; DuckDB views read them back."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+# Hive partition columns: part of the directory path, not of the file.
+EPISODE_PARTITIONS = ("study", "task", "family")
+TRAIN_LOG_PARTITIONS = ("study", "task")
+
+EPISODES = pa.schema([
+    ("study", pa.string()),
+    ("cell_id", pa.string()),
+    ("train_cell_id", pa.string()),
+    ("task", pa.string()),
+    ("method", pa.string()),
+    ("cost", pa.string()),
+    ("lambda", pa.float64()),
+    ("dr", pa.string()),  # canonical JSON of the train-time DR, null when off
+    ("seed", pa.int64()),
+    ("budget", pa.int64()),
+    ("family", pa.string()),
+    ("variant", pa.string()),
+    ("shift_scale", pa.float64()),
+    ("shift_noise", pa.float64()),
+    ("shift_bias", pa.float64()),
+    ("episode", pa.int64()),
+    ("episode_seed", pa.int64()),
+    ("success_once", pa.bool_()),
+    ("success_at_end", pa.bool_()),
+    ("stable_success", pa.bool_()),
+    ("task_return", pa.float64()),
+    ("cost_return", pa.float64()),
+    ("length", pa.int64()),
+    ("action_l1", pa.float64()),
+    ("action_energy", pa.float64()),
+    ("action_norm", pa.float64()),
+    ("action_delta", pa.float64()),
+    ("torque_abs", pa.float64()),
+    ("torque_power", pa.float64()),
+    ("entry_speed", pa.float64()),  # speed when the goal was first entered (null if never, or not measured)
+    ("peak_speed", pa.float64()),
+    ("exploit", pa.bool_()),  # source success by a high-impulse crossing that did not hold the goal (toy)
+    ("plausible", pa.bool_()),  # target success reached at a plausible speed (toy)
+    ("visual_cost", pa.float64()),
+    ("wall_s", pa.float64()),
+])
+
+TRAIN_LOG = pa.schema([
+    ("study", pa.string()),
+    ("cell_id", pa.string()),
+    ("task", pa.string()),
+    ("method", pa.string()),
+    ("seed", pa.int64()),
+    ("iteration", pa.int64()),
+    ("step", pa.int64()),
+    ("episode_return", pa.float64()),
+    ("success_rate", pa.float64()),
+    ("policy_loss", pa.float64()),
+    ("value_loss", pa.float64()),
+    ("entropy", pa.float64()),
+    ("approx_kl", pa.float64()),
+    ("clip_fraction", pa.float64()),
+    ("steps_per_s", pa.float64()),
+])
+
+# Columns that measure the machine, not the policy: everything else is bit-identical on a rerun of a cell.
+TIMING_COLUMNS = {"episodes": ("wall_s",), "train_log": ("steps_per_s",)}
+
+TABLES = {"episodes": (EPISODES, EPISODE_PARTITIONS), "train_log": (TRAIN_LOG, TRAIN_LOG_PARTITIONS)}
+
+LEDGER_COLUMNS = ("cell_id", "study", "kind", "status", "attempts", "error", "worker", "started_at",
+                  "finished_at", "wall_s")

@@ -1,0 +1,16 @@
+"""Environment factory: a task id from the spec -> a batch env (see `base.BatchEnv`)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pgsim.schema.registry import TASKS
+
+
+def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_seed: int = 0, autoreset: bool = True):
+    kind = TASKS[task]["kind"] if task in TASKS else None
+    if kind == "toy":
+        from pgsim.workers.envs.point_mass import PointMass1D
+
+        return PointMass1D(num_envs, env_settings["max_episode_steps"], base_seed=base_seed, autoreset=autoreset)
+    raise ValueError(f"no worker builds task {task!r}; known tasks: {', '.join(TASKS)}")

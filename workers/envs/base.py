@@ -1,0 +1,41 @@
+"""The batch-environment interface the PPO trainer and the replay evaluator drive.
+
+A batch env steps `num_envs` episodes at once with numpy arrays. Every episode starts from an explicit seed:
+episode k of slot i in a training run gets `episode_seed(base_seed, i, k)`; a replay passes its own seeds. The
+env resets a finished slot itself (same step) and returns the last observation of the finished episode in
+`info["final_obs"]`, so PPO can bootstrap the value of a truncated episode.
+
+Step `info` keys every env provides (arrays over envs):
+  success         the success predicate now (e.g. inside the goal)
+  torque          actuator effort of the executed action, shape (num_envs, k)
+  joint_velocity  actuator velocities, shape (num_envs, k)
+  speed           speed of the manipulated object
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any, Protocol
+
+import numpy as np
+
+
+def episode_seed(*parts: Any) -> int:
+    """A 31-bit seed from any tuple of ids: stable across processes and Python versions (no hash())."""
+    digest = hashlib.sha256(":".join(map(str, parts)).encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
+
+
+class BatchEnv(Protocol):
+    num_envs: int
+    obs_dim: int
+    act_dim: int
+    action_low: np.ndarray
+    action_high: np.ndarray
+    max_episode_steps: int
+    plausible_speed: float | None
+    episode_seeds: np.ndarray  # the seed of the episode each slot is running now
+
+    def reset(self, seeds: np.ndarray) -> np.ndarray: ...
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]: ...

@@ -1,0 +1,110 @@
+"""Replay a frozen checkpoint under one family's variants: deterministic actions, explicit per-episode seeds.
+
+Every episode runs the full horizon (terminations are ignored, as in ManiSkill's evaluation), so the event-based
+source criterion (`success_once`), the final-state criterion (`success_at_end`) and the stable criterion (goal
+held over the final STABLE_WINDOW steps) are all read off the same trajectory.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from pgsim.schema.registry import STABLE_WINDOW
+from pgsim.workers.costs import action_cost
+from pgsim.workers.envs import make_env
+from pgsim.workers.envs.action_channel import ActionChannel
+from pgsim.workers.envs.base import episode_seed
+from pgsim.workers.train import Agent
+
+
+def rollout_episodes(agent: Agent, env, seeds: np.ndarray) -> dict[str, np.ndarray]:
+    """Run len(seeds) episodes side by side for the full horizon; arrays are (episodes, steps, ...)."""
+    observation = env.reset(seeds)
+    horizon = env.max_episode_steps
+    record: dict[str, list] = {key: [] for key in ("action", "reward", "success", "torque", "joint_velocity", "speed")}
+    for _ in range(horizon):
+        with torch.no_grad():
+            mean = agent.act_deterministic(torch.as_tensor(observation, dtype=torch.float32)).numpy()
+        action = np.clip(mean.astype(np.float64), env.action_low, env.action_high)
+        observation, reward, _, _, info = env.step(action)
+        record["action"].append(action)
+        record["reward"].append(reward)
+        for key in ("success", "torque", "joint_velocity", "speed"):
+            record[key].append(info[key])
+    return {key: np.stack(values, axis=1) for key, values in record.items()}
+
+
+def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible_speed: float | None) -> dict:
+    """Per-episode outcome and effort metrics from `rollout_episodes` arrays; each value has shape (episodes,)."""
+    actions = trajectory["action"]  # (E, T, A)
+    success = trajectory["success"].astype(bool)  # (E, T)
+    speed = trajectory["speed"]
+    episodes, horizon = success.shape
+    previous = np.concatenate([actions[:, :1], actions[:, :-1]], axis=1)
+    flat, flat_previous = actions.reshape(-1, actions.shape[2]), previous.reshape(-1, actions.shape[2])
+    cost = action_cost(cost_form, flat, flat_previous).reshape(episodes, horizon)
+    success_once = success.any(axis=1)
+    first_entry = np.argmax(success, axis=1)
+    entry_speed = np.where(success_once, speed[np.arange(episodes), first_entry], np.nan)
+    stable = success[:, -STABLE_WINDOW:].all(axis=1)
+    torque = trajectory["torque"]
+    metrics = {
+        "success_once": success_once,
+        "success_at_end": success[:, -1],
+        "stable_success": stable,
+        "task_return": trajectory["reward"].sum(axis=1),
+        "cost_return": cost.sum(axis=1),
+        "length": np.full(episodes, horizon),
+        "action_l1": np.abs(actions).sum(axis=2).mean(axis=1),
+        "action_energy": np.square(actions).sum(axis=2).mean(axis=1),
+        "action_norm": np.linalg.norm(actions, axis=2).mean(axis=1),
+        "action_delta": np.linalg.norm(actions - previous, axis=2).sum(axis=1) / max(horizon - 1, 1),
+        "torque_abs": np.abs(torque).sum(axis=2).mean(axis=1),
+        "torque_power": np.abs(torque * trajectory["joint_velocity"]).sum(axis=2).mean(axis=1),
+        "entry_speed": entry_speed,
+        "peak_speed": speed.max(axis=1),
+    }
+    if plausible_speed is not None:
+        fast_entry = success_once & (entry_speed > plausible_speed)
+        metrics["exploit"] = fast_entry & ~stable
+        metrics["plausible"] = stable & ~fast_entry
+    return metrics
+
+
+def replay_checkpoint(agent: Agent, cell: dict[str, Any]) -> list[dict[str, Any]]:
+    """All `episodes` rows of one replay cell (payload from the planner)."""
+    identity, labels = cell["identity"], cell["labels"]
+    method = labels["method"]
+    count = identity["episodes"]
+    rows: list[dict[str, Any]] = []
+    for variant_index, variant in enumerate(identity["variants"]):
+        started = time.perf_counter()
+        indices = np.arange(variant_index * count, (variant_index + 1) * count)
+        seeds = np.array([episode_seed(cell["cell_id"], int(i)) for i in indices])
+        base = make_env(labels["task"], labels["env"], num_envs=count, autoreset=False)
+        env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),
+                            bias=variant.get("bias", 0.0))
+        metrics = episode_metrics(rollout_episodes(agent, env, seeds), method["cost"], base.plausible_speed)
+        wall_s = (time.perf_counter() - started) / count
+        for row_index, (episode, seed) in enumerate(zip(indices, seeds)):
+            row = {
+                "study": identity["study"], "cell_id": cell["cell_id"], "train_cell_id": identity["train_cell_id"],
+                "task": labels["task"], "method": method["name"], "cost": method["cost"],
+                "lambda": method["lambda"], "dr": None if method["dr"] is None else json.dumps(method["dr"],
+                                                                                             sort_keys=True),
+                "seed": labels["seed"], "budget": identity["budget"], "family": identity["family"],
+                "variant": variant["name"], "shift_scale": variant.get("scale", 1.0),
+                "shift_noise": variant.get("noise", 0.0), "shift_bias": variant.get("bias", 0.0),
+                "episode": int(episode), "episode_seed": int(seed), "visual_cost": None, "wall_s": wall_s,
+                "exploit": None, "plausible": None,
+            }
+            for key, values in metrics.items():
+                value = values[row_index]
+                row[key] = None if isinstance(value, float) and np.isnan(value) else value.item()
+            rows.append(row)
+    return rows

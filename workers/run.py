@@ -1,0 +1,88 @@
+"""Entry point of every cell, whatever executes it (a Ray task, or the in-process debug executor).
+
+`run_cell` records an attempt, does the work, writes its Parquet part and artifacts atomically and writes the
+manifest last: a cell whose manifest exists is committed, and a driver that crashed can find that out from the
+store alone. It returns the manifest (small: part paths and checkpoint digests).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from typing import Any
+
+from pgsim.store.files import Store
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] | None = None) -> dict[str, Any]:
+    """Run one cell. `inputs` maps each dependency's cell id to its manifest (a replay's checkpoint digests)."""
+    store = Store(store_root)
+    started_at = time.time()
+    store.record_attempt(payload["cell_id"], {"worker": worker_name(), "pid": os.getpid(), "started_at": started_at})
+    kind = payload["kind"]
+    if kind == "train":
+        outputs = _train(payload, store)
+    elif kind == "replay":
+        outputs = _replay(payload, store, inputs or {})
+    elif kind == "noop":
+        outputs = _noop(payload)
+    else:
+        raise ValueError(f"cell {payload['cell_id']}: unknown kind {kind!r}")
+    finished_at = time.time()
+    manifest = {"cell_id": payload["cell_id"], "kind": kind, "worker": worker_name(), "started_at": started_at,
+                "finished_at": finished_at, **outputs}
+    if kind != "noop":
+        store.write_manifest(payload["cell_id"], manifest)
+    return manifest
+
+
+def _train(payload: dict[str, Any], store: Store) -> dict[str, Any]:
+    from pgsim.workers.envs import make_env
+    from pgsim.workers.train import train_ppo
+
+    identity, cell_id = payload["identity"], payload["cell_id"]
+    ppo, method = identity["ppo"], identity["method"]
+    env = make_env(identity["task"], identity["env"], num_envs=ppo["num_envs"], base_seed=identity["seed"])
+    checkpoints: dict[str, str] = {}
+    log_rows: list[dict[str, Any]] = []
+
+    def on_checkpoint(budget: int, data: bytes) -> None:
+        checkpoints[str(budget)] = store.put_artifact(data)
+
+    def on_iteration(row: dict[str, Any]) -> None:
+        log_rows.append({"study": identity["study"], "cell_id": cell_id, "task": identity["task"],
+                         "method": method["name"], "seed": identity["seed"], **row})
+
+    train_ppo(env, ppo, method, identity["seed"], identity["budgets"], on_checkpoint, on_iteration)
+    part = store.write_part("train_log", log_rows, cell_id)
+    return {"checkpoints": checkpoints, "parts": [part]}
+
+
+def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> dict[str, Any]:
+    from pgsim.workers.replay import replay_checkpoint
+    from pgsim.workers.train import load_checkpoint
+
+    identity = payload["identity"]
+    train_manifest = inputs.get(identity["train_cell_id"]) or store.read_manifest(identity["train_cell_id"])
+    if train_manifest is None:
+        raise RuntimeError(f"replay cell {payload['cell_id']}: train cell {identity['train_cell_id']} has no "
+                           f"committed manifest in {store.paths.root}")
+    digest = train_manifest["checkpoints"][str(identity["budget"])]
+    agent = load_checkpoint(store.get_artifact(digest))
+    rows = replay_checkpoint(agent, payload)
+    part = store.write_part("episodes", rows, payload["cell_id"])
+    return {"checkpoint": digest, "parts": [part], "rows": len(rows)}
+
+
+def _noop(payload: dict[str, Any]) -> dict[str, Any]:
+    identity = payload["identity"]
+    if identity["sleep_s"]:
+        time.sleep(identity["sleep_s"])
+    if identity["fail"]:
+        raise RuntimeError(f"noop cell {identity['index']} was asked to fail")
+    return {}

@@ -1,0 +1,220 @@
+"""PPO for continuous actions (CleanRL `ppo_continuous_action`, with ManiSkill's truncation bootstrap) trained on
+the shaped return of the paper's eq. (1): per step r_t - lambda * c(a_t).
+
+`train_ppo` reads top to bottom: setup -> rollout -> GAE -> update -> log -> checkpoint. Checkpoints are cut at
+every budget of the cell; the schedule (constant learning rate, fixed batch) never looks at the total budget, so
+the 65k checkpoint of a 131k run is the checkpoint a 65k run would have produced.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions.normal import Normal
+
+from pgsim.workers.costs import action_cost
+from pgsim.workers.envs.action_channel import ActionChannel
+
+
+def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64, init_log_std: float = 0.0):
+        super().__init__()
+        self.critic = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, 1), std=1.0),
+        )
+        self.actor_mean = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, hidden)), nn.Tanh(),
+            layer_init(nn.Linear(hidden, act_dim), std=0.01),
+        )
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
+
+    def get_value(self, x: torch.Tensor) -> torch.Tensor:
+        return self.critic(x)
+
+    def get_action_and_value(self, x: torch.Tensor, action: torch.Tensor | None = None):
+        mean = self.actor_mean(x)
+        probs = Normal(mean, self.actor_logstd.expand_as(mean).exp())
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
+
+    def act_deterministic(self, x: torch.Tensor) -> torch.Tensor:
+        return self.actor_mean(x)
+
+
+def compute_gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, next_value: np.ndarray,
+                next_done: np.ndarray, gamma: float, gae_lambda: float) -> tuple[np.ndarray, np.ndarray]:
+    """Generalized advantage estimation over a rollout, arrays of shape (num_steps, num_envs).
+
+    `dones[t]` marks that the observation at step t starts a new episode (CleanRL convention); truncated
+    episodes have already had gamma * V(final_obs) folded into their last reward. Returns (advantages, returns).
+    """
+    num_steps = rewards.shape[0]
+    advantages = np.zeros_like(rewards)
+    last_gae = np.zeros_like(next_value)
+    for t in reversed(range(num_steps)):
+        if t == num_steps - 1:
+            next_non_terminal, next_values = 1.0 - next_done, next_value
+        else:
+            next_non_terminal, next_values = 1.0 - dones[t + 1], values[t + 1]
+        delta = rewards[t] + gamma * next_values * next_non_terminal - values[t]
+        last_gae = delta + gamma * gae_lambda * next_non_terminal * last_gae
+        advantages[t] = last_gae
+    return advantages, advantages + values
+
+
+def checkpoint_bytes(agent: Agent, meta: dict[str, Any]) -> bytes:
+    buffer = io.BytesIO()
+    torch.save({"state_dict": agent.state_dict(), "meta": meta}, buffer)
+    return buffer.getvalue()
+
+
+def load_checkpoint(data: bytes) -> Agent:
+    blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    meta = blob["meta"]
+    agent = Agent(meta["obs_dim"], meta["act_dim"], meta["hidden_size"], 0.0)
+    agent.load_state_dict(blob["state_dict"])
+    agent.eval()
+    return agent
+
+
+def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budgets: list[int],
+              on_checkpoint: Callable[[int, bytes], None], on_iteration: Callable[[dict[str, Any]], None]) -> None:
+    """Train one (task, method, seed) run; call `on_checkpoint(budget, bytes)` at each budget."""
+    # -- setup ----------------------------------------------------------------------------------------------
+    torch.set_num_threads(ppo["torch_threads"])
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    num_envs, num_steps = ppo["num_envs"], ppo["num_steps"]
+    batch_size = num_envs * num_steps
+    minibatch_size = batch_size // ppo["num_minibatches"]
+    dr = method["dr"]
+    if dr is not None:
+        env = ActionChannel(env, scale=tuple(dr["scale"]), noise=dr["noise"])
+    cost_form, cost_lambda = method["cost"], method["lambda"]
+    low, high = env.action_low, env.action_high
+    gamma = ppo["gamma"]
+
+    agent = Agent(env.obs_dim, env.act_dim, ppo["hidden_size"], ppo["init_log_std"])
+    optimizer = torch.optim.Adam(agent.parameters(), lr=ppo["learning_rate"], eps=1e-5, foreach=True)
+    meta = {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "hidden_size": ppo["hidden_size"]}
+
+    obs_buf = np.zeros((num_steps, num_envs, env.obs_dim), dtype=np.float32)
+    act_buf = np.zeros((num_steps, num_envs, env.act_dim), dtype=np.float32)
+    logprob_buf = np.zeros((num_steps, num_envs), dtype=np.float32)
+    reward_buf = np.zeros((num_steps, num_envs), dtype=np.float32)
+    done_buf = np.zeros((num_steps, num_envs), dtype=np.float32)
+    value_buf = np.zeros((num_steps, num_envs), dtype=np.float32)
+
+    next_obs = env.reset()
+    next_done = np.zeros(num_envs, dtype=np.float32)
+    previous_action = np.zeros((num_envs, env.act_dim))
+    first_step = np.ones(num_envs, dtype=bool)
+    episode_return = np.zeros(num_envs)
+    episode_success = np.zeros(num_envs, dtype=bool)
+    global_step, iteration = 0, 0
+    pending_budgets = sorted(budgets)
+
+    while pending_budgets:
+        iteration += 1
+        started = time.perf_counter()
+        finished_returns: list[float] = []
+        finished_successes: list[bool] = []
+        # -- rollout ----------------------------------------------------------------------------------------
+        for step in range(num_steps):
+            global_step += num_envs
+            obs_buf[step] = next_obs
+            done_buf[step] = next_done
+            with torch.no_grad():
+                action, logprob, _, value = agent.get_action_and_value(torch.as_tensor(next_obs, dtype=torch.float32))
+            act_buf[step] = action.numpy()
+            logprob_buf[step] = logprob.numpy()
+            value_buf[step] = value.flatten().numpy()
+            commanded = np.clip(action.numpy().astype(np.float64), low, high)
+            previous_action[first_step] = commanded[first_step]
+            cost = action_cost(cost_form, commanded, previous_action)
+            next_obs, reward, terminated, truncated, info = env.step(commanded)
+            shaped = reward - cost_lambda * cost
+            done = terminated | truncated
+            episode_return += reward
+            episode_success |= info["success"]
+            if truncated.any():
+                # ManiSkill's PPO: a time-limit is not a terminal state, so bootstrap the final observation.
+                bootstrap = truncated & ~terminated
+                with torch.no_grad():
+                    final_values = agent.get_value(torch.as_tensor(info["final_obs"], dtype=torch.float32)).flatten()
+                shaped = shaped + gamma * final_values.numpy() * bootstrap
+            reward_buf[step] = shaped
+            previous_action = commanded
+            first_step = done.copy()
+            for index in np.flatnonzero(done):
+                finished_returns.append(float(episode_return[index]))
+                finished_successes.append(bool(episode_success[index]))
+            episode_return[done] = 0.0
+            episode_success[done] = False
+            next_done = done.astype(np.float32)
+
+        # -- GAE ----------------------------------------------------------------------------------------------
+        with torch.no_grad():
+            next_value = agent.get_value(torch.as_tensor(next_obs, dtype=torch.float32)).flatten().numpy()
+        advantages, returns = compute_gae(reward_buf, value_buf, done_buf, next_value, next_done, gamma,
+                                          ppo["gae_lambda"])
+
+        # -- update -------------------------------------------------------------------------------------------
+        b_obs = torch.as_tensor(obs_buf.reshape(batch_size, -1))
+        b_actions = torch.as_tensor(act_buf.reshape(batch_size, -1))
+        b_logprobs = torch.as_tensor(logprob_buf.reshape(-1))
+        b_advantages = torch.as_tensor(advantages.reshape(-1), dtype=torch.float32)
+        b_returns = torch.as_tensor(returns.reshape(-1), dtype=torch.float32)
+        clip_fractions, approx_kl = [], torch.zeros(())
+        for _ in range(ppo["update_epochs"]):
+            order = torch.randperm(batch_size)
+            for start in range(0, batch_size, minibatch_size):
+                index = order[start:start + minibatch_size]
+                _, new_logprob, entropy, new_value = agent.get_action_and_value(b_obs[index], b_actions[index])
+                log_ratio = new_logprob - b_logprobs[index]
+                ratio = log_ratio.exp()
+                with torch.no_grad():
+                    approx_kl = ((ratio - 1) - log_ratio).mean()
+                    clip_fractions.append(((ratio - 1.0).abs() > ppo["clip_coef"]).float().mean().item())
+                mb_adv = b_advantages[index]
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                pg_loss = torch.max(-mb_adv * ratio,
+                                    -mb_adv * torch.clamp(ratio, 1 - ppo["clip_coef"], 1 + ppo["clip_coef"])).mean()
+                v_loss = 0.5 * ((new_value.view(-1) - b_returns[index]) ** 2).mean()
+                entropy_loss = entropy.mean()
+                loss = pg_loss - ppo["ent_coef"] * entropy_loss + ppo["vf_coef"] * v_loss
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), ppo["max_grad_norm"])
+                optimizer.step()
+
+        # -- log ----------------------------------------------------------------------------------------------
+        on_iteration({
+            "iteration": iteration, "step": global_step,
+            "episode_return": float(np.mean(finished_returns)) if finished_returns else None,
+            "success_rate": float(np.mean(finished_successes)) if finished_successes else None,
+            "policy_loss": float(pg_loss.item()), "value_loss": float(v_loss.item()),
+            "entropy": float(entropy_loss.item()), "approx_kl": float(approx_kl.item()),
+            "clip_fraction": float(np.mean(clip_fractions)),
+            "steps_per_s": batch_size / (time.perf_counter() - started),
+        })
+
+        # -- checkpoint ---------------------------------------------------------------------------------------
+        while pending_budgets and global_step >= pending_budgets[0]:
+            on_checkpoint(pending_budgets.pop(0), checkpoint_bytes(agent, meta))
