@@ -22,8 +22,8 @@ from pgsim.store.files import Store
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Run the falsification checklist for simulator-RL safety claims.")
-console = Console()
-errors = Console(stderr=True)
+console = Console(soft_wrap=True)
+errors = Console(stderr=True, soft_wrap=True)
 
 STORE_HELP = "Store directory (created if missing)."
 LEDGER_HELP = "Ledger database URL (default: SQLite file inside the store)."

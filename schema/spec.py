@@ -375,9 +375,10 @@ def parse_spec(data: Any, source: str = "<spec>") -> StudySpec:
         errors = exc.errors()
         paths = [_field_path(error["loc"]) for error in errors]
         lines = []
-        for error, path in zip(errors, paths):
+        for index, (error, path) in enumerate(zip(errors, paths)):
             if error["type"] in _UNION_BRANCH_TYPES and any(
-                    other != path and other.startswith(path) for other in paths):
+                    other_index != index and other.startswith(path) and errors[other_index]["type"]
+                    not in _UNION_BRANCH_TYPES for other_index, other in enumerate(paths)):
                 continue  # the union's other branch explains the problem better, one level deeper
             ctx_error = (error.get("ctx") or {}).get("error")
             if isinstance(ctx_error, _FieldError):

@@ -1,0 +1,3 @@
+from pgsim.orchestrator.cli import main
+
+main()

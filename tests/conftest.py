@@ -1,0 +1,64 @@
+"""Shared fixtures: one real Ray local cluster per session, tiny real studies, awkward store paths."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from pgsim.schema.tables import TIMING_COLUMNS
+
+TINY_SPEC = """\
+study: {study}
+tasks: [PointMass1D-v0]
+methods: {methods}
+seeds: {seeds}
+budgets: {budgets}
+replay:
+  families: [nominal, action_shift]
+  episodes: 4
+ppo:
+  num_envs: 8
+  num_steps: 32
+  update_epochs: 2
+"""
+
+
+def write_spec(folder: Path, study: str = "tiny", methods: str = "[vanilla, pg]", seeds: str = "[0, 1]",
+               budgets: str = "[512, 1024]", extra: str = "") -> Path:
+    path = folder / f"{study}.yaml"
+    path.write_text(TINY_SPEC.format(study=study, methods=methods, seeds=seeds, budgets=budgets)
+                    + textwrap.dedent(extra))
+    return path
+
+
+def result_rows(store_root: str | Path, table: str) -> list[tuple]:
+    """Every row of a table in a store, timing columns dropped, sorted: for exact comparisons of runs."""
+    files = sorted(Path(store_root, table).rglob("*.parquet"))
+    rows = []
+    for file in files:
+        data = pq.read_table(file, partitioning=None)
+        keep = [name for name in data.column_names if name not in TIMING_COLUMNS[table]]
+        rows.extend(tuple(sorted(row.items())) for row in data.select(keep).to_pylist())
+    return sorted(rows, key=repr)
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    import logging
+
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture
+def awkward_dir(tmp_path: Path) -> Path:
+    """A directory whose name has spaces and both kinds of quotes."""
+    folder = tmp_path / "my store's \"results\" dir"
+    folder.mkdir()
+    return folder
