@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from pgsim.schema.registry import TASKS, WORKER_SEMANTICS_VERSION
+from pgsim.schema.registry import WORKER_SEMANTICS_VERSION, task_info
 from pgsim.schema.spec import StudySpec
 
 ID_LENGTH = 20  # hex characters of sha256: 80 bits, collision-free for any grid a person can run
@@ -73,7 +73,7 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     train_cells: list[Cell] = []
     replay_cells: list[Cell] = []
     for task in spec.tasks:
-        env_dict = {"max_episode_steps": spec.env.max_episode_steps or TASKS[task]["max_episode_steps"]}
+        env_dict = {"max_episode_steps": spec.env.max_episode_steps or task_info(task)["max_episode_steps"]}
         env = canonical_json(env_dict)
         task_json = json.dumps(task)
         for method, method_json in methods:

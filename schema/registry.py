@@ -71,4 +71,17 @@ TASKS: dict[str, dict[str, Any]] = {
     },
 }
 
+# `gym:<id>` names any gymnasium env with a Box action space (action families only).
+GYM_PREFIX = "gym:"
+GYM_TASK = {"kind": "gym", "families": ACTION_FAMILIES, "max_episode_steps": 200}
+
+
+def task_info(task: str) -> dict[str, Any] | None:
+    if task in TASKS:
+        return TASKS[task]
+    if task.startswith(GYM_PREFIX) and len(task) > len(GYM_PREFIX):
+        return GYM_TASK
+    return None
+
+
 STABLE_WINDOW = 5  # `stable_success`: the goal held over the final five steps (paper Sec. III)

@@ -21,6 +21,7 @@ from pgsim.schema.registry import (
     FAMILIES,
     METHODS,
     TASKS,
+    task_info,
 )
 
 
@@ -258,8 +259,9 @@ class StudySpec(_Strict):
     def _known_tasks(cls, value: list[str]) -> list[str]:
         _non_empty_unique(value, "task")
         for task in value:
-            if task not in TASKS:
-                raise ValueError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
+            if task_info(task) is None:
+                raise ValueError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}, "
+                                 "or gym:<id> for a gymnasium env")
         return value
 
     @field_validator("methods")
@@ -294,7 +296,7 @@ class StudySpec(_Strict):
         if repeated:
             raise _FieldError("methods", f"method names repeat: {', '.join(repeated)}; give each entry a distinct 'name'")
         for task in self.tasks:
-            supported = TASKS[task]["families"]
+            supported = task_info(task)["families"]
             for family in self.replay.families:
                 if family not in supported:
                     raise _FieldError("replay.families", f"family {family!r} does not apply to task {task!r}; "

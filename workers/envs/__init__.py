@@ -13,4 +13,9 @@ def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_see
         from pgsim.workers.envs.point_mass import PointMass1D
 
         return PointMass1D(num_envs, env_settings["max_episode_steps"], base_seed=base_seed, autoreset=autoreset)
+    if task.startswith("gym:"):
+        from pgsim.workers.envs.gym_adapter import GymBatchEnv
+
+        return GymBatchEnv(task[4:], num_envs, env_settings["max_episode_steps"], base_seed=base_seed,
+                           autoreset=autoreset)
     raise ValueError(f"no worker builds task {task!r}; known tasks: {', '.join(TASKS)}")
