@@ -20,7 +20,7 @@ from pgsim.schema.cells import count_by_kind, expand_cells
 from pgsim.schema.spec import SpecError, StudySpec, load_spec, parse_spec_text
 from pgsim.store.files import Store
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Run the falsification checklist for simulator-RL safety claims.")
 console = Console(soft_wrap=True)
 errors = Console(stderr=True, soft_wrap=True)

@@ -8,11 +8,15 @@ once, with its traceback. `InProcessExecutor` runs the same cells one by one in 
 from __future__ import annotations
 
 import logging
+import re
 import traceback
 from dataclasses import dataclass
 from typing import Any
 
 from pgsim.workers.run import run_cell
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
 @dataclass
@@ -50,7 +54,12 @@ class InProcessExecutor:
 
 
 def _remote_run_cell(payload: dict, store_root: str, inputs: dict) -> dict:
-    return run_cell(payload, store_root, inputs)
+    # The traceback is formatted here, in the worker, so the ledger gets the cell's own traceback rather than
+    # Ray's wrapped and colored rendering of it.
+    try:
+        return {"manifest": run_cell(payload, store_root, inputs)}
+    except Exception:  # noqa: BLE001
+        return {"error": traceback.format_exc()}
 
 
 class RayExecutor:
@@ -83,9 +92,10 @@ class RayExecutor:
         outcomes = []
         for ref in ready:
             try:
-                outcomes.append((ref, Outcome(True, manifest=self.ray.get(ref))))
+                result = self.ray.get(ref)
+                outcomes.append((ref, Outcome("manifest" in result, result.get("manifest"), result.get("error"))))
             except self.ray.exceptions.RayTaskError as exc:
-                outcomes.append((ref, Outcome(False, error=str(exc))))
+                outcomes.append((ref, Outcome(False, error=_ANSI.sub("", str(exc)))))
             except self.ray.exceptions.RayError as exc:  # worker died more than max_retries times, etc.
                 outcomes.append((ref, Outcome(False, error=f"{type(exc).__name__}: {exc}")))
         return outcomes

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from sqlalchemy import create_engine, event, func, select, update
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.exc import ArgumentError, OperationalError
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import Session
 
 from pgsim.schema.cells import Cell
@@ -38,7 +38,13 @@ class Ledger:
         except ArgumentError:
             raise LedgerError(f"--ledger {url!r} is not a database URL (expected e.g. sqlite:///path/ledger.sqlite "
                               "or postgresql://user@host/db)") from None
-        self.engine = create_engine(self.url)
+        if self.url.get_backend_name() == "sqlite" and self.url.database not in (None, "", ":memory:"):
+            Path(self.url.database).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.engine = create_engine(self.url)
+        except (ArgumentError, NoSuchModuleError, ImportError) as exc:
+            raise LedgerError(f"--ledger {self.url.render_as_string(hide_password=True)!r}: cannot use this "
+                              f"database ({exc}); expected e.g. sqlite:///path/ledger.sqlite") from None
         if self.url.get_backend_name() == "sqlite":
             @event.listens_for(self.engine, "connect")
             def _sqlite_pragmas(connection, _record):

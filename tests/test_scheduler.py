@@ -1,0 +1,92 @@
+"""The driver on a real Ray local cluster with a real SQLite ledger."""
+
+import os
+import signal
+import threading
+import time
+
+from pgsim.orchestrator.driver import run_cells
+from pgsim.orchestrator.executors import InProcessExecutor, RayExecutor
+from pgsim.orchestrator.ledger import Ledger, sqlite_url
+from pgsim.orchestrator.planner import Plan
+from pgsim.schema.cells import expand_cells, noop_cell
+from pgsim.schema.spec import load_spec
+from pgsim.store.files import Store
+
+from conftest import result_rows, write_spec
+
+RESOURCES = {"num_cpus": 1, "max_retries": 3}
+
+
+def ledger_for(root) -> Ledger:
+    return Ledger(sqlite_url(os.path.join(root, "ledger.sqlite")))
+
+
+def test_a_cell_that_raises_is_failed_with_traceback_and_the_rest_finish(ray_cluster, awkward_dir):
+    store, ledger = Store(str(awkward_dir)), ledger_for(awkward_dir)
+    cells = [noop_cell(i) for i in range(8)] + [noop_cell(99, fail=True)]
+    summary = run_cells(cells, store, ledger, RayExecutor(store.paths.root), RESOURCES)
+    assert summary.done == 8 and len(summary.failed) == 1
+    rows = {row["cell_id"]: row for row in ledger.rows()}
+    failed = rows[cells[-1].cell_id]
+    assert failed["status"] == "failed" and failed["attempts"] == 1  # exceptions are not retried
+    assert "Traceback" in failed["error"] and "was asked to fail" in failed["error"]
+    assert failed["worker"] and ":" in failed["worker"]
+    assert all(rows[c.cell_id]["status"] == "done" for c in cells[:-1])
+    # a second run skips the finished cells and retries only the failed one
+    again = run_cells(cells, store, ledger, RayExecutor(store.paths.root), RESOURCES)
+    assert again.skipped == 8 and len(again.failed) == 1
+
+
+def test_failed_train_cell_blocks_only_its_replays(tmp_path):
+    spec = load_spec(write_spec(tmp_path, seeds="[0]", budgets="[256]"))
+    cells = expand_cells(spec)
+    plan = Plan.build(cells, done=set())
+    trains = [c for c in cells if c.kind == "train"]
+    assert [c.cell_id for c in plan.take_ready(10)] == [c.cell_id for c in trains]
+    blocked = plan.failed(trains[0].cell_id)
+    assert sorted(blocked) == sorted(c.cell_id for c in cells if c.deps == (trains[0].cell_id,))
+    plan.finished(trains[1].cell_id)
+    assert {c.deps[0] for c in plan.take_ready(10)} == {trains[1].cell_id}
+
+
+def test_killed_worker_is_retried_and_the_cell_finishes_once(ray_cluster, tmp_path):
+    spec_path = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[16384]",
+                           extra="replay: {families: [nominal], episodes: 2}\n".replace("replay", "# replay"))
+    train = [c for c in expand_cells(load_spec(spec_path)) if c.kind == "train"]
+    store_root = tmp_path / "store"
+    store, ledger = Store(str(store_root)), ledger_for(store_root)
+    thread = threading.Thread(target=run_cells, args=(train, store, ledger, RayExecutor(store.paths.root),
+                                                      RESOURCES))
+    thread.start()
+    deadline = time.time() + 60
+    while not store.attempts(train[0].cell_id):
+        assert time.time() < deadline, "the cell never started"
+        time.sleep(0.05)
+    time.sleep(0.5)  # well inside the cell: it trains for several seconds
+    victim = store.attempts(train[0].cell_id)[0]["pid"]
+    os.kill(victim, signal.SIGKILL)
+    thread.join(timeout=120)
+    assert not thread.is_alive()
+    (row,) = ledger.rows()
+    assert row["status"] == "done" and row["attempts"] == 2, row
+    assert row["worker"].split(":")[1] != str(victim)
+    # finished once: exactly the rows of an uninterrupted run, no duplicates
+    clean_root = tmp_path / "clean"
+    run_cells(train, Store(str(clean_root)), ledger_for(clean_root), InProcessExecutor(str(clean_root)), RESOURCES)
+    killed_rows = result_rows(store_root, "train_log")
+    assert len(killed_rows) == 16384 // 256
+    assert killed_rows == result_rows(clean_root, "train_log")
+
+
+def test_other_ledger_url_and_inprocess_executor_agree_with_ray(ray_cluster, tmp_path):
+    spec = load_spec(write_spec(tmp_path, methods="[dr]", seeds="[1]", budgets="[256]"))
+    cells = expand_cells(spec)
+    elsewhere = Ledger(f"sqlite:///{tmp_path}/elsewhere.sqlite")
+    ray_root, local_root = tmp_path / "ray", tmp_path / "local"
+    assert run_cells(cells, Store(str(ray_root)), elsewhere, RayExecutor(str(ray_root)), RESOURCES).ok
+    assert not (ray_root / "ledger.sqlite").exists() and elsewhere.counts() == {"done": len(cells)}
+    assert run_cells(cells, Store(str(local_root)), ledger_for(local_root), InProcessExecutor(str(local_root)),
+                     RESOURCES).ok
+    for table in ("episodes", "train_log"):
+        assert result_rows(ray_root, table) == result_rows(local_root, table)
