@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-STORE ?= store/toy
+STORE ?= runs/toy
 
 .PHONY: install demo test bench clean
 
@@ -29,4 +29,4 @@ bench: install
 	$(BIN)/python benchmarks/toy_end_to_end.py
 
 clean:
-	rm -rf $(VENV) store build dist *.egg-info
+	rm -rf $(VENV) runs build dist *.egg-info

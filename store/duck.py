@@ -1,0 +1,68 @@
+"""DuckDB over the store: views `episodes`, `train_log`, `cells`, and a read-only query gate.
+
+Workers never write DuckDB; it only reads the Parquet parts they committed. The `cells` view comes from the
+ledger (any SQLAlchemy URL), loaded into an in-memory Arrow table, so no DuckDB extension is needed.
+"""
+
+from __future__ import annotations
+
+import duckdb
+import pyarrow as pa
+
+from pgsim.schema.tables import LEDGER_COLUMNS, TABLES
+from pgsim.schema.views import empty_view_sql, parquet_view_sql, sql_string_literal
+from pgsim.store.files import Store
+
+ALLOWED_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
+
+LEDGER_SCHEMA = pa.schema([
+    ("cell_id", pa.string()), ("study", pa.string()), ("kind", pa.string()), ("status", pa.string()),
+    ("attempts", pa.int64()), ("error", pa.string()), ("worker", pa.string()), ("started_at", pa.float64()),
+    ("finished_at", pa.float64()), ("wall_s", pa.float64()),
+])
+
+
+class QueryRefused(ValueError):
+    """A statement `pgsim query` will not run: it writes, attaches, loads, copies or reads outside the store."""
+
+
+def connect(store: Store, ledger_rows: list[dict] | None = None) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB with the store's views; file access is then locked to the store directory."""
+    con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
+                                             "autoload_known_extensions": False})
+    for name, (schema, _) in TABLES.items():
+        if store.list_files(store.paths.join(name)):
+            con.execute(parquet_view_sql(name, store.paths.table_glob(name), schema))
+        else:
+            con.execute(empty_view_sql(name, schema))
+    rows = [{key: row.get(key) for key in LEDGER_COLUMNS} for row in (ledger_rows or [])]
+    con.register("_ledger", pa.Table.from_pylist(rows, schema=LEDGER_SCHEMA))
+    con.execute("CREATE OR REPLACE VIEW cells AS SELECT * FROM _ledger")
+    if store.paths.is_local:
+        con.execute(f"SET allowed_directories = [{sql_string_literal(store.paths.root + '/')}]")
+        con.execute("SET enable_external_access = false")
+    con.execute("SET lock_configuration = true")
+    return con
+
+
+def check_read_only(con: duckdb.DuckDBPyConnection, sql: str) -> None:
+    """Refuse anything but SELECT / EXPLAIN statements, with the statement kind in the message."""
+    try:
+        statements = con.extract_statements(sql)
+    except duckdb.Error as exc:
+        raise QueryRefused(f"cannot parse the query: {str(exc).splitlines()[0]}") from None
+    if not statements:
+        raise QueryRefused("the query is empty")
+    for statement in statements:
+        if statement.type not in ALLOWED_STATEMENTS:
+            kind = statement.type.name
+            raise QueryRefused(f"refused: {kind} statements are not allowed; pgsim query is read-only "
+                               "(SELECT, WITH ... SELECT, DESCRIBE, SHOW and EXPLAIN only)")
+
+
+def run_query(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
+    check_read_only(con, sql)
+    try:
+        return con.sql(sql).to_arrow_table()
+    except duckdb.PermissionException as exc:
+        raise QueryRefused(f"refused: the query reads files outside the store ({str(exc).splitlines()[0]})") from None
