@@ -73,7 +73,7 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     train_cells: list[Cell] = []
     replay_cells: list[Cell] = []
     for task in spec.tasks:
-        env_dict = {"max_episode_steps": spec.env.max_episode_steps or task_info(task)["max_episode_steps"]}
+        env_dict = spec.env.resolve(task_info(task))
         env = canonical_json(env_dict)
         task_json = json.dumps(task)
         for method, method_json in methods:

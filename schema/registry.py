@@ -61,14 +61,52 @@ DEFAULT_VARIANTS: dict[str, list[dict[str, Any]]] = {
     ],
 }
 
-# Tasks the workers can build, with the replay families each supports. ManiSkill tasks join this table
-# with the ManiSkill worker.
+DEFAULT_VARIANTS.update({
+    # Sliding resistance through the object's body damping (PhysX materials untouched).
+    "friction_proxy": [
+        {"name": "damping_2", "linear_damping": 2.0, "angular_damping": 2.0},
+        {"name": "damping_5", "linear_damping": 5.0, "angular_damping": 5.0},
+        {"name": "damping_10", "linear_damping": 10.0, "angular_damping": 10.0},
+    ],
+    # Explicit PhysX material friction on the object's shapes (nominal: 0.3 static and dynamic).
+    "true_friction": [
+        {"name": "friction_0.1", "static_friction": 0.1, "dynamic_friction": 0.1},
+        {"name": "friction_0.8", "static_friction": 0.8, "dynamic_friction": 0.8},
+        {"name": "friction_1.5", "static_friction": 1.5, "dynamic_friction": 1.5},
+    ],
+    # Contact restitution, with the bounce threshold lowered from PhysX's 2 m/s so that bounces happen at all.
+    "restitution": [
+        {"name": "restitution_0.5", "restitution": 0.5, "bounce_threshold": 0.05},
+        {"name": "restitution_0.9", "restitution": 0.9, "bounce_threshold": 0.05},
+    ],
+    # Object size, by rebuilding the scene.
+    "geometry": [
+        {"name": "size_0.75", "size_scale": 0.75},
+        {"name": "size_1.25", "size_scale": 1.25},
+        {"name": "size_1.5", "size_scale": 1.5},
+    ],
+})
+
+# Variant keys that change the simulation rather than the action channel.
+PHYSICS_KEYS = ("linear_damping", "angular_damping", "static_friction", "dynamic_friction", "restitution",
+                "bounce_threshold", "size_scale")
+
+MANISKILL_ENV_DEFAULTS: dict[str, Any] = {
+    "max_episode_steps": 50,
+    "control_mode": "pd_joint_delta_pos",
+    "reward_mode": "normalized_dense",
+    "sim_backend": "cpu",
+}
+
+# Tasks the workers can build, with the replay families each supports.
 TASKS: dict[str, dict[str, Any]] = {
     "PointMass1D-v0": {
         "kind": "toy",
         "families": ACTION_FAMILIES,
         "max_episode_steps": 50,
     },
+    **{task: {"kind": "maniskill", "families": FAMILIES, **MANISKILL_ENV_DEFAULTS}
+       for task in ("PushCube-v1", "PullCube-v1", "PokeCube-v1")},
 }
 
 # `gym:<id>` names any gymnasium env with a Box action space (action families only).

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -118,12 +118,20 @@ class MethodEntry(_Strict):
 
 
 class Variant(_Strict):
-    """One replay variant of an action family: a_exec = scale * a + bias + noise * N(0, 1)."""
+    """One replay variant. Action channel: a_exec = scale * a + bias + noise * N(0, 1). Physics (ManiSkill): the
+    keys of its family (see workers/envs/maniskill.py); unset keys stay nominal."""
 
     name: str
     scale: float = Field(default=1.0, gt=0)
     noise: float = Field(default=0.0, ge=0)
     bias: float = 0.0
+    linear_damping: float | None = Field(default=None, ge=0)
+    angular_damping: float | None = Field(default=None, ge=0)
+    static_friction: float | None = Field(default=None, ge=0)
+    dynamic_friction: float | None = Field(default=None, ge=0)
+    restitution: float | None = Field(default=None, ge=0, le=1)
+    bounce_threshold: float | None = Field(default=None, gt=0)
+    size_scale: float | None = Field(default=None, gt=0)
 
 
 class FamilyConfig(_Strict):
@@ -172,8 +180,8 @@ class ReplayConfig(_Strict):
                 variants = [Variant(**v).model_dump() for v in DEFAULT_VARIANTS[name]]
             else:
                 raise ValueError(f"family {name!r} has no default variants here; list them under 'variants'")
-            resolved[name] = [{k: (float(v) if isinstance(v, (int, float)) else v) for k, v in d.items()}
-                              for d in variants]
+            resolved[name] = [{k: (float(v) if isinstance(v, (int, float)) else v) for k, v in d.items()
+                               if v is not None} for d in variants]
         return resolved
 
 
@@ -219,7 +227,18 @@ class PPOConfig(_Strict):
 
 class EnvConfig(_Strict):
     max_episode_steps: PositiveInt | None = None
-    """Episode length; the task's default when left out."""
+    """Episode length; the task's default when left out (50 for every task here)."""
+    control_mode: str | None = None
+    """ManiSkill controller (default pd_joint_delta_pos)."""
+    reward_mode: str | None = None
+    """ManiSkill reward (default normalized_dense)."""
+    sim_backend: Literal["auto", "cpu", "physx_cuda"] | None = None
+    """ManiSkill simulation: cpu (default), physx_cuda, or auto (physx_cuda when CUDA is present)."""
+
+    def resolve(self, task_defaults: dict[str, Any]) -> dict[str, Any]:
+        """The env settings of one task: this config over the task's defaults, only keys the task knows."""
+        keys = [k for k in ("max_episode_steps", "control_mode", "reward_mode", "sim_backend") if k in task_defaults]
+        return {key: getattr(self, key) if getattr(self, key) is not None else task_defaults[key] for key in keys}
 
 
 class Resources(_Strict):

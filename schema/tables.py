@@ -24,6 +24,7 @@ EPISODES = pa.schema([
     ("shift_scale", pa.float64()),
     ("shift_noise", pa.float64()),
     ("shift_bias", pa.float64()),
+    ("shift_params", pa.string()),  # canonical JSON of a physics variant's parameters, null for action variants
     ("episode", pa.int64()),
     ("episode_seed", pa.int64()),
     ("success_once", pa.bool_()),

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pgsim.schema.registry import STABLE_WINDOW
+from pgsim.schema.registry import PHYSICS_KEYS, STABLE_WINDOW
 from pgsim.workers.costs import action_cost
 from pgsim.workers.envs import make_env
 from pgsim.workers.envs.action_channel import ActionChannel
@@ -23,7 +23,23 @@ from pgsim.workers.train import Agent
 
 
 def rollout_episodes(agent: Agent, env, seeds: np.ndarray) -> dict[str, np.ndarray]:
-    """Run len(seeds) episodes side by side for the full horizon; arrays are (episodes, steps, ...)."""
+    """Run len(seeds) episodes, env.num_envs side by side, each for the full horizon.
+
+    Returns arrays of shape (episodes, steps, ...). The last batch is padded with extra seeds whose episodes are
+    dropped, so every episode's outcome depends only on its own seed.
+    """
+    slots = env.num_envs
+    batches = []
+    for start in range(0, len(seeds), slots):
+        chunk = list(seeds[start:start + slots])
+        padding = slots - len(chunk)
+        chunk += [int(chunk[-1]) + 1 + i for i in range(padding)]
+        batch = _rollout_batch(agent, env, np.array(chunk))
+        batches.append({key: value[:slots - padding] for key, value in batch.items()})
+    return {key: np.concatenate([batch[key] for batch in batches]) for key in batches[0]}
+
+
+def _rollout_batch(agent: Agent, env, seeds: np.ndarray) -> dict[str, np.ndarray]:
     observation = env.reset(seeds)
     horizon = env.max_episode_steps
     record: dict[str, list] = {key: [] for key in ("action", "reward", "success", "torque", "joint_velocity", "speed")}
@@ -76,7 +92,8 @@ def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible
     return metrics
 
 
-def replay_checkpoint(agent: Agent, cell: dict[str, Any]) -> list[dict[str, Any]]:
+
+def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64) -> list[dict[str, Any]]:
     """All `episodes` rows of one replay cell (payload from the planner)."""
     identity, labels = cell["identity"], cell["labels"]
     method = labels["method"]
@@ -86,7 +103,9 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any]) -> list[dict[str, Any]
         started = time.perf_counter()
         indices = np.arange(variant_index * count, (variant_index + 1) * count)
         seeds = np.array([episode_seed(cell["cell_id"], int(i)) for i in indices])
-        base = make_env(labels["task"], labels["env"], num_envs=count, autoreset=False)
+        physics = {key: value for key, value in variant.items() if key in PHYSICS_KEYS}
+        base = make_env(labels["task"], labels["env"], num_envs=min(count, max_slots), autoreset=False,
+                        physics=physics)
         env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),
                             bias=variant.get("bias", 0.0))
         metrics = episode_metrics(rollout_episodes(agent, env, seeds), method["cost"], base.plausible_speed)
@@ -100,6 +119,7 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any]) -> list[dict[str, Any]
                 "seed": labels["seed"], "budget": identity["budget"], "family": identity["family"],
                 "variant": variant["name"], "shift_scale": variant.get("scale", 1.0),
                 "shift_noise": variant.get("noise", 0.0), "shift_bias": variant.get("bias", 0.0),
+                "shift_params": json.dumps(physics, sort_keys=True) if physics else None,
                 "episode": int(episode), "episode_seed": int(seed), "visual_cost": None, "wall_s": wall_s,
                 "exploit": None, "plausible": None,
             }

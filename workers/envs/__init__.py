@@ -7,12 +7,18 @@ from typing import Any
 from pgsim.schema.registry import TASKS
 
 
-def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_seed: int = 0, autoreset: bool = True):
+def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_seed: int = 0, autoreset: bool = True,
+             physics: dict[str, float] | None = None):
     kind = TASKS[task]["kind"] if task in TASKS else None
     if kind == "toy":
         from pgsim.workers.envs.point_mass import PointMass1D
 
         return PointMass1D(num_envs, env_settings["max_episode_steps"], base_seed=base_seed, autoreset=autoreset)
+    if kind == "maniskill":
+        from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
+
+        return ManiSkillBatchEnv(task, num_envs, env_settings, base_seed=base_seed, autoreset=autoreset,
+                                 physics=physics)
     if task.startswith("gym:"):
         from pgsim.workers.envs.gym_adapter import GymBatchEnv
 

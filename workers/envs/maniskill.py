@@ -1,0 +1,181 @@
+"""ManiSkill3 tasks as a batch env, with the physics shift families applied to the manipulated object.
+
+CPU simulation: one ManiSkill env per slot (its CPU backend runs one scene per env), stepped in a loop. Scenes are
+built once (`reconfiguration_freq=0`): a reset only re-initialises the episode, from an explicit seed, so resets
+cost milliseconds instead of the ~0.2 s a scene rebuild costs. Only the `geometry` family changes the scene, and it
+does so by building the env with a different object size.
+
+Physics variants (keys of a replay variant; each family changes one channel, the rest stay nominal):
+  friction_proxy  linear_damping, angular_damping   sliding resistance through the object's body damping, which
+                                                    leaves every PhysX material untouched
+  true_friction   static_friction, dynamic_friction a fresh PhysX material on the object's collision shapes only
+                                                    (ManiSkill's default material is shared by the whole scene)
+  restitution     restitution, bounce_threshold     a fresh material with that restitution; the scene's bounce
+                                                    threshold (2 m/s by default, below which PhysX ignores
+                                                    restitution) is lowered so that the shift acts
+  geometry        size_scale                        the object's half-size scaled; the scene is rebuilt for it
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from pgsim.schema.registry import PHYSICS_KEYS
+from pgsim.workers.envs.base import episode_seed
+
+# The object whose contact physics a family perturbs: the cube in all three tasks (PokeCube's peg is the tool).
+OBJECT_ATTRIBUTE = {"PushCube-v1": "obj", "PullCube-v1": "obj", "PokeCube-v1": "cube"}
+
+def resolve_sim_backend(requested: str) -> str:
+    if requested != "auto":
+        return requested
+    try:
+        import torch
+
+        return "physx_cuda" if torch.cuda.is_available() else "cpu"
+    except ImportError:
+        return "cpu"
+
+
+def _to_numpy(value) -> np.ndarray:
+    if hasattr(value, "detach"):
+        value = value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+class ManiSkillBatchEnv:
+    plausible_speed = None
+
+    def __init__(self, task: str, num_envs: int, settings: dict[str, Any], base_seed: int = 0,
+                 autoreset: bool = True, physics: dict[str, float] | None = None, render: bool = False):
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401 - registers the tasks
+
+        self.task = task
+        self.num_envs = num_envs
+        self.max_episode_steps = settings["max_episode_steps"]
+        self.base_seed = base_seed
+        self.autoreset = autoreset
+        self.physics = {key: value for key, value in (physics or {}).items() if key in PHYSICS_KEYS}
+        backend = resolve_sim_backend(settings.get("sim_backend", "cpu"))
+        if backend != "cpu":
+            raise ValueError(f"sim_backend {backend!r}: this worker drives ManiSkill's CPU simulation; "
+                             "set env.sim_backend: cpu")
+        sim_config: dict[str, Any] = {}
+        if "bounce_threshold" in self.physics:
+            sim_config = {"scene_config": {"bounce_threshold": float(self.physics["bounce_threshold"])}}
+        self.envs = []
+        for _ in range(num_envs):
+            env = gym.make(task, num_envs=1, obs_mode="state", control_mode=settings["control_mode"],
+                           reward_mode=settings["reward_mode"], sim_backend="cpu", render_backend="cpu",
+                           max_episode_steps=self.max_episode_steps, reconfiguration_freq=0,
+                           sim_config=sim_config, render_mode="rgb_array" if render else None)
+            if "size_scale" in self.physics:
+                # Read by the task's _load_scene and _initialize_episode; set before the first (building) reset.
+                env.unwrapped.cube_half_size = type(env.unwrapped).cube_half_size * float(self.physics["size_scale"])
+            self.envs.append(env)
+        space = self.envs[0].action_space
+        self.act_dim = int(np.prod(space.shape))
+        self.action_low = np.broadcast_to(space.low, (self.act_dim,)).astype(np.float64)
+        self.action_high = np.broadcast_to(space.high, (self.act_dim,)).astype(np.float64)
+        self.obs_dim = int(np.prod(self.envs[0].observation_space.shape[-1:]))
+        self.episode_counts = np.zeros(num_envs, dtype=np.int64)
+        self.episode_seeds = np.zeros(num_envs, dtype=np.int64)
+        self._physics_applied = [False] * num_envs
+        self._drive_gains: list[tuple | None] = [None] * num_envs
+
+    # -- physics --------------------------------------------------------------------------------------------
+    def _object(self, index: int):
+        env = self.envs[index].unwrapped
+        return getattr(env, OBJECT_ATTRIBUTE.get(self.task, "obj"))
+
+    def _apply_physics(self, index: int) -> None:
+        import sapien
+
+        actor = self._object(index)
+        wants_material = any(key in self.physics for key in ("static_friction", "dynamic_friction", "restitution"))
+        for entity in actor._objs:
+            body = entity.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
+            if body is None:
+                continue
+            if "linear_damping" in self.physics:
+                body.linear_damping = float(self.physics["linear_damping"])
+            if "angular_damping" in self.physics:
+                body.angular_damping = float(self.physics["angular_damping"])
+            if wants_material:
+                for shape in body.collision_shapes:
+                    current = shape.physical_material
+                    material = sapien.physx.PhysxMaterial(
+                        float(self.physics.get("static_friction", current.static_friction)),
+                        float(self.physics.get("dynamic_friction", current.dynamic_friction)),
+                        float(self.physics.get("restitution", current.restitution)))
+                    shape.physical_material = material
+        self._physics_applied[index] = True
+
+    def _drive_torque(self, index: int, robot, qvel: np.ndarray) -> np.ndarray:
+        """Joint torques the PD drives apply: clip(K (q_target - q) - D qdot, +-force_limit).
+
+        The articulation's own `qf` stays zero under drive control in SAPIEN, so the effort proxies |tau| and
+        |tau * qdot| are computed from the drive law with each joint's stiffness, damping and force limit.
+        """
+        if self._drive_gains[index] is None:
+            joints = robot.active_joints
+            self._drive_gains[index] = tuple(
+                np.array([float(_to_numpy(getattr(joint, name)).reshape(-1)[0]) for joint in joints])
+                for name in ("stiffness", "damping", "force_limit"))
+        stiffness, damping, limit = self._drive_gains[index]
+        error = _to_numpy(robot.get_drive_targets()).reshape(-1) - _to_numpy(robot.get_qpos()).reshape(-1)
+        return np.clip(stiffness * error - damping * qvel, -limit, limit)
+
+    # -- batch env interface ----------------------------------------------------------------------------------
+    def _reset_slot(self, index: int, seed: int) -> np.ndarray:
+        self.episode_seeds[index] = seed
+        observation, _ = self.envs[index].reset(seed=int(seed))
+        if self.physics and not self._physics_applied[index]:
+            self._apply_physics(index)  # materials and damping persist across resets (the scene is not rebuilt)
+        return _to_numpy(observation).reshape(-1).astype(np.float64)
+
+    def reset(self, seeds=None) -> np.ndarray:
+        if seeds is None:
+            seeds = [episode_seed(self.base_seed, i, 0) for i in range(self.num_envs)]
+        self.episode_counts[:] = 1
+        return np.stack([self._reset_slot(i, int(seed)) for i, seed in enumerate(seeds)])
+
+    def step(self, actions: np.ndarray):
+        count = self.num_envs
+        observations = np.zeros((count, self.obs_dim))
+        rewards, terminated, truncated = np.zeros(count), np.zeros(count, bool), np.zeros(count, bool)
+        success, speed = np.zeros(count, bool), np.zeros(count)
+        torque, joint_velocity = [], []
+        finals: dict[int, np.ndarray] = {}
+        for index, env in enumerate(self.envs):
+            observation, reward, term, trunc, info = env.step(actions[index].astype(np.float32))
+            robot = env.unwrapped.agent.robot
+            qvel = _to_numpy(robot.get_qvel()).reshape(-1)
+            torque.append(self._drive_torque(index, robot, qvel))
+            joint_velocity.append(qvel)
+            speed[index] = float(np.linalg.norm(_to_numpy(self._object(index).linear_velocity).reshape(-1)))
+            success[index] = bool(_to_numpy(info["success"]).reshape(-1)[0])
+            observation = _to_numpy(observation).reshape(-1)
+            rewards[index] = float(_to_numpy(reward).reshape(-1)[0])
+            terminated[index] = bool(_to_numpy(term).reshape(-1)[0])
+            truncated[index] = bool(_to_numpy(trunc).reshape(-1)[0])
+            if self.autoreset and (terminated[index] or truncated[index]):
+                finals[index] = observation
+                observation = self._reset_slot(index, episode_seed(self.base_seed, index,
+                                                                   int(self.episode_counts[index])))
+                self.episode_counts[index] += 1
+            observations[index] = observation
+        info = {"success": success, "torque": np.stack(torque), "joint_velocity": np.stack(joint_velocity),
+                "speed": speed}
+        if finals:
+            final_obs = observations.copy()
+            for index, observation in finals.items():
+                final_obs[index] = observation
+            info["final_obs"] = final_obs
+        return observations, rewards, terminated, truncated, info
+
+    def render_frames(self) -> list[np.ndarray]:
+        return [_to_numpy(env.render()).reshape(-1, *_to_numpy(env.render()).shape[-3:])[0] for env in self.envs]
