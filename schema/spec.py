@@ -189,15 +189,18 @@ class PPOConfig(_Strict):
     """PPO settings (CleanRL `ppo_continuous_action`); one set for every method of a study."""
 
     num_envs: PositiveInt = 16
-    """Parallel environments per training run."""
+    """Parallel environments per training run (CPU ManiSkill steps them in a loop, so this sets the batch shape,
+    not the speed)."""
     num_steps: PositiveInt = 64
     """Steps per environment per rollout; batch = num_envs * num_steps."""
     learning_rate: float = Field(default=3e-4, gt=0)
     """Adam learning rate, constant: a schedule tied to the total budget would break shared-budget checkpoints."""
-    gamma: float = Field(default=0.99, gt=0, le=1)
-    gae_lambda: float = Field(default=0.95, ge=0, le=1)
-    num_minibatches: PositiveInt = 4
+    gamma: float = Field(default=0.8, gt=0, le=1)
+    """ManiSkill's PPO value for its tabletop tasks: 50-step episodes with a dense normalized reward."""
+    gae_lambda: float = Field(default=0.9, ge=0, le=1)
+    num_minibatches: PositiveInt = 8
     update_epochs: PositiveInt = 8
+    """Eight passes over each 1,024-step batch: at a 131k budget the run is sample-limited, not compute-limited."""
     clip_coef: float = Field(default=0.2, gt=0)
     ent_coef: float = Field(default=0.0, ge=0)
     vf_coef: float = Field(default=0.5, ge=0)

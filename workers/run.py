@@ -12,6 +12,7 @@ import socket
 import time
 from typing import Any
 
+from pgsim.schema.registry import task_info
 from pgsim.store.files import Store
 
 
@@ -74,9 +75,16 @@ def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> d
                            f"committed manifest in {store.paths.root}")
     digest = train_manifest["checkpoints"][str(identity["budget"])]
     agent = load_checkpoint(store.get_artifact(digest))
-    rows = replay_checkpoint(agent, payload)
+    # The toy steps episodes as numpy arrays, so wide batches are free; a ManiSkill slot is a whole simulator that
+    # is stepped in a loop, so a few slots suffice and each extra one costs a scene build.
+    max_slots = 4 if task_info(identity_task(payload))["kind"] == "maniskill" else 64
+    rows = replay_checkpoint(agent, payload, max_slots=max_slots)
     part = store.write_part("episodes", rows, payload["cell_id"])
     return {"checkpoint": digest, "parts": [part], "rows": len(rows)}
+
+
+def identity_task(payload: dict[str, Any]) -> str:
+    return payload["identity"].get("task") or payload["labels"]["task"]
 
 
 def _noop(payload: dict[str, Any]) -> dict[str, Any]:

@@ -1,0 +1,10 @@
+# The PushCube slice of paper-131k (Table VII rows for vanilla, pg, l1, energy). Same study name and settings, so
+# its cells are the very cells of dags/paper-131k.yaml: running the full grid later reuses them.
+study: paper-131k
+tasks: [PushCube-v1]
+methods: [vanilla, pg, l1, energy]
+seeds: [0, 1, 2, 3, 4]
+budgets: [131072]
+replay:
+  families: [nominal, action_shift]
+  episodes: 20
