@@ -12,6 +12,8 @@ $(STAMP): pyproject.toml
 	# torch and torchvision first, pinned: this machine keeps those wheels on disk.
 	$(BIN)/pip install --quiet --disable-pip-version-check torch==2.14.1 torchvision==0.29.1
 	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[dev]'
+	# SAPIEN needs a Vulkan device even for state observations (Mesa >= 24.3 lavapipe on CPU machines).
+	scripts/ensure_vulkan.sh $(BIN)/python
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -7,9 +7,10 @@ env resets a finished slot itself (same step) and returns the last observation o
 
 Step `info` keys every env provides (arrays over envs):
   success         the success predicate now (e.g. inside the goal)
+  speed           speed of the manipulated object
+and, when the env records effort (always in replay, where autoreset is off):
   torque          actuator effort of the executed action, shape (num_envs, k)
   joint_velocity  actuator velocities, shape (num_envs, k)
-  speed           speed of the manipulated object
 """
 
 from __future__ import annotations

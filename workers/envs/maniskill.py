@@ -49,7 +49,8 @@ class ManiSkillBatchEnv:
     plausible_speed = None
 
     def __init__(self, task: str, num_envs: int, settings: dict[str, Any], base_seed: int = 0,
-                 autoreset: bool = True, physics: dict[str, float] | None = None, render: bool = False):
+                 autoreset: bool = True, physics: dict[str, float] | None = None, render: bool = False,
+                 record_effort: bool | None = None):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401 - registers the tasks
 
@@ -58,6 +59,8 @@ class ManiSkillBatchEnv:
         self.max_episode_steps = settings["max_episode_steps"]
         self.base_seed = base_seed
         self.autoreset = autoreset
+        # Effort proxies cost four extra simulator reads per step; replay needs them, training does not.
+        self.record_effort = (not autoreset) if record_effort is None else record_effort
         self.physics = {key: value for key, value in (physics or {}).items() if key in PHYSICS_KEYS}
         backend = resolve_sim_backend(settings.get("sim_backend", "cpu"))
         if backend != "cpu":
@@ -152,11 +155,12 @@ class ManiSkillBatchEnv:
         finals: dict[int, np.ndarray] = {}
         for index, env in enumerate(self.envs):
             observation, reward, term, trunc, info = env.step(actions[index].astype(np.float32))
-            robot = env.unwrapped.agent.robot
-            qvel = _to_numpy(robot.get_qvel()).reshape(-1)
-            torque.append(self._drive_torque(index, robot, qvel))
-            joint_velocity.append(qvel)
-            speed[index] = float(np.linalg.norm(_to_numpy(self._object(index).linear_velocity).reshape(-1)))
+            if self.record_effort:
+                robot = env.unwrapped.agent.robot
+                qvel = _to_numpy(robot.get_qvel()).reshape(-1)
+                torque.append(self._drive_torque(index, robot, qvel))
+                joint_velocity.append(qvel)
+                speed[index] = float(np.linalg.norm(_to_numpy(self._object(index).linear_velocity).reshape(-1)))
             success[index] = bool(_to_numpy(info["success"]).reshape(-1)[0])
             observation = _to_numpy(observation).reshape(-1)
             rewards[index] = float(_to_numpy(reward).reshape(-1)[0])
@@ -168,8 +172,9 @@ class ManiSkillBatchEnv:
                                                                    int(self.episode_counts[index])))
                 self.episode_counts[index] += 1
             observations[index] = observation
-        info = {"success": success, "torque": np.stack(torque), "joint_velocity": np.stack(joint_velocity),
-                "speed": speed}
+        info = {"success": success, "speed": speed}
+        if self.record_effort:
+            info["torque"], info["joint_velocity"] = np.stack(torque), np.stack(joint_velocity)
         if finals:
             final_obs = observations.copy()
             for index, observation in finals.items():

@@ -1,0 +1,104 @@
+"""The ManiSkill3 worker on the real CPU simulator: every family changes the simulation, seeds reproduce."""
+
+import numpy as np
+import pytest
+import torch
+
+from pgsim.schema.cells import expand_cells
+from pgsim.schema.registry import DEFAULT_VARIANTS, MANISKILL_ENV_DEFAULTS, PHYSICS_FAMILIES
+from pgsim.schema.spec import parse_spec
+from pgsim.workers.envs.maniskill import ManiSkillBatchEnv, resolve_sim_backend
+from pgsim.workers.replay import replay_checkpoint
+from pgsim.workers.run import run_cell
+from pgsim.workers.train import Agent
+
+from conftest import result_rows
+
+SETTINGS = dict(MANISKILL_ENV_DEFAULTS)
+
+
+def cube_trajectory(physics: dict | None, task: str = "PushCube-v1", steps: int = 15) -> np.ndarray:
+    """The cube's positions under zero actions, after the same kick and drop for every variant."""
+    env = ManiSkillBatchEnv(task, 1, SETTINGS, physics=physics, autoreset=False)
+    env.reset([7])
+    cube = env._object(0)
+    pose = cube.pose
+    position = pose.p.clone()
+    position[..., 2] += 0.05  # dropped from 5 cm, so restitution has a landing to act on
+    cube.set_pose(type(pose).create_from_pq(position, pose.q))
+    cube.set_linear_velocity(torch.tensor([[0.6, 0.0, -1.0]]))  # and slid, so friction and damping act
+    positions = []
+    for _ in range(steps):
+        env.step(np.zeros((1, env.act_dim)))
+        positions.append(cube.pose.p.numpy().reshape(-1).copy())
+    return np.array(positions)
+
+
+def test_nominal_is_reproducible():
+    np.testing.assert_array_equal(cube_trajectory(None), cube_trajectory(None))
+
+
+@pytest.mark.parametrize("family", PHYSICS_FAMILIES)
+def test_every_physics_variant_changes_the_simulation(family):
+    nominal = cube_trajectory(None)
+    for variant in DEFAULT_VARIANTS[family]:
+        physics = {k: v for k, v in variant.items() if k != "name"}
+        shifted = cube_trajectory(physics)
+        assert np.abs(shifted - nominal).max() > 1e-4, (family, variant)
+
+
+def test_material_change_leaves_the_table_alone():
+    env = ManiSkillBatchEnv("PushCube-v1", 1, SETTINGS, physics={"static_friction": 1.5, "dynamic_friction": 1.5},
+                            autoreset=False)
+    env.reset([3])
+    import sapien
+
+    frictions = set()
+    for actor in env.envs[0].unwrapped.scene.actors.values():
+        for entity in actor._objs:
+            for component in entity.components:
+                if isinstance(component, sapien.physx.PhysxRigidBaseComponent):
+                    for shape in component.collision_shapes:
+                        frictions.add((actor.name, round(shape.physical_material.static_friction, 3)))
+    cube = [f for name, f in frictions if name == env._object(0).name]
+    others = [f for name, f in frictions if name != env._object(0).name]
+    assert cube == [1.5] and others and 1.5 not in others
+
+
+def test_sim_backend_auto_picks_cpu_without_cuda():
+    assert resolve_sim_backend("auto") == ("physx_cuda" if torch.cuda.is_available() else "cpu")
+
+
+def replay_cell(family: str, episodes: int = 2) -> dict:
+    spec = parse_spec({"study": "ms", "tasks": ["PushCube-v1"], "methods": ["energy"], "seeds": [0],
+                       "budgets": [256], "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2},
+                       "replay": {"families": [family], "episodes": episodes}})
+    return next(c for c in expand_cells(spec) if c.kind == "replay").payload()
+
+
+@pytest.mark.parametrize("family", ["nominal", "true_friction", "geometry"])
+def test_one_episode_seed_gives_bit_identical_rows_twice(family):
+    torch.manual_seed(0)
+    agent = Agent(35, 8, 64)
+    cell = replay_cell(family)
+    # Same cell, same batch layout (a fixed function of the task): the layout is part of the worker's semantics,
+    # because a policy forward pass on a batch of two may round differently from one on a batch of one.
+    first = replay_checkpoint(agent, cell, max_slots=1)
+    second = replay_checkpoint(agent, cell, max_slots=1)
+    drop = lambda rows: [{k: v for k, v in row.items() if k != "wall_s"} for row in rows]  # noqa: E731
+    assert drop(first) == drop(second)
+    assert all(row["torque_abs"] > 0 and row["length"] == 50 for row in first)
+
+
+def test_train_and_replay_a_maniskill_cell(tmp_path):
+    spec = parse_spec({"study": "ms", "tasks": ["PullCube-v1"], "methods": ["l1"], "seeds": [1], "budgets": [256],
+                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1},
+                       "replay": {"families": ["nominal", "restitution"], "episodes": 2}})
+    manifests = {}
+    for cell in expand_cells(spec):
+        manifests[cell.cell_id] = run_cell(cell.payload(), str(tmp_path), {d: manifests[d] for d in cell.deps})
+    rows = [dict(row) for row in result_rows(tmp_path, "episodes")]
+    assert len(rows) == 2 + 2 * len(DEFAULT_VARIANTS["restitution"])
+    assert {row["variant"] for row in rows} == {"nominal", "restitution_0.5", "restitution_0.9"}
+    assert all(row["cost"] == "l1" and row["action_l1"] > 0 and row["torque_power"] >= 0 for row in rows)
+    assert len(result_rows(tmp_path, "train_log")) == 1
