@@ -90,6 +90,8 @@ DEFAULT_VARIANTS.update({
 # Variant keys that change the simulation rather than the action channel.
 PHYSICS_KEYS = ("linear_damping", "angular_damping", "static_friction", "dynamic_friction", "restitution",
                 "bounce_threshold", "size_scale")
+# Of those, the ones fixed when a scene is built (the others can be set on a built scene).
+SCENE_KEYS = ("bounce_threshold", "size_scale")
 
 MANISKILL_ENV_DEFAULTS: dict[str, Any] = {
     "max_episode_steps": 50,

@@ -102,3 +102,27 @@ def test_train_and_replay_a_maniskill_cell(tmp_path):
     assert {row["variant"] for row in rows} == {"nominal", "restitution_0.5", "restitution_0.9"}
     assert all(row["cost"] == "l1" and row["action_l1"] > 0 and row["torque_power"] >= 0 for row in rows)
     assert len(result_rows(tmp_path, "train_log")) == 1
+
+
+def test_reused_scene_with_new_physics_equals_a_fresh_scene():
+    """Replay sets damping and materials on a built scene instead of rebuilding it; that must not change results."""
+    def run(env, seed=5):
+        observation = env.reset([seed])
+        cube = env._object(0)
+        cube.set_linear_velocity(torch.tensor([[0.8, 0.0, 0.0]]))
+        trajectory = [observation]
+        for t in range(20):
+            observation, *_ = env.step(np.full((1, env.act_dim), 0.2 * np.sin(t / 3)))
+            trajectory.append(np.concatenate([observation, cube.pose.p.numpy()], axis=1))
+        return np.concatenate(trajectory[1:])
+
+    low = {"static_friction": 0.1, "dynamic_friction": 0.1}
+    high = {"static_friction": 1.5, "dynamic_friction": 1.5}
+    reused = ManiSkillBatchEnv("PushCube-v1", 1, SETTINGS, physics=low, autoreset=False)
+    first = run(reused)
+    reused.set_physics(high)
+    np.testing.assert_array_equal(run(reused), run(ManiSkillBatchEnv("PushCube-v1", 1, SETTINGS, physics=high,
+                                                                     autoreset=False)))
+    assert np.abs(first - run(reused)).max() > 1e-4
+    with pytest.raises(ValueError, match="changes the scene"):
+        reused.set_physics({"size_scale": 1.5})

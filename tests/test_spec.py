@@ -167,3 +167,13 @@ def test_method_resolution_fills_defaults():
     assert resolved[1]["name"] == "energy@0.02" and resolved[1]["cost"] == "energy"
     assert resolved[2]["name"] == "dr(dr=0.6-1.4,n=0.1)"
     assert resolved[3] == {"name": "torque-ish", "cost": "l1", "lambda": 0.1, "dr": None}
+
+
+def test_every_packaged_study_validates():
+    from pathlib import Path
+
+    dags = sorted((Path(__file__).resolve().parents[1] / "dags").glob("*.yaml"))
+    assert {path.stem for path in dags} >= {"toy", "smoke", "paper-131k", "energy-sweep", "dr-tuning",
+                                            "budget-262k", "selection-65k"}
+    for path in dags:
+        assert expand_cells(load_spec(path))

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pgsim.schema.registry import PHYSICS_KEYS, STABLE_WINDOW
+from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS, STABLE_WINDOW
 from pgsim.workers.costs import action_cost
 from pgsim.workers.envs import make_env
 from pgsim.workers.envs.action_channel import ActionChannel
@@ -99,13 +99,21 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64) -
     method = labels["method"]
     count = identity["episodes"]
     rows: list[dict[str, Any]] = []
+    scene, base = None, None
     for variant_index, variant in enumerate(identity["variants"]):
         started = time.perf_counter()
         indices = np.arange(variant_index * count, (variant_index + 1) * count)
         seeds = np.array([episode_seed(cell["cell_id"], int(i)) for i in indices])
         physics = {key: value for key, value in variant.items() if key in PHYSICS_KEYS}
-        base = make_env(labels["task"], labels["env"], num_envs=min(count, max_slots), autoreset=False,
-                        physics=physics)
+        # Build a scene only when a variant needs a different one (object size, bounce threshold); damping and
+        # materials are set on the scene already built, and every episode starts from its own seeded reset.
+        variant_scene = tuple((key, physics[key]) for key in SCENE_KEYS if key in physics)
+        if base is None or variant_scene != scene:
+            scene = variant_scene
+            base = make_env(labels["task"], labels["env"], num_envs=min(count, max_slots), autoreset=False,
+                            physics=physics)
+        elif physics:
+            base.set_physics(physics)
         env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),
                             bias=variant.get("bias", 0.0))
         metrics = episode_metrics(rollout_episodes(agent, env, seeds), method["cost"], base.plausible_speed)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from pgsim.schema.registry import PHYSICS_KEYS
+from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS
 from pgsim.workers.envs.base import episode_seed
 
 # The object whose contact physics a family perturbs: the cube in all three tasks (PokeCube's peg is the tool).
@@ -90,6 +90,14 @@ class ManiSkillBatchEnv:
         self._drive_gains: list[tuple | None] = [None] * num_envs
 
     # -- physics --------------------------------------------------------------------------------------------
+    def set_physics(self, physics: dict[str, float]) -> None:
+        """New damping / material values for the built scene, applied at each slot's next reset."""
+        scene = {key: value for key, value in physics.items() if key in SCENE_KEYS}
+        if scene != {key: value for key, value in self.physics.items() if key in SCENE_KEYS}:
+            raise ValueError(f"{scene} changes the scene itself: build a new env for it")
+        self.physics = {key: value for key, value in physics.items() if key in PHYSICS_KEYS}
+        self._physics_applied = [False] * self.num_envs
+
     def _object(self, index: int):
         env = self.envs[index].unwrapped
         return getattr(env, OBJECT_ATTRIBUTE.get(self.task, "obj"))
