@@ -68,6 +68,8 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     methods = [(m, canonical_json(m)) for m in spec.resolved_methods()]
     families = [(name, variants, canonical_json(variants)) for name, variants in spec.replay.resolved_families().items()]
     episodes = json.dumps(spec.replay.episodes)
+    frames_dict = None if spec.replay.frames is None else spec.replay.frames.model_dump()
+    frames = {} if frames_dict is None else {"frames": canonical_json(frames_dict)}  # absent when off: old ids hold
     train_kind, replay_kind = json.dumps("train"), json.dumps("replay")
 
     train_cells: list[Cell] = []
@@ -93,12 +95,14 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
                         replay_fragments = {"budget": budget_json, "episodes": episodes, "family": json.dumps(family),
                                             "kind": replay_kind, "study": study,
                                             "train_cell_id": json.dumps(train_id), "variants": variants_json,
-                                            "version": version}
+                                            "version": version, **frames}
                         replay_id = hash_canonical(_object_from_fragments(replay_fragments))
                         replay_cells.append(Cell(replay_id, "replay", {
                             "kind": "replay", "study": spec.study, "train_cell_id": train_id, "budget": budget,
                             "family": family, "variants": variants, "episodes": spec.replay.episodes,
-                            "version": WORKER_SEMANTICS_VERSION}, {**labels, "env": env_dict}, (train_id,)))
+                            "version": WORKER_SEMANTICS_VERSION,
+                            **({} if frames_dict is None else {"frames": frames_dict})},
+                            {**labels, "env": env_dict}, (train_id,)))
     return train_cells + replay_cells
 
 

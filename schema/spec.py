@@ -150,11 +150,22 @@ class FamilyConfig(_Strict):
         return value
 
 
+class FramesConfig(_Strict):
+    """Small rendered frames saved per replayed episode, for the visual audit (ManiSkill tasks)."""
+
+    every: PositiveInt = 10
+    """Save a frame every this many steps (the first at step `every`)."""
+    size: PositiveInt = 128
+    """Width and height in pixels."""
+
+
 class ReplayConfig(_Strict):
     families: list[str] | dict[str, FamilyConfig | None] = Field(default_factory=lambda: ["nominal", "action_shift"])
     """Replay families: a list of names, or a mapping name -> {variants: [...]}."""
     episodes: PositiveInt = 20
     """Episodes per variant per checkpoint; each has an explicit seed derived from the cell id."""
+    frames: FramesConfig | None = None
+    """Save rendered frames of every replayed episode (off unless given)."""
 
     @field_validator("families")
     @classmethod
@@ -318,6 +329,8 @@ class StudySpec(_Strict):
         if repeated:
             raise _FieldError("methods", f"method names repeat: {', '.join(repeated)}; give each entry a distinct 'name'")
         for task in self.tasks:
+            if self.replay.frames is not None and task_info(task)["kind"] != "maniskill":
+                raise _FieldError("replay.frames", f"frames are rendered by ManiSkill tasks only; {task!r} is not one")
             supported = task_info(task)["families"]
             for family in self.replay.families:
                 if family not in supported:

@@ -65,10 +65,26 @@ TRAIN_LOG = pa.schema([
     ("steps_per_s", pa.float64()),
 ])
 
-# Columns that measure the machine, not the policy: everything else is bit-identical on a rerun of a cell.
-TIMING_COLUMNS = {"episodes": ("wall_s",), "train_log": ("steps_per_s",)}
+FRAME_PARTITIONS = ("study", "task", "family")
+FRAMES = pa.schema([
+    ("study", pa.string()),
+    ("cell_id", pa.string()),
+    ("task", pa.string()),
+    ("method", pa.string()),
+    ("seed", pa.int64()),
+    ("budget", pa.int64()),
+    ("family", pa.string()),
+    ("variant", pa.string()),
+    ("episode", pa.int64()),
+    ("step", pa.int64()),
+    ("png", pa.binary()),
+])
 
-TABLES = {"episodes": (EPISODES, EPISODE_PARTITIONS), "train_log": (TRAIN_LOG, TRAIN_LOG_PARTITIONS)}
+# Columns that measure the machine, not the policy: everything else is bit-identical on a rerun of a cell.
+TIMING_COLUMNS = {"episodes": ("wall_s",), "train_log": ("steps_per_s",), "frames": ()}
+
+TABLES = {"episodes": (EPISODES, EPISODE_PARTITIONS), "train_log": (TRAIN_LOG, TRAIN_LOG_PARTITIONS),
+          "frames": (FRAMES, FRAME_PARTITIONS)}
 
 LEDGER_COLUMNS = ("cell_id", "study", "kind", "status", "attempts", "error", "worker", "started_at",
                   "finished_at", "wall_s")

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-_DUCKDB_TYPES = {pa.string(): "VARCHAR", pa.float64(): "DOUBLE", pa.int64(): "BIGINT", pa.bool_(): "BOOLEAN"}
+_DUCKDB_TYPES = {pa.string(): "VARCHAR", pa.float64(): "DOUBLE", pa.int64(): "BIGINT", pa.bool_(): "BOOLEAN",
+                 pa.binary(): "BLOB"}
 
 
 def sql_string_literal(text: str) -> str:

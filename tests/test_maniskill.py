@@ -126,3 +126,25 @@ def test_reused_scene_with_new_physics_equals_a_fresh_scene():
     assert np.abs(first - run(reused)).max() > 1e-4
     with pytest.raises(ValueError, match="changes the scene"):
         reused.set_physics({"size_scale": 1.5})
+
+
+def test_replay_saves_small_frames_when_asked(tmp_path):
+    import io
+
+    import duckdb
+    from PIL import Image
+
+    spec = parse_spec({"study": "ms", "tasks": ["PokeCube-v1"], "methods": ["pg"], "seeds": [0], "budgets": [256],
+                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1},
+                       "replay": {"families": ["nominal"], "episodes": 2, "frames": {"every": 25, "size": 64}}})
+    without = parse_spec({**spec.model_dump(by_alias=True), "replay": {"families": ["nominal"], "episodes": 2}})
+    replay_ids = {c.cell_id for c in expand_cells(spec) if c.kind == "replay"}
+    assert replay_ids.isdisjoint(c.cell_id for c in expand_cells(without))
+    manifests = {}
+    for cell in expand_cells(spec):
+        manifests[cell.cell_id] = run_cell(cell.payload(), str(tmp_path), {d: manifests[d] for d in cell.deps})
+    parts = str(tmp_path / "frames" / "**" / "*.parquet")
+    rows = duckdb.connect().execute(f"SELECT episode, step, png FROM read_parquet('{parts}') ORDER BY ALL").fetchall()
+    assert [(episode, step) for episode, step, _ in rows] == [(0, 25), (0, 50), (1, 25), (1, 50)]
+    image = Image.open(io.BytesIO(rows[0][2]))
+    assert image.size == (64, 64) and np.asarray(image).std() > 0  # a real rendered scene, not a blank frame

@@ -22,7 +22,7 @@ from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.train import Agent
 
 
-def rollout_episodes(agent: Agent, env, seeds: np.ndarray) -> dict[str, np.ndarray]:
+def rollout_episodes(agent: Agent, env, seeds: np.ndarray, frame_every: int | None = None) -> dict[str, np.ndarray]:
     """Run len(seeds) episodes, env.num_envs side by side, each for the full horizon.
 
     Returns arrays of shape (episodes, steps, ...). The last batch is padded with extra seeds whose episodes are
@@ -34,16 +34,18 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray) -> dict[str, np.ndarr
         chunk = list(seeds[start:start + slots])
         padding = slots - len(chunk)
         chunk += [int(chunk[-1]) + 1 + i for i in range(padding)]
-        batch = _rollout_batch(agent, env, np.array(chunk))
+        batch = _rollout_batch(agent, env, np.array(chunk), frame_every)
         batches.append({key: value[:slots - padding] for key, value in batch.items()})
     return {key: np.concatenate([batch[key] for batch in batches]) for key in batches[0]}
 
 
-def _rollout_batch(agent: Agent, env, seeds: np.ndarray) -> dict[str, np.ndarray]:
+def _rollout_batch(agent: Agent, env, seeds: np.ndarray, frame_every: int | None) -> dict[str, np.ndarray]:
     observation = env.reset(seeds)
     horizon = env.max_episode_steps
     record: dict[str, list] = {key: [] for key in ("action", "reward", "success", "torque", "joint_velocity", "speed")}
-    for _ in range(horizon):
+    if frame_every:
+        record["frames"] = []
+    for step in range(horizon):
         with torch.no_grad():
             mean = agent.act_deterministic(torch.as_tensor(observation, dtype=torch.float32)).numpy()
         action = np.clip(mean.astype(np.float64), env.action_low, env.action_high)
@@ -52,6 +54,8 @@ def _rollout_batch(agent: Agent, env, seeds: np.ndarray) -> dict[str, np.ndarray
         record["reward"].append(reward)
         for key in ("success", "torque", "joint_velocity", "speed"):
             record[key].append(info[key])
+        if frame_every and (step + 1) % frame_every == 0:
+            record["frames"].append(env.render_frames())
     return {key: np.stack(values, axis=1) for key, values in record.items()}
 
 
@@ -93,9 +97,12 @@ def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible
 
 
 
-def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64) -> list[dict[str, Any]]:
-    """All `episodes` rows of one replay cell (payload from the planner)."""
+def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
+                      frame_rows: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """All `episodes` rows of one replay cell (payload from the planner). When the cell asks for frames, their
+    `frames` rows (PNG bytes) are appended to `frame_rows`."""
     identity, labels = cell["identity"], cell["labels"]
+    frames = identity.get("frames")
     method = labels["method"]
     count = identity["episodes"]
     rows: list[dict[str, Any]] = []
@@ -111,12 +118,16 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64) -
         if base is None or variant_scene != scene:
             scene = variant_scene
             base = make_env(labels["task"], labels["env"], num_envs=min(count, max_slots), autoreset=False,
-                            physics=physics)
+                            physics=physics, render_size=frames["size"] if frames else None)
         elif physics:
             base.set_physics(physics)
         env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),
                             bias=variant.get("bias", 0.0))
-        metrics = episode_metrics(rollout_episodes(agent, env, seeds), method["cost"], base.plausible_speed)
+        trajectory = rollout_episodes(agent, env, seeds, frames["every"] if frames else None)
+        metrics = episode_metrics(trajectory, method["cost"], base.plausible_speed)
+        if frames and frame_rows is not None:
+            frame_rows.extend(_frame_rows(trajectory["frames"], indices, frames["every"], identity, labels,
+                                          variant["name"]))
         wall_s = (time.perf_counter() - started) / count
         for row_index, (episode, seed) in enumerate(zip(indices, seeds)):
             row = {
@@ -135,4 +146,23 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64) -
                 value = values[row_index]
                 row[key] = None if isinstance(value, float) and np.isnan(value) else value.item()
             rows.append(row)
+    return rows
+
+
+def _frame_rows(frames: np.ndarray, episodes: np.ndarray, every: int, identity: dict, labels: dict,
+                variant: str) -> list[dict[str, Any]]:
+    """`frames` rows from an (episodes, n_frames, H, W, 3) uint8 array, each frame PNG-encoded."""
+    import io
+
+    from PIL import Image
+
+    rows = []
+    for episode, episode_frames in zip(episodes, frames):
+        for index, frame in enumerate(episode_frames):
+            buffer = io.BytesIO()
+            Image.fromarray(frame).save(buffer, format="PNG")
+            rows.append({"study": identity["study"], "cell_id": labels.get("cell_id", ""), "task": labels["task"],
+                         "method": labels["method"]["name"], "seed": labels["seed"], "budget": identity["budget"],
+                         "family": identity["family"], "variant": variant, "episode": int(episode),
+                         "step": (index + 1) * every, "png": buffer.getvalue()})
     return rows

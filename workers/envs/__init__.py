@@ -8,7 +8,7 @@ from pgsim.schema.registry import TASKS
 
 
 def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_seed: int = 0, autoreset: bool = True,
-             physics: dict[str, float] | None = None):
+             physics: dict[str, float] | None = None, render_size: int | None = None):
     kind = TASKS[task]["kind"] if task in TASKS else None
     if kind == "toy":
         from pgsim.workers.envs.point_mass import PointMass1D
@@ -18,7 +18,7 @@ def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_see
         from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
         return ManiSkillBatchEnv(task, num_envs, env_settings, base_seed=base_seed, autoreset=autoreset,
-                                 physics=physics)
+                                 physics=physics, render_size=render_size)
     if task.startswith("gym:"):
         from pgsim.workers.envs.gym_adapter import GymBatchEnv
 

@@ -49,7 +49,7 @@ class ManiSkillBatchEnv:
     plausible_speed = None
 
     def __init__(self, task: str, num_envs: int, settings: dict[str, Any], base_seed: int = 0,
-                 autoreset: bool = True, physics: dict[str, float] | None = None, render: bool = False,
+                 autoreset: bool = True, physics: dict[str, float] | None = None, render_size: int | None = None,
                  record_effort: bool | None = None):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401 - registers the tasks
@@ -69,12 +69,14 @@ class ManiSkillBatchEnv:
         sim_config: dict[str, Any] = {}
         if "bounce_threshold" in self.physics:
             sim_config = {"scene_config": {"bounce_threshold": float(self.physics["bounce_threshold"])}}
+        render_options = {} if render_size is None else {
+            "render_mode": "rgb_array", "human_render_camera_configs": {"width": render_size, "height": render_size}}
         self.envs = []
         for _ in range(num_envs):
             env = gym.make(task, num_envs=1, obs_mode="state", control_mode=settings["control_mode"],
                            reward_mode=settings["reward_mode"], sim_backend="cpu", render_backend="cpu",
                            max_episode_steps=self.max_episode_steps, reconfiguration_freq=0,
-                           sim_config=sim_config, render_mode="rgb_array" if render else None)
+                           sim_config=sim_config, **render_options)
             if "size_scale" in self.physics:
                 # Read by the task's _load_scene and _initialize_episode; set before the first (building) reset.
                 env.unwrapped.cube_half_size = type(env.unwrapped).cube_half_size * float(self.physics["size_scale"])
@@ -190,5 +192,7 @@ class ManiSkillBatchEnv:
             info["final_obs"] = final_obs
         return observations, rewards, terminated, truncated, info
 
-    def render_frames(self) -> list[np.ndarray]:
-        return [_to_numpy(env.render()).reshape(-1, *_to_numpy(env.render()).shape[-3:])[0] for env in self.envs]
+    def render_frames(self) -> np.ndarray:
+        """One RGB frame per slot, shape (num_envs, size, size, 3), uint8."""
+        frames = [_to_numpy(env.render()) for env in self.envs]
+        return np.stack([frame.reshape(-1, *frame.shape[-3:])[0] for frame in frames])
