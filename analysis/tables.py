@@ -69,3 +69,40 @@ def table_vi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableR
         "Table VI. Constructed source-reward exploit (nominal replay; % of episodes over all seeds)",
         ["Method", "Seeds", "Episodes", "Source", "Target", "Exploit", "Plausible"],
         [[PAPER_METHOD_LABELS.get(m, m), seeds, n, src, tgt, exp, pla] for m, seeds, n, src, tgt, exp, pla in rows])
+
+
+TABLE_VII_SQL = """
+SELECT task, method, budget,
+       list(seed ORDER BY seed) AS seeds,
+       100 * avg(source) AS source, 100 * stddev_samp(source) AS source_sd,
+       100 * avg(shift_avg) AS shift, 100 * stddev_samp(shift_avg) AS shift_sd,
+       100 * avg(worst_shift) AS worst, 100 * stddev_samp(worst_shift) AS worst_sd,
+       min(shift_variants) AS min_variants
+FROM seed_summary
+WHERE source IS NOT NULL AND shift_avg IS NOT NULL AND ($study IS NULL OR study = $study)
+GROUP BY task, method, budget
+ORDER BY task, budget, method
+"""
+
+
+def _pm(mean: float, sd: float | None) -> str:
+    return f"{mean:.1f} ± {sd:.1f}" if sd is not None else f"{mean:.1f}"
+
+
+def table_vii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+    """Table VII: source, shift average (the five action_shift variants) and worst shift, mean ± sd over seeds."""
+    rows = con.execute(TABLE_VII_SQL, {"study": study}).fetchall()
+    if not rows:
+        raise MissingEvidence("Table VII needs nominal and action_shift episodes of the same checkpoints; the store "
+                              "has none (run a study whose replay families include both)")
+    order = {name: index for index, name in enumerate(PAPER_METHOD_ORDER)}
+    rows.sort(key=lambda r: (r[0], r[2], order.get(r[1], len(order)), r[1]))
+    body = [[task, PAPER_METHOD_LABELS.get(method, method), budget, ",".join(map(str, seeds)),
+             _pm(src, src_sd), _pm(shift, shift_sd), _pm(worst, worst_sd)]
+            for task, method, budget, seeds, src, src_sd, shift, shift_sd, worst, worst_sd, _ in rows]
+    return TableResult("Table VII. Action-shift grid: source, shift average (5 variants, nominal excluded), worst "
+                       "shift; % mean ± sd over seeds",
+                       ["Task", "Method", "Budget", "Seeds", "Source", "Shift avg.", "Worst shift"], body)
+
+
+TABLES = {"VI": table_vi, "VII": table_vii}

@@ -233,18 +233,31 @@ def print_arrow(result, output_format: str) -> None:
 def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
            ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
            study: Optional[str] = typer.Option(None, "--study"),
+           only: Optional[str] = typer.Option(None, "--only", help="Comma-separated table numbers, e.g. VI,VII."),
            output_format: str = typer.Option("md", "--format", help="md or csv")):
-    """Print the paper's tables that the store has the rows for (Table VI for the toy study)."""
-    from pgsim.analysis.tables import MissingEvidence, table_vi
+    """Print the paper's tables that the store has the rows for; a table whose inputs are missing says so."""
+    from pgsim.analysis.tables import TABLES, MissingEvidence
     from pgsim.store.duck import connect
 
+    wanted = [name.strip().upper() for name in only.split(",")] if only else list(TABLES)
+    unknown = [name for name in wanted if name not in TABLES]
+    if unknown:
+        fail(f"--only {only!r}: no table {', '.join(unknown)}; available: {', '.join(TABLES)}")
     the_store = open_store(store, must_exist=True)
     con = connect(the_store)
-    try:
-        table = table_vi(con, study)
-    except MissingEvidence as exc:
-        fail(str(exc), code=1)
-    console.print(table.render(output_format), highlight=False, markup=False)
+    printed, missing = 0, []
+    for name in wanted:
+        try:
+            table = TABLES[name](con, study)
+        except MissingEvidence as exc:
+            missing.append(str(exc))
+            continue
+        console.print(table.render(output_format) + "\n", highlight=False, markup=False)
+        printed += 1
+    for message in missing:
+        errors.print(f"missing evidence: {message}", highlight=False, markup=False)
+    if not printed:
+        raise typer.Exit(1)
 
 
 def main() -> None:

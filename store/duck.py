@@ -10,7 +10,7 @@ import duckdb
 import pyarrow as pa
 
 from pgsim.schema.tables import LEDGER_COLUMNS, TABLES
-from pgsim.schema.views import empty_view_sql, parquet_view_sql, sql_string_literal
+from pgsim.schema.views import AGGREGATE_VIEWS, empty_view_sql, parquet_view_sql, sql_string_literal
 from pgsim.store.files import Store
 
 ALLOWED_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
@@ -35,6 +35,8 @@ def connect(store: Store, ledger_rows: list[dict] | None = None) -> duckdb.DuckD
             con.execute(parquet_view_sql(name, store.paths.table_glob(name), schema))
         else:
             con.execute(empty_view_sql(name, schema))
+    for sql in AGGREGATE_VIEWS.values():
+        con.execute(sql)
     rows = [{key: row.get(key) for key in LEDGER_COLUMNS} for row in (ledger_rows or [])]
     con.register("_ledger", pa.Table.from_pylist(rows, schema=LEDGER_SCHEMA))
     con.execute("CREATE OR REPLACE VIEW cells AS SELECT * FROM _ledger")
