@@ -116,11 +116,19 @@ GYM_PREFIX = "gym:"
 GYM_TASK = {"kind": "gym", "families": ACTION_FAMILIES, "max_episode_steps": 200}
 
 
+# `maniskill:<id>` names any other ManiSkill task with state observations. Physics families need to know which
+# object a task manipulates, so those tasks get the action families only.
+MANISKILL_PREFIX = "maniskill:"
+MANISKILL_OTHER_TASK = {"kind": "maniskill", "families": ACTION_FAMILIES, **MANISKILL_ENV_DEFAULTS}
+
+
 def task_info(task: str) -> dict[str, Any] | None:
     if task in TASKS:
         return TASKS[task]
     if task.startswith(GYM_PREFIX) and len(task) > len(GYM_PREFIX):
         return GYM_TASK
+    if task.startswith(MANISKILL_PREFIX) and len(task) > len(MANISKILL_PREFIX):
+        return MANISKILL_OTHER_TASK
     return None
 
 

@@ -294,7 +294,7 @@ class StudySpec(_Strict):
         for task in value:
             if task_info(task) is None:
                 raise ValueError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}, "
-                                 "or gym:<id> for a gymnasium env")
+                                 "maniskill:<id> for another ManiSkill task, or gym:<id> for a gymnasium env")
         return value
 
     @field_validator("methods")

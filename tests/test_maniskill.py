@@ -148,3 +148,17 @@ def test_replay_saves_small_frames_when_asked(tmp_path):
     assert [(episode, step) for episode, step, _ in rows] == [(0, 25), (0, 50), (1, 25), (1, 50)]
     image = Image.open(io.BytesIO(rows[0][2]))
     assert image.size == (64, 64) and np.asarray(image).std() > 0  # a real rendered scene, not a blank frame
+
+
+def test_any_other_maniskill_task_by_prefix(tmp_path):
+    spec = parse_spec({"study": "ms", "tasks": ["maniskill:PickCube-v1"], "methods": ["vanilla"], "seeds": [0],
+                       "budgets": [256], "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2,
+                                                 "update_epochs": 1},
+                       "replay": {"families": ["nominal"], "episodes": 1}})
+    manifests = {}
+    for cell in expand_cells(spec):
+        manifests[cell.cell_id] = run_cell(cell.payload(), str(tmp_path), {d: manifests[d] for d in cell.deps})
+    (row,) = [dict(r) for r in result_rows(tmp_path, "episodes")]
+    assert row["length"] == 50 and row["torque_abs"] > 0
+    with pytest.raises(Exception, match="does not apply to task 'maniskill:PickCube-v1'"):
+        parse_spec({**spec.model_dump(by_alias=True), "replay": {"families": ["true_friction"]}})

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from pgsim.schema.registry import TASKS
+from pgsim.schema.registry import MANISKILL_PREFIX, TASKS, task_info
 
 
 def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_seed: int = 0, autoreset: bool = True,
              physics: dict[str, float] | None = None, render_size: int | None = None):
-    kind = TASKS[task]["kind"] if task in TASKS else None
+    info = task_info(task)
+    kind = info["kind"] if info else None
     if kind == "toy":
         from pgsim.workers.envs.point_mass import PointMass1D
 
@@ -17,8 +18,8 @@ def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_see
     if kind == "maniskill":
         from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
-        return ManiSkillBatchEnv(task, num_envs, env_settings, base_seed=base_seed, autoreset=autoreset,
-                                 physics=physics, render_size=render_size)
+        return ManiSkillBatchEnv(task.removeprefix(MANISKILL_PREFIX), num_envs, env_settings, base_seed=base_seed,
+                                 autoreset=autoreset, physics=physics, render_size=render_size)
     if task.startswith("gym:"):
         from pgsim.workers.envs.gym_adapter import GymBatchEnv
 

@@ -101,13 +101,20 @@ class ManiSkillBatchEnv:
         self._physics_applied = [False] * self.num_envs
 
     def _object(self, index: int):
+        """The manipulated object, or None for a task whose object this worker does not know."""
         env = self.envs[index].unwrapped
-        return getattr(env, OBJECT_ATTRIBUTE.get(self.task, "obj"))
+        for name in (OBJECT_ATTRIBUTE.get(self.task), "obj", "cube"):
+            if name and hasattr(env, name):
+                return getattr(env, name)
+        return None
 
     def _apply_physics(self, index: int) -> None:
         import sapien
 
         actor = self._object(index)
+        if actor is None:
+            raise ValueError(f"{self.task}: physics families need the manipulated object, which this worker does "
+                             "not know for this task")
         wants_material = any(key in self.physics for key in ("static_friction", "dynamic_friction", "restitution"))
         for entity in actor._objs:
             body = entity.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
@@ -170,7 +177,9 @@ class ManiSkillBatchEnv:
                 qvel = _to_numpy(robot.get_qvel()).reshape(-1)
                 torque.append(self._drive_torque(index, robot, qvel))
                 joint_velocity.append(qvel)
-                speed[index] = float(np.linalg.norm(_to_numpy(self._object(index).linear_velocity).reshape(-1)))
+                target = self._object(index)
+                speed[index] = (np.nan if target is None else
+                                float(np.linalg.norm(_to_numpy(target.linear_velocity).reshape(-1))))
             success[index] = bool(_to_numpy(info["success"]).reshape(-1)[0])
             observation = _to_numpy(observation).reshape(-1)
             rewards[index] = float(_to_numpy(reward).reshape(-1)[0])
