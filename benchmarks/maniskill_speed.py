@@ -28,11 +28,16 @@ METHOD = {"name": "energy", "cost": "energy", "lambda": 0.05, "dr": None}
 
 
 def raw_steps_per_s(env: ManiSkillBatchEnv, steps: int) -> float:
+    """The bare ManiSkill envs (no pgsim wrapper): random actions, a seeded reset when an episode ends."""
     rng = np.random.default_rng(0)
-    env.reset()
+    for index, gym_env in enumerate(env.envs):
+        gym_env.reset(seed=index)
     started = time.perf_counter()
-    for _ in range(steps // env.num_envs):
-        env.step(rng.uniform(-1, 1, size=(env.num_envs, env.act_dim)))
+    for step in range(steps // env.num_envs):
+        for index, gym_env in enumerate(env.envs):
+            _, _, terminated, truncated, _ = gym_env.step(rng.uniform(-1, 1, size=env.act_dim).astype(np.float32))
+            if bool(terminated.any()) or bool(truncated.any()):
+                gym_env.reset(seed=1000 * step + index)
     return steps / (time.perf_counter() - started)
 
 
@@ -63,10 +68,11 @@ def compare_replay(task: str, episodes: int, slots: int = 4) -> None:
     replay_s = time.perf_counter() - started
     rng = np.random.default_rng(0)
     started = time.perf_counter()
-    for start in range(0, episodes, slots):
-        env.reset(seeds[start:start + slots])
-        for _ in range(env.max_episode_steps):
-            env.step(rng.uniform(-1, 1, size=(slots, env.act_dim)))
+    for start in range(0, episodes, slots):  # the bare ManiSkill envs, same seeds, same length
+        for gym_env, seed in zip(env.envs, seeds[start:start + slots]):
+            gym_env.reset(seed=int(seed))
+            for _ in range(env.max_episode_steps):
+                gym_env.step(rng.uniform(-1, 1, size=env.act_dim).astype(np.float32))
     raw_s = time.perf_counter() - started
     print(f"{task} replay: {episodes / replay_s:.2f} episodes/s vs raw simulator {episodes / raw_s:.2f} episodes/s "
           f"(same {episodes} seeds, 50 steps) -> ratio {raw_s / replay_s:.2f} (goal >= 0.9)")
