@@ -40,3 +40,30 @@ class BatchEnv(Protocol):
     def reset(self, seeds: np.ndarray) -> np.ndarray: ...
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]: ...
+
+
+class SlotLoop:
+    """For batch envs that hold one simulator per slot and step them in a loop (ManiSkill CPU, gymnasium):
+    seeded resets, and same-step autoreset of a finished slot with the next seed of that slot.
+
+    Subclasses set num_envs, base_seed, episode_counts, episode_seeds, and implement `_reset_slot(index, seed)`.
+    """
+
+    def reset(self, seeds=None) -> np.ndarray:
+        if seeds is None:
+            seeds = [episode_seed(self.base_seed, i, 0) for i in range(self.num_envs)]
+        self.episode_counts[:] = 1
+        return np.stack([self._reset_slot(i, int(seed)) for i, seed in enumerate(seeds)])
+
+    def _next_episode(self, index: int) -> np.ndarray:
+        observation = self._reset_slot(index, episode_seed(self.base_seed, index, int(self.episode_counts[index])))
+        self.episode_counts[index] += 1
+        return observation
+
+    @staticmethod
+    def _final_observations(observations: np.ndarray, finals: dict[int, np.ndarray]) -> np.ndarray:
+        """The batch's observations with each finished slot's last observation in place of its reset one."""
+        final_obs = observations.copy()
+        for index, observation in finals.items():
+            final_obs[index] = observation
+        return final_obs

@@ -9,10 +9,10 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from pgsim.workers.envs.base import episode_seed
+from pgsim.workers.envs.base import SlotLoop
 
 
-class GymBatchEnv:
+class GymBatchEnv(SlotLoop):
     plausible_speed = None
 
     def __init__(self, env_id: str, num_envs: int, max_episode_steps: int, base_seed: int = 0,
@@ -36,12 +36,6 @@ class GymBatchEnv:
         observation, _ = self.envs[index].reset(seed=seed)
         return np.asarray(observation, dtype=np.float64).ravel()
 
-    def reset(self, seeds=None) -> np.ndarray:
-        if seeds is None:
-            seeds = [episode_seed(self.base_seed, i, 0) for i in range(self.num_envs)]
-        self.episode_counts[:] = 1
-        return np.stack([self._reset_slot(i, int(seed)) for i, seed in enumerate(seeds)])
-
     def step(self, actions: np.ndarray):
         observations, rewards, terminated, truncated, success, finals = [], [], [], [], [], {}
         for index, (env, action) in enumerate(zip(self.envs, actions)):
@@ -50,9 +44,7 @@ class GymBatchEnv:
             success.append(bool(info.get("success", False)))
             if (term or trunc) and self.autoreset:
                 finals[index] = observation
-                observation = self._reset_slot(index, episode_seed(self.base_seed, index,
-                                                                   int(self.episode_counts[index])))
-                self.episode_counts[index] += 1
+                observation = self._next_episode(index)
             observations.append(observation)
             rewards.append(float(reward))
             terminated.append(bool(term))
@@ -61,8 +53,5 @@ class GymBatchEnv:
         info = {"success": np.array(success), "torque": actions.copy(), "joint_velocity": np.zeros_like(actions),
                 "speed": np.zeros(self.num_envs)}
         if finals:
-            final_obs = observations.copy()
-            for index, observation in finals.items():
-                final_obs[index] = observation
-            info["final_obs"] = final_obs
+            info["final_obs"] = self._final_observations(observations, finals)
         return observations, np.array(rewards), np.array(terminated), np.array(truncated), info

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS
-from pgsim.workers.envs.base import episode_seed
+from pgsim.workers.envs.base import SlotLoop
 
 # The object whose contact physics a family perturbs: the cube in all three tasks (PokeCube's peg is the tool).
 OBJECT_ATTRIBUTE = {"PushCube-v1": "obj", "PullCube-v1": "obj", "PokeCube-v1": "cube"}
@@ -45,7 +45,7 @@ def _to_numpy(value) -> np.ndarray:
     return np.asarray(value)
 
 
-class ManiSkillBatchEnv:
+class ManiSkillBatchEnv(SlotLoop):
     plausible_speed = None
 
     def __init__(self, task: str, num_envs: int, settings: dict[str, Any], base_seed: int = 0,
@@ -157,12 +157,6 @@ class ManiSkillBatchEnv:
             self._apply_physics(index)  # materials and damping persist across resets (the scene is not rebuilt)
         return _to_numpy(observation).reshape(-1).astype(np.float64)
 
-    def reset(self, seeds=None) -> np.ndarray:
-        if seeds is None:
-            seeds = [episode_seed(self.base_seed, i, 0) for i in range(self.num_envs)]
-        self.episode_counts[:] = 1
-        return np.stack([self._reset_slot(i, int(seed)) for i, seed in enumerate(seeds)])
-
     def step(self, actions: np.ndarray):
         count = self.num_envs
         observations = np.zeros((count, self.obs_dim))
@@ -187,18 +181,13 @@ class ManiSkillBatchEnv:
             truncated[index] = bool(_to_numpy(trunc).reshape(-1)[0])
             if self.autoreset and (terminated[index] or truncated[index]):
                 finals[index] = observation
-                observation = self._reset_slot(index, episode_seed(self.base_seed, index,
-                                                                   int(self.episode_counts[index])))
-                self.episode_counts[index] += 1
+                observation = self._next_episode(index)
             observations[index] = observation
         info = {"success": success, "speed": speed}
         if self.record_effort:
             info["torque"], info["joint_velocity"] = np.stack(torque), np.stack(joint_velocity)
         if finals:
-            final_obs = observations.copy()
-            for index, observation in finals.items():
-                final_obs[index] = observation
-            info["final_obs"] = final_obs
+            info["final_obs"] = self._final_observations(observations, finals)
         return observations, rewards, terminated, truncated, info
 
     def render_frames(self) -> np.ndarray:
