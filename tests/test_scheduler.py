@@ -51,8 +51,7 @@ def test_failed_train_cell_blocks_only_its_replays(tmp_path):
 
 
 def test_killed_worker_is_retried_and_the_cell_finishes_once(ray_cluster, tmp_path):
-    spec_path = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[16384]",
-                           extra="replay: {families: [nominal], episodes: 2}\n".replace("replay", "# replay"))
+    spec_path = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[16384]")
     train = [c for c in expand_cells(load_spec(spec_path)) if c.kind == "train"]
     store_root = tmp_path / "store"
     store, ledger = Store(str(store_root)), ledger_for(store_root)

@@ -126,8 +126,8 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
         trajectory = rollout_episodes(agent, env, seeds, frames["every"] if frames else None)
         metrics = episode_metrics(trajectory, method["cost"], base.plausible_speed)
         if frames and frame_rows is not None:
-            frame_rows.extend(_frame_rows(trajectory["frames"], indices, frames["every"], identity, labels,
-                                          variant["name"]))
+            frame_rows.extend(_frame_rows(trajectory["frames"], indices, frames["every"], cell["cell_id"],
+                                          identity, labels, variant["name"]))
         wall_s = (time.perf_counter() - started) / count
         for row_index, (episode, seed) in enumerate(zip(indices, seeds)):
             row = {
@@ -149,7 +149,7 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     return rows
 
 
-def _frame_rows(frames: np.ndarray, episodes: np.ndarray, every: int, identity: dict, labels: dict,
+def _frame_rows(frames: np.ndarray, episodes: np.ndarray, every: int, cell_id: str, identity: dict, labels: dict,
                 variant: str) -> list[dict[str, Any]]:
     """`frames` rows from an (episodes, n_frames, H, W, 3) uint8 array, each frame PNG-encoded."""
     import io
@@ -161,7 +161,7 @@ def _frame_rows(frames: np.ndarray, episodes: np.ndarray, every: int, identity: 
         for index, frame in enumerate(episode_frames):
             buffer = io.BytesIO()
             Image.fromarray(frame).save(buffer, format="PNG")
-            rows.append({"study": identity["study"], "cell_id": labels.get("cell_id", ""), "task": labels["task"],
+            rows.append({"study": identity["study"], "cell_id": cell_id, "task": labels["task"],
                          "method": labels["method"]["name"], "seed": labels["seed"], "budget": identity["budget"],
                          "family": identity["family"], "variant": variant, "episode": int(episode),
                          "step": (index + 1) * every, "png": buffer.getvalue()})

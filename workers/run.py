@@ -77,19 +77,13 @@ def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> d
     agent = load_checkpoint(store.get_artifact(digest))
     # The toy steps episodes as numpy arrays, so wide batches are free; a ManiSkill slot is a whole simulator that
     # is stepped in a loop, so a few slots suffice and each extra one costs a scene build.
-    max_slots = 4 if task_info(identity_task(payload))["kind"] == "maniskill" else 64
+    max_slots = 4 if task_info(payload["labels"]["task"])["kind"] == "maniskill" else 64
     frame_rows: list[dict[str, Any]] = []
     rows = replay_checkpoint(agent, payload, max_slots=max_slots, frame_rows=frame_rows)
     parts = [store.write_part("episodes", rows, payload["cell_id"])]
-    for row in frame_rows:
-        row["cell_id"] = payload["cell_id"]
     if frame_rows:
         parts.append(store.write_part("frames", frame_rows, payload["cell_id"]))
     return {"checkpoint": digest, "parts": parts, "rows": len(rows), "frames": len(frame_rows)}
-
-
-def identity_task(payload: dict[str, Any]) -> str:
-    return payload["identity"].get("task") or payload["labels"]["task"]
 
 
 def _noop(payload: dict[str, Any]) -> dict[str, Any]:

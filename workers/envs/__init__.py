@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pgsim.schema.registry import MANISKILL_PREFIX, TASKS, task_info
+from pgsim.schema.registry import GYM_PREFIX, MANISKILL_PREFIX, TASKS, task_info
 
 
 def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_seed: int = 0, autoreset: bool = True,
@@ -20,9 +20,9 @@ def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_see
 
         return ManiSkillBatchEnv(task.removeprefix(MANISKILL_PREFIX), num_envs, env_settings, base_seed=base_seed,
                                  autoreset=autoreset, physics=physics, render_size=render_size)
-    if task.startswith("gym:"):
+    if kind == "gym":
         from pgsim.workers.envs.gym_adapter import GymBatchEnv
 
-        return GymBatchEnv(task[4:], num_envs, env_settings["max_episode_steps"], base_seed=base_seed,
+        return GymBatchEnv(task.removeprefix(GYM_PREFIX), num_envs, env_settings["max_episode_steps"], base_seed=base_seed,
                            autoreset=autoreset)
     raise ValueError(f"no worker builds task {task!r}; known tasks: {', '.join(TASKS)}")
