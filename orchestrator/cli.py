@@ -198,7 +198,9 @@ def query(sql: str = typer.Argument(..., help="One read-only SQL statement over 
     if output_format not in {"table", "csv", "json"}:
         fail(f"--format {output_format!r}: expected table, csv or json")
     the_store = open_store(store, must_exist=True)
-    ledger_rows = open_ledger(the_store, ledger).rows() if (ledger or the_store.paths.is_local) else []
+    # A query reads the ledger if there is one; it never creates one.
+    has_ledger = ledger or (the_store.paths.is_local and (Path(the_store.paths.root) / "ledger.sqlite").exists())
+    ledger_rows = open_ledger(the_store, ledger).rows() if has_ledger else []
     con = connect(the_store, ledger_rows)
     try:
         result = run_query(con, sql)

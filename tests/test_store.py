@@ -112,3 +112,12 @@ def test_query_cli_formats_and_refusal_message(awkward_dir):
     out = subprocess.run(base + ["SELECT * FROM read_csv('/etc/passwd')", "--store", str(awkward_dir)],
                          capture_output=True, text=True)
     assert out.returncode == 2 and "outside the store" in out.stderr
+
+
+def test_query_does_not_create_a_ledger(tmp_path):
+    store = Store(str(tmp_path))
+    store.write_part("episodes", [episode_row()], "c1")
+    out = subprocess.run([sys.executable, "-m", "pgsim.orchestrator", "query", "SELECT count(*) AS n FROM cells",
+                          "--store", str(tmp_path), "--format", "json"], capture_output=True, text=True)
+    assert out.returncode == 0 and json.loads(out.stdout) == [{"n": 0}]
+    assert not (tmp_path / "ledger.sqlite").exists()
