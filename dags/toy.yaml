@@ -9,6 +9,7 @@ budgets: [196608]
 replay:
   families: [nominal, action_shift]
   episodes: 20
+  trajectories: 2      # per variant, step by step, for Fig. 2
 ppo:
   num_envs: 32
   num_steps: 64

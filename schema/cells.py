@@ -70,6 +70,9 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     episodes = json.dumps(spec.replay.episodes)
     frames_dict = None if spec.replay.frames is None else spec.replay.frames.model_dump()
     frames = {} if frames_dict is None else {"frames": canonical_json(frames_dict)}  # absent when off: old ids hold
+    traced = spec.replay.trajectories
+    if traced:  # absent when off, as frames: ids of studies without it are unchanged
+        frames["trajectories"] = json.dumps(traced)
     train_kind, replay_kind = json.dumps("train"), json.dumps("replay")
 
     train_cells: list[Cell] = []
@@ -101,7 +104,8 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
                             "kind": "replay", "study": spec.study, "train_cell_id": train_id, "budget": budget,
                             "family": family, "variants": variants, "episodes": spec.replay.episodes,
                             "version": WORKER_SEMANTICS_VERSION,
-                            **({} if frames_dict is None else {"frames": frames_dict})},
+                            **({} if frames_dict is None else {"frames": frames_dict}),
+                            **({"trajectories": traced} if traced else {})},
                             {**labels, "env": env_dict}, (train_id,)))
     return train_cells + replay_cells
 

@@ -39,6 +39,7 @@ class _Strict(BaseModel):
 
 
 PositiveInt = Annotated[int, Field(gt=0)]
+NonNegativeInt = Annotated[int, Field(ge=0)]
 
 
 class DomainRandomization(_Strict):
@@ -166,6 +167,9 @@ class ReplayConfig(_Strict):
     """Episodes per variant per checkpoint; each has an explicit seed derived from the cell id."""
     frames: FramesConfig | None = None
     """Save rendered frames of every replayed episode (off unless given)."""
+    trajectories: NonNegativeInt = 0
+    """Trace the first this many episodes of every variant step by step into the `trajectories` table
+    (position, velocity, in-goal per step; Fig. 2). 0 = off."""
 
     @field_validator("families")
     @classmethod
@@ -329,6 +333,12 @@ class StudySpec(_Strict):
         if repeated:
             raise _FieldError("methods", f"method names repeat: {', '.join(repeated)}; give each entry a distinct 'name'")
         for task in self.tasks:
+            if self.replay.trajectories and task_info(task)["kind"] == "gym":
+                raise _FieldError("replay.trajectories", f"trajectories are traced for the toy and ManiSkill tasks "
+                                  f"only (their position is known); {task!r} is a gym task: set it to 0")
+            if self.replay.trajectories > self.replay.episodes:
+                raise _FieldError("replay.trajectories", f"{self.replay.trajectories} traced episodes but only "
+                                  f"{self.replay.episodes} episodes per variant; at most replay.episodes")
             if self.replay.frames is not None and task_info(task)["kind"] != "maniskill":
                 raise _FieldError("replay.frames", f"frames are rendered by ManiSkill tasks only; {task!r} is not one")
             supported = task_info(task)["families"]

@@ -80,11 +80,28 @@ FRAMES = pa.schema([
     ("png", pa.binary()),
 ])
 
+TRAJECTORY_PARTITIONS = ("study", "task", "family")
+TRAJECTORIES = pa.schema([
+    ("study", pa.string()),
+    ("cell_id", pa.string()),
+    ("task", pa.string()),
+    ("method", pa.string()),
+    ("seed", pa.int64()),
+    ("budget", pa.int64()),
+    ("family", pa.string()),
+    ("variant", pa.string()),
+    ("episode", pa.int64()),
+    ("step", pa.int64()),  # 1-based: the state after the step-th action
+    ("position", pa.float64()),  # the task's progress coordinate: the toy's x; a ManiSkill object's distance to goal
+    ("velocity", pa.float64()),  # the toy's signed velocity; a ManiSkill object's speed
+    ("in_goal", pa.bool_()),
+])
+
 # Columns that measure the machine, not the policy: everything else is bit-identical on a rerun of a cell.
-TIMING_COLUMNS = {"episodes": ("wall_s",), "train_log": ("steps_per_s",), "frames": ()}
+TIMING_COLUMNS = {"episodes": ("wall_s",), "train_log": ("steps_per_s",), "frames": (), "trajectories": ()}
 
 TABLES = {"episodes": (EPISODES, EPISODE_PARTITIONS), "train_log": (TRAIN_LOG, TRAIN_LOG_PARTITIONS),
-          "frames": (FRAMES, FRAME_PARTITIONS)}
+          "frames": (FRAMES, FRAME_PARTITIONS), "trajectories": (TRAJECTORIES, TRAJECTORY_PARTITIONS)}
 
 LEDGER_COLUMNS = ("cell_id", "study", "kind", "status", "attempts", "error", "worker", "started_at",
                   "finished_at", "wall_s")

@@ -60,6 +60,8 @@ MALFORMED = [
     (("replay.families", ["true_friction"]), "replay.families", "does not apply to task 'PointMass1D-v0'"),
     (("replay.families", []), "replay.families", "at least one replay family"),
     (("replay.episodes", 0), "replay.episodes", "greater than 0"),
+    (("replay.trajectories", -1), "replay.trajectories", "greater than or equal to 0"),
+    (("replay.trajectories", 99), "replay.trajectories", "at most replay.episodes"),
     (("ppo.num_envs", 2.5), "ppo.num_envs", "valid integer, got 2.5"),
     (("ppo.num_minibatches", 3), "ppo", "must divide num_envs * num_steps"),
     (("ppo.gamma", 1.5), "ppo.gamma", "less than or equal to 1"),

@@ -153,3 +153,29 @@ def test_ppo_runs_on_a_plain_gymnasium_env(tmp_path):
     assert len(rows) == 2 * (1 + 5)  # nominal + five action_shift variants, two episodes each
     row = dict(rows[0])
     assert row["length"] == 40 and row["action_energy"] > 0 and row["success_once"] is False
+
+
+def test_trajectories_trace_the_first_episodes_of_every_variant(tmp_path):
+    (tmp_path / "plain").mkdir()
+    plain = write_spec(tmp_path / "plain", methods="[vanilla]", seeds="[0]", budgets="[256]")
+    spec_path = write_spec(tmp_path, methods="[vanilla]", seeds="[0]", budgets="[256]")
+    spec_path.write_text(spec_path.read_text().replace("  episodes: 4\n", "  episodes: 4\n  trajectories: 2\n"))
+    traced_ids = {c.cell_id for c in expand_cells(load_spec(spec_path)) if c.kind == "replay"}
+    plain_ids = {c.cell_id for c in expand_cells(load_spec(plain)) if c.kind == "replay"}
+    assert traced_ids.isdisjoint(plain_ids)  # tracing is part of a replay cell's identity
+    run_study_in_process(spec_path, tmp_path / "store")
+    steps = pq.read_table(next((tmp_path / "store" / "trajectories").rglob("*nominal*/*.parquet"))).to_pylist()
+    assert {row["episode"] for row in steps} == {0, 1}
+    assert sorted(row["step"] for row in steps if row["episode"] == 0) == list(range(1, 51))
+    episodes = {row["episode"]: row for row in pq.read_table(
+        next((tmp_path / "store" / "episodes").rglob("*nominal*/*.parquet"))).to_pylist()}
+    for episode in (0, 1):
+        mine = sorted((row for row in steps if row["episode"] == episode), key=lambda row: row["step"])
+        assert any(row["in_goal"] for row in mine) == episodes[episode]["success_once"]
+        assert all(row["in_goal"] for row in mine[-5:]) == episodes[episode]["stable_success"]
+        inside = [GOAL_LOW <= row["position"] <= GOAL_HIGH for row in mine]
+        assert inside == [row["in_goal"] for row in mine]
+        # the peak traced speed is the episode's peak speed
+        assert max(abs(row["velocity"]) for row in mine) == pytest.approx(episodes[episode]["peak_speed"])
+    shift = pq.read_table(next((tmp_path / "store" / "trajectories").rglob("*action_shift*/*.parquet")))
+    assert shift.num_rows == 5 * 2 * 50

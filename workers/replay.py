@@ -22,7 +22,8 @@ from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.train import Agent
 
 
-def rollout_episodes(agent: Agent, env, seeds: np.ndarray, frame_every: int | None = None) -> dict[str, np.ndarray]:
+def rollout_episodes(agent: Agent, env, seeds: np.ndarray, frame_every: int | None = None,
+                     trace: bool = False) -> dict[str, np.ndarray]:
     """Run len(seeds) episodes, env.num_envs side by side, each for the full horizon.
 
     Returns arrays of shape (episodes, steps, ...). The last batch is padded with extra seeds whose episodes are
@@ -34,15 +35,17 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray, frame_every: int | No
         chunk = list(seeds[start:start + slots])
         padding = slots - len(chunk)
         chunk += [int(chunk[-1]) + 1 + i for i in range(padding)]
-        batch = _rollout_batch(agent, env, np.array(chunk), frame_every)
+        batch = _rollout_batch(agent, env, np.array(chunk), frame_every, trace)
         batches.append({key: value[:slots - padding] for key, value in batch.items()})
     return {key: np.concatenate([batch[key] for batch in batches]) for key in batches[0]}
 
 
-def _rollout_batch(agent: Agent, env, seeds: np.ndarray, frame_every: int | None) -> dict[str, np.ndarray]:
+def _rollout_batch(agent: Agent, env, seeds: np.ndarray, frame_every: int | None,
+                   trace: bool = False) -> dict[str, np.ndarray]:
     observation = env.reset(seeds)
     horizon = env.max_episode_steps
-    record: dict[str, list] = {key: [] for key in ("action", "reward", "success", "torque", "joint_velocity", "speed")}
+    keys = ("action", "reward", "success", "torque", "joint_velocity", "speed") + (("position", "velocity") if trace else ())
+    record: dict[str, list] = {key: [] for key in keys}
     if frame_every:
         record["frames"] = []
     for step in range(horizon):
@@ -52,7 +55,7 @@ def _rollout_batch(agent: Agent, env, seeds: np.ndarray, frame_every: int | None
         observation, reward, _, _, info = env.step(action)
         record["action"].append(action)
         record["reward"].append(reward)
-        for key in ("success", "torque", "joint_velocity", "speed"):
+        for key in keys[2:]:
             record[key].append(info[key])
         if frame_every and (step + 1) % frame_every == 0:
             record["frames"].append(env.render_frames())
@@ -98,11 +101,14 @@ def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible
 
 
 def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
-                      frame_rows: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+                      frame_rows: list[dict[str, Any]] | None = None,
+                      trajectory_rows: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """All `episodes` rows of one replay cell (payload from the planner). When the cell asks for frames, their
-    `frames` rows (PNG bytes) are appended to `frame_rows`."""
+    `frames` rows (PNG bytes) are appended to `frame_rows`; when it asks for trajectories, the per-step rows of
+    the first `trajectories` episodes of each variant are appended to `trajectory_rows`."""
     identity, labels = cell["identity"], cell["labels"]
     frames = identity.get("frames")
+    traced = identity.get("trajectories", 0)
     method = labels["method"]
     count = identity["episodes"]
     rows: list[dict[str, Any]] = []
@@ -123,11 +129,14 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
             base.set_physics(physics)
         env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),
                             bias=variant.get("bias", 0.0))
-        trajectory = rollout_episodes(agent, env, seeds, frames["every"] if frames else None)
+        trajectory = rollout_episodes(agent, env, seeds, frames["every"] if frames else None, trace=bool(traced))
         metrics = episode_metrics(trajectory, method["cost"], base.plausible_speed)
         if frames and frame_rows is not None:
             frame_rows.extend(_frame_rows(trajectory["frames"], indices, frames["every"], cell["cell_id"],
                                           identity, labels, variant["name"]))
+        if traced and trajectory_rows is not None:
+            trajectory_rows.extend(_trajectory_rows(trajectory, indices[:traced], cell["cell_id"], identity, labels,
+                                                    variant["name"]))
         wall_s = (time.perf_counter() - started) / count
         for row_index, (episode, seed) in enumerate(zip(indices, seeds)):
             row = {
@@ -165,4 +174,21 @@ def _frame_rows(frames: np.ndarray, episodes: np.ndarray, every: int, cell_id: s
                          "method": labels["method"]["name"], "seed": labels["seed"], "budget": identity["budget"],
                          "family": identity["family"], "variant": variant, "episode": int(episode),
                          "step": (index + 1) * every, "png": buffer.getvalue()})
+    return rows
+
+
+def _trajectory_rows(trajectory: dict[str, np.ndarray], episodes: np.ndarray, cell_id: str, identity: dict,
+                     labels: dict, variant: str) -> list[dict[str, Any]]:
+    """`trajectories` rows (one per step) of the first len(episodes) episodes of a variant's rollout arrays."""
+    rows = []
+    for row_index, episode in enumerate(episodes):
+        position, velocity = trajectory["position"][row_index], trajectory["velocity"][row_index]
+        in_goal = trajectory["success"][row_index]
+        for step in range(position.shape[0]):
+            rows.append({"study": identity["study"], "cell_id": cell_id, "task": labels["task"],
+                         "method": labels["method"]["name"], "seed": labels["seed"], "budget": identity["budget"],
+                         "family": identity["family"], "variant": variant, "episode": int(episode), "step": step + 1,
+                         "position": None if np.isnan(position[step]) else float(position[step]),
+                         "velocity": None if np.isnan(velocity[step]) else float(velocity[step]),
+                         "in_goal": bool(in_goal[step])})
     return rows

@@ -79,11 +79,16 @@ def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> d
     # is stepped in a loop, so a few slots suffice and each extra one costs a scene build.
     max_slots = 4 if task_info(payload["labels"]["task"])["kind"] == "maniskill" else 64
     frame_rows: list[dict[str, Any]] = []
-    rows = replay_checkpoint(agent, payload, max_slots=max_slots, frame_rows=frame_rows)
+    trajectory_rows: list[dict[str, Any]] = []
+    rows = replay_checkpoint(agent, payload, max_slots=max_slots, frame_rows=frame_rows,
+                             trajectory_rows=trajectory_rows)
     parts = [store.write_part("episodes", rows, payload["cell_id"])]
     if frame_rows:
         parts.append(store.write_part("frames", frame_rows, payload["cell_id"]))
-    return {"checkpoint": digest, "parts": parts, "rows": len(rows), "frames": len(frame_rows)}
+    if trajectory_rows:
+        parts.append(store.write_part("trajectories", trajectory_rows, payload["cell_id"]))
+    return {"checkpoint": digest, "parts": parts, "rows": len(rows), "frames": len(frame_rows),
+            "trajectories": len(trajectory_rows)}
 
 
 def _noop(payload: dict[str, Any]) -> dict[str, Any]:

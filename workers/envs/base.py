@@ -11,6 +11,9 @@ Step `info` keys every env provides (arrays over envs):
 and, when the env records effort (always in replay, where autoreset is off):
   torque          actuator effort of the executed action, shape (num_envs, k)
   joint_velocity  actuator velocities, shape (num_envs, k)
+and, where the task knows its progress coordinate (the toy; ManiSkill tasks in replay), for `trajectories`:
+  position        the toy's x; a ManiSkill object's planar distance to its goal
+  velocity        the toy's signed velocity; a ManiSkill object's speed
 """
 
 from __future__ import annotations

@@ -161,7 +161,7 @@ class ManiSkillBatchEnv(SlotLoop):
         count = self.num_envs
         observations = np.zeros((count, self.obs_dim))
         rewards, terminated, truncated = np.zeros(count), np.zeros(count, bool), np.zeros(count, bool)
-        success, speed = np.zeros(count, bool), np.zeros(count)
+        success, speed, distance = np.zeros(count, bool), np.zeros(count), np.full(count, np.nan)
         torque, joint_velocity = [], []
         finals: dict[int, np.ndarray] = {}
         for index, env in enumerate(self.envs):
@@ -174,6 +174,9 @@ class ManiSkillBatchEnv(SlotLoop):
                 target = self._object(index)
                 speed[index] = (np.nan if target is None else
                                 float(np.linalg.norm(_to_numpy(target.linear_velocity).reshape(-1))))
+                goal = getattr(env.unwrapped, "goal_region", None)
+                distance[index] = (np.nan if target is None or goal is None else float(np.linalg.norm(
+                    _to_numpy(target.pose.p).reshape(-1)[:2] - _to_numpy(goal.pose.p).reshape(-1)[:2])))
             success[index] = bool(_to_numpy(info["success"]).reshape(-1)[0])
             observation = _to_numpy(observation).reshape(-1)
             rewards[index] = float(_to_numpy(reward).reshape(-1)[0])
@@ -186,6 +189,7 @@ class ManiSkillBatchEnv(SlotLoop):
         info = {"success": success, "speed": speed}
         if self.record_effort:
             info["torque"], info["joint_velocity"] = np.stack(torque), np.stack(joint_velocity)
+            info["position"], info["velocity"] = distance, speed
         if finals:
             info["final_obs"] = self._final_observations(observations, finals)
         return observations, rewards, terminated, truncated, info

@@ -87,7 +87,8 @@ class PointMass1D:
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = self.elapsed >= self.max_episode_steps
         info = {"success": inside.copy(), "torque": force[:, None].copy(),
-                "joint_velocity": self.velocity[:, None].copy(), "speed": np.abs(self.velocity)}
+                "joint_velocity": self.velocity[:, None].copy(), "speed": np.abs(self.velocity),
+                "position": self.position.copy(), "velocity": self.velocity.copy()}
         observation = self._observe()
         if self.autoreset and truncated.any():
             info["final_obs"] = observation.copy()
