@@ -29,6 +29,8 @@ bench: install
 	$(BIN)/python benchmarks/expand_cells.py
 	$(BIN)/python benchmarks/scheduler_vs_tune.py
 	$(BIN)/python benchmarks/toy_end_to_end.py
+	$(BIN)/python benchmarks/maniskill_speed.py --steps 32768 --episodes 80
+	$(BIN)/python benchmarks/smoke_study.py
 
 clean:
 	rm -rf $(VENV) runs build dist *.egg-info

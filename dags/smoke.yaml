@@ -8,6 +8,7 @@ budgets: [1024]
 replay:
   families: [nominal, action_shift, action_ood, friction_proxy, true_friction, restitution, geometry]
   episodes: 2
+  trajectories: 1
 ppo:
   num_envs: 4
   num_steps: 64

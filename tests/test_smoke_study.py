@@ -28,4 +28,14 @@ def test_smoke_study_runs_every_task_and_family(tmp_path):
     for row in rows:  # 2 methods x 2 seeds x variants x 2 episodes
         assert row["variants"] == variants[row["family"]] and row["n"] == 8 * variants[row["family"]], row
         assert row["effort"], row
-    print(f"smoke study: {elapsed:.0f} s (the issue's bound: 10 minutes on 2 cores; see the closing note)")
+    sql = ("SELECT task, count(*) AS n, count(position) AS positioned, min(position) AS nearest, "
+           "max(position) AS farthest, bool_or(in_goal) AS reached FROM trajectories GROUP BY task ORDER BY task")
+    out = subprocess.run([sys.executable, "-m", "pgsim.orchestrator", "query", sql, "--store", str(store),
+                          "--format", "json"], capture_output=True, text=True, check=True)
+    traced = json.loads(out.stdout)
+    # one traced episode per variant: 22 variants x 2 methods x 2 seeds x 50 steps, each step at a goal distance
+    assert [row["task"] for row in traced] == ["PokeCube-v1", "PullCube-v1", "PushCube-v1"]
+    for row in traced:
+        assert row["n"] == row["positioned"] == sum(variants.values()) * 4 * 50, row
+        assert 0 <= row["nearest"] < row["farthest"] < 1.0, row
+    print(f"smoke study: {elapsed:.0f} s (benchmarks/smoke_study.py times it against the 10-minute goal)")
