@@ -1,14 +1,33 @@
 """Statistics as small pure functions (numpy only; no I/O, no plotting). Every random function takes an explicit
 `numpy.random.Generator`, so a seed makes results reproducible.
 
-Shapes: per-seed arrays are (num_seeds,); a and b of a paired comparison are aligned by seed.
+Shapes: per-seed arrays are (num_seeds,); a and b of a paired comparison are aligned by seed. Method-by-target
+tables are (num_methods, num_targets); selector inputs are (num_candidates,).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
+
+# Packed resample draws are made in blocks of at most this many (a large n_resamples never holds them all at once;
+# a block is large enough that the per-digit numpy calls stay few).
+_BOOTSTRAP_BLOCK = 1 << 16
+# Resampled digits are looked up in tables of at most this many entries (a group of digits per division).
+_DIGIT_TABLE = 4096
+
+
+def _digits_per_draw(num_seeds: int) -> int:
+    """How many base-`num_seeds` digits (resampled seed indices) one draw from [0, num_seeds**k) carries: the
+    largest k <= num_seeds with num_seeds**k <= 2**62 (a whole resample per draw up to 15 seeds)."""
+    if num_seeds < 2:
+        return 1
+    digits = 1
+    while digits < num_seeds and num_seeds ** (digits + 1) <= 1 << 62:
+        digits += 1
+    return digits
 
 
 @dataclass(frozen=True)
@@ -22,22 +41,88 @@ class PairedBootstrap:
     """share of resamples whose mean delta is > 0"""
 
 
+def _linear_quantiles(values: np.ndarray, quantiles: Sequence[float]) -> list[float]:
+    """`np.quantile(values, quantiles)` (method 'linear'), bit for bit, from a partial sort of the needed ranks."""
+    count = values.size
+    positions = [(count - 1) * q for q in quantiles]
+    below = [int(np.floor(p)) for p in positions]
+    ranks = sorted({rank for b in below for rank in (b, min(b + 1, count - 1))})
+    ordered = np.partition(values, ranks)
+    result = []
+    for position, b in zip(positions, below):
+        low, high, t = ordered[b], ordered[min(b + 1, count - 1)], position - b
+        difference = high - low
+        # numpy's _lerp: interpolate from the nearer end so that t = 1 gives `high` exactly.
+        result.append(float(high - difference * (1 - t) if t >= 0.5 else low + difference * t))
+    return result
+
+
 def paired_bootstrap(a, b, n_resamples: int = 10_000, confidence: float = 0.95, *,
                      rng: np.random.Generator) -> PairedBootstrap:
     """Paired-seed bootstrap (paper Sec. III): resample the seeds with replacement, take the mean per-seed delta.
 
     a, b: shape (num_seeds,), the same seeds in the same order. Returns the mean delta, its percentile interval at
     `confidence`, and P(delta > 0) over resamples.
+
+    Resample r's seeds are the base-n digits (n = num_seeds, least significant first) of the r-th group of
+    `ceil(n / k)` draws `rng.integers(0, n**k)`, k = `_digits_per_draw(n)` (the most digits a 62-bit draw holds):
+    each digit is uniform on 0..n-1 and independent of the others, so this is resampling with replacement, with one
+    random draw per resample instead of n up to 15 seeds (the paper has 5). The deltas are summed
+    left to right, as a plain loop would: the result equals that loop's bit for bit, on any machine (a BLAS or SIMD
+    row sum would not, and a CI end at exactly 0 must not flip with memory alignment). Resamples are drawn a block
+    at a time, which keeps the same stream.
     """
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1 or a.size == 0:
         raise ValueError(f"paired_bootstrap needs two 1-D arrays of equal length, got {a.shape} and {b.shape}")
+    if n_resamples < 1 or not 0.0 < confidence < 1.0:
+        raise ValueError(f"paired_bootstrap needs n_resamples >= 1 and 0 < confidence < 1, got {n_resamples} and "
+                         f"{confidence}")
     delta = a - b
-    indices = rng.integers(0, delta.size, size=(n_resamples, delta.size))
-    means = delta[indices].mean(axis=1)
+    missing = np.flatnonzero(np.isnan(delta))
+    if missing.size:
+        raise ValueError(f"paired_bootstrap: NaN at seed position(s) {', '.join(map(str, missing))}; pair only the "
+                         "seeds both methods have")
+    num_seeds = delta.size
+    digits = _digits_per_draw(num_seeds)
+    draws = -(-num_seeds // digits)
+    # Lookup tables over groups of `group` digits: tables[i][r] = delta of the i-th digit of r. At most 5 seeds a
+    # whole resample is one group, and its table holds the left-to-right sum itself.
+    group = 1
+    while group < digits and num_seeds ** (group + 1) <= _DIGIT_TABLE:
+        group += 1
+    codes = np.arange(num_seeds ** group)
+    tables = []
+    for _ in range(group):
+        tables.append(delta.take(codes % num_seeds))
+        codes //= num_seeds
+    whole = num_seeds <= group
+    if whole:
+        total = np.zeros_like(tables[0])
+        for table in tables[:num_seeds]:
+            total += table
+    means = np.zeros(n_resamples)
+    rows_per_block = max(1, _BOOTSTRAP_BLOCK // draws)
+    for start in range(0, n_resamples, rows_per_block):
+        stop = min(n_resamples, start + rows_per_block)
+        packed = rng.integers(0, num_seeds ** digits, size=(stop - start, draws))
+        sums, used = means[start:stop], 0
+        if whole:
+            total.take(packed[:, 0], out=sums)
+            continue
+        for column in range(draws):
+            value = packed[:, column]
+            left = min(digits, num_seeds - used)
+            while left:
+                quotient = value // len(codes)
+                rest = value - quotient * len(codes)
+                for table in tables[:min(group, left)]:
+                    sums += table.take(rest)
+                value, used, left = quotient, used + min(group, left), left - min(group, left)
+    means /= num_seeds
     tail = (1.0 - confidence) / 2.0
-    low, high = np.quantile(means, [tail, 1.0 - tail])
-    return PairedBootstrap(float(delta.mean()), float(low), float(high), float((means > 0).mean()))
+    low, high = _linear_quantiles(means, [tail, 1.0 - tail])
+    return PairedBootstrap(float(delta.mean()), low, high, int(np.count_nonzero(means > 0)) / n_resamples)
 
 
 def mean_and_sd(values) -> tuple[float, float]:
@@ -45,3 +130,109 @@ def mean_and_sd(values) -> tuple[float, float]:
     values = np.asarray(values, dtype=np.float64)
     sd = float(values.std(ddof=1)) if values.size > 1 else float("nan")
     return float(values.mean()), sd
+
+
+@dataclass(frozen=True)
+class WinCounts:
+    wins: np.ndarray
+    """(num_methods,) int: targets each method wins outright"""
+    ties: int
+    """targets where two or more methods share the top value (within tol): nobody wins those"""
+    winners: list
+    """(num_targets,) the winning row index of each target, or None for a tie"""
+
+
+def win_counts(values, tol: float = 1e-9, *, target_names: Sequence[str] | None = None) -> WinCounts:
+    """Per-target winners (paper Table III): the method with the highest value wins a target.
+
+    values: shape (num_methods, num_targets), e.g. per-family mean success of each cost form. A target where two
+    or more methods are within `tol` of the top value is a tie. A target column with NaN raises ValueError naming
+    it (`target_names`, when given, names columns in the message): drop missing targets before counting.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2 or values.shape[0] == 0:
+        raise ValueError(f"win_counts needs a (num_methods, num_targets) array with at least one method, "
+                         f"got shape {values.shape}")
+    if target_names is not None and len(target_names) != values.shape[1]:
+        raise ValueError(f"win_counts: {len(target_names)} target names for {values.shape[1]} target columns")
+    wins = np.zeros(values.shape[0], dtype=np.int64)
+    winners: list[int | None] = []
+    for column in range(values.shape[1]):
+        scores = values[:, column]
+        missing = np.flatnonzero(np.isnan(scores))
+        if missing.size:
+            name = f"{column} ({target_names[column]!r})" if target_names is not None else f"{column}"
+            raise ValueError(f"win_counts: target column {name} has NaN for method row(s) "
+                             f"{', '.join(map(str, missing))}; drop targets that a method is missing before counting")
+        top = scores.max()
+        leaders = np.flatnonzero(scores >= top - tol)
+        if leaders.size == 1:
+            wins[leaders[0]] += 1
+            winners.append(int(leaders[0]))
+        else:
+            winners.append(None)
+    return WinCounts(wins, sum(winner is None for winner in winners), winners)
+
+
+def _average_ranks(values: np.ndarray) -> np.ndarray:
+    """Ranks 1..n, tied values sharing the mean of the ranks they span (as scipy.stats.rankdata's 'average')."""
+    _, inverse, counts = np.unique(values, return_inverse=True, return_counts=True)
+    ends = np.cumsum(counts)
+    return ((ends - counts + 1 + ends) / 2.0)[inverse]
+
+
+def spearman(x, y) -> float:
+    """Spearman rank correlation of x and y, shape (n,) each, with average ranks for ties (paper Table XVI).
+
+    nan when n < 2, when either side is constant, or when either side has a NaN.
+    """
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"spearman needs two 1-D arrays of equal length, got {x.shape} and {y.shape}")
+    if x.size < 2 or np.isnan(x).any() or np.isnan(y).any():
+        return float("nan")
+    rank_x, rank_y = _average_ranks(x), _average_ranks(y)
+    rank_x -= rank_x.mean()
+    rank_y -= rank_y.mean()
+    scale = np.sqrt((rank_x @ rank_x) * (rank_y @ rank_y))
+    if scale == 0.0:
+        return float("nan")
+    return float(np.clip((rank_x @ rank_y) / scale, -1.0, 1.0))
+
+
+@dataclass(frozen=True)
+class SelectorRegret:
+    pick: int
+    """index the selector picks"""
+    oracle: int
+    """index with the best target value"""
+    picked_value: float
+    oracle_value: float
+    regret: float
+    """oracle_value - picked_value, >= 0"""
+    selector_tied: bool
+    """whether two or more candidates shared the top selector score"""
+
+
+def selector_regret(selector, target, tol: float = 1e-9) -> SelectorRegret:
+    """Regret of picking a checkpoint by `selector` instead of by the target itself (paper Tables XVII, XVIII).
+
+    selector, target: shape (num_candidates,). The selector picks its argmax; candidates within `tol` of the top
+    selector score are tied, and the tie is broken pessimistically: the tied candidate with the LOWEST target value
+    (a selector that cannot tell candidates apart earns no credit for a lucky order). The oracle is the argmax of
+    the target (the first one on ties; its value is the same).
+    """
+    selector, target = np.asarray(selector, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    if selector.shape != target.shape or selector.ndim != 1 or selector.size == 0:
+        raise ValueError(f"selector_regret needs two non-empty 1-D arrays of equal length, got {selector.shape} "
+                         f"and {target.shape}")
+    for name, values in (("selector", selector), ("target", target)):
+        missing = np.flatnonzero(np.isnan(values))
+        if missing.size:
+            raise ValueError(f"selector_regret: {name} is NaN at candidate(s) {', '.join(map(str, missing))}; "
+                             "drop candidates without a score")
+    tied = np.flatnonzero(selector >= selector.max() - tol)
+    pick = int(tied[np.argmin(target[tied])])
+    oracle = int(np.argmax(target))
+    picked_value, oracle_value = float(target[pick]), float(target[oracle])
+    return SelectorRegret(pick, oracle, picked_value, oracle_value, oracle_value - picked_value, bool(tied.size > 1))

@@ -1,0 +1,397 @@
+"""The falsification checklist (paper Sec. VI, Table IV) as a gate: could a method's robustness gain already be
+explained by a cheap action-cost baseline under the same held-out shifts?
+
+Per task, at one training budget, a method M is credited only if BOTH its shifted success (`seed_summary.shift_avg`,
+the mean over the action_shift variants) and its worst-shift success (`seed_summary.worst_shift`) beat EVERY
+cheap-control baseline present: a paired-seed bootstrap of M minus the baseline, paired on seed over the seeds both
+have, whose CI lower end is > 0. A baseline with fewer than 2 shared seeds cannot be ruled out. Missing evidence
+(baselines, families, audits) is reported beside the verdict, which judges on what the store has.
+
+All success values here are percentages (0-100), and deltas are percentage points. Every comparison's bootstrap
+draws from its own `numpy.random.default_rng(seed)`, so a result does not depend on which other baselines ran.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import duckdb
+import numpy as np
+
+from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, paired_bootstrap
+from pgsim.schema.registry import STABLE_WINDOW, task_info
+
+DEFAULT_BASELINES = ("vanilla", "smooth", "dr", "pg", "l1", "energy")
+STRICT_FAMILIES = ("action_ood", "friction_proxy", "true_friction", "restitution", "geometry")
+SEED_SD_THRESHOLD_PP = 20.0
+CI_WIDTH_THRESHOLD_PP = 50.0
+
+
+class VerdictError(ValueError):
+    """The store cannot answer the question as asked; the message is one line naming what to change."""
+
+
+INVENTORY_SQL = "SELECT DISTINCT study, method FROM episodes ORDER BY study, method"
+
+EVIDENCE_SQL = """
+SELECT task, method, budget, family,
+       count(*) AS episodes,
+       count(stable_success) AS stable_rows,
+       count(*) FILTER (WHERE stable_success) AS stable,
+       count(visual_cost) AS visual
+FROM episodes
+WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
+GROUP BY task, method, budget, family
+"""
+
+SEEDS_SQL = """
+SELECT task, method, budget, seed, study, 100 * source, 100 * shift_avg, 100 * worst_shift, shift_variants
+FROM seed_summary
+WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
+ORDER BY task, method, budget, seed
+"""
+
+
+@dataclass(frozen=True)
+class SeedValues:
+    source: float | None
+    shift: float | None
+    worst: float | None
+    shift_variants: int
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """M minus one baseline on one task, paired on the seeds both have with action_shift evidence."""
+    baseline: str
+    seeds: tuple[int, ...]
+    baseline_shift: float | None
+    """the baseline's mean shifted success over the shared seeds (%)"""
+    shift: PairedBootstrap | None
+    """M - baseline, shifted success (pp); None without a shared seed"""
+    worst: PairedBootstrap | None
+    """M - baseline, worst-shift success (pp)"""
+    ruled_out: bool
+    note: str
+
+    def explanation(self) -> str:
+        if self.shift is None or len(self.seeds) < 2:
+            return f"{self.baseline} ({self.note})"
+        shown = ("worst", self.worst) if self.shift.low > 0 else ("shift", self.shift)
+        return f"{self.baseline} ({shown[0]} Δ {_interval(shown[1])})"
+
+
+@dataclass(frozen=True)
+class ChecklistRow:
+    item: str
+    present: bool
+    detail: str
+
+
+@dataclass(frozen=True)
+class TaskVerdict:
+    task: str
+    budget: int
+    studies: tuple[str, ...]
+    seeds: tuple[int, ...]
+    source: tuple[float, float] | None
+    shift: tuple[float, float] | None
+    worst: tuple[float, float] | None
+    """M's (mean, sd) over seeds, %"""
+    comparisons: tuple[Comparison, ...]
+    missing_baselines: dict[str, str]
+    credited: bool
+    explained_by: tuple[str, ...]
+    """baselines not ruled out, the strongest relative to M first"""
+    reason: str
+    checklist: tuple[ChecklistRow, ...]
+    flags: tuple[str, ...]
+
+    @property
+    def line(self) -> str:
+        if self.credited:
+            return f"VERDICT {self.task}: credited"
+        return f"VERDICT {self.task}: NOT credited — {self.reason}"
+
+
+@dataclass(frozen=True)
+class Verdict:
+    method: str
+    baselines: tuple[str, ...]
+    study: str | None
+    seed: int
+    n_resamples: int
+    confidence: float
+    tasks: tuple[TaskVerdict, ...]
+    not_at_budget: dict[str, tuple[int, ...]] = dataclasses.field(default_factory=dict)
+    """tasks the method has only at other budgets than an explicit --budget (task -> its budgets there)"""
+
+    @property
+    def credited(self) -> bool:
+        return all(task.credited for task in self.tasks)
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.credited else 1
+
+    def to_dict(self) -> dict:
+        result = _json_ready(dataclasses.asdict(self))
+        for task, data in zip(self.tasks, result["tasks"]):
+            data["verdict_line"] = task.line
+        result.update(credited=self.credited, exit_code=self.exit_code,
+                      thresholds={"seed_sd_pp": SEED_SD_THRESHOLD_PP, "ci_width_pp": CI_WIDTH_THRESHOLD_PP})
+        return result
+
+
+def _json_ready(value):
+    """NaN becomes None (JSON has no NaN); tuples become lists."""
+    if isinstance(value, dict):
+        return {key: _json_ready(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(item) for item in value]
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value
+
+
+def _interval(result: PairedBootstrap) -> str:
+    return f"{result.mean_delta:+.1f} [{result.low:+.1f}, {result.high:+.1f}]"
+
+
+def _pm(stats: tuple[float, float] | None) -> str:
+    if stats is None:
+        return "n/a"
+    mean, sd = stats
+    return f"{mean:.1f}" if math.isnan(sd) else f"{mean:.1f} ± {sd:.1f}"
+
+
+def judge(con: duckdb.DuckDBPyConnection, method: str, baselines: list[str] | None = None, *,
+          study: str | None = None, budget: int | None = None, seed: int = 0, n_resamples: int = 10_000,
+          confidence: float = 0.95) -> Verdict:
+    """Judge `method` on every task the store has it on (at `budget`, or each task's largest budget with
+    action_shift evidence). `baselines` None means DEFAULT_BASELINES minus the method; named baselines must exist
+    in the store (a typo is an error, not missing evidence)."""
+    inventory = con.execute(INVENTORY_SQL).fetchall()
+    studies = sorted({row[0] for row in inventory})
+    if study is not None and study not in studies:
+        raise VerdictError(f"no study {study!r} in the store; it has: {', '.join(studies) or 'no episodes at all'}")
+    known = sorted({name for study_name, name in inventory if study is None or study_name == study})
+    where = f" in study {study!r}" if study else ""
+    if method not in known:
+        raise VerdictError(f"the store has no episodes of method {method!r}{where}; it has: "
+                           f"{', '.join(known) or 'no episodes at all'} (pass one of them to --method)")
+    if baselines is None:
+        requested = [name for name in DEFAULT_BASELINES if name != method]
+    else:
+        requested = list(dict.fromkeys(name.strip() for name in baselines if name.strip()))
+        if not requested:
+            raise VerdictError("--baselines names no method; give a comma-separated list such as vanilla,energy")
+        if method in requested:
+            raise VerdictError(f"--baselines names the judged method {method!r} itself; leave it out")
+        unknown = [name for name in requested if name not in known]
+        if unknown:
+            raise VerdictError(f"baseline(s) {', '.join(unknown)} unknown to the store{where}; it has: "
+                               f"{', '.join(known)}")
+    names = [method, *requested]
+    evidence: dict[tuple, dict] = {}
+    for task, name, run_budget, family, episodes, stable_rows, stable, visual in con.execute(
+            EVIDENCE_SQL, {"study": study, "methods": names}).fetchall():
+        evidence.setdefault((task, name, run_budget), {})[family] = (episodes, stable_rows, stable, visual)
+    per_seed: dict[tuple, dict[int, SeedValues]] = {}
+    seed_studies: dict[tuple, list[str]] = {}
+    for task, name, run_budget, seed_number, study_name, source, shift, worst, variants in con.execute(
+            SEEDS_SQL, {"study": study, "methods": names}).fetchall():
+        per_seed.setdefault((task, name, run_budget), {})[seed_number] = SeedValues(source, shift, worst, variants)
+        seed_studies.setdefault((task, name, run_budget, seed_number), []).append(study_name)
+    for (task, name, run_budget, seed_number), cell_studies in seed_studies.items():
+        if len(cell_studies) > 1:
+            # Two train cells for one seed: pairing on seed would be ambiguous.
+            raise VerdictError(f"{name} seed {seed_number} on {task} at budget {run_budget} comes from several train "
+                               f"cells (studies {', '.join(sorted(cell_studies))}); pass --study to judge one")
+
+    tasks, not_at_budget = [], {}
+    method_tasks = sorted({task for task, name, _ in evidence if name == method})
+    for task in method_tasks:
+        budgets = sorted(b for t, name, b in evidence if t == task and name == method)
+        if budget is not None:
+            if budget not in budgets:
+                not_at_budget[task] = tuple(budgets)
+                continue
+            chosen = budget
+        else:
+            with_shift = [b for b in budgets if "action_shift" in evidence[(task, method, b)]]
+            chosen = max(with_shift or budgets)
+        tasks.append(_judge_task(task, chosen, method, requested, evidence, per_seed, seed_studies, seed,
+                                 n_resamples, confidence))
+    if not tasks:
+        all_budgets = sorted({b for _, name, b in evidence if name == method})
+        raise VerdictError(f"method {method!r} has no episodes at budget {budget}{where}; its budgets: "
+                           f"{', '.join(map(str, all_budgets))}")
+    return Verdict(method, tuple(requested), study, seed, n_resamples, confidence, tuple(tasks), not_at_budget)
+
+
+def _values(seeds: dict[int, SeedValues], field: str) -> dict[int, float]:
+    return {s: getattr(v, field) for s, v in seeds.items() if getattr(v, field) is not None}
+
+
+def _stats(values: dict[int, float]) -> tuple[float, float] | None:
+    return mean_and_sd(list(values.values())) if values else None
+
+
+def _compare(baseline: str, mine: dict[int, SeedValues], theirs: dict[int, SeedValues], seed: int,
+             n_resamples: int, confidence: float) -> Comparison:
+    my_shift, their_shift = _values(mine, "shift"), _values(theirs, "shift")
+    shared = tuple(sorted(set(my_shift) & set(their_shift)))
+    if not shared:
+        return Comparison(baseline, (), None, None, None, False, "no shared seed with action_shift evidence")
+    my_worst, their_worst = _values(mine, "worst"), _values(theirs, "worst")
+    bootstraps = [paired_bootstrap([a[s] for s in shared], [b[s] for s in shared], n_resamples, confidence,
+                                   rng=np.random.default_rng(seed))
+                  for a, b in ((my_shift, their_shift), (my_worst, their_worst))]
+    baseline_shift = float(np.mean([their_shift[s] for s in shared]))
+    if len(shared) < 2:
+        return Comparison(baseline, shared, baseline_shift, *bootstraps, False,
+                          f"1 shared seed ({shared[0]}); a paired CI needs >= 2")
+    beaten = [result.low > 0 for result in bootstraps]
+    note = "; ".join(f"{metric} {'CI includes 0' if result.high >= 0 else 'baseline better'}"
+                     for metric, result, ok in zip(("shift", "worst"), bootstraps, beaten) if not ok)
+    return Comparison(baseline, shared, baseline_shift, *bootstraps, all(beaten), note)
+
+
+def _judge_task(task, budget, method, requested, evidence, per_seed, seed_studies, seed, n_resamples,
+                confidence) -> TaskVerdict:
+    mine = per_seed.get((task, method, budget), {})
+    families = evidence[(task, method, budget)]
+    comparisons, missing = [], {}
+    for baseline in requested:
+        theirs = per_seed.get((task, baseline, budget), {})
+        if (task, baseline, budget) not in evidence:
+            elsewhere = sorted(b for t, name, b in evidence if t == task and name == baseline)
+            missing[baseline] = (f"only at budget {', '.join(map(str, elsewhere))}" if elsewhere
+                                 else "not in the store for this task")
+        elif not _values(theirs, "shift"):
+            missing[baseline] = "no action_shift episodes"
+        else:
+            comparisons.append(_compare(baseline, mine, theirs, seed, n_resamples, confidence))
+    # The strongest baseline relative to M first; baselines without a shared seed last.
+    explaining = sorted((c for c in comparisons if not c.ruled_out),
+                        key=lambda c: (c.shift is None, c.shift.mean_delta if c.shift else 0.0, c.baseline))
+    shift, worst, source = (_stats(_values(mine, f)) for f in ("shift", "worst", "source"))
+    if shift is None:
+        reason = f"no action_shift evidence for {method} at budget {budget}"
+    elif not comparisons:
+        reason = (f"no cheap-control baseline on this task to rule out (missing: {', '.join(requested)}); a method "
+                  "cannot be credited against nothing")
+    else:
+        reason = "explained by " + ", ".join(c.explanation() for c in explaining)
+    credited = shift is not None and bool(comparisons) and not explaining
+
+    flags = _flags(method, source, shift, comparisons, families)
+    checklist = _checklist(task, method, mine, source, shift, worst, comparisons, missing, requested, families,
+                           n_resamples, confidence)
+    studies = sorted({s for key, names in seed_studies.items() if key[:3] == (task, method, budget) for s in names})
+    return TaskVerdict(task, budget, tuple(studies), tuple(sorted(mine)), source, shift, worst, tuple(comparisons),
+                       missing, credited, tuple(c.baseline for c in explaining), reason, checklist, flags)
+
+
+def _flags(method, source, shift, comparisons, families) -> tuple[str, ...]:
+    """The negative diagnostics the paper keeps visible: an all-zero stable evaluator, high seed variance."""
+    stable_rows = sum(f[1] for f in families.values())
+    stable = sum(f[2] for f in families.values())
+    flags = []
+    if stable_rows and not stable:
+        overstates = (f" while its source success is {source[0]:.1f}% — source success overstates what the "
+                      "checkpoints achieve" if source and source[0] > 0 else "")
+        flags.append(f"stable-final-state evaluator is all-zero: none of {stable_rows} episodes of {method} hold the "
+                     f"goal over the final {STABLE_WINDOW} steps{overstates}")
+    widths = [(r.high - r.low, c.baseline) for c in comparisons for r in (c.shift, c.worst) if r is not None]
+    widest = max(widths, default=None)
+    if (shift and shift[1] > SEED_SD_THRESHOLD_PP) or (widest and widest[0] > CI_WIDTH_THRESHOLD_PP):
+        parts = [f"sd of {method}'s shifted success across seeds {shift[1]:.1f} pp "
+                 f"(threshold {SEED_SD_THRESHOLD_PP:.0f} pp)" if shift and not math.isnan(shift[1]) else None,
+                 f"widest paired CI {widest[0]:.1f} pp, vs {widest[1]} (threshold {CI_WIDTH_THRESHOLD_PP:.0f} pp)"
+                 if widest else None]
+        flags.append("high seed variance: " + "; ".join(p for p in parts if p) + " — read central estimates as "
+                     "directional")
+    return tuple(flags)
+
+
+def _checklist(task, method, mine, source, shift, worst, comparisons, missing, requested, families, n_resamples,
+               confidence) -> tuple[ChecklistRow, ...]:
+    """Table IV's evidence rows for one task, each present or missing, with what was found."""
+    episodes = sum(f[0] for f in families.values())
+    stable_rows = sum(f[1] for f in families.values())
+    stable = sum(f[2] for f in families.values())
+    visual = sum(f[3] for f in families.values())
+    shift_seeds = _values(mine, "shift")
+    variants = min((v.shift_variants for v in mine.values() if v.shift is not None), default=0)
+    few = [f"{c.baseline} ({len(c.seeds)})" for c in comparisons if len(c.seeds) < 2]
+    strict_missing = [f for f in STRICT_FAMILIES if f not in families]
+    runnable = set((task_info(task) or {}).get("families", STRICT_FAMILIES))
+    cannot = [f for f in strict_missing if f not in runnable]
+    judged_on = [c.baseline for c in comparisons]
+    return (
+        ChecklistRow("source success (nominal)", source is not None,
+                     f"{_pm(source)} % over {len(_values(mine, 'source'))} seeds" if source
+                     else f"no nominal-family episodes of {method}"),
+        ChecklistRow("held-out shifts (action_shift)", shift is not None,
+                     f"{_pm(shift)} % over {len(shift_seeds)} seeds, {variants} variants" if shift
+                     else f"no action_shift episodes of {method}"),
+        ChecklistRow("worst shift", shift is not None and variants >= 2,
+                     f"{_pm(worst)} % (worst of {variants} variants)" if shift and variants >= 2
+                     else "needs >= 2 action_shift variants"),
+        ChecklistRow("paired-seed uncertainty", bool(comparisons) and not few,
+                     (f">= 2 shared seeds with every baseline present; {n_resamples:,} resamples, "
+                      f"{confidence:.0%} CI" if not few else "fewer than 2 shared seeds with " + ", ".join(few))
+                     if comparisons else "no baseline to pair with"),
+        ChecklistRow("cost baselines", not missing,
+                     ("lacks " + ", ".join(f"{b} ({why})" for b, why in missing.items()) + "; judged on "
+                      + (", ".join(judged_on) or "none")) if missing else f"all present: {', '.join(requested)}"),
+        ChecklistRow("strict replay families", not strict_missing,
+                     ("lacks " + ", ".join(strict_missing)
+                      + (f" ({task} cannot run {', '.join(cannot)})" if cannot else ""))
+                     if strict_missing else f"all present: {', '.join(STRICT_FAMILIES)}"),
+        ChecklistRow("failure cases (stable evaluator)", stable_rows > 0,
+                     f"{100 * stable / stable_rows:.1f}% of {stable_rows} episodes hold the goal over the final "
+                     f"{STABLE_WINDOW} steps" if stable_rows else "no stable_success recorded"),
+        ChecklistRow("audit signals (visual_cost)", visual > 0,
+                     f"visual_cost on {visual} of {episodes} episodes" if visual
+                     else "no visual_cost recorded (the frozen-CLIP audit has not run on these checkpoints)"),
+    )
+
+
+def render_text(verdict: Verdict) -> str:
+    """A markdown-ish block per task, each ending with its VERDICT line."""
+    lines = [f"# pgsim verdict: {verdict.method} against cheap-control baselines {', '.join(verdict.baselines)}",
+             f"Paired-seed bootstrap of {verdict.method} minus each baseline on shifted and worst-shift success "
+             f"({verdict.n_resamples:,} resamples, {verdict.confidence:.0%} CI, seed {verdict.seed}); credited on a "
+             "task only if both CIs' lower ends are > 0 against every baseline present. Flags: seed sd > "
+             f"{SEED_SD_THRESHOLD_PP:.0f} pp or a CI wider than {CI_WIDTH_THRESHOLD_PP:.0f} pp; an all-zero stable "
+             "evaluator.", ""]
+    for task in verdict.tasks:
+        lines += [f"## {task.task}: budget {task.budget}, study {', '.join(task.studies)}, seeds "
+                  f"{','.join(map(str, task.seeds))}",
+                  f"{verdict.method}: source {_pm(task.source)}, shift avg. {_pm(task.shift)}, worst shift "
+                  f"{_pm(task.worst)} (% mean ± sd over seeds)", ""]
+        if task.comparisons:
+            lines += ["| Baseline | Shared seeds | Baseline shift % | Shift Δ pp [CI] | Worst Δ pp [CI] "
+                      "| Ruled out |", "|---|---|---|---|---|---|"]
+            for c in task.comparisons:
+                base = "n/a" if c.baseline_shift is None else f"{c.baseline_shift:.1f}"
+                verdict_cell = "yes" if c.ruled_out else f"no: {c.note}"
+                lines.append(f"| {c.baseline} | {','.join(map(str, c.seeds)) or 'none'} | {base} | "
+                             f"{_interval(c.shift) if c.shift else 'n/a'} | {_interval(c.worst) if c.worst else 'n/a'}"
+                             f" | {verdict_cell} |")
+            lines.append("")
+        lines.append("Checklist (Table IV):")
+        lines += [f"- [{'x' if row.present else ' '}] {row.item}: {'present' if row.present else 'MISSING'} — "
+                  f"{row.detail}" for row in task.checklist]
+        lines += ["", "Flags:"] + ([f"- {flag}" for flag in task.flags] or ["- none"])
+        lines += ["", task.line, ""]
+    for task, budgets in verdict.not_at_budget.items():
+        lines.append(f"not judged: {task} has {verdict.method} only at budget {', '.join(map(str, budgets))}")
+    credited = sum(task.credited for task in verdict.tasks)
+    lines.append(f"{verdict.method}: credited on {credited} of {len(verdict.tasks)} task(s)")
+    return "\n".join(lines)
