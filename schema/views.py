@@ -30,23 +30,88 @@ def empty_view_sql(view: str, schema: pa.Schema) -> str:
     return f"CREATE OR REPLACE VIEW {view} AS SELECT {columns} WHERE false"
 
 
-# Per-seed aggregates the tables use, as views a user's own `pgsim query` can use too.
-AGGREGATE_VIEWS = {
-    "variant_success": """
-CREATE OR REPLACE VIEW variant_success AS
-SELECT study, task, method, seed, budget, train_cell_id, family, variant,
+# Per-seed aggregates the tables use, as views a user's own `pgsim query` can use too. Each is a SELECT over the
+# relations named in braces, so the same SQL defines the view and (analysis.tables) a temp table materialized once
+# per connection. A train cell is one (study, task, method, seed) run; cost, lambda and dr identify its method.
+_CELL = 'study, task, method, cost, "lambda", dr, seed, budget, train_cell_id'
+
+_LINE = ",\n       "
+_EFFORT = ("action_l1", "action_energy", "action_norm", "action_delta", "torque_abs", "torque_power")
+
+
+def _episode_weighted(column: str) -> str:
+    """The mean over episodes of a per-variant mean column, from rows that hold `episodes` each."""
+    return f"sum({column} * episodes) / sum(episodes) FILTER (WHERE {column} IS NOT NULL) AS {column}"
+
+
+AGGREGATE_SELECTS = {
+    # One row per train cell x budget x family x variant: event success (success_once), stable success (the goal
+    # held over the final 5 steps), the effort diagnostics and the toy's exploit / plausible rates, each the mean
+    # over the variant's episodes (NULL where a task does not measure it).
+    "variant_success": f"""
+SELECT {_CELL}, family, variant,
        count(*) AS episodes,
        avg(success_once::DOUBLE) AS success,
-       avg(stable_success::DOUBLE) AS stable_success
-FROM episodes
-GROUP BY study, task, method, seed, budget, train_cell_id, family, variant""",
-    "seed_summary": """
-CREATE OR REPLACE VIEW seed_summary AS
-SELECT study, task, method, seed, budget, train_cell_id,
-       max(success) FILTER (WHERE family = 'nominal') AS source,
+       avg(stable_success::DOUBLE) AS stable_success,
+       count(*) FILTER (WHERE stable_success) AS stable_successes,
+       {_LINE.join(f"avg({column}) AS {column}" for column in _EFFORT)},
+       avg(exploit::DOUBLE) AS exploit,
+       avg(plausible::DOUBLE) AS plausible
+FROM {{episodes}}
+GROUP BY {_CELL}, family, variant""",
+    # One row per train cell x budget x family: the family's success is the mean over its variants, worst the min.
+    "family_success": f"""
+SELECT {_CELL}, family,
+       count(*) AS variants,
+       sum(episodes) AS episodes,
+       avg(success) AS success,
+       min(success) AS worst,
+       avg(stable_success) AS stable_success
+FROM {{variant_success}}
+GROUP BY {_CELL}, family""",
+    # One row per train cell x budget: source (nominal success, the mean over its variants: one by default), shift
+    # average and worst shift (the mean and the min over the action_shift variants: five by default).
+    "seed_summary": f"""
+SELECT {_CELL},
+       avg(success) FILTER (WHERE family = 'nominal') AS source,
        avg(success) FILTER (WHERE family = 'action_shift') AS shift_avg,
        min(success) FILTER (WHERE family = 'action_shift') AS worst_shift,
        count(*) FILTER (WHERE family = 'action_shift') AS shift_variants
-FROM variant_success
-GROUP BY study, task, method, seed, budget, train_cell_id""",
+FROM {{variant_success}}
+GROUP BY {_CELL}""",
+    # One row per train cell x budget over its nominal replay, means over its episodes: source success, the
+    # stable-final-state count, the effort diagnostics, and the toy's exploit / plausible rates. (A task measures
+    # effort and exploit on all of its episodes or on none, so the episode-weighted means are exact.)
+    "seed_effort": f"""
+SELECT {_CELL},
+       sum(episodes) AS episodes,
+       sum(success * episodes) / sum(episodes) AS source,
+       sum(stable_successes) AS stable_successes,
+       {_LINE.join(_episode_weighted(column) for column in (*_EFFORT, "exploit", "plausible"))}
+FROM {{variant_success}}
+WHERE family = 'nominal'
+GROUP BY {_CELL}""",
 }
+AGGREGATE_SOURCES = {"variant_success": "episodes", "family_success": "variant_success",
+                     "seed_summary": "variant_success", "seed_effort": "variant_success"}
+"""The relation each aggregate reads (dicts keep this order, so each is defined after what it reads): one scan of
+`episodes` feeds them all."""
+
+
+def aggregate_select_sql(name: str, relations: dict[str, str] | None = None) -> str:
+    """The SELECT of aggregate `name`, reading `relations[source]` (default: the views of the same names)."""
+    source = AGGREGATE_SOURCES[name]
+    return AGGREGATE_SELECTS[name].format(**{source: (relations or {}).get(source, source)}).strip()
+
+
+def aggregate_view_sql(name: str) -> str:
+    return f"CREATE OR REPLACE VIEW {name} AS\n{aggregate_select_sql(name)}"
+
+
+def materialized_aggregate_sql(name: str, prefix: str) -> str:
+    """A temp table `<prefix><name>` with the aggregate's rows, reading the temp tables materialized before it."""
+    relations = {source: prefix + source for source in AGGREGATE_SELECTS}
+    return f"CREATE OR REPLACE TEMP TABLE {prefix}{name} AS\n{aggregate_select_sql(name, relations)}"
+
+
+AGGREGATE_VIEWS = {name: aggregate_view_sql(name) for name in AGGREGATE_SELECTS}

@@ -26,16 +26,25 @@ class QueryRefused(ValueError):
     """A statement `pgsim query` will not run: it writes, attaches, loads, copies or reads outside the store."""
 
 
-def connect(store: Store, ledger_rows: list[dict] | None = None) -> duckdb.DuckDBPyConnection:
-    """An in-memory DuckDB with the store's views; file access is then locked to the store directory."""
+def connect(store: Store, ledger_rows: list[dict] | None = None, *,
+            aggregate_views: bool = True) -> duckdb.DuckDBPyConnection:
+    """An in-memory DuckDB with the store's views; file access is then locked to the store directory.
+
+    `aggregate_views=False` leaves out the per-seed aggregate views (schema/views.py): creating each one binds
+    the Parquet dataset again, which costs seconds on a store of thousands of parts, and `pgsim tables`
+    materializes the same SELECTs into temp tables instead.
+    """
     con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
                                              "autoload_known_extensions": False})
+    # Every statement over a view binds the Parquet dataset anew, and union_by_name reads each part's footer to do
+    # it; the cache keeps the footers (checked against each file's modification time) for the connection.
+    con.execute("SET parquet_metadata_cache = true")
     for name, (schema, _) in TABLES.items():
         if store.list_files(store.paths.join(name)):
             con.execute(parquet_view_sql(name, store.paths.table_glob(name), schema))
         else:
             con.execute(empty_view_sql(name, schema))
-    for sql in AGGREGATE_VIEWS.values():
+    for sql in AGGREGATE_VIEWS.values() if aggregate_views else ():
         con.execute(sql)
     rows = [{key: row.get(key) for key in LEDGER_COLUMNS} for row in (ledger_rows or [])]
     con.register("_ledger", pa.Table.from_pylist(rows, schema=LEDGER_SCHEMA))

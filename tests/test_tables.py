@@ -1,18 +1,39 @@
+"""The paper's tables against independent recomputations from the raw Parquet rows (pyarrow + numpy + scipy, not
+the views' SQL), on synthetic stores with the real schemas and layout and on a tiny real toy store."""
+
+import csv
+import io
+import re
+from collections import defaultdict
+from pathlib import Path
+
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import scipy.stats
+from typer.testing import CliRunner
 
 from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
-from pgsim.analysis.tables import MissingEvidence, table_vi, table_vii
+from pgsim.analysis.tables import (FAMILY_LABELS, FAMILY_SHORT_LABELS, PAPER_TASKS, SHORT_METHOD_LABELS,
+                                   STRICT_FAMILIES, TABLES, MissingEvidence, TableResult, table_i, table_ii,
+                                   table_iii, table_vi, table_vii, table_viii, table_ix, table_x, table_xi,
+                                   table_xii, table_xiv, table_xv, table_xvi, table_xvii, table_xxi, tex_escape)
+from pgsim.orchestrator.cli import app
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.store.duck import connect, run_query
 from pgsim.store.files import Store
+from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
 from pgsim.workers.run import run_cell
 
 from conftest import write_spec
 
+METHOD = {m["name"]: m for m in SYNTHETIC_METHODS}
+ONE_DECIMAL = 0.05 + 1e-6  # a printed .1f value is within this of the exact one
+TWO_DECIMALS = 0.005 + 1e-6
 
+
+# -- stores -------------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def tiny_store(tmp_path_factory):
     folder = tmp_path_factory.mktemp("tables")
@@ -23,6 +44,129 @@ def tiny_store(tmp_path_factory):
     return folder / "store"
 
 
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    """The paper's grid in miniature: 3 tasks x 9 methods x seeds 0-3 x all 7 families, 4 episodes a variant."""
+    root = tmp_path_factory.mktemp("synthetic") / "store"
+    write_synthetic_store(str(root), seeds=range(4), episodes=4, stable_rate=0.25, rng=np.random.default_rng(7))
+    return root, Reference(root)
+
+
+@pytest.fixture(scope="module")
+def grid_store(tmp_path_factory):
+    """Two studies, three budgets: alpha (Push, Pull; 4 methods; 65k and 262k) and beta (Push; pg, energy; 131k)."""
+    root = tmp_path_factory.mktemp("grids") / "store"
+    four = [METHOD[m] for m in ("vanilla", "pg", "l1", "energy")]
+    write_synthetic_store(str(root), study="alpha", tasks=["PushCube-v1", "PullCube-v1"], methods=four,
+                          seeds=range(3), budgets=(65536, 262144), families=("nominal", "action_shift"), episodes=4,
+                          rng=np.random.default_rng(1))
+    write_synthetic_store(str(root), study="beta", tasks=["PushCube-v1"], methods=[METHOD["pg"], METHOD["energy"]],
+                          seeds=range(3), budgets=(131072,), families=("nominal", "action_shift"), episodes=4,
+                          rng=np.random.default_rng(2))
+    return root, Reference(root)
+
+
+MILD_DR = {"name": "dr(dr=0.9-1.1,n=0.02)", "cost": "none", "lambda": 0.0, "dr": {"scale": [0.9, 1.1], "noise": 0.02}}
+MY_NORM = {"name": "my-norm", "cost": "norm", "lambda": 0.05, "dr": None}
+
+
+@pytest.fixture(scope="module")
+def partial_store(tmp_path_factory):
+    """Push: pg, energy, a mild DR; Pull: energy, l1 and `my-norm` (the action norm at 0.05 under another name)."""
+    root = tmp_path_factory.mktemp("partial") / "store"
+    common = dict(study="partial", seeds=range(3), families=("nominal", "action_shift"), episodes=4)
+    write_synthetic_store(str(root), tasks=["PushCube-v1"], methods=[METHOD["pg"], METHOD["energy"], MILD_DR],
+                          rng=np.random.default_rng(3), **common)
+    write_synthetic_store(str(root), tasks=["PullCube-v1"], methods=[METHOD["energy"], METHOD["l1"], MY_NORM],
+                          rng=np.random.default_rng(4), **common)
+    return root, Reference(root)
+
+
+def con_of(root) -> object:
+    return connect(Store(str(root)))
+
+
+# -- an independent reference: raw Parquet rows, numpy means ---------------------------------------------------
+class Reference:
+    """Per-seed values recomputed from every episode row of the store's Parquet parts."""
+
+    def __init__(self, root: Path):
+        columns = ["method", "cost", "lambda", "dr", "seed", "budget", "variant", "success_once", "stable_success",
+                   "action_l1", "action_energy", "action_delta", "torque_abs", "torque_power"]
+        self.variants = defaultdict(list)  # (study, budget, task, method, seed, family, variant) -> [episode rows]
+        for path in Path(root, "episodes").rglob("*.parquet"):
+            partition = dict(part.split("=", 1) for part in path.relative_to(Path(root, "episodes")).parts[:-1])
+            data = pq.read_table(path, columns=columns, partitioning=None).to_pydict()
+            for index in range(len(data["seed"])):
+                row = {name: data[name][index] for name in columns}
+                key = (partition["study"], row["budget"], partition["task"], row["method"], row["seed"],
+                       partition["family"], row["variant"])
+                self.variants[key].append(row)
+
+    def variant_success(self, key) -> float:
+        return float(np.mean([r["success_once"] for r in self.variants[key]]))
+
+    def per_seed(self, study, budget, task, method, family) -> dict[int, dict[str, float]]:
+        """{seed: {variant: success}} of one method on one family."""
+        out = defaultdict(dict)
+        for key in self.variants:
+            if key[:4] == (study, budget, task, method) and key[5] == family:
+                out[key[4]][key[6]] = self.variant_success(key)
+        return dict(out)
+
+    def shift(self, study, budget, task, method) -> dict[int, tuple[float, float, float]]:
+        """{seed: (source, shift avg, worst shift)}"""
+        nominal = self.per_seed(study, budget, task, method, "nominal")
+        shifted = self.per_seed(study, budget, task, method, "action_shift")
+        return {seed: (nominal[seed]["nominal"], float(np.mean(list(shifted[seed].values()))),
+                       min(shifted[seed].values())) for seed in nominal if seed in shifted}
+
+    def family(self, study, budget, task, method, family) -> dict[int, float]:
+        return {seed: float(np.mean(list(v.values())))
+                for seed, v in self.per_seed(study, budget, task, method, family).items()}
+
+    def nominal_rows(self, study, budget, task, method) -> dict[int, list[dict]]:
+        out = defaultdict(list)
+        for key, rows in self.variants.items():
+            if key[:4] == (study, budget, task, method) and key[5] == "nominal":
+                out[key[4]].extend(rows)
+        return dict(out)
+
+    def methods(self, study, budget, task) -> list[str]:
+        return sorted({key[3] for key in self.variants if key[:3] == (study, budget, task)})
+
+
+S, B = "synthetic", 131072  # the synthetic fixture's one grid
+
+
+def number(text: str) -> float:
+    return float(text.split()[0])
+
+
+def pm(text: str) -> tuple[float, float]:
+    mean, _, sd = text.partition(" ± ")
+    return float(mean), float(sd)
+
+
+def interval(text: str) -> tuple[float, float, float]:
+    match = re.fullmatch(r"([+-]\d+\.\d) \[([+-]\d+\.\d), ([+-]\d+\.\d)\]", text)
+    assert match, text
+    return tuple(float(x) for x in match.groups())
+
+
+def close(printed: float, fraction: float, tolerance: float = ONE_DECIMAL, scale: float = 100.0) -> bool:
+    return abs(printed - scale * fraction) <= tolerance
+
+
+def by_column(table: TableResult) -> list[dict]:
+    return [dict(zip(table.columns, row)) for row in table.rows]
+
+
+def mean_of(values) -> float:
+    return float(np.mean(list(values)))
+
+
+# -- Table VI and VII (kept from the first analysis issue) ---------------------------------------------------------
 def test_table_vii_equals_a_numpy_recomputation(tiny_store):
     rows = [row for path in (tiny_store / "episodes").rglob("*.parquet")
             for row in pq.read_table(path).to_pylist()
@@ -46,6 +190,21 @@ def test_table_vii_equals_a_numpy_recomputation(tiny_store):
         assert row[3] == "0,1,2" and row[4:] == expected
 
 
+def test_table_vi_equals_an_episode_recomputation(tiny_store):
+    rows = [row for path in (tiny_store / "episodes" / "study=tiny").rglob("family=nominal/*.parquet")
+            for row in pq.read_table(path).to_pylist()]
+    table = table_vi(connect(Store(str(tiny_store))))
+    assert [row[0] for row in table.rows] == ["Vanilla RL", "PG-SimRL"]
+    for method, label in (("vanilla", "Vanilla RL"), ("pg", "PG-SimRL")):
+        mine = [r for r in rows if r["method"] == method]
+        assert all(r["exploit"] is not None for r in mine)
+        expected = [len({r["seed"] for r in mine}), len(mine)] + [
+            100 * np.mean([bool(r[c]) for r in mine]) for c in ("success_once", "stable_success", "exploit",
+                                                                 "plausible")]
+        row = next(r for r in table.rows if r[0] == label)
+        assert row[1:3] == expected[:2] and row[3:] == pytest.approx(expected[2:], abs=1e-9)
+
+
 def test_seed_summary_view_is_queryable(tiny_store):
     con = connect(Store(str(tiny_store)))
     result = run_query(con, "SELECT count(*) AS n, min(shift_variants) AS v FROM seed_summary").to_pylist()
@@ -58,29 +217,354 @@ def test_missing_inputs_are_named_not_zeros(tmp_path):
         table_vii(con)
     with pytest.raises(MissingEvidence, match="Table VI needs"):
         table_vi(con)
+    for name, table in TABLES.items():
+        if name in ("VI", "VII"):
+            continue
+        with pytest.raises(MissingEvidence, match=f"^Table {name} needs .*the store has no "):
+            table(con)
 
 
-def plain_paired_bootstrap(a, b, n, confidence, rng):
-    means = []
-    for _ in range(n):
-        picks = rng.integers(0, len(a), size=len(a))
-        means.append(sum(a[i] - b[i] for i in picks) / len(a))
-    tail = (1 - confidence) / 2
-    return np.quantile(means, [tail, 1 - tail]), np.mean(np.array(means) > 0)
+# -- the action-shift grid ------------------------------------------------------------------------------------
+def test_table_i_best_baseline_pg_energy_and_bootstrap(synthetic):
+    root, ref = synthetic
+    table = table_i(con_of(root))
+    assert [row["Task"] for row in by_column(table)] == list(PAPER_TASKS)
+    assert table.title.endswith("(synthetic, 131,072 steps)")
+    for row in by_column(table):
+        shift = {m: {s: v[1] for s, v in ref.shift(S, B, row["Task"], m).items()}
+                 for m in ("vanilla", "smooth", "dr", "pg", "energy")}
+        means = {m: mean_of(v.values()) for m, v in shift.items()}
+        best = max(("vanilla", "smooth", "dr"), key=means.get)
+        assert row["Best original non-PG"].endswith(f"({SHORT_METHOD_LABELS[best]})")
+        assert close(number(row["Best original non-PG"]), means[best])
+        assert close(number(row["PG action norm"]), means["pg"])
+        assert close(number(row["Action energy"]), means["energy"])
+        seeds = sorted(shift["pg"])
+        assert seeds == [0, 1, 2, 3]
+        expected = paired_bootstrap([shift["energy"][s] for s in seeds], [shift["pg"][s] for s in seeds], 10_000,
+                                    rng=np.random.default_rng(0))
+        delta, low, high = interval(row["Energy − PG"])
+        assert close(delta, means["energy"] - means["pg"])
+        assert close(low, expected.low) and close(high, expected.high) and low <= delta <= high
 
 
-def test_paired_bootstrap_matches_plain_loop_and_hand_cases():
-    a, b = np.array([0.6, 0.7, 0.2, 0.9, 0.5]), np.array([0.1, 0.3, 0.3, 0.4, 0.2])
-    fast = paired_bootstrap(a, b, 2000, rng=np.random.default_rng(3))
-    (low, high), positive = plain_paired_bootstrap(a, b, 2000, 0.95, np.random.default_rng(3))
-    assert (fast.low, fast.high, fast.prob_positive) == pytest.approx((low, high, positive))
-    assert fast.mean_delta == pytest.approx(0.32)
-    assert fast.low <= fast.mean_delta <= fast.high
-    constant = paired_bootstrap([1.0, 1.0], [0.5, 0.5], 100, rng=np.random.default_rng(0))
-    assert (constant.low, constant.high, constant.prob_positive) == (0.5, 0.5, 1.0)
-    with pytest.raises(ValueError, match="equal length"):
-        paired_bootstrap([1.0], [1.0, 2.0], rng=np.random.default_rng(0))
+def test_table_ii_mean_sd_and_takeaway(synthetic):
+    root, ref = synthetic
+    for row in by_column(table_ii(con_of(root))):
+        stats = {}
+        for method, column in (("pg", "PG norm"), ("l1", "Action L1"), ("energy", "Squared energy")):
+            values = [v[1] for v in ref.shift(S, B, row["Task"], method).values()]
+            mean, sd = np.mean(values), np.std(values, ddof=1)
+            printed_mean, printed_sd = pm(row[column])
+            assert close(printed_mean, mean) and close(printed_sd, sd)
+            stats[method] = (mean, sd)
+        best = max(stats, key=lambda m: stats[m][0])
+        label = {"pg": "PG norm", "l1": "L1", "energy": "Energy"}[best]
+        noisy = stats[best][1] > 0.5 * stats[best][0]
+        assert row["Main takeaway"] == f"{label} best" + (", high variance" if noisy else "")
 
 
-def test_mean_and_sd_uses_sample_sd():
-    assert mean_and_sd([1.0, 3.0]) == pytest.approx((2.0, np.sqrt(2.0)))
+def test_table_viii_tells_methods_apart_by_cost_and_lambda(synthetic, partial_store):
+    root, ref = synthetic
+    table = table_viii(con_of(root))
+    assert table.columns == ["Task", "PG norm", "Action L1", "Energy 0.02", "Energy 0.05", "Energy 0.10"]
+    for row in by_column(table):
+        for column, method in (("PG norm", "pg"), ("Action L1", "l1"), ("Energy 0.02", "energy@0.02"),
+                               ("Energy 0.05", "energy"), ("Energy 0.10", "energy@0.1")):
+            values = [v[1] for v in ref.shift(S, B, row["Task"], method).values()]
+            mean, sd = pm(row[column])
+            assert close(mean, np.mean(values)) and close(sd, np.std(values, ddof=1))
+    # `my-norm` is the action norm at 0.05 under another name: it fills the PG norm column of PullCube
+    root, ref = partial_store
+    table = table_viii(con_of(root))
+    (row,) = by_column(table)
+    assert row["Task"] == "PullCube-v1" and table.columns[-1] == "Energy 0.05"
+    values = [v[1] for v in ref.shift("partial", B, "PullCube-v1", "my-norm").values()]
+    assert close(pm(row["PG norm"])[0], np.mean(values))
+    assert "not shown: no l1 (λ=0.05) episodes for PushCube-v1 (seeds 0-2 of norm (λ=0.05), seeds 0-2 of energy " \
+           "(λ=0.05) are there)" in table.notes
+    assert any("energy at λ = 0.05 only" in note for note in table.notes)
+
+
+def test_table_x_paired_bootstrap(synthetic):
+    root, ref = synthetic
+    table = table_x(con_of(root))
+    assert table.rows == table_x(con_of(root)).rows  # a fixed generator seed: the same intervals every run
+    for row in by_column(table):
+        energy = {s: v[1] for s, v in ref.shift(S, B, row["Task"], "energy").items()}
+        pg = {s: v[1] for s, v in ref.shift(S, B, row["Task"], "pg").items()}
+        seeds = sorted(energy)
+        expected = paired_bootstrap([energy[s] for s in seeds], [pg[s] for s in seeds], 10_000,
+                                    rng=np.random.default_rng(0))
+        assert row["Baseline"] == "PG-SimRL" and row["Seeds"] == "0-3"
+        assert close(number(row["Action energy shift"]), mean_of(energy.values()))
+        assert close(number(row["Base shift"]), mean_of(pg.values()))
+        delta, low, high = interval(row["Δ [95% CI]"])
+        assert close(delta, expected.mean_delta) and close(low, expected.low) and close(high, expected.high)
+        assert close(float(row["P(Δ > 0)"]), expected.prob_positive)
+
+
+def test_table_xxi_dr_settings_by_their_dr_column(synthetic, partial_store):
+    root, ref = synthetic
+    table = table_xxi(con_of(root))
+    assert [row["Method"] for row in by_column(table)] == ["Domain rand.(0.8-1.2,n=0.05)"] * 3
+    for row in by_column(table):
+        values = list(ref.shift(S, B, row["Task"], "dr").values())
+        assert row["Seeds"] == "0,1,2,3"
+        for index, column in enumerate(("Source", "Shift avg.", "Worst shift")):
+            column_values = [v[index] for v in values]
+            mean, sd = pm(row[column])
+            assert close(mean, np.mean(column_values)) and close(sd, np.std(column_values, ddof=1))
+    table = table_xxi(con_of(partial_store[0]))
+    assert [row[:2] for row in table.rows] == [["PushCube-v1", "Domain rand.(0.9-1.1,n=0.02)"]]
+    assert table.notes == ["not shown: no DR-only episodes for PullCube-v1"]
+
+
+def test_tables_xvi_xvii_use_the_largest_budget(grid_store):
+    root, ref = grid_store
+    con = con_of(root)
+    table = table_xvi(con)
+    assert "262,144 steps" in table.title
+    assert [row["Task"] for row in by_column(table)] == ["PushCube-v1", "PullCube-v1"]  # beta has no 262k
+    regret = by_column(table_xvii(con))
+    for row in by_column(table):
+        methods = ref.methods("alpha", 262144, row["Task"])
+        means = np.array([np.mean(list(ref.shift("alpha", 262144, row["Task"], m).values()), axis=0)
+                          for m in methods])
+        for column, (i, j) in (("Source-shift ρ", (0, 1)), ("Source-worst ρ", (0, 2)), ("Shift-worst ρ", (1, 2))):
+            rho = scipy.stats.spearmanr(means[:, i], means[:, j]).statistic
+            assert row[column] == ("n/a" if np.isnan(rho) else f"{rho:.2f}")
+        for column, k in (("Source top", 0), ("Shift top", 1), ("Worst top", 2)):
+            tops = {SHORT_METHOD_LABELS[m] for m, v in zip(methods, means[:, k]) if v == means[:, k].max()}
+            assert set(row[column].split("/")) == tops
+        for k, metric in ((1, "Shifted avg."), (2, "Worst shift")):
+            tied = [i for i in range(len(methods)) if means[i, 0] == means[:, 0].max()]
+            pick = min(tied, key=lambda i: means[i, k])
+            mine = next(r for r in regret if r["Task"] == row["Task"] and r["Metric"] == metric)
+            assert mine["Source pick"].split(" ")[0] == SHORT_METHOD_LABELS[methods[pick]]
+            best = [SHORT_METHOD_LABELS[m] for m, v in zip(methods, means[:, k]) if v == means[:, k].max()]
+            assert mine["Oracle"] in best
+            assert close(float(mine["Source %"]), means[pick, 0]) and close(float(mine["Selected %"]), means[pick, k])
+            assert close(float(mine["Regret pp"]), means[:, k].max() - means[pick, k])
+    with pytest.raises(MissingEvidence, match="fewer than 3 methods .* for PushCube-v1 \\(only pg and energy\\)"):
+        table_xvi(con, "beta")
+
+
+# -- strict replay --------------------------------------------------------------------------------------------
+def test_table_iii_counts_wins_over_six_strict_families(synthetic):
+    root, ref = synthetic
+    for row in by_column(table_iii(con_of(root))):
+        methods = ("pg", "energy", "l1")
+        wins, ties = dict.fromkeys(methods, 0), 0
+        for family in STRICT_FAMILIES:
+            means = {m: mean_of(ref.family(S, B, row["Task"], m, family).values()) for m in methods}
+            leaders = [m for m in methods if means[m] == max(means.values())]
+            if len(leaders) == 1:
+                wins[leaders[0]] += 1
+            else:
+                ties += 1
+        assert [row["PG norm wins"], row["Energy wins"], row["L1 wins"], row["Ties"]] == [
+            f"{wins['pg']}/6", f"{wins['energy']}/6", f"{wins['l1']}/6", f"{ties}/6"]
+        top = [m for m in methods if wins[m] == max(wins.values())]
+        label = {"pg": "PG norm", "energy": "Energy", "l1": "L1"}
+        if len(top) == 1:
+            assert row["Main strict-replay takeaway"] == f"{label[top[0]]} strongest over strict replay"
+        else:
+            assert row["Main strict-replay takeaway"].endswith("no form dominates")
+
+
+def test_table_ix_per_family_means(synthetic):
+    root, ref = synthetic
+    table = table_ix(con_of(root))
+    assert len(table.rows) == 3 * 6
+    assert [row["Target"] for row in by_column(table)[:6]] == [FAMILY_LABELS[f] for f in STRICT_FAMILIES]
+    label_to_family = {label: family for family, label in FAMILY_LABELS.items()}
+    for row in by_column(table):
+        for column, method in (("PG norm", "pg"), ("Action L1", "l1"), ("Energy", "energy")):
+            values = ref.family(S, B, row["Task"], method, label_to_family[row["Target"]])
+            assert close(float(row[column]), mean_of(values.values()))
+
+
+def test_table_xi_true_dynamics_best_baseline(synthetic):
+    root, ref = synthetic
+    table = table_xi(con_of(root))
+    assert len(table.rows) == 9
+    short_to_family = {FAMILY_SHORT_LABELS[f]: f for f in ("true_friction", "restitution", "geometry")}
+    for row in by_column(table):
+        family = short_to_family[row["Target"]]
+        per_seed = {m: ref.family(S, B, row["Task"], m, family) for m in ("pg", "vanilla", "smooth", "dr")}
+        means = {m: mean_of(v.values()) for m, v in per_seed.items()}
+        best = max(("vanilla", "smooth", "dr"), key=means.get)
+        assert row["Best non-PG"] == SHORT_METHOD_LABELS[best]
+        assert close(float(row["PG %"]), means["pg"]) and close(float(row["Base %"]), means[best])
+        seeds = sorted(per_seed["pg"])
+        expected = paired_bootstrap([per_seed["pg"][s] for s in seeds], [per_seed[best][s] for s in seeds], 10_000,
+                                    rng=np.random.default_rng(0))
+        delta, low, high = interval(row["Δ pp [95% CI]"])
+        assert close(delta, expected.mean_delta) and close(low, expected.low) and close(high, expected.high)
+
+
+# -- effort and the stable-final-state audit ------------------------------------------------------------------
+def test_effort_tables_one_per_task(synthetic):
+    root, ref = synthetic
+    con = con_of(root)
+    for name, task in (("XII", "PushCube-v1"), ("XIII", "PullCube-v1"), ("XIV", "PokeCube-v1")):
+        result = TABLES[name](con)
+        assert {row["Task"] for row in by_column(result)} == {task}
+        assert [row["Method"] for row in by_column(result)] == ["PG-SimRL", "Action L1", "Action energy"]
+        assert result.columns[-5:] == ["L1", "Energy", "Δa", "|τ|", "|τ·q̇|"]
+        for row, method in zip(by_column(result), ("pg", "l1", "energy")):
+            episodes = ref.nominal_rows(S, B, task, method)
+            assert row["Seeds"] == "0,1,2,3"
+            source = [np.mean([r["success_once"] for r in rows]) for rows in episodes.values()]
+            assert close(pm(row["Source"])[0], np.mean(source)) and close(pm(row["Source"])[1], np.std(source, ddof=1))
+            for column, field in (("L1", "action_l1"), ("Energy", "action_energy"), ("Δa", "action_delta"),
+                                  ("|τ|", "torque_abs"), ("|τ·q̇|", "torque_power")):
+                values = [np.mean([r[field] for r in rows]) for rows in episodes.values()]
+                mean, sd = pm(row[column])
+                assert close(mean, np.mean(values), TWO_DECIMALS, 1) and close(sd, np.std(values, ddof=1),
+                                                                               TWO_DECIMALS, 1)
+
+
+def test_table_xv_stable_audit(synthetic):
+    root, ref = synthetic
+    for row in by_column(table_xv(con_of(root))):
+        task = row["Task"]
+        nominal = [r for m in ("pg", "l1", "energy") for rows in ref.nominal_rows(S, B, task, m).values()
+                   for r in rows]
+        successes = sum(r["stable_success"] for r in nominal)
+        assert (row["Stable rows"], row["Stable episodes"], row["Stable successes"]) == (12, 48, successes)
+        assert successes > 0  # stable_rate 0.25: the audit counts, it does not assume zero
+        assert close(float(row["Stable %"]), successes / len(nominal))
+        match = re.fullmatch(r"(\S+) / (.+), seed (\d) \((\d+\.\d)%\)", row["Best strict event row"])
+        method = {v: k for k, v in SHORT_METHOD_LABELS.items()}[match[1]]
+        family = {v: k for k, v in FAMILY_SHORT_LABELS.items()}[match[2]]
+        best = max(v for m in ("pg", "l1", "energy") for f in STRICT_FAMILIES
+                   for v in ref.family(S, B, task, m, f).values())
+        assert close(float(match[4]), best)
+        assert ref.family(S, B, task, method, family)[int(match[3])] == pytest.approx(best)
+
+
+# -- missing evidence -----------------------------------------------------------------------------------------
+def test_missing_tasks_become_notes_and_names(partial_store, tmp_path):
+    root, _ = partial_store
+    con = con_of(root)
+    table = table_x(con)
+    assert [row[0] for row in table.rows] == ["PushCube-v1"]
+    assert table.notes == ["not shown: no pg episodes for PullCube-v1 (seeds 0-2 of energy are there)"]
+    assert "Note: not shown: no pg episodes for PullCube-v1" in table.render("md")
+    pull_only = tmp_path / "pull only"
+    write_synthetic_store(str(pull_only), study="partial", tasks=["PullCube-v1"], methods=[METHOD["energy"]],
+                          seeds=range(5), families=("nominal", "action_shift"), episodes=2)
+    with pytest.raises(MissingEvidence) as error:
+        table_x(con_of(pull_only))
+    assert str(error.value) == ("Table X needs energy and pg (nominal and action_shift replays) on PullCube-v1: the "
+                                "store has no pg episodes for PullCube-v1 (seeds 0-4 of energy are there)")
+    with pytest.raises(MissingEvidence, match="^Table XIV needs pg, l1 and energy nominal episodes of PokeCube-v1; "
+                                              "the store has no PokeCube-v1 episodes$"):
+        table_xiv(con)
+    effort = table_xii(con)
+    assert [row[1] for row in effort.rows] == ["PG-SimRL", "Action energy"]
+    assert effort.notes == ["not shown: no l1 nominal episodes for PushCube-v1"]
+    with pytest.raises(MissingEvidence) as error:
+        table_iii(con)
+    assert ("no action_ood, friction_proxy, true_friction, restitution or geometry episodes of pg and energy for "
+            "PushCube-v1") in str(error.value)
+    with pytest.raises(MissingEvidence, match="no vanilla, smooth or dr episodes for PushCube-v1"):
+        table_i(con)
+    for name, table in TABLES.items():  # every table either renders or names what it lacks
+        try:
+            result = table(con)
+        except MissingEvidence as exc:
+            assert str(exc).startswith(f"Table {name} needs ") and "\n" not in str(exc)
+        else:
+            assert result.rows and "nan" not in result.render("md").lower()
+
+
+def test_several_studies_and_budgets_get_their_own_rows(grid_store):
+    root, ref = grid_store
+    con = con_of(root)
+    table = table_x(con)
+    assert table.columns[:3] == ["Task", "Study", "Budget"]
+    assert [row[:3] for row in table.rows] == [["PushCube-v1", "alpha", 65536], ["PushCube-v1", "alpha", 262144],
+                                               ["PushCube-v1", "beta", 131072], ["PullCube-v1", "alpha", 65536],
+                                               ["PullCube-v1", "alpha", 262144]]
+    row = dict(zip(table.columns, table.rows[2]))
+    assert close(number(row["Action energy shift"]),
+                 mean_of(v[1] for v in ref.shift("beta", 131072, "PushCube-v1", "energy").values()))
+    only_beta = table_x(con, "beta")
+    assert only_beta.columns[1] == "Baseline" and only_beta.title.endswith("(beta, 131,072 steps)")
+    assert only_beta.rows == [table.rows[2][:1] + table.rows[2][3:]]
+    vii = table_vii(con)
+    assert vii.columns[:3] == ["Task", "Study", "Method"]
+    assert {row[1] for row in vii.rows} == {"alpha", "beta"}
+
+
+# -- rendering ------------------------------------------------------------------------------------------------
+def test_render_md_csv_tex():
+    table = TableResult("Table Z. a & b_1 50% {x}", ["Task", "|τ|", "Seeds"],
+                        [["Push_Cube", "1.0 ± 0.5", "0,1"], ["A&B", 2.5, 3]], ["see λ ≥ 0.05 #1"])
+    md = table.render("md")
+    assert md.splitlines() == ["**Table Z. a & b_1 50% {x}**", "", "| Task | \\|τ\\| | Seeds |", "|---|---|---|",
+                               "| Push_Cube | 1.0 ± 0.5 | 0,1 |", "| A&B | 2.5 | 3 |", "", "Note: see λ ≥ 0.05 #1"]
+    assert list(csv.reader(io.StringIO(table.render("csv")))) == [["Task", "|τ|", "Seeds"],
+                                                                   ["Push_Cube", "1.0 ± 0.5", "0,1"],
+                                                                   ["A&B", "2.5", "3"]]
+    assert table.render("tex").splitlines() == [
+        "% Table Z. a & b_1 50% {x}",
+        r"\begin{tabular}{lrr}", r"\toprule",
+        r"Task & \textbar{}$\tau$\textbar{} & Seeds \\", r"\midrule",
+        r"Push\_Cube & 1.0 $\pm$ 0.5 & 0,1 \\", r"A\&B & 2.5 & 3 \\", r"\bottomrule",
+        r"\multicolumn{3}{l}{\footnotesize see $\lambda$ $\geq$ 0.05 \#1} \\", r"\end{tabular}"]
+    assert tex_escape("a\\b~c^d$e%f{g}|τ·q̇|") == (r"a\textbackslash{}b\textasciitilde{}c\textasciicircum{}d\$e\%f"
+                                                  r"\{g\}\textbar{}$\tau$$\cdot$$\dot{q}$\textbar{}")
+    with pytest.raises(ValueError, match="expected md, csv or tex"):
+        table.render("html")
+
+
+# -- the CLI --------------------------------------------------------------------------------------------------
+def invoke(*args):
+    return CliRunner().invoke(app, ["tables", *map(str, args)])
+
+
+def test_cli_only_formats_and_out(synthetic, tmp_path):
+    root, _ = synthetic
+    result = invoke("--store", root, "--only", "vii, X")
+    assert result.exit_code == 0, result.output
+    titles = re.findall(r"^\*\*Table ([IVX]+)\.", result.stdout, flags=re.M)
+    assert titles == ["VII", "X"]
+    assert "| PushCube-v1 | PG-SimRL | 0-3 |" in result.stdout.split("**Table X.")[1]
+    result = invoke("--store", root, "--only", "X", "--format", "csv")
+    rows = list(csv.reader(io.StringIO(result.stdout.strip())))
+    assert rows[0] == table_x(con_of(root)).columns and len(rows) == 4
+    out = tmp_path / "tex out"
+    result = invoke("--store", root, "--only", "VII,X,XII", "--format", "tex", "--out", out)
+    assert result.exit_code == 0, result.output
+    paths = [out / f"table-{name}.tex" for name in ("VII", "X", "XII")]
+    assert result.stdout.splitlines() == [str(p) for p in paths]
+    text = paths[2].read_text()
+    assert text.startswith("% Table XII. PushCube-v1") and "\\toprule" in text and "\\end{tabular}" in text
+    body = text.split("\n", 1)[1]  # below the title comment
+    assert "$\\pm$" in body and "±" not in body
+    result = invoke("--store", root, "--only", "VI,VII")  # VI has no toy rows here: named on stderr, no crash
+    assert result.exit_code == 0 and "missing evidence: Table VI needs nominal-family episodes" in result.stderr
+    assert "**Table VII." in result.stdout
+
+
+def test_cli_errors_are_one_line(synthetic, tmp_path):
+    root, _ = synthetic
+    result = invoke("--store", root, "--only", "VII,XCIX")
+    assert result.exit_code == 2
+    assert result.stderr.strip().splitlines() == [
+        "error: --only 'VII,XCIX': no table XCIX; known tables: I, II, III, VI, VII, VIII, IX, X, XI, XII, XIII, XIV, "
+        "XV, XVI, XVII, XXI"]
+    result = invoke("--store", root, "--format", "html")
+    assert result.exit_code == 2 and "expected md, csv or tex" in result.stderr
+    result = invoke("--store", root, "--study", "nope")
+    assert result.exit_code == 2
+    assert "--study 'nope': the store has no episodes of it; it has synthetic" in result.stderr
+    (tmp_path / "file").write_text("")
+    result = invoke("--store", root, "--out", tmp_path / "file")
+    assert result.exit_code == 2 and "is a file" in result.stderr
+    result = invoke("--store", tmp_path / "empty")
+    assert result.exit_code == 2 and "does not exist" in result.stderr

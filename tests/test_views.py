@@ -1,0 +1,111 @@
+"""The per-seed aggregate views: their SQL builders by exact strings, their rows on a hand-built store with
+hand-computed answers, and the temp tables `pgsim tables` materializes from the same SQL."""
+
+import pytest
+
+from pgsim.analysis.tables import MATERIALIZED_PREFIX, materialize_aggregates, table_vii
+from pgsim.schema.tables import EPISODES
+from pgsim.schema.views import (AGGREGATE_SELECTS, AGGREGATE_VIEWS, aggregate_select_sql, aggregate_view_sql,
+                                materialized_aggregate_sql)
+from pgsim.store.duck import connect, run_query
+from pgsim.store.files import Store
+
+
+def test_aggregate_sql_builders_exactly():
+    assert list(AGGREGATE_VIEWS) == ["variant_success", "family_success", "seed_summary", "seed_effort"]
+    assert aggregate_select_sql("family_success", {"variant_success": "vs"}) == (
+        'SELECT study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, family,\n'
+        "       count(*) AS variants,\n"
+        "       sum(episodes) AS episodes,\n"
+        "       avg(success) AS success,\n"
+        "       min(success) AS worst,\n"
+        "       avg(stable_success) AS stable_success\n"
+        "FROM vs\n"
+        'GROUP BY study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, family')
+    assert aggregate_view_sql("seed_summary") == AGGREGATE_VIEWS["seed_summary"]
+    assert AGGREGATE_VIEWS["seed_summary"].startswith("CREATE OR REPLACE VIEW seed_summary AS\nSELECT ")
+    assert AGGREGATE_VIEWS["seed_summary"].splitlines()[-2] == "FROM variant_success"
+    materialized = materialized_aggregate_sql("seed_effort", "p_")
+    assert materialized.startswith("CREATE OR REPLACE TEMP TABLE p_seed_effort AS\nSELECT ")
+    assert "\nFROM p_variant_success\nWHERE family = 'nominal'\n" in materialized
+    assert "FROM episodes\n" in materialized_aggregate_sql("variant_success", "p_")  # the store's view, not a copy
+    assert ("sum(action_l1 * episodes) / sum(episodes) FILTER (WHERE action_l1 IS NOT NULL) AS action_l1"
+            in AGGREGATE_SELECTS["seed_effort"])
+
+
+def episode(seed, family, variant, success, stable=False, l1=1.0, **extra):
+    row = {field.name: None for field in EPISODES}
+    row.update({"study": "s", "cell_id": f"c-{seed}-{family}", "train_cell_id": f"t{seed}", "task": "T",
+                "method": "pg", "cost": "norm", "lambda": 0.05, "dr": None, "seed": seed, "budget": 100,
+                "family": family, "variant": variant, "episode": 0, "success_once": success,
+                "stable_success": stable, "action_l1": l1, **extra})
+    return row
+
+
+@pytest.fixture(scope="module")
+def hand_store(tmp_path_factory):
+    """Seed 0: nominal 2 of 4 (1 stable, L1 1-4); action_shift a 1/2, b 0/2, c 2/2. Seed 1: nominal in two
+    variants, 1/1 (L1 1) and 0/3 (L1 3 each), and no action_shift. Seed 2: nominal of the toy with exploit flags."""
+    store = Store(str(tmp_path_factory.mktemp("views") / "store"))
+    store.write_part("episodes", [episode(0, "nominal", "nominal", s, st, l1) for s, st, l1 in
+                                  ((True, True, 1.0), (True, False, 2.0), (False, False, 3.0), (False, False, 4.0))],
+                     "c-0-nominal")
+    store.write_part("episodes", [episode(0, "action_shift", v, s) for v, s in
+                                  (("a", True), ("a", False), ("b", False), ("b", False), ("c", True), ("c", True))],
+                     "c-0-action_shift")
+    store.write_part("episodes", [episode(1, "nominal", "n1", True, l1=1.0)]
+                     + [episode(1, "nominal", "n2", False, l1=3.0) for _ in range(3)], "c-1-nominal")
+    store.write_part("episodes", [episode(2, "nominal", "nominal", s, exploit=e, plausible=p) for s, e, p in
+                                  ((True, True, False), (True, False, True), (False, False, False))], "c-2-nominal")
+    return store
+
+
+def rows(con, sql):
+    return run_query(con, sql).to_pylist()
+
+
+def test_views_hand_computed(hand_store):
+    con = connect(hand_store)
+    nominal = rows(con, "SELECT seed, variant, episodes, success, stable_success, stable_successes, action_l1, "
+                        "torque_abs FROM variant_success WHERE family = 'nominal' ORDER BY seed, variant")
+    assert nominal[0] == {"seed": 0, "variant": "nominal", "episodes": 4, "success": 0.5, "stable_success": 0.25,
+                          "stable_successes": 1, "action_l1": 2.5, "torque_abs": None}
+    assert [(r["seed"], r["variant"], r["success"]) for r in nominal[1:]] == [(1, "n1", 1.0), (1, "n2", 0.0),
+                                                                              (2, "nominal", 2 / 3)]
+    (family,) = rows(con, "SELECT variants, episodes, success, worst FROM family_success "
+                          "WHERE family = 'action_shift'")
+    assert family == {"variants": 3, "episodes": 6, "success": 0.5, "worst": 0.0}
+    summary = rows(con, "SELECT seed, source, shift_avg, worst_shift, shift_variants, cost, \"lambda\" "
+                        "FROM seed_summary ORDER BY seed")
+    assert summary[0] == {"seed": 0, "source": 0.5, "shift_avg": 0.5, "worst_shift": 0.0, "shift_variants": 3,
+                          "cost": "norm", "lambda": 0.05}
+    assert summary[1] == {"seed": 1, "source": 0.5, "shift_avg": None, "worst_shift": None, "shift_variants": 0,
+                          "cost": "norm", "lambda": 0.05}  # the mean over its two nominal variants
+    effort = rows(con, "SELECT seed, episodes, source, stable_successes, action_l1, torque_abs, exploit, plausible "
+                       "FROM seed_effort ORDER BY seed")
+    assert effort[0] == {"seed": 0, "episodes": 4, "source": 0.5, "stable_successes": 1, "action_l1": 2.5,
+                         "torque_abs": None, "exploit": None, "plausible": None}
+    # seed 1: means over its four episodes, not over its two variants
+    assert effort[1]["source"] == pytest.approx(0.25) and effort[1]["action_l1"] == pytest.approx(2.5)
+    assert effort[2]["exploit"] == pytest.approx(1 / 3) and effort[2]["plausible"] == pytest.approx(1 / 3)
+
+
+def test_materialized_tables_equal_the_views(hand_store):
+    con = connect(hand_store)
+    materialize_aggregates(con)
+    materialize_aggregates(con)  # once per connection
+    (count,) = con.execute("SELECT count(*) FROM duckdb_tables() WHERE temporary AND starts_with(table_name, ?)",
+                           [MATERIALIZED_PREFIX]).fetchone()
+    assert count == len(AGGREGATE_SELECTS)
+    for name in AGGREGATE_SELECTS:
+        view = con.execute(f"SELECT * FROM {name} ORDER BY ALL").fetchall()
+        table = con.execute(f"SELECT * FROM {MATERIALIZED_PREFIX}{name} ORDER BY ALL").fetchall()
+        assert view == table and view, name
+
+
+def test_tables_need_no_aggregate_views(hand_store):
+    con = connect(hand_store, aggregate_views=False)
+    views = {name for (name,) in con.execute("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()}
+    assert "episodes" in views and not views & set(AGGREGATE_SELECTS)
+    table = table_vii(con)  # reads the temp tables it materializes
+    assert table.rows == [["T", "PG-SimRL", 100, "0", "50.0", "50.0", "0.0"]]
