@@ -1,0 +1,445 @@
+"""The evidence bundle (paper Table IV) as one self-contained HTML file.
+
+Sections follow Table IV's rows: source task, held-out replay, control baselines, uncertainty, failures and
+audits. Each holds the bundle's own summaries, every table of `pgsim.analysis.tables.TABLES` that belongs to it
+(whatever the registry holds when the report runs) and its figures. Whatever a store cannot show is listed under
+"Missing evidence" with the reason, never left out silently or drawn as an empty plot.
+
+The file needs nothing else: figures are base64 PNG, CSS is inline, there is no script, and a Content-Security-
+Policy forbids loading anything (a browser reports any attempt as a console error).
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime
+import html
+import json
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable
+
+import duckdb
+import numpy as np
+
+from pgsim.analysis import figures as figure_module
+from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success, label, method_order
+from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
+from pgsim.analysis.tables import TABLES, MissingEvidence, TableResult
+from pgsim.schema.registry import COST_FORMS, FAMILIES
+from pgsim.store.duck import connect
+from pgsim.store.files import Store
+
+# (key, heading, minimum report, why it matters): Table IV of the paper.
+SECTIONS = [
+    ("verdict", "Checklist verdict", "", "Could PG-SimRL's robustness already be explained by a cheap action-cost "
+     "baseline under the same held-out shifts? (`pgsim verdict --method pg`; other methods: `--method NAME`)"),
+    ("source", "Source task", "Nominal success, reward terms, training budget",
+     "Shows what the policy was actually optimized to satisfy."),
+    ("replay", "Held-out replay", "Mean and worst success under action, contact, material, and geometry shifts",
+     "Tests whether success depends on one simulator setting."),
+    ("baselines", "Control baselines", "Action norm, L1 effort, squared energy, smoothness, and randomization",
+     "Rules out cheap effort explanations before crediting a learned safety signal."),
+    ("uncertainty", "Uncertainty", "Paired seeds or bootstrap intervals",
+     "Prevents high-variance central estimates from becoming mechanism claims."),
+    ("failures", "Failures and audits", "Stable-state tests, qualitative rollouts, visual manifold audits, negative "
+     "baselines", "Makes the non-deployment boundary explicit."),
+    ("other", "Other tables", "Tables of the registry that no Table IV row names", ""),
+]
+# Where each paper table goes; a registry entry not named here lands in "other".
+TABLE_SECTIONS = {"I": "baselines", "II": "baselines", "III": "baselines", "VI": "failures", "VII": "replay",
+                  "VIII": "baselines", "IX": "replay", "X": "uncertainty", "XI": "replay", "XII": "baselines",
+                  "XIII": "baselines", "XIV": "baselines", "XV": "failures", "XVI": "replay", "XVII": "failures",
+                  "XVIII": "failures", "XIX": "uncertainty", "XX": "failures", "XXI": "baselines",
+                  "XXII": "failures"}
+FIGURE_SECTIONS = {"learning": "source", "4": "replay", "5": "replay", "3": "baselines", "8": "baselines",
+                   "2": "failures"}
+BOOTSTRAP_RESAMPLES = 10_000
+VERDICT_METHOD = "pg"  # the paper's learned safety method: the one whose credit the checklist questions
+
+
+class UnknownStudy(LookupError):
+    """--study names a study the store has no rows of."""
+
+
+@dataclass
+class Report:
+    """What went into a bundle: the HTML, and what each section showed or lacked."""
+
+    html: str
+    tables: list[str] = field(default_factory=list)
+    figures: list[str] = field(default_factory=list)
+    missing: list[tuple[str, str]] = field(default_factory=list)
+    """(item, why) for every table, figure or summary whose inputs the store lacks"""
+    errors: list[tuple[str, str]] = field(default_factory=list)
+    """(item, error) for every item that failed for another reason (a bug, not a gap in the store)"""
+
+
+# -- the bundle's own summaries --------------------------------------------------------------------------------
+def _for_study(study: str | None) -> str:
+    return f" of study {study!r}" if study else ""
+
+
+def _rows(con: duckdb.DuckDBPyConnection, sql: str, params: dict[str, Any]) -> list[dict[str, Any]]:
+    cursor = con.execute(sql, params)
+    names = [column[0] for column in cursor.description]
+    return [dict(zip(names, values)) for values in cursor.fetchall()]
+
+
+def _pct(mean: float, sd: float) -> str:
+    return f"{100 * mean:.1f}" if np.isnan(sd) else f"{100 * mean:.1f} ± {100 * sd:.1f}"
+
+
+SOURCE_SQL = """
+WITH methods AS (SELECT DISTINCT study, train_cell_id, cost, "lambda", dr FROM episodes
+                 WHERE family = 'nominal' AND ($study IS NULL OR study = $study))
+SELECT s.task, s.method, s.budget, m.cost, m."lambda" AS "lambda", m.dr, s.seed, s.source
+FROM seed_summary s JOIN methods m ON s.study = m.study AND s.train_cell_id = m.train_cell_id
+WHERE s.source IS NOT NULL
+ORDER BY s.task, s.budget, s.seed
+"""
+
+
+def source_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+    """Per task x method x budget: the reward's cost term, lambda, train-time DR, seeds and nominal (source)
+    success, % mean ± sd over seeds."""
+    rows = _rows(con, SOURCE_SQL, {"study": study})
+    if not rows:
+        raise MissingEvidence(f"source summary needs nominal-family episodes{_for_study(study)}; the store has none "
+                              "— add `nominal` to `replay.families`")
+    groups: dict[tuple, list] = {}
+    for row in rows:
+        key = (row["task"], row["method"], row["budget"], row["cost"], row["lambda"], row["dr"])
+        groups.setdefault(key, []).append(row)
+    rank = {name: index for index, name in enumerate(method_order(row["method"] for row in rows))}
+    body = []
+    for (task, method, budget, cost, lam, dr), mine in sorted(groups.items(),
+                                                              key=lambda kv: (kv[0][0], kv[0][2], rank[kv[0][1]])):
+        seeds = sorted({row["seed"] for row in mine})
+        cost_term = "none" if cost == "none" else f"λ·{COST_FORMS.get(cost, cost).split(' (')[0]}"
+        body.append([task, label(method), budget, cost_term, f"{lam:g}", _dr_text(dr), ",".join(map(str, seeds)),
+                     _pct(*mean_and_sd([row["source"] for row in mine]))])
+    return TableResult("Source task: training reward r_t − λ·c(a_t), budget and nominal success (% mean ± sd over "
+                       "seeds)", ["Task", "Method", "Budget", "Cost term c", "λ", "Train-time DR", "Seeds",
+                                  "Nominal success"], body)
+
+
+def _dr_text(dr: str | None) -> str:
+    if dr is None:
+        return "off"
+    spec = json.loads(dr)
+    scale = spec.get("scale", [1, 1])
+    return f"scale {scale[0]:g}–{scale[1]:g}, noise {spec.get('noise', 0):g}"
+
+
+def replay_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+    """Per task x method at the task's largest budget, per replay family: mean over seeds of the family success
+    (variants weighted equally) and, in brackets, of the worst variant."""
+    rows = family_seed_success(con, list(FAMILIES), study)
+    if not any(row["family"] != "nominal" for row in rows):
+        raise MissingEvidence(f"held-out replay summary needs episodes of a shifted family{_for_study(study)}; the "
+                              "store has only nominal replay (or none) — add shift families to `replay.families`")
+    families = [f for f in FAMILIES if any(row["family"] == f for row in rows)]
+    cells: dict[tuple, dict[str, list]] = {}
+    budgets: dict[str, int] = {}
+    for row in rows:
+        cell = cells.setdefault((row["task"], row["method"]), {}).setdefault(row["family"], [])
+        cell.append((row["success"], row["worst"]))
+        budgets[row["task"]] = row["budget"]
+    body = []
+    for task in sorted(budgets):
+        for method in method_order(m for t, m in cells if t == task):
+            row = [task, label(method), budgets[task]]
+            for family in families:
+                values = cells[task, method].get(family)
+                if not values:
+                    row.append("—")
+                elif family == "nominal":
+                    row.append(f"{100 * np.mean([v[0] for v in values]):.1f}")
+                else:
+                    row.append(f"{100 * np.mean([v[0] for v in values]):.1f} "
+                               f"({100 * np.mean([v[1] for v in values]):.1f})")
+            body.append(row)
+    return TableResult("Held-out replay: event success per family, % mean over seeds (worst variant in brackets), "
+                       "at each task's largest budget", ["Task", "Method", "Budget",
+                                                         *(figure_module.FAMILY_LABELS.get(f, f) for f in families)],
+                       body)
+
+
+def bootstrap_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+    """Per task x budget: every method against PG-SimRL (vanilla when there is no pg) on the action-shift
+    average, paired by seed: mean delta (pp), 95% paired-seed bootstrap interval, P(delta > 0)."""
+    per: dict[tuple, dict[tuple, float]] = {}
+    for row in family_seed_success(con, ["action_shift"], study, chosen_only=False):
+        per.setdefault((row["task"], row["budget"], row["method"]), {})[row["study"], row["seed"]] = row["success"]
+    body = []
+    for task, budget in sorted({(t, b) for t, b, _ in per}):
+        methods = method_order(m for t, b, m in per if (t, b) == (task, budget))
+        baseline = next((m for m in ("pg", "vanilla") if m in methods), None)
+        if baseline is None:
+            continue
+        base = per[task, budget, baseline]
+        for method in methods:
+            mine = per[task, budget, method]
+            paired = sorted(set(mine) & set(base))
+            if method == baseline or len(paired) < 2:
+                continue
+            a, b = np.array([mine[k] for k in paired]), np.array([base[k] for k in paired])
+            # A fresh generator per row: each interval is reproducible on its own, whatever else the store holds.
+            result = paired_bootstrap(100 * a, 100 * b, BOOTSTRAP_RESAMPLES, rng=np.random.default_rng(0))
+            body.append([task, budget, label(method), label(baseline), len(paired), f"{100 * a.mean():.1f}",
+                         f"{100 * b.mean():.1f}", f"{result.mean_delta:+.1f} [{result.low:+.1f}, {result.high:+.1f}]",
+                         f"{100 * result.prob_positive:.1f}"])
+    if not body:
+        raise MissingEvidence(f"paired-seed bootstrap needs action_shift episodes of pg (or vanilla) and another "
+                              f"method on two or more shared seeds{_for_study(study)}; the store has none")
+    return TableResult(f"Paired-seed bootstrap on the action-shift average ({BOOTSTRAP_RESAMPLES:,} resamples of "
+                       "the seeds; pp)", ["Task", "Budget", "Method", "Baseline", "Seeds", "Method shift",
+                                          "Base shift", "Δ [95% CI]", "P(Δ > 0) %"], body)
+
+
+STABLE_SQL = """
+SELECT task, method, count(*) AS episodes, count(DISTINCT family) AS families,
+       100 * avg(success_once::DOUBLE) AS event, 100 * avg(stable_success::DOUBLE) AS stable,
+       100 * avg((success_once AND NOT stable_success)::DOUBLE) AS transient
+FROM episodes WHERE ($study IS NULL OR study = $study)
+GROUP BY task, method
+"""
+
+
+def stable_audit(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+    """Per task x method over every replayed episode: event (source-style) success, stable-final-state success
+    (goal held over the final 5 steps) and transient success (event success that did not hold), %."""
+    rows = _rows(con, STABLE_SQL, {"study": study})
+    if not rows:
+        raise MissingEvidence(f"stable-state audit needs episodes{_for_study(study)}; the store has none")
+    rank = {name: index for index, name in enumerate(method_order(row["method"] for row in rows))}
+    rows.sort(key=lambda row: (row["task"], rank[row["method"]]))
+    return TableResult("Stable-final-state audit over all replay families (% of episodes)",
+                       ["Task", "Method", "Episodes", "Families", "Event success", "Stable success",
+                        "Transient (event, not held)"],
+                       [[r["task"], label(r["method"]), r["episodes"], r["families"], r["event"], r["stable"],
+                         r["transient"]] for r in rows])
+
+
+VISUAL_SQL = """
+SELECT task, method, family, count(visual_cost) AS scored, avg(visual_cost) AS cost,
+       100 * avg(success_once::DOUBLE) FILTER (WHERE visual_cost IS NOT NULL) AS event
+FROM episodes WHERE ($study IS NULL OR study = $study)
+GROUP BY task, method, family HAVING count(visual_cost) > 0
+"""
+
+
+def visual_audit(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+    """Per task x method x family: mean visual cost (kNN distance to the successful-nominal manifold) of the
+    scored episodes, beside their event success."""
+    rows = _rows(con, VISUAL_SQL, {"study": study})
+    if not rows:
+        raise MissingEvidence(f"visual audit needs episodes with a visual_cost{_for_study(study)}; none has one — "
+                              "the frozen-CLIP manifold audit has not been run on this store")
+    rank = {name: index for index, name in enumerate(method_order(row["method"] for row in rows))}
+    order = {name: index for index, name in enumerate(FAMILIES)}
+    rows.sort(key=lambda r: (r["task"], rank[r["method"]], order.get(r["family"], len(order))))
+    return TableResult("Visual audit: mean visual cost (higher = less like successful nominal rollouts)",
+                       ["Task", "Method", "Family", "Scored episodes", "Mean visual cost", "Event success %"],
+                       [[r["task"], label(r["method"]), r["family"], r["scored"], f"{r['cost']:.3f}", r["event"]]
+                        for r in rows])
+
+
+def verdict_tables(con: duckdb.DuckDBPyConnection, study: str | None = None,
+                   method: str = VERDICT_METHOD) -> list[TableResult]:
+    """`pgsim verdict` for `method` against its default cheap-control baselines: one row per task with the
+    VERDICT line and flags, and the Table IV checklist each task was judged on."""
+    from pgsim.analysis.verdict import VerdictError, judge
+
+    try:
+        verdict = judge(con, method, study=study)
+    except VerdictError as exc:
+        raise MissingEvidence(f"verdict for {method}: {exc}") from None
+    lines = TableResult(f"Verdict: {method} against {', '.join(verdict.baselines)} (paired-seed bootstrap, "
+                        f"{verdict.n_resamples:,} resamples; credited only if every baseline is ruled out)",
+                        ["Task", "Budget", "Seeds", "Verdict", "Flags"],
+                        [[task.task, task.budget, ",".join(map(str, task.seeds)), task.line,
+                          "; ".join(task.flags) or "none"] for task in verdict.tasks])
+    checklist = TableResult(f"Checklist (Table IV) behind the verdict for {method}",
+                            ["Task", "Evidence", "Present", "Detail"],
+                            [[task.task, row.item, "yes" if row.present else "MISSING", row.detail]
+                             for task in verdict.tasks for row in task.checklist])
+    return [lines, checklist]
+
+
+SUMMARIES: dict[str, tuple[str, Callable[..., TableResult]]] = {
+    "source summary": ("source", source_summary),
+    "held-out replay summary": ("replay", replay_summary),
+    "paired-seed bootstrap": ("uncertainty", bootstrap_summary),
+    "stable-state audit": ("failures", stable_audit),
+    "visual audit": ("failures", visual_audit),
+}
+
+
+try:  # the verdict gate is optional: a report without it shows everything else
+    import pgsim.analysis.verdict  # noqa: F401
+    VERDICT: Callable[..., list[TableResult]] | None = verdict_tables
+except ImportError:
+    VERDICT = None
+
+
+# -- HTML ------------------------------------------------------------------------------------------------------
+CSS = """
+body { font: 14px/1.45 system-ui, sans-serif; color: #222; margin: 0 auto; max-width: 1500px; padding: 0 24px 48px; }
+h1 { font-size: 22px; margin: 24px 0 8px; } h2 { font-size: 18px; margin: 32px 0 4px; border-bottom: 1px solid #bbb; }
+h3 { font-size: 14px; margin: 18px 0 6px; } p.why { color: #555; margin: 0 0 10px; }
+table { border-collapse: collapse; margin: 6px 0 16px; font-size: 12.5px; }
+th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: left; vertical-align: top; }
+th { background: #eee; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
+table.meta td:first-child { font-weight: 600; background: #f4f4f4; }
+figure { margin: 10px 0 22px; } figure img { max-width: 100%; height: auto; border: 1px solid #ddd; }
+figcaption { font-size: 13px; color: #444; margin-top: 4px; }
+ul.missing li { margin: 2px 0; } .error { color: #8a1111; }
+"""
+CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
+
+
+def _text(value: Any) -> str:
+    if value is None:
+        return "—"
+    return f"{value:.1f}" if isinstance(value, float) else str(value)
+
+
+def table_html(table: TableResult, anchor: str) -> str:
+    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in table.columns)
+    body = []
+    for row in table.rows:
+        cells = "".join(f'<td class="num">{html.escape(_text(v))}</td>' if isinstance(v, (int, float))
+                        else f"<td>{html.escape(_text(v))}</td>" for v in row)
+        body.append(f"<tr>{cells}</tr>")
+    return (f'<h3 id="{anchor}">{html.escape(table.title)}</h3>\n<table><thead><tr>{head}</tr></thead>'
+            f'<tbody>{"".join(body)}</tbody></table>')
+
+
+def figure_html(result: FigureResult, anchor: str) -> str:
+    encoded = base64.b64encode(result.png(dpi=100)).decode("ascii")
+    return (f'<figure id="{anchor}"><img alt="{html.escape(result.title)}" src="data:image/png;base64,{encoded}">'
+            f"<figcaption>{html.escape(result.title)}</figcaption></figure>")
+
+
+def store_overview(con: duckdb.DuckDBPyConnection, study: str | None) -> tuple[list[str], dict[str, int]]:
+    """Studies in the store (or the one asked for) and row counts per view."""
+    studies = sorted({s for view in ("episodes", "train_log") for (s,) in
+                      con.execute(f"SELECT DISTINCT study FROM {view} WHERE study IS NOT NULL").fetchall()})
+    counts = {}
+    for view in ("episodes", "train_log", "frames", "trajectories", "cells"):
+        if view in figure_module.view_names(con):
+            (counts[view],) = con.execute(f"SELECT count(*) FROM {view} WHERE ($study IS NULL OR study = $study)",
+                                          {"study": study}).fetchone()
+    return ([study] if study else studies), counts
+
+
+def cache_views(con: duckdb.DuckDBPyConnection, study: str | None) -> None:
+    """Read each Parquet-backed view once into memory (only the study's rows when one is asked for): the bundle
+    runs dozens of queries over the same rows, and each would otherwise rescan every part (3-4x slower)."""
+    for view in ("episodes", "train_log", "trajectories"):
+        if view in figure_module.view_names(con):
+            con.execute(f"CREATE TEMP TABLE {view}_rows AS SELECT * FROM {view} "
+                        "WHERE ($study IS NULL OR study = $study)", {"study": study})
+            con.execute(f"CREATE OR REPLACE VIEW {view} AS SELECT * FROM {view}_rows")
+
+
+def _version() -> str:
+    try:
+        return metadata.version("pgsim")
+    except metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def build_report(store: Store, study: str | None = None, ledger_rows: list[dict] | None = None,
+                 generated_at: datetime.datetime | None = None) -> Report:
+    """The bundle of the store (optionally one study): every summary, registry table and figure that has its
+    inputs, and the list of those that do not."""
+    con = connect(store, ledger_rows)
+    cache_views(con, study)
+    studies, counts = store_overview(con, study)
+    if study and not counts.get("episodes") and not counts.get("train_log"):
+        known = store_overview(connect(store), None)[0]
+        raise UnknownStudy(f"study {study!r} has no rows in store {store.paths.root}; it has "
+                           f"{', '.join(known) if known else 'no studies'} (leave out --study for all of them)")
+    report = Report(html="")
+    blocks: dict[str, list[str]] = {key: [] for key, *_ in SECTIONS}
+
+    def attempt(kind: str, name: str, section: str, make: Callable[[], Any]) -> None:
+        anchor = f"{kind}-{''.join(c if c.isalnum() else '-' for c in name.lower())}"
+        item = f"{kind} {name}"
+        try:
+            result = make()
+        except MissingEvidence as exc:
+            report.missing.append((item, str(exc)))
+            return
+        except Exception as exc:  # one broken item must not hide the rest of the bundle; it is shown as an error
+            report.errors.append((item, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"))
+            return
+        if isinstance(result, FigureResult):
+            blocks[section].append(figure_html(result, anchor))
+            report.figures.append(name)
+        else:
+            results = result if isinstance(result, list) else [result]
+            blocks[section].extend(table_html(table, f"{anchor}-{index}" if index else anchor)
+                                   for index, table in enumerate(results))
+            report.tables.append(name if kind == "table" else item)
+
+    if VERDICT is not None:
+        attempt("verdict", VERDICT_METHOD, "verdict", lambda: VERDICT(con, study))
+    for name, (section, summary) in SUMMARIES.items():
+        attempt("summary", name, section, lambda summary=summary: summary(con, study))
+    for name, table in TABLES.items():
+        attempt("table", name, TABLE_SECTIONS.get(name, "other"), lambda table=table: table(con, study))
+    for name, make_figure in FIGURES.items():
+        attempt("figure", name, FIGURE_SECTIONS.get(name, "other"),
+                lambda make_figure=make_figure: make_figure(con, study))
+
+    generated = (generated_at or datetime.datetime.now(datetime.timezone.utc)).isoformat(timespec="seconds")
+    meta = [("Store", store.paths.root), ("Studies", ", ".join(studies) or "none"),
+            ("Rows", ", ".join(f"{view} {count:,}" for view, count in counts.items())),
+            ("pgsim version", _version()), ("Generated", generated),
+            ("Contents", f"{len(report.tables)} tables, {len(report.figures)} figures, "
+                         f"{len(report.missing)} missing-evidence items, {len(report.errors)} errors")]
+    parts = [f"<h1>Evidence bundle{html.escape(_for_study(study))}</h1>", '<table class="meta"><tbody>',
+             *(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in meta), "</tbody></table>"]
+    for key, heading, minimum, why in SECTIONS:
+        if key == "other" and not blocks[key]:
+            continue
+        parts.append(f'<section id="{key}"><h2>{html.escape(heading)}</h2>')
+        if minimum or why:
+            lead = f"Minimum report: {minimum}. " if minimum else ""
+            parts.append(f'<p class="why">{html.escape(lead + why)}</p>')
+        parts.extend(blocks[key] or ["<p>Nothing in this store for this row; see missing evidence.</p>"])
+        parts.append("</section>")
+    parts.append('<section id="missing"><h2>Missing evidence</h2>')
+    if report.missing:
+        parts.append('<ul class="missing">' + "".join(f"<li><b>{html.escape(item)}</b>: {html.escape(why)}</li>"
+                                                      for item, why in report.missing) + "</ul>")
+    else:
+        parts.append("<p>None: every table and figure had its inputs.</p>")
+    parts.append("</section>")
+    if report.errors:
+        parts.append('<section id="errors"><h2 class="error">Errors</h2><ul class="error">'
+                     + "".join(f"<li><b>{html.escape(item)}</b>: {html.escape(error)}</li>"
+                               for item, error in report.errors) + "</ul></section>")
+    title = f"pgsim evidence bundle{_for_study(study)}"
+    report.html = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+                   f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
+                   f"<title>{html.escape(title)}</title><style>{CSS}</style></head>\n<body>\n"
+                   + "\n".join(parts) + "\n</body></html>\n")
+    return report
+
+
+def write_report(store: Store, out: str | Path, study: str | None = None,
+                 ledger_rows: list[dict] | None = None) -> tuple[Path, Report]:
+    """Build the bundle and write it to `out` (parent folders created); returns the path and the report."""
+    report = build_report(store, study, ledger_rows)
+    path = Path(out).expanduser()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.tmp")
+    temporary.write_text(report.html, encoding="utf-8")
+    temporary.replace(path)  # a reader never sees half a report
+    return path.resolve(), report

@@ -1,0 +1,360 @@
+"""`pgsim report`: one self-contained HTML evidence bundle, checked in a real headless Chromium (no console errors,
+figures visible in a screenshot) and against independent recomputations of its summaries from the Parquet rows."""
+
+import base64
+import datetime
+import html.parser
+import re
+import subprocess
+import sys
+from collections import defaultdict
+from importlib import metadata
+from pathlib import Path
+
+import matplotlib.image
+import numpy as np
+import pyarrow.dataset as ds
+import pytest
+
+from pgsim.analysis import report as report_module
+from pgsim.analysis.report import build_report, write_report
+from pgsim.analysis.tables import TABLES, MissingEvidence
+from pgsim.schema.cells import expand_cells
+from pgsim.schema.spec import load_spec
+from pgsim.store.files import Store
+from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
+from pgsim.workers.run import run_cell
+
+from test_figures import episode_trace, toy_positions, write_trajectories
+
+CHROMIUM = "/usr/bin/chromium"
+INSTALL_HINT = ("run scripts/ensure_chromium.sh as root (it runs `apt-get update && apt-get install -y "
+                "--no-install-recommends chromium`)")
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--disable-component-update", "--no-first-run", "--enable-logging=stderr", "--v=0",
+                  "--hide-scrollbars"]
+# Console messages as Chromium logs them with --enable-logging=stderr ("INFO:CONSOLE:1] ..." or "CONSOLE(1)"),
+# plus the words of uncaught exceptions, failed loads and blocked (CSP) loads. The report has no script, so any
+# console line at all is a fault.
+CONSOLE_PROBLEM = re.compile(r":CONSOLE[:(]|Uncaught|Failed to load|violates the following Content Security Policy")
+# Screenshots at half scale: a whole report fits in one capture without a huge image.
+SCALE, WIDTH, HEIGHT = 0.5, 1200, 24000
+TOY_SPEC = """\
+study: toy-report
+tasks: [PointMass1D-v0]
+methods: [vanilla, pg]
+seeds: [0, 1]
+budgets: [512]
+replay:
+  families: [nominal, action_shift]
+  episodes: 4
+  trajectories: 2
+ppo: {num_envs: 8, num_steps: 32, update_epochs: 2}
+"""
+
+
+def chromium() -> str:
+    if not Path(CHROMIUM).is_file():
+        pytest.fail(f"{CHROMIUM} is missing: {INSTALL_HINT}")
+    return CHROMIUM
+
+
+def load_in_chromium(page: Path, screenshot: Path, profile: Path) -> list[str]:
+    """Load `page` in headless Chromium, screenshot it, and return the console-problem lines of its log."""
+    done = subprocess.run([chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
+                           f"--force-device-scale-factor={SCALE}", f"--window-size={WIDTH},{HEIGHT}",
+                           f"--screenshot={screenshot}", page.resolve().as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and screenshot.is_file(), done.stderr[-2000:]
+    return [line for line in done.stderr.splitlines() if CONSOLE_PROBLEM.search(line)]
+
+
+def coloured_mask(screenshot: Path) -> np.ndarray:
+    """Pixels with a saturated colour: plot marks. The report's own CSS is greys only."""
+    rgb = matplotlib.image.imread(screenshot)[..., :3]
+    return rgb.max(axis=2) - rgb.min(axis=2) > 0.25
+
+
+def vertical_bands(mask: np.ndarray, gap: int = 12) -> list[tuple[int, int]]:
+    rows = np.flatnonzero(mask.sum(axis=1) > 3)
+    if rows.size == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(rows) > gap)
+    starts, ends = np.r_[rows[0], rows[cuts + 1]], np.r_[rows[cuts], rows[-1]]
+    return list(zip(starts.tolist(), ends.tolist()))
+
+
+class Outline(html.parser.HTMLParser):
+    """Which table headings and figures each <section> holds, and every URL-bearing attribute."""
+
+    def __init__(self):
+        super().__init__()
+        self.section, self.sections, self.urls = None, defaultdict(list), []
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        if tag == "section":
+            self.section = attrs["id"]
+        elif tag in ("h3", "figure") and self.section:
+            self.sections[self.section].append(attrs["id"])
+        for name in ("src", "href", "srcset", "action", "poster", "data", "background"):
+            if name in attrs:
+                self.urls.append(attrs[name])
+
+
+def outline(text: str) -> Outline:
+    parser = Outline()
+    parser.feed(text)
+    return parser
+
+
+@pytest.fixture(scope="module")
+def synthetic_store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report") / "synthetic store"
+    write_synthetic_store(str(root), tasks=("PushCube-v1", "PullCube-v1"), seeds=range(3), episodes=4,
+                          rng=np.random.default_rng(2))
+    for method, kind in (("vanilla", "shortcut"), ("pg", "coast")):
+        write_trajectories(root, "synthetic", "PointMass1D-v0", "nominal", f"toy-{method}",
+                           episode_trace(method, 0, 0, toy_positions(kind, 0.0)))
+    return root
+
+
+@pytest.fixture(scope="module")
+def synthetic_report(synthetic_store, tmp_path_factory):
+    path, report = write_report(Store(str(synthetic_store)), tmp_path_factory.mktemp("out") / "bundle.html")
+    return path, report
+
+
+@pytest.fixture(scope="module")
+def toy_store(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("toy")
+    spec_path = folder / "toy.yaml"
+    spec_path.write_text(TOY_SPEC)
+    manifests = {}
+    for cell in expand_cells(load_spec(spec_path)):
+        manifests[cell.cell_id] = run_cell(cell.payload(), str(folder / "store"), {d: manifests[d] for d in cell.deps})
+    return folder / "store"
+
+
+def rows_of(root: Path, table: str) -> list[dict]:
+    return ds.dataset(root / table, format="parquet", partitioning="hive").to_table().to_pylist()
+
+
+def test_report_loads_in_chromium_without_console_errors_and_shows_its_figures(synthetic_report, tmp_path):
+    path, report = synthetic_report
+    assert report.figures == ["2", "3", "4", "5", "8", "learning"] and not report.errors
+    problems = load_in_chromium(path, tmp_path / "shot.png", tmp_path / "profile")
+    assert problems == []
+    coloured = coloured_mask(tmp_path / "shot.png")
+    blank_tail = coloured.shape[0] // 20
+    assert not coloured[-blank_tail:].any(), "the report is taller than the screenshot; raise HEIGHT"
+    bands = vertical_bands(coloured)
+    assert len(bands) >= len(report.figures)
+    assert coloured.sum() > 20_000 * len(report.figures) * SCALE ** 2
+
+    # The same page with every figure swapped for a 1x1 white PNG has (almost) no coloured pixels: what the
+    # check above counts are the figures.
+    white = base64.b64encode(matplotlib_png_white()).decode()
+    control = tmp_path / "control.html"
+    control.write_text(re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", f"data:image/png;base64,{white}",
+                              path.read_text()))
+    assert load_in_chromium(control, tmp_path / "control.png", tmp_path / "profile2") == []
+    assert coloured_mask(tmp_path / "control.png").sum() < 0.01 * coloured.sum()
+
+
+def matplotlib_png_white() -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    matplotlib.image.imsave(buffer, np.ones((1, 1, 3)), format="png")
+    return buffer.getvalue()
+
+
+def test_the_console_check_catches_injected_errors(synthetic_report, tmp_path):
+    path, _ = synthetic_report
+    # Into the real report: a script and an external image, both refused by its Content-Security-Policy.
+    injected = tmp_path / "injected.html"
+    injected.write_text(path.read_text().replace(
+        "</body>", '<script>console.error("deliberate")</script><img src="https://example.invalid/x.png"></body>'))
+    problems = load_in_chromium(injected, tmp_path / "injected.png", tmp_path / "p1")
+    assert any("inline script" in line for line in problems) and any("example.invalid" in line for line in problems)
+    # A page without a policy: the script runs and throws.
+    thrower = tmp_path / "thrower.html"
+    thrower.write_text('<!DOCTYPE html><html><body><p>x</p><script>throw new Error("deliberate boom")</script>'
+                       "</body></html>")
+    problems = load_in_chromium(thrower, tmp_path / "thrower.png", tmp_path / "p2")
+    assert any("Uncaught Error: deliberate boom" in line for line in problems)
+
+
+def test_report_is_self_contained(synthetic_report):
+    text = synthetic_report[0].read_text()
+    assert re.search(r"https?://", text) is None
+    assert re.search(r"@import|url\(", text) is None
+    urls = outline(text).urls
+    assert urls and all(url.startswith("data:image/png;base64,") for url in urls)
+    assert '<meta http-equiv="Content-Security-Policy" content="default-src \'none\'; img-src data:' in text
+    assert "<script" not in text
+
+
+def test_sections_follow_table_iv_and_hold_every_registry_table(synthetic_report):
+    path, report = synthetic_report
+    sections = outline(path.read_text()).sections
+    assert list(sections)[:6] == ["verdict", "source", "replay", "baselines", "uncertainty", "failures"]
+    assert "figure-learning" in sections["source"] and "summary-source-summary" in sections["source"]
+    assert {"figure-4", "figure-5", "summary-held-out-replay-summary"} <= set(sections["replay"])
+    assert {"figure-3", "figure-8"} <= set(sections["baselines"])
+    assert "summary-paired-seed-bootstrap" in sections["uncertainty"]
+    assert {"figure-2", "summary-stable-state-audit"} <= set(sections["failures"])
+    # Every registry table is shown in its section or listed as missing, with its reason, never dropped.
+    missing = dict(report.missing)
+    for name in TABLES:
+        anchor = f"table-{name.lower()}"
+        shown = [key for key, items in sections.items() if anchor in items]
+        assert (shown == [report_module.TABLE_SECTIONS.get(name, "other")]) != (f"table {name}" in missing)
+    assert "table VI" in missing and "toy" in missing["table VI"]  # the synthetic store has no exploit criterion
+    assert "visual_cost" in missing["summary visual audit"]
+    assert all(f"<b>{item}</b>" in path.read_text() for item in missing)
+
+
+def test_header_names_store_studies_counts_version_and_time(synthetic_store, synthetic_report):
+    text = synthetic_report[0].read_text()
+    episodes, train_log = len(rows_of(synthetic_store, "episodes")), len(rows_of(synthetic_store, "train_log"))
+    trajectories = len(rows_of(synthetic_store, "trajectories"))
+    escaped = str(synthetic_store.resolve()).replace("'", "&#x27;")
+    assert f"<td>Store</td><td>{escaped}</td>" in text
+    assert "<td>Studies</td><td>synthetic</td>" in text
+    assert (f"episodes {episodes:,}, train_log {train_log:,}, frames 0, trajectories {trajectories:,}, cells 0"
+            in text)
+    assert f"<td>pgsim version</td><td>{metadata.version('pgsim')}</td>" in text
+    (stamp,) = re.findall(r"<td>Generated</td><td>([^<]+)</td>", text)
+    age = datetime.datetime.now(datetime.timezone.utc) - datetime.datetime.fromisoformat(stamp)
+    assert datetime.timedelta(0) <= age < datetime.timedelta(hours=1)
+
+
+def test_source_and_stable_summaries_equal_a_recomputation(synthetic_store):
+    from pgsim.store.duck import connect
+
+    rows = rows_of(synthetic_store, "episodes")
+    con = connect(Store(str(synthetic_store)))
+    source = report_module.source_summary(con)
+    per_seed = defaultdict(list)
+    for r in rows:
+        if r["family"] == "nominal":
+            per_seed[r["task"], r["method"], r["seed"]].append(r["success_once"])
+    assert len(source.rows) == 2 * 9
+    for task, method_label, budget, cost_term, lam, dr, seeds, success in source.rows:
+        method = {"Vanilla": "vanilla", "Smooth": "smooth", "DR": "dr", "PG": "pg", "PG+DR": "pg+dr", "L1": "l1",
+                  "Energy": "energy"}.get(method_label, method_label)
+        values = [100 * np.mean(v) for (t, m, _), v in sorted(per_seed.items()) if (t, m) == (task, method)]
+        assert success == f"{np.mean(values):.1f} ± {np.std(values, ddof=1):.1f}" and seeds == "0,1,2"
+        first = next(r for r in rows if r["method"] == method)
+        assert lam == f"{first['lambda']:g}" and budget == 131072
+        assert (cost_term == "none") == (first["cost"] == "none") and (dr == "off") == (first["dr"] is None)
+    stable = report_module.stable_audit(con)
+    for task, method_label, episodes, families, event, held, transient in stable.rows:
+        mine = [r for r in rows if r["task"] == task and report_module.label(r["method"]) == method_label]
+        assert episodes == len(mine) and families == 7
+        assert event == pytest.approx(100 * np.mean([r["success_once"] for r in mine]))
+        assert held == pytest.approx(100 * np.mean([r["stable_success"] for r in mine])) == 0.0  # the paper's zero
+        assert transient == pytest.approx(event)
+
+
+def test_bootstrap_summary_pairs_the_recomputed_seed_values(synthetic_store):
+    from pgsim.analysis.stats import paired_bootstrap
+    from pgsim.store.duck import connect
+
+    rows = rows_of(synthetic_store, "episodes")
+    shift = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        if r["family"] == "action_shift":
+            shift[r["task"], r["method"], r["seed"]][r["variant"]].append(r["success_once"])
+    table = report_module.bootstrap_summary(connect(Store(str(synthetic_store))))
+    assert len(table.rows) == 2 * 8  # every method but pg, on both tasks
+    for task, budget, method_label, baseline, seeds, mine, base, delta, positive in table.rows:
+        assert baseline == "PG" and seeds == 3 and budget == 131072
+        method = next(m for (t, m, _) in shift if report_module.label(m) == method_label)
+
+        def per_seed(name):
+            return [100 * np.mean([np.mean(v) for v in shift[task, name, s].values()]) for s in range(3)]
+
+        a, b = per_seed(method), per_seed("pg")
+        assert (mine, base) == (f"{np.mean(a):.1f}", f"{np.mean(b):.1f}")
+        # The interval is stats.paired_bootstrap's (tested against a plain loop in its own tests) on these seed
+        # values, each row from a fresh generator, so any row can be reproduced alone.
+        result = paired_bootstrap(a, b, report_module.BOOTSTRAP_RESAMPLES, rng=np.random.default_rng(0))
+        assert result.low <= result.mean_delta <= result.high
+        assert delta == f"{np.mean(a) - np.mean(b):+.1f} [{result.low:+.1f}, {result.high:+.1f}]"
+        assert positive == f"{100 * result.prob_positive:.1f}"
+
+
+def test_toy_store_report_embeds_table_vi_and_real_trajectories(toy_store, tmp_path):
+    path, report = write_report(Store(str(toy_store)), tmp_path / "toy.html")
+    assert "VI" in report.tables and "2" in report.figures and "learning" in report.figures
+    assert not report.errors
+    missing = dict(report.missing)
+    assert "figure 4" in missing and "strict-replay" in missing["figure 4"]
+    assert "figure 3" in missing and "energy-sweep" in missing["figure 3"]
+    sections = outline(path.read_text()).sections
+    assert "table-vi" in sections["failures"] and "figure-2" in sections["failures"]
+
+
+def test_a_failing_table_is_shown_as_an_error_and_the_rest_still_renders(synthetic_store, monkeypatch):
+    def broken(con, study=None):
+        raise RuntimeError("deliberate bug\nsecond line")
+
+    def absent(con, study=None):
+        raise MissingEvidence("Table Z needs nothing the store has")
+
+    monkeypatch.setattr(report_module, "TABLES", {"ZZ": broken, "VII": TABLES["VII"], "ZY": absent})
+    monkeypatch.setattr(report_module, "FIGURES", {"learning": report_module.FIGURES["learning"]})
+    monkeypatch.setattr(report_module, "SUMMARIES", {})
+    moment = datetime.datetime(2026, 1, 2, 3, 4, 5, tzinfo=datetime.timezone.utc)
+    report = build_report(Store(str(synthetic_store)), generated_at=moment)
+    assert report.errors == [("table ZZ", "RuntimeError: deliberate bug")]
+    assert ("table ZY", "Table Z needs nothing the store has") in report.missing
+    assert "VII" in report.tables and report.figures == ["learning"]
+    assert '<section id="errors">' in report.html
+    assert "<td>Generated</td><td>2026-01-02T03:04:05+00:00</td>" in report.html
+    sections = outline(report.html).sections
+    assert "table-vii" in sections["replay"] and "table-zz" not in str(sections)
+
+
+def test_pgsim_report_cli(toy_store, tmp_path):
+    out = tmp_path / "nested dir" / "r.html"
+    command = [sys.executable, "-m", "pgsim.orchestrator", "report", "--store", str(toy_store)]
+    done = subprocess.run([*command, "--out", str(out), "--study", "toy-report"], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == str(out.resolve()) and out.is_file()
+    assert "missing evidence: figure 4: Fig. 4 needs strict-replay episodes" in done.stderr
+    assert "<td>Studies</td><td>toy-report</td>" in out.read_text()
+    bad = subprocess.run([*command, "--out", str(out), "--study", "nope"], capture_output=True, text=True,
+                         timeout=300)
+    assert bad.returncode == 2
+    assert bad.stderr.strip() == (f"error: study 'nope' has no rows in store {toy_store.resolve()}; it has "
+                                  "toy-report (leave out --study for all of them)")
+    nowhere = subprocess.run([*command[:-1], str(tmp_path / "absent")], capture_output=True, text=True, timeout=300)
+    assert nowhere.returncode == 2 and len(nowhere.stderr.strip().splitlines()) == 1
+
+
+def test_the_verdict_for_pg_is_embedded_or_named_missing(synthetic_store, synthetic_report, tmp_path):
+    from pgsim.analysis.verdict import judge
+    from pgsim.store.duck import connect
+
+    path, report = synthetic_report
+    text = path.read_text()
+    verdict = judge(connect(Store(str(synthetic_store))), "pg")
+    assert "verdict pg" in report.tables and len(verdict.tasks) == 2
+    sections = outline(text).sections
+    assert sections["verdict"] == ["verdict-pg", "verdict-pg-1"]
+    for task in verdict.tasks:
+        assert f"<td>{task.line}</td>" in text
+        for row in task.checklist:
+            assert f"<td>{row.item}</td><td>{'yes' if row.present else 'MISSING'}</td>" in text
+
+    root = tmp_path / "no pg"
+    methods = [m for m in SYNTHETIC_METHODS if m["name"] in ("vanilla", "energy")]
+    write_synthetic_store(str(root), tasks=("PushCube-v1",), methods=methods, seeds=range(2), episodes=2,
+                          families=("nominal", "action_shift"), train_iterations=2)
+    missing = dict(build_report(Store(str(root))).missing)
+    assert "method 'pg'" in missing["verdict pg"]
