@@ -14,6 +14,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[dev]'
 	# SAPIEN needs a Vulkan device even for state observations (Mesa >= 24.3 lavapipe on CPU machines).
 	scripts/ensure_vulkan.sh $(BIN)/python
+	# The report test opens the HTML bundle in headless Chromium (Debian's package).
+	scripts/ensure_chromium.sh
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -21,6 +23,9 @@ install: $(STAMP)
 demo: install
 	$(BIN)/pgsim run dags/toy.yaml --store $(STORE)
 	$(BIN)/pgsim tables --store $(STORE)
+	# On the toy the gate does not credit pg over vanilla on event success (exit 1 is the finding, not a failure).
+	-$(BIN)/pgsim verdict --store $(STORE) --method pg
+	$(BIN)/pgsim report --store $(STORE) --out $(STORE)/report.html
 
 test: install
 	$(BIN)/python -m pytest -q
@@ -31,6 +36,8 @@ bench: install
 	$(BIN)/python benchmarks/toy_end_to_end.py
 	$(BIN)/python benchmarks/maniskill_speed.py --steps 32768 --episodes 80
 	$(BIN)/python benchmarks/smoke_study.py
+	$(BIN)/python benchmarks/bootstrap_vs_scipy.py
+	$(BIN)/python benchmarks/tables_1m.py
 
 clean:
 	rm -rf $(VENV) runs build dist *.egg-info

@@ -1,4 +1,4 @@
-"""`pgsim` command line: validate, run, status, resume, query, tables."""
+"""`pgsim` command line: validate, run, status, resume, query, tables, report, figures."""
 
 from __future__ import annotations
 
@@ -234,19 +234,30 @@ def print_arrow(result, output_format: str) -> None:
 @app.command()
 def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
            ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-           study: Optional[str] = typer.Option(None, "--study"),
-           only: Optional[str] = typer.Option(None, "--only", help="Comma-separated table numbers, e.g. VI,VII."),
-           output_format: str = typer.Option("md", "--format", help="md or csv")):
+           study: Optional[str] = typer.Option(None, "--study", help="One study of the store (default: all)."),
+           only: Optional[str] = typer.Option(None, "--only", help="Comma-separated table numbers, e.g. VII,X."),
+           output_format: str = typer.Option("md", "--format", help="md, csv or tex (a booktabs tabular)."),
+           out: Optional[Path] = typer.Option(None, "--out", help="Write one file per table here (table-VII.md, "
+                                              "...) and print the paths, instead of printing the tables.")):
     """Print the paper's tables that the store has the rows for; a table whose inputs are missing says so."""
-    from pgsim.analysis.tables import TABLES, MissingEvidence
+    from pgsim.analysis.tables import TABLES, MissingEvidence, store_studies
     from pgsim.store.duck import connect
 
-    wanted = [name.strip().upper() for name in only.split(",")] if only else list(TABLES)
+    if output_format not in ("md", "csv", "tex"):
+        fail(f"--format {output_format!r}: expected md, csv or tex")
+    wanted = [name.strip().upper() for name in only.split(",") if name.strip()] if only else list(TABLES)
     unknown = [name for name in wanted if name not in TABLES]
-    if unknown:
-        fail(f"--only {only!r}: no table {', '.join(unknown)}; available: {', '.join(TABLES)}")
+    if unknown or not wanted:
+        fail(f"--only {only!r}: no table {', '.join(unknown) or '(none named)'}; known tables: {', '.join(TABLES)}")
+    if out is not None and out.exists() and not out.is_dir():
+        fail(f"--out {str(out)!r} is a file; give a folder for the table files")
     the_store = open_store(store, must_exist=True)
-    con = connect(the_store)
+    con = connect(the_store, aggregate_views=False)  # the tables materialize the aggregates once themselves
+    if study is not None:
+        known = store_studies(con)
+        if study not in known:
+            fail(f"--study {study!r}: the store has no episodes of it; it has {', '.join(known) or 'no studies'} "
+                 "(leave out --study for all of them)")
     printed, missing = 0, []
     for name in wanted:
         try:
@@ -254,12 +265,119 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
         except MissingEvidence as exc:
             missing.append(str(exc))
             continue
-        console.print(table.render(output_format) + "\n", highlight=False, markup=False)
+        text = table.render(output_format)
+        if out is None:
+            sys.stdout.write(text + "\n\n")
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            path = out / f"table-{name}.{output_format}"
+            path.write_text(text + "\n")
+            sys.stdout.write(f"{path}\n")
+        if output_format == "csv":  # csv holds the rows only; its notes go beside it
+            for note in table.notes:
+                errors.print(f"note: Table {name}: {note}", highlight=False, markup=False)
         printed += 1
+    sys.stdout.flush()
     for message in missing:
         errors.print(f"missing evidence: {message}", highlight=False, markup=False)
     if not printed:
         raise typer.Exit(1)
+
+
+def existing_ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
+    """The ledger's rows when there is a ledger; an analysis command never creates one."""
+    has_ledger = ledger_url or (store.paths.is_local and (Path(store.paths.root) / "ledger.sqlite").exists())
+    return open_ledger(store, ledger_url).rows() if has_ledger else []
+
+
+@app.command()
+def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
+           out: Path = typer.Option(Path("report.html"), "--out", help="HTML file to write."),
+           study: Optional[str] = typer.Option(None, "--study", help="One study of the store (default: all)."),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP)):
+    """Write the evidence bundle (paper Table IV) as one self-contained HTML file: tables, figures, missing evidence."""
+    from pgsim.analysis.report import UnknownStudy, write_report
+
+    if out.exists() and out.is_dir():
+        fail(f"--out {str(out)!r} is a directory; give the HTML file to write, e.g. --out {out / 'report.html'}")
+    the_store = open_store(store, must_exist=True)
+    try:
+        path, bundle = write_report(the_store, out, study, existing_ledger_rows(the_store, ledger))
+    except UnknownStudy as exc:
+        fail(str(exc))
+    for item, message in bundle.missing:
+        errors.print(f"missing evidence: {item}: {message}", highlight=False, markup=False)
+    for item, message in bundle.errors:
+        errors.print(f"[red]error:[/red] {item} failed: {message}", highlight=False)
+    console.print(f"{len(bundle.tables)} tables, {len(bundle.figures)} figures, {len(bundle.missing)} missing, "
+                  f"{len(bundle.errors)} errors", highlight=False)
+    console.print(str(path), highlight=False, markup=False)
+
+
+@app.command()
+def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
+            out: Path = typer.Option(..., "--out", help="Folder for the PNG and SVG files (created if missing)."),
+            study: Optional[str] = typer.Option(None, "--study"),
+            only: Optional[str] = typer.Option(None, "--only", help="Comma-separated figures, e.g. 3,4,learning.")):
+    """Write the paper's figures that the store has the rows for, as PNG and SVG; a figure whose inputs are
+    missing says so."""
+    from pgsim.analysis.figures import FIGURES
+    from pgsim.analysis.tables import MissingEvidence
+    from pgsim.store.duck import connect
+
+    wanted = [name.strip() for name in only.split(",")] if only else list(FIGURES)
+    unknown = [name for name in wanted if name not in FIGURES]
+    if unknown:
+        fail(f"--only {only!r}: no figure {', '.join(unknown)}; available: {', '.join(FIGURES)}")
+    if out.exists() and not out.is_dir():
+        fail(f"--out {str(out)!r} is a file; give a folder for the figures")
+    con = connect(open_store(store, must_exist=True))
+    written, missing = 0, []
+    for name in wanted:
+        try:
+            result = FIGURES[name](con, study)
+        except MissingEvidence as exc:
+            missing.append(str(exc))
+            continue
+        for path in result.save(out):
+            console.print(str(path), highlight=False, markup=False)
+        written += 1
+    for message in missing:
+        errors.print(f"missing evidence: {message}", highlight=False, markup=False)
+    if not written:
+        raise typer.Exit(1)
+
+
+@app.command()
+def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
+            method: str = typer.Option(..., "--method", help="The method to judge, as the store names it (e.g. pg)."),
+            baselines: Optional[str] = typer.Option(
+                None, "--baselines", help="Comma-separated cheap-control baselines (default: vanilla, smooth, dr, "
+                "pg, l1, energy, minus the method)."),
+            study: Optional[str] = typer.Option(None, "--study", help="One study of the store (default: all)."),
+            budget: Optional[int] = typer.Option(
+                None, "--budget", help="Training budget to judge (default: per task, the method's largest with "
+                "action_shift episodes)."),
+            seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resampling."),
+            output_format: str = typer.Option("text", "--format", help="text or json")):
+    """The falsification checklist as a gate: exit 0 if the method beats every cheap-control baseline on every
+    task (paired-seed bootstrap CIs of shifted and worst-shift success above zero), 1 if not."""
+    from pgsim.analysis.verdict import VerdictError, judge, render_text
+    from pgsim.store.duck import connect
+
+    if output_format not in {"text", "json"}:
+        fail(f"--format {output_format!r}: expected text or json")
+    con = connect(open_store(store, must_exist=True))
+    names = baselines.split(",") if baselines is not None else None
+    try:
+        result = judge(con, method, names, study=study, budget=budget, seed=seed)
+    except VerdictError as exc:
+        fail(str(exc))
+    if output_format == "json":
+        sys.stdout.write(json.dumps(result.to_dict()) + "\n")
+    else:
+        console.print(render_text(result), highlight=False, markup=False)
+    raise typer.Exit(result.exit_code)
 
 
 def main() -> None:
