@@ -27,6 +27,7 @@ from pgsim.analysis import figures as figure_module
 from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success, label, method_order
 from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
 from pgsim.analysis.tables import TABLES, MissingEvidence, TableResult
+from pgsim.analysis.verdict import VerdictError, judge
 from pgsim.schema.registry import COST_FORMS, FAMILIES
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
@@ -251,7 +252,6 @@ def verdict_tables(con: duckdb.DuckDBPyConnection, study: str | None = None,
                    method: str = VERDICT_METHOD) -> list[TableResult]:
     """`pgsim verdict` for `method` against its default cheap-control baselines: one row per task with the
     VERDICT line and flags, and the Table IV checklist each task was judged on."""
-    from pgsim.analysis.verdict import VerdictError, judge
 
     try:
         verdict = judge(con, method, study=study)
@@ -278,11 +278,6 @@ SUMMARIES: dict[str, tuple[str, Callable[..., TableResult]]] = {
 }
 
 
-try:  # the verdict gate is optional: a report without it shows everything else
-    import pgsim.analysis.verdict  # noqa: F401
-    VERDICT: Callable[..., list[TableResult]] | None = verdict_tables
-except ImportError:
-    VERDICT = None
 
 
 # -- HTML ------------------------------------------------------------------------------------------------------
@@ -387,8 +382,7 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
                                    for index, table in enumerate(results))
             report.tables.append(name if kind == "table" else item)
 
-    if VERDICT is not None:
-        attempt("verdict", VERDICT_METHOD, "verdict", lambda: VERDICT(con, study))
+    attempt("verdict", VERDICT_METHOD, "verdict", lambda: verdict_tables(con, study))
     for name, (section, summary) in SUMMARIES.items():
         attempt("summary", name, section, lambda summary=summary: summary(con, study))
     for name, table in TABLES.items():

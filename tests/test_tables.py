@@ -17,7 +17,8 @@ from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
 from pgsim.analysis.tables import (FAMILY_LABELS, FAMILY_SHORT_LABELS, PAPER_TASKS, SHORT_METHOD_LABELS,
                                    STRICT_FAMILIES, TABLES, MissingEvidence, TableResult, table_i, table_ii,
                                    table_iii, table_vi, table_vii, table_viii, table_ix, table_x, table_xi,
-                                   table_xii, table_xiv, table_xv, table_xvi, table_xvii, table_xxi, tex_escape)
+                                   table_xii, table_xiv, table_xv, table_xvi, table_xvii, table_xxi)
+from pgsim.analysis.render import tex_escape
 from pgsim.orchestrator.cli import app
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
