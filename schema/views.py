@@ -39,9 +39,24 @@ _LINE = ",\n       "
 _EFFORT = ("action_l1", "action_energy", "action_norm", "action_delta", "torque_abs", "torque_power")
 
 
+# Floating-point means are taken over lists in a fixed order, not with avg(): DuckDB's parallel aggregation adds a
+# group's rows in whatever order its threads meet them, so avg() over non-integer values can differ in the last bit
+# between two runs on the same files -- enough to move a bootstrap interval's end across zero. Means of booleans
+# (integer sums) and min/max/count are exact in any order and stay plain aggregates.
+def _ordered_mean(expression: str, order: str, where: str | None = None) -> str:
+    """The mean of `expression` over the group, summed in `order` (NULLs ignored, as avg does)."""
+    condition = f" FILTER (WHERE {where})" if where else ""
+    return f"list_avg(list({expression} ORDER BY {order}){condition})"
+
+
+def _ordered_sum(expression: str, order: str) -> str:
+    return f"list_sum(list({expression} ORDER BY {order}))"
+
+
 def _episode_weighted(column: str) -> str:
     """The mean over episodes of a per-variant mean column, from rows that hold `episodes` each."""
-    return f"sum({column} * episodes) / sum(episodes) FILTER (WHERE {column} IS NOT NULL) AS {column}"
+    return (f"{_ordered_sum(f'{column} * episodes', 'variant')} / sum(episodes) FILTER (WHERE {column} IS NOT NULL) "
+            f"AS {column}")
 
 
 AGGREGATE_SELECTS = {
@@ -54,7 +69,7 @@ SELECT {_CELL}, family, variant,
        avg(success_once::DOUBLE) AS success,
        avg(stable_success::DOUBLE) AS stable_success,
        count(*) FILTER (WHERE stable_success) AS stable_successes,
-       {_LINE.join(f"avg({column}) AS {column}" for column in _EFFORT)},
+       {_LINE.join(f"{_ordered_mean(column, 'episode')} AS {column}" for column in _EFFORT)},
        avg(exploit::DOUBLE) AS exploit,
        avg(plausible::DOUBLE) AS plausible
 FROM {{episodes}}
@@ -64,17 +79,17 @@ GROUP BY {_CELL}, family, variant""",
 SELECT {_CELL}, family,
        count(*) AS variants,
        sum(episodes) AS episodes,
-       avg(success) AS success,
+       {_ordered_mean("success", "variant")} AS success,
        min(success) AS worst,
-       avg(stable_success) AS stable_success
+       {_ordered_mean("stable_success", "variant")} AS stable_success
 FROM {{variant_success}}
 GROUP BY {_CELL}, family""",
     # One row per train cell x budget: source (nominal success, the mean over its variants: one by default), shift
     # average and worst shift (the mean and the min over the action_shift variants: five by default).
     "seed_summary": f"""
 SELECT {_CELL},
-       avg(success) FILTER (WHERE family = 'nominal') AS source,
-       avg(success) FILTER (WHERE family = 'action_shift') AS shift_avg,
+       {_ordered_mean("success", "variant", "family = 'nominal'")} AS source,
+       {_ordered_mean("success", "variant", "family = 'action_shift'")} AS shift_avg,
        min(success) FILTER (WHERE family = 'action_shift') AS worst_shift,
        count(*) FILTER (WHERE family = 'action_shift') AS shift_variants
 FROM {{variant_success}}
@@ -85,7 +100,7 @@ GROUP BY {_CELL}""",
     "seed_effort": f"""
 SELECT {_CELL},
        sum(episodes) AS episodes,
-       sum(success * episodes) / sum(episodes) AS source,
+       {_ordered_sum("success * episodes", "variant")} / sum(episodes) AS source,
        sum(stable_successes) AS stable_successes,
        {_LINE.join(_episode_weighted(column) for column in (*_EFFORT, "exploit", "plausible"))}
 FROM {{variant_success}}

@@ -1,6 +1,7 @@
 """The per-seed aggregate views: their SQL builders by exact strings, their rows on a hand-built store with
 hand-computed answers, and the temp tables `pgsim tables` materializes from the same SQL."""
 
+import numpy as np
 import pytest
 
 from pgsim.analysis.tables import MATERIALIZED_PREFIX, materialize_aggregates, table_vii
@@ -17,9 +18,9 @@ def test_aggregate_sql_builders_exactly():
         'SELECT study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, family,\n'
         "       count(*) AS variants,\n"
         "       sum(episodes) AS episodes,\n"
-        "       avg(success) AS success,\n"
+        "       list_avg(list(success ORDER BY variant)) AS success,\n"
         "       min(success) AS worst,\n"
-        "       avg(stable_success) AS stable_success\n"
+        "       list_avg(list(stable_success ORDER BY variant)) AS stable_success\n"
         "FROM vs\n"
         'GROUP BY study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, family')
     assert aggregate_view_sql("seed_summary") == AGGREGATE_VIEWS["seed_summary"]
@@ -29,8 +30,36 @@ def test_aggregate_sql_builders_exactly():
     assert materialized.startswith("CREATE OR REPLACE TEMP TABLE p_seed_effort AS\nSELECT ")
     assert "\nFROM p_variant_success\nWHERE family = 'nominal'\n" in materialized
     assert "FROM episodes\n" in materialized_aggregate_sql("variant_success", "p_")  # the store's view, not a copy
-    assert ("sum(action_l1 * episodes) / sum(episodes) FILTER (WHERE action_l1 IS NOT NULL) AS action_l1"
-            in AGGREGATE_SELECTS["seed_effort"])
+    assert ("list_sum(list(action_l1 * episodes ORDER BY variant)) / sum(episodes) FILTER (WHERE action_l1 IS NOT "
+            "NULL) AS action_l1" in AGGREGATE_SELECTS["seed_effort"])
+    assert ("list_avg(list(success ORDER BY variant) FILTER (WHERE family = 'action_shift')) AS shift_avg"
+            in AGGREGATE_SELECTS["seed_summary"])
+
+
+def test_aggregates_are_bit_identical_across_connections(tmp_path):
+    """Float means are summed in a fixed order: DuckDB's parallel avg() differed in the last bit between runs on
+    the same files (seen as a flaky verdict), which can move a bootstrap interval's end across zero."""
+    from pgsim.store.synthetic import write_synthetic_store
+
+    write_synthetic_store(str(tmp_path), tasks=["PushCube-v1"], seeds=range(5), episodes=7,
+                          rng=np.random.default_rng(2))
+    results = []
+    for _ in range(6):
+        con = connect(Store(str(tmp_path)))  # DuckDB's default: one thread per core
+        results.append({view: con.execute(f"SELECT * FROM {view} ORDER BY ALL").fetchall()
+                        for view in ("variant_success", "family_success", "seed_summary", "seed_effort")})
+    assert all(result == results[0] for result in results[1:])
+    # and the ordered means equal numpy's left-to-right mean of the same per-variant values
+    con = connect(Store(str(tmp_path)))
+    rows = con.execute("SELECT train_cell_id, variant, success FROM variant_success WHERE family = 'action_shift' "
+                       "ORDER BY train_cell_id, variant").fetchall()
+    summary = dict(con.execute("SELECT train_cell_id, shift_avg FROM seed_summary").fetchall())
+    for cell in summary:
+        values = [success for cell_id, _, success in rows if cell_id == cell]
+        total = 0.0
+        for value in values:
+            total += value
+        assert summary[cell] == total / len(values)
 
 
 def episode(seed, family, variant, success, stable=False, l1=1.0, **extra):
