@@ -22,7 +22,7 @@ install: $(STAMP)
 
 demo: install
 	$(BIN)/pgsim run dags/toy.yaml --store $(STORE)
-	$(BIN)/pgsim tables --store $(STORE)
+	$(BIN)/pgsim tables --store $(STORE) --only VI,VII
 	# On the toy the gate does not credit pg over vanilla on event success (exit 1 is the finding, not a failure).
 	-$(BIN)/pgsim verdict --store $(STORE) --method pg
 	$(BIN)/pgsim report --store $(STORE) --out $(STORE)/report.html
