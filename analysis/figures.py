@@ -480,7 +480,8 @@ def learning_curves(con: duckdb.DuckDBPyConnection, study: str | None = None) ->
                           marker="o" if len(mean) <= 3 else None)  # a lone point needs a marker to be seen
                 axis.fill_between(series["step"], mean - sd, mean + sd, color=method_color(method), alpha=0.15,
                                   linewidth=0)
-            axis.set(title=task if row_index == 0 else None, xlabel="env steps", ylabel=f"{name} (± sd)")
+            axis.set(title=task if row_index == 0 else None, xlabel="env steps (thousands)", ylabel=f"{name} (± sd)")
+            axis.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda steps, _: f"{steps / 1000:g}"))
             if row_index == 0:
                 axis.legend(fontsize=7, ncols=2)
     return FigureResult("learning_curves", "Learning curves (mean ± sd over seeds)", figure, data)
