@@ -15,7 +15,7 @@ import numpy as np
 # Packed resample draws are made in blocks of at most this many (a large n_resamples never holds them all at once;
 # a block is large enough that the per-digit numpy calls stay few).
 _BOOTSTRAP_BLOCK = 1 << 16
-# Resampled digits are looked up in tables of at most this many entries (a group of digits per division).
+# Resampled digits are summed through tables of at most this many entries (a group of digits per lookup).
 _DIGIT_TABLE = 4096
 
 
@@ -28,6 +28,15 @@ def _digits_per_draw(num_seeds: int) -> int:
     while digits < num_seeds and num_seeds ** (digits + 1) <= 1 << 62:
         digits += 1
     return digits
+
+
+def _digit_group(num_seeds: int) -> int:
+    """How many digits of a draw are summed per table lookup: the most whose table has <= _DIGIT_TABLE entries
+    (never more than a draw holds)."""
+    digits, group = _digits_per_draw(num_seeds), 1
+    while group < digits and num_seeds ** (group + 1) <= _DIGIT_TABLE:
+        group += 1
+    return group
 
 
 @dataclass(frozen=True)
@@ -68,8 +77,9 @@ def paired_bootstrap(a, b, n_resamples: int = 10_000, confidence: float = 0.95, 
     `ceil(n / k)` draws `rng.integers(0, n**k)`, k = `_digits_per_draw(n)` (the most digits a 62-bit draw holds):
     each digit is uniform on 0..n-1 and independent of the others, so this is resampling with replacement, with one
     random draw per resample instead of n up to 15 seeds (the paper has 5). The deltas are summed
-    left to right, as a plain loop would: the result equals that loop's bit for bit, on any machine (a BLAS or SIMD
-    row sum would not, and a CI end at exactly 0 must not flip with memory alignment). Resamples are drawn a block
+    in a fixed order -- left to right within consecutive groups of `_digit_group(n)` digits of a draw, then the
+    group sums left to right -- so the result equals a plain loop's bit for bit, on any machine (a BLAS or SIMD row
+    sum would not, and a CI end at exactly 0 must not flip with memory alignment). Resamples are drawn a block
     at a time, which keeps the same stream.
     """
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
@@ -86,39 +96,36 @@ def paired_bootstrap(a, b, n_resamples: int = 10_000, confidence: float = 0.95, 
     num_seeds = delta.size
     digits = _digits_per_draw(num_seeds)
     draws = -(-num_seeds // digits)
-    # Lookup tables over groups of `group` digits: tables[i][r] = delta of the i-th digit of r. At most 5 seeds a
-    # whole resample is one group, and its table holds the left-to-right sum itself.
-    group = 1
-    while group < digits and num_seeds ** (group + 1) <= _DIGIT_TABLE:
-        group += 1
-    codes = np.arange(num_seeds ** group)
-    tables = []
-    for _ in range(group):
-        tables.append(delta.take(codes % num_seeds))
-        codes //= num_seeds
-    whole = num_seeds <= group
-    if whole:
-        total = np.zeros_like(tables[0])
-        for table in tables[:num_seeds]:
-            total += table
+    # A resample's digits are summed a group at a time: sums[L][r] is the left-to-right sum of the deltas of the
+    # first L digits of r (r < num_seeds**group), so one division and one lookup add `group` seeds. At most 5
+    # seeds a whole resample is one group.
+    group = _digit_group(num_seeds)
+    base = num_seeds ** group
+    # r < base laid out as a grid of `group` axes in C order: digit j of r (least significant first) is axis
+    # group - 1 - j, so the partial sums are built by broadcasting, without dividing.
+    partial, group_sums = np.zeros((num_seeds,) * group), {}
+    for length in range(1, group + 1):
+        axis_shape = [1] * group
+        axis_shape[group - length] = num_seeds
+        partial = partial + delta.reshape(axis_shape)
+        group_sums[length] = partial.reshape(base)
     means = np.zeros(n_resamples)
     rows_per_block = max(1, _BOOTSTRAP_BLOCK // draws)
     for start in range(0, n_resamples, rows_per_block):
         stop = min(n_resamples, start + rows_per_block)
         packed = rng.integers(0, num_seeds ** digits, size=(stop - start, draws))
         sums, used = means[start:stop], 0
-        if whole:
-            total.take(packed[:, 0], out=sums)
+        if num_seeds <= group:
+            group_sums[num_seeds].take(packed[:, 0], out=sums)
             continue
         for column in range(draws):
             value = packed[:, column]
             left = min(digits, num_seeds - used)
             while left:
-                quotient = value // len(codes)
-                rest = value - quotient * len(codes)
-                for table in tables[:min(group, left)]:
-                    sums += table.take(rest)
-                value, used, left = quotient, used + min(group, left), left - min(group, left)
+                length = min(group, left)
+                quotient = value // base
+                sums += group_sums[length].take(value - quotient * base)
+                value, used, left = quotient, used + length, left - length
     means /= num_seeds
     tail = (1.0 - confidence) / 2.0
     low, high = _linear_quantiles(means, [tail, 1.0 - tail])

@@ -26,12 +26,29 @@ def resample_seeds(rng, n):
     return seeds[:n]
 
 
+def digit_group(n):
+    """Seeds summed per lookup, as paired_bootstrap documents: the most digits whose table has <= 4096 entries,
+    never more than one draw holds."""
+    k = 1
+    while n > 1 and k < n and n ** (k + 1) <= 2 ** 62:
+        k += 1
+    g = 1
+    while g < k and n ** (g + 1) <= 4096:
+        g += 1
+    return k, g
+
+
 def loop_bootstrap(a, b, n_resamples, confidence, rng):
-    """The paper's definition, one resample at a time."""
+    """The paper's definition, one resample at a time, summed in the documented order: left to right within
+    consecutive groups of a draw's digits, then the group sums left to right."""
+    n = len(a)
+    k, g = digit_group(n)
     means = []
     for _ in range(n_resamples):
-        seeds = resample_seeds(rng, len(a))
-        means.append(sum(a[i] - b[i] for i in seeds) / len(a))
+        seeds = resample_seeds(rng, n)
+        per_draw = [seeds[i:i + k] for i in range(0, n, k)]
+        groups = [draw[j:j + g] for draw in per_draw for j in range(0, len(draw), g)]
+        means.append(sum(sum(a[i] - b[i] for i in group) for group in groups) / n)
     tail = (1 - confidence) / 2
     low, high = np.quantile(means, [tail, 1 - tail])
     return low, high, float(np.mean(np.array(means) > 0))
