@@ -285,6 +285,16 @@ class Evidence:
 
         return columns, cells
 
+    def result(self, title: str, columns: list[str], body_rows: list[tuple[GridTask, list]],
+               extra_notes: Iterable[str] = (), leading: int = 1) -> TableResult:
+        """The table of the complete tasks' rows: Study / Budget columns after the first `leading` columns when
+        the rows span several (the title names them otherwise), and the notes on what was left out."""
+        slots = [slot for slot, _ in body_rows]
+        grid, cells = self.grid_columns(slots)
+        return TableResult(title + self.title_suffix(slots), [*columns[:leading], *grid, *columns[leading:]],
+                           [[*row[:leading], *cells(slot), *row[leading:]] for slot, row in body_rows],
+                           self.notes() + list(extra_notes))
+
     def title_suffix(self, slots: list[GridTask]) -> str:
         studies, budgets = sorted({s.study for s in slots}), sorted({s.budget for s in slots})
         parts = [studies[0]] if len(studies) == 1 else []
@@ -369,13 +379,10 @@ def table_i(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableRe
         body_rows.append((slot, [slot.task, f"{100 * means[best]:.1f} ({SHORT_METHOD_LABELS[best]})",
                                  f"{100 * means['pg']:.1f}", f"{100 * means['energy']:.1f}", _delta_text(delta)]))
     evidence.raise_if_empty("run dags/paper-131k.yaml")
-    slots = [slot for slot, _ in body_rows]
-    columns, cells = evidence.grid_columns(slots)
-    return TableResult(
+    return evidence.result(
         "Table I. Main action-shift result: shifted success % (mean over seeds); best original non-PG = strongest "
-        "of vanilla, smooth, dr; energy − PG by paired-seed bootstrap [95% CI]" + evidence.title_suffix(slots),
-        ["Task", *columns, "Best original non-PG", "PG action norm", "Action energy", "Energy − PG"],
-        [[row[0], *cells(slot), *row[1:]] for slot, row in body_rows], evidence.notes())
+        "of vanilla, smooth, dr; energy − PG by paired-seed bootstrap [95% CI]",
+        ["Task", "Best original non-PG", "PG action norm", "Action energy", "Energy − PG"], body_rows)
 
 
 def table_ii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
@@ -400,16 +407,13 @@ def table_ii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableR
         body_rows.append((slot, [slot.task] + [_pm(100 * stats[m][0], 100 * stats[m][1]) for m in methods]
                           + [takeaway]))
     evidence.raise_if_empty("run dags/paper-131k.yaml")
-    slots = [slot for slot, _ in body_rows]
-    columns, cells = evidence.grid_columns(slots)
     flagged = any(row[-1].endswith("high variance") for _, row in body_rows)
-    notes = evidence.notes() + ([f"high variance: the best form's seed sd exceeds {HIGH_VARIANCE_RATIO:.0%} of its "
-                                 "mean"] if flagged else [])
-    return TableResult(
+    extra_notes = ([f"high variance: the best form's seed sd exceeds {HIGH_VARIANCE_RATIO:.0%} of its mean"]
+                   if flagged else [])
+    return evidence.result(
         f"Table II. Action-cost family comparison at λ = {NOMINAL_LAMBDA:g}: shifted success % (mean ± sd over "
-        "seeds)" + evidence.title_suffix(slots),
-        ["Task", *columns, "PG norm", "Action L1", "Squared energy", "Main takeaway"],
-        [[row[0], *cells(slot), *row[1:]] for slot, row in body_rows], notes)
+        "seeds)",
+        ["Task", "PG norm", "Action L1", "Squared energy", "Main takeaway"], body_rows, extra_notes=extra_notes)
 
 
 TABLE_VII_SQL = """
@@ -527,13 +531,10 @@ def table_x(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableRe
         body_rows.append((slot, [slot.task, "PG-SimRL", _seed_ranges(pairs), f"{100 * _mean(energy):.1f}",
                                  f"{100 * _mean(pg):.1f}", _delta_text(delta), f"{100 * delta.prob_positive:.1f}"]))
     evidence.raise_if_empty("run dags/paper-131k.yaml")
-    slots = [slot for slot, _ in body_rows]
-    columns, cells = evidence.grid_columns(slots)
-    return TableResult(
+    return evidence.result(
         f"Table X. Paired-seed bootstrap ({BOOTSTRAP_RESAMPLES:,} resamples) of squared action energy vs action "
-        "norm on the action-shift average, %" + evidence.title_suffix(slots),
-        ["Task", *columns, "Baseline", "Seeds", "Action energy shift", "Base shift", "Δ [95% CI]", "P(Δ > 0)"],
-        [[row[0], *cells(slot), *row[1:]] for slot, row in body_rows], evidence.notes())
+        "norm on the action-shift average, %",
+        ["Task", "Baseline", "Seeds", "Action energy shift", "Base shift", "Δ [95% CI]", "P(Δ > 0)"], body_rows)
 
 
 def table_xxi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
@@ -692,13 +693,10 @@ def table_iii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Table
             takeaway = f"{_join_and(leaders)} tie, no form dominates"
         body_rows.append((slot, [slot.task, *[f"{w}/{n}" for w in counts.wins], f"{counts.ties}/{n}", takeaway]))
     evidence.raise_if_empty("run dags/paper-131k.yaml")
-    slots = [slot for slot, _ in body_rows]
-    columns, cells = evidence.grid_columns(slots)
-    return TableResult(
+    return evidence.result(
         "Table III. Strict-target summary: families won (highest mean event success over seeds) across six strict "
-        "replay families; the all-zero stable-final-state evaluator excluded" + evidence.title_suffix(slots),
-        ["Task", *columns, "PG norm wins", "Energy wins", "L1 wins", "Ties", "Main strict-replay takeaway"],
-        [[row[0], *cells(slot), *row[1:]] for slot, row in body_rows], evidence.notes())
+        "replay families; the all-zero stable-final-state evaluator excluded",
+        ["Task", "PG norm wins", "Energy wins", "L1 wins", "Ties", "Main strict-replay takeaway"], body_rows)
 
 
 def table_ix(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
@@ -724,13 +722,10 @@ def table_ix(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableR
                                 f"{evidence.where(slot)}")
     evidence.complete = [slot for slot, _ in body_rows]
     evidence.raise_if_empty("run dags/paper-131k.yaml")
-    slots = [slot for slot, _ in body_rows]
-    columns, cells = evidence.grid_columns(slots)
-    return TableResult(
+    return evidence.result(
         "Table IX. Per-family strict-target event success %, mean over seeds (the all-zero stable-final-state "
-        "evaluator excluded)" + evidence.title_suffix(slots),
-        ["Task", *columns, "Target", "PG norm", "Action L1", "Energy"],
-        [[row[0], *cells(slot), *row[1:]] for slot, row in body_rows], evidence.notes())
+        "evaluator excluded)",
+        ["Task", "Target", "PG norm", "Action L1", "Energy"], body_rows)
 
 
 def table_xi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
@@ -759,14 +754,10 @@ def table_xi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableR
                                      f"{100 * means['pg']:.1f}", f"{100 * means[best]:.1f}", _delta_text(delta)]))
     evidence.complete = [slot for slot, _ in body_rows]
     evidence.raise_if_empty("run dags/paper-131k.yaml")
-    slots = [slot for slot, _ in body_rows]
-    columns, cells = evidence.grid_columns(slots)
-    return TableResult(
+    return evidence.result(
         "Table XI. True-dynamics best-baseline table: PG vs the best of vanilla, smooth, dr; event success %, "
-        "Δ pp by paired-seed bootstrap [95% CI]; simulation stress tests, not real-transfer evidence"
-        + evidence.title_suffix(slots),
-        ["Target", "Task", *columns, "Best non-PG", "PG %", "Base %", "Δ pp [95% CI]"],
-        [[row[0], row[1], *cells(slot), *row[2:]] for slot, row in body_rows], evidence.notes())
+        "Δ pp by paired-seed bootstrap [95% CI]; simulation stress tests, not real-transfer evidence",
+        ["Target", "Task", "Best non-PG", "PG %", "Base %", "Δ pp [95% CI]"], body_rows, leading=2)
 
 
 # -- nominal replay effort and the stable-final-state audit: Tables XII-XV --------------------------------------
@@ -813,16 +804,12 @@ def _effort_table(number: str, task: str) -> Callable[..., TableResult]:
                         row.append(_pm(*mean_and_sd(values), digits=2))
                 body_rows.append((slot, row))
         evidence.raise_if_empty("run dags/paper-131k.yaml")
-        slots = [slot for slot, _ in body_rows]
-        columns, cells = evidence.grid_columns(slots)
-        notes = evidence.notes() + ([f"— : {_join_and(sorted(unmeasured))} not measured for {task}"]
-                                    if unmeasured else [])
-        return TableResult(
+        extra_notes = [f"— : {_join_and(sorted(unmeasured))} not measured for {task}"] if unmeasured else []
+        return evidence.result(
             f"Table {number}. {task} per-task effort diagnostics on the nominal replay: source success % and "
-            "per-episode effort (action L1, energy, delta; torque proxies), mean ± sd over seeds"
-            + evidence.title_suffix(slots),
-            ["Task", *columns, "Method", "Seeds", "Source", *[label for _, label in EFFORT_COLUMNS]],
-            [[row[0], *cells(slot), *row[1:]] for slot, row in body_rows], notes)
+            "per-episode effort (action L1, energy, delta; torque proxies), mean ± sd over seeds",
+            ["Task", "Method", "Seeds", "Source", *[label for _, label in EFFORT_COLUMNS]], body_rows,
+            extra_notes=extra_notes)
 
     table.__name__ = f"table_{number.lower()}"
     table.__doc__ = f"Table {number}: effort diagnostics of pg, l1 and energy on {task}'s nominal replay."
@@ -863,15 +850,12 @@ def table_xv(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableR
         body_rows.append((slot, [slot.task, len(checkpoints), episodes, successes,
                                  f"{100 * successes / episodes:.1f}", best]))
     evidence.raise_if_empty("run dags/paper-131k.yaml")
-    slots = [slot for slot, _ in body_rows]
-    columns, cells = evidence.grid_columns(slots)
-    return TableResult(
+    return evidence.result(
         "Table XV. Stable-final-state audit of pg, l1 and energy: success that requires holding the goal over the "
-        "final five steps (nominal replay), beside the best strict event-success row" + evidence.title_suffix(slots),
-        ["Task", *columns, "Stable rows", "Stable episodes", "Stable successes", "Stable %", "Best strict event row"],
-        [[row[0], *cells(slot), *row[1:]] for slot, row in body_rows],
-        evidence.notes() + ["stable rows: checkpoints (method × seed); best strict event row: the highest per-seed "
-                            "event success over the six strict families"])
+        "final five steps (nominal replay), beside the best strict event-success row",
+        ["Task", "Stable rows", "Stable episodes", "Stable successes", "Stable %", "Best strict event row"], body_rows,
+        extra_notes=["stable rows: checkpoints (method × seed); best strict event row: the highest per-seed event "
+                     "success over the six strict families"])
 
 
 TABLES: dict[str, Callable[..., TableResult]] = {
