@@ -65,8 +65,8 @@ TRAIN_LOG = pa.schema([
     ("steps_per_s", pa.float64()),
 ])
 
-FRAME_PARTITIONS = ("study", "task", "family")
-FRAMES = pa.schema([
+# Per-step replay tables (frames, trajectories) share their key: which replayed episode, and which step of it.
+_REPLAY_STEP_KEY = [
     ("study", pa.string()),
     ("cell_id", pa.string()),
     ("task", pa.string()),
@@ -76,22 +76,15 @@ FRAMES = pa.schema([
     ("family", pa.string()),
     ("variant", pa.string()),
     ("episode", pa.int64()),
-    ("step", pa.int64()),
-    ("png", pa.binary()),
-])
+    ("step", pa.int64()),  # 1-based: after the step-th action
+]
+
+FRAME_PARTITIONS = ("study", "task", "family")
+FRAMES = pa.schema([*_REPLAY_STEP_KEY, ("png", pa.binary())])
 
 TRAJECTORY_PARTITIONS = ("study", "task", "family")
 TRAJECTORIES = pa.schema([
-    ("study", pa.string()),
-    ("cell_id", pa.string()),
-    ("task", pa.string()),
-    ("method", pa.string()),
-    ("seed", pa.int64()),
-    ("budget", pa.int64()),
-    ("family", pa.string()),
-    ("variant", pa.string()),
-    ("episode", pa.int64()),
-    ("step", pa.int64()),  # 1-based: the state after the step-th action
+    *_REPLAY_STEP_KEY,
     ("position", pa.float64()),  # the task's progress coordinate: the toy's x; a ManiSkill object's distance to goal
     ("velocity", pa.float64()),  # the toy's signed velocity; a ManiSkill object's speed
     ("in_goal", pa.bool_()),
