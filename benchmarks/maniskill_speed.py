@@ -86,9 +86,11 @@ def compare_replay(task: str, episodes: int, slots: int = 4) -> None:
         rollout_episodes(agent, env, batch)
         replay_s += time.perf_counter() - started
         started = time.perf_counter()
-        for gym_env, seed in zip(env.envs, batch):  # the bare ManiSkill envs
+        slots_used = env.envs[:len(batch)]
+        for gym_env, seed in zip(slots_used, batch):  # the bare ManiSkill envs, stepped in the batch's order
             gym_env.reset(seed=int(seed))
-            for _ in range(env.max_episode_steps):
+        for _ in range(env.max_episode_steps):
+            for gym_env in slots_used:
                 gym_env.step(rng.uniform(-1, 1, size=env.act_dim).astype(np.float32))
         raw_s += time.perf_counter() - started
     print(f"{task} replay: {episodes / replay_s:.2f} episodes/s vs raw simulator {episodes / raw_s:.2f} episodes/s "
