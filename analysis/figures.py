@@ -28,24 +28,20 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from pgsim.analysis.tables import MissingEvidence
+from pgsim.analysis.tables import (ORIGINAL_NON_PG, PAPER_METHOD_ORDER, STRICT_FAMILIES, TRUE_DYNAMICS_FAMILIES,
+                                   MissingEvidence, of_study, query_rows)
+from pgsim.analysis.tables import short_label as label
 
 # The toy's goal band (workers/envs/point_mass.py GOAL_LOW, GOAL_HIGH; a test checks they agree). Analysis may
 # not import workers, and other tasks' progress coordinate has no band: their in-goal steps are marked instead.
 GOAL_BANDS = {"PointMass1D-v0": (0.8, 1.4)}
 TOY_TASK = "PointMass1D-v0"
 
-METHOD_ORDER = ["vanilla", "smooth", "dr", "pg", "pg+dr", "l1", "energy"]
-SHORT_LABELS = {"vanilla": "Vanilla", "smooth": "Smooth", "dr": "DR", "pg": "PG", "pg+dr": "PG+DR", "l1": "L1",
-                "energy": "Energy"}
 _PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
             "#17becf"]
-STRICT_FAMILIES = ["nominal", "action_ood", "friction_proxy", "true_friction", "restitution", "geometry"]
 FAMILY_LABELS = {"nominal": "Nominal", "action_shift": "Action shift", "action_ood": "Action OOD",
                  "friction_proxy": "Friction proxy", "true_friction": "True friction", "restitution": "Restitution",
                  "geometry": "Geometry"}
-TRUE_DYNAMICS_FAMILIES = ["true_friction", "restitution", "geometry"]
-NON_PG_BASELINES = ["vanilla", "smooth", "dr"]
 EFFORT_METRICS = {"action_energy": "mean action energy ‖a‖²", "torque_power": "mean torque power |τ·q̇|"}
 
 
@@ -81,18 +77,14 @@ class FigureResult:
 
 def method_order(methods) -> list[str]:
     """Paper order first, then overrides (energy@0.02, ...) alphabetically."""
-    rank = {name: index for index, name in enumerate(METHOD_ORDER)}
+    rank = {name: index for index, name in enumerate(PAPER_METHOD_ORDER)}
     return sorted(set(methods), key=lambda name: (rank.get(name, len(rank)), name))
 
 
 def method_color(method: str) -> str:
-    if method in METHOD_ORDER:
-        return _PALETTE[METHOD_ORDER.index(method)]
+    if method in PAPER_METHOD_ORDER:
+        return _PALETTE[PAPER_METHOD_ORDER.index(method)]
     return _PALETTE[7 + sum(map(ord, method)) % 3]  # overrides: the three colours no built-in uses
-
-
-def label(method: str) -> str:
-    return SHORT_LABELS.get(method, method)
 
 
 def _panels(count: int, width: float = 4.6, height: float = 3.4, rows: int = 1) -> tuple[Figure, np.ndarray]:
@@ -101,16 +93,6 @@ def _panels(count: int, width: float = 4.6, height: float = 3.4, rows: int = 1) 
     FigureCanvasAgg(figure)
     axes = figure.subplots(rows, count, squeeze=False)
     return figure, axes
-
-
-def _rows(con: duckdb.DuckDBPyConnection, sql: str, params: dict[str, Any]) -> list[dict[str, Any]]:
-    cursor = con.execute(sql, params)
-    names = [column[0] for column in cursor.description]
-    return [dict(zip(names, values)) for values in cursor.fetchall()]
-
-
-def _for_study(study: str | None) -> str:
-    return f" of study {study!r}" if study else ""
 
 
 def view_names(con: duckdb.DuckDBPyConnection) -> set[str]:
@@ -140,8 +122,8 @@ def family_seed_success(con: duckdb.DuckDBPyConnection, families: list[str], stu
     variant's success rate, worst = its worst variant (fractions). At the chosen budget per task, or at every
     budget with chosen_only=False."""
     groups: dict[tuple, list[float]] = {}
-    params = {"study": study, "budget": budget, "families": families, "chosen_only": chosen_only}
-    for row in _rows(con, VARIANT_SQL, params):
+    params = {"study": study, "budget": budget, "families": list(families), "chosen_only": chosen_only}
+    for row in query_rows(con, VARIANT_SQL, params):
         key = tuple(row[k] for k in ("task", "budget", "method", "study", "train_cell_id", "seed", "family"))
         groups.setdefault(key, []).append(row["success"])
     names = ("task", "budget", "method", "study", "train_cell_id", "seed", "family")
@@ -175,9 +157,9 @@ def toy_trajectories(con: duckdb.DuckDBPyConnection, study: str | None = None, *
     if "trajectories" not in view_names(con):
         raise MissingEvidence("Fig. 2 needs the trajectories table; the store has none — enable "
                               "`replay.trajectories` in the study spec and rerun its replay cells")
-    rows = _rows(con, TRAJECTORY_SQL, {"study": study, "family": family})
+    rows = query_rows(con, TRAJECTORY_SQL, {"study": study, "family": family})
     if not rows:
-        raise MissingEvidence(f"Fig. 2 needs {family}-family trajectory rows{_for_study(study)}; the store has "
+        raise MissingEvidence(f"Fig. 2 needs {family}-family trajectory rows{of_study(study)}; the store has "
                               "none — enable `replay.trajectories` in the study spec and rerun its replay cells")
     tasks = sorted({row["task"] for row in rows})
     if TOY_TASK in tasks:
@@ -224,7 +206,7 @@ def energy_sweep(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Fi
     data[task][budget] = {"lambda", "shift", "sd", "seeds"}: arrays sorted by lambda, percentages.
     """
     lambdas = {(row["study"], row["train_cell_id"]): row["lambda"]
-               for row in _rows(con, ENERGY_METHODS_SQL, {"study": study})}
+               for row in query_rows(con, ENERGY_METHODS_SQL, {"study": study})}
     per_lambda: dict[tuple[str, int, float], list[float]] = {}
     for row in family_seed_success(con, ["action_shift"], study, chosen_only=False):
         lam = lambdas.get((row["study"], row["train_cell_id"]))
@@ -241,7 +223,7 @@ def energy_sweep(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Fi
                                              "seeds": np.array([n for _, _, n in stats])}
     if not data:
         raise MissingEvidence(f"Fig. 3 needs nominal and action_shift episodes of energy-cost methods at two or "
-                              f"more lambdas{_for_study(study)}; the store has fewer — run dags/energy-sweep.yaml")
+                              f"more lambdas{of_study(study)}; the store has fewer — run dags/energy-sweep.yaml")
     tasks = sorted(data)
     figure, axes = _panels(len(tasks))
     for axis, task in zip(axes[0], tasks):
@@ -285,7 +267,7 @@ def strict_replay_heatmap(con: duckdb.DuckDBPyConnection, study: str | None = No
         data[task] = {"budget": info["budget"], "methods": methods, "families": families, "success": success}
     if not data:
         raise MissingEvidence(f"Fig. 4 needs strict-replay episodes (action_ood, friction_proxy, true_friction, "
-                              f"restitution or geometry besides nominal){_for_study(study)}; the store has none — "
+                              f"restitution or geometry besides nominal){of_study(study)}; the store has none — "
                               "add them to `replay.families`")
     tasks = sorted(data)
     figure, axes = _panels(len(tasks), width=5.2, height=0.9 + 0.42 * max(len(data[t]["methods"]) for t in tasks))
@@ -316,12 +298,12 @@ def true_dynamics_baselines(con: duckdb.DuckDBPyConnection, study: str | None = 
     rows = family_seed_success(con, TRUE_DYNAMICS_FAMILIES, study, budget)
     cells: dict[tuple[str, str, str], list[float]] = {}
     for row in rows:
-        if row["method"] in ["pg", *NON_PG_BASELINES]:
+        if row["method"] in ["pg", *ORIGINAL_NON_PG]:
             cells.setdefault((row["task"], row["family"], row["method"]), []).append(100 * row["success"])
     data: dict[str, dict[str, dict]] = {}
     for task in sorted({key[0] for key in cells}):
         for family in TRUE_DYNAMICS_FAMILIES:
-            baselines = [(method, _mean_sd(cells[task, family, method])) for method in NON_PG_BASELINES
+            baselines = [(method, _mean_sd(cells[task, family, method])) for method in ORIGINAL_NON_PG
                          if (task, family, method) in cells]
             if (task, family, "pg") not in cells or not baselines:
                 continue
@@ -330,7 +312,7 @@ def true_dynamics_baselines(con: duckdb.DuckDBPyConnection, study: str | None = 
                                                  "baseline_value": value}
     if not data:
         raise MissingEvidence(f"Fig. 5 needs true_friction, restitution or geometry episodes of pg and of at least "
-                              f"one of vanilla, smooth, dr{_for_study(study)}; the store has none")
+                              f"one of vanilla, smooth, dr{of_study(study)}; the store has none")
     tasks = sorted(data)
     figure, axes = _panels(len(tasks))
     width = 0.38
@@ -382,7 +364,7 @@ def effort_pareto(con: duckdb.DuckDBPyConnection, study: str | None = None,
     data[(task, metric)] = {"budget", "methods", "effort", "success" (%), "frontier" (bool mask)}.
     """
     seeds: dict[tuple, list[dict]] = {}
-    for row in _rows(con, EFFORT_SQL, {"study": study, "budget": budget}):
+    for row in query_rows(con, EFFORT_SQL, {"study": study, "budget": budget}):
         key = tuple(row[k] for k in ("task", "budget", "method", "study", "train_cell_id", "seed"))
         seeds.setdefault(key, []).append(row)
     rows = []  # per-seed means of the nominal episodes
@@ -410,7 +392,7 @@ def effort_pareto(con: duckdb.DuckDBPyConnection, study: str | None = None,
                                   "success": success, "frontier": pareto_frontier(effort, success)}
     if not data:
         raise MissingEvidence(f"Fig. 8 needs nominal episodes of two or more methods with effort diagnostics "
-                              f"(action_energy, torque_power){_for_study(study)}; the store has none")
+                              f"(action_energy, torque_power){of_study(study)}; the store has none")
     tasks = sorted({task for task, _ in data})
     metrics = [m for m in EFFORT_METRICS if any(key[1] == m for key in data)]
     figure, axes = _panels(len(tasks), rows=len(metrics), height=3.3)
@@ -449,9 +431,9 @@ def learning_curves(con: duckdb.DuckDBPyConnection, study: str | None = None) ->
 
     data[task][method] = {"step", "seeds", "success", "success_sd", "episode_return", "episode_return_sd"} arrays.
     """
-    rows = _rows(con, LEARNING_SQL, {"study": study})
+    rows = query_rows(con, LEARNING_SQL, {"study": study})
     if not rows:
-        raise MissingEvidence(f"learning curves need train_log rows{_for_study(study)}; the store has none — run "
+        raise MissingEvidence(f"learning curves need train_log rows{of_study(study)}; the store has none — run "
                               "the study's train cells")
     per_step: dict[tuple[str, str, int], list[dict]] = {}
     for row in rows:

@@ -26,7 +26,7 @@ import numpy as np
 from pgsim.analysis import figures as figure_module
 from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success, label, method_order
 from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
-from pgsim.analysis.tables import TABLES, MissingEvidence, TableResult
+from pgsim.analysis.tables import TABLES, MissingEvidence, TableResult, of_study, query_rows
 from pgsim.analysis.verdict import VerdictError, judge
 from pgsim.schema.registry import COST_FORMS, FAMILIES
 from pgsim.store.duck import connect
@@ -78,16 +78,6 @@ class Report:
 
 
 # -- the bundle's own summaries --------------------------------------------------------------------------------
-def _for_study(study: str | None) -> str:
-    return f" of study {study!r}" if study else ""
-
-
-def _rows(con: duckdb.DuckDBPyConnection, sql: str, params: dict[str, Any]) -> list[dict[str, Any]]:
-    cursor = con.execute(sql, params)
-    names = [column[0] for column in cursor.description]
-    return [dict(zip(names, values)) for values in cursor.fetchall()]
-
-
 def _pct(mean: float, sd: float) -> str:
     return f"{100 * mean:.1f}" if np.isnan(sd) else f"{100 * mean:.1f} ± {100 * sd:.1f}"
 
@@ -105,9 +95,9 @@ ORDER BY s.task, s.budget, s.seed
 def source_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
     """Per task x method x budget: the reward's cost term, lambda, train-time DR, seeds and nominal (source)
     success, % mean ± sd over seeds."""
-    rows = _rows(con, SOURCE_SQL, {"study": study})
+    rows = query_rows(con, SOURCE_SQL, {"study": study})
     if not rows:
-        raise MissingEvidence(f"source summary needs nominal-family episodes{_for_study(study)}; the store has none "
+        raise MissingEvidence(f"source summary needs nominal-family episodes{of_study(study)}; the store has none "
                               "— add `nominal` to `replay.families`")
     groups: dict[tuple, list] = {}
     for row in rows:
@@ -139,7 +129,7 @@ def replay_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> 
     (variants weighted equally) and, in brackets, of the worst variant."""
     rows = family_seed_success(con, list(FAMILIES), study)
     if not any(row["family"] != "nominal" for row in rows):
-        raise MissingEvidence(f"held-out replay summary needs episodes of a shifted family{_for_study(study)}; the "
+        raise MissingEvidence(f"held-out replay summary needs episodes of a shifted family{of_study(study)}; the "
                               "store has only nominal replay (or none) — add shift families to `replay.families`")
     families = [f for f in FAMILIES if any(row["family"] == f for row in rows)]
     cells: dict[tuple, dict[str, list]] = {}
@@ -194,7 +184,7 @@ def bootstrap_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) 
                          f"{100 * result.prob_positive:.1f}"])
     if not body:
         raise MissingEvidence(f"paired-seed bootstrap needs action_shift episodes of pg (or vanilla) and another "
-                              f"method on two or more shared seeds{_for_study(study)}; the store has none")
+                              f"method on two or more shared seeds{of_study(study)}; the store has none")
     return TableResult(f"Paired-seed bootstrap on the action-shift average ({BOOTSTRAP_RESAMPLES:,} resamples of "
                        "the seeds; pp)", ["Task", "Budget", "Method", "Baseline", "Seeds", "Method shift",
                                           "Base shift", "Δ [95% CI]", "P(Δ > 0) %"], body)
@@ -212,9 +202,9 @@ GROUP BY task, method
 def stable_audit(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
     """Per task x method over every replayed episode: event (source-style) success, stable-final-state success
     (goal held over the final 5 steps) and transient success (event success that did not hold), %."""
-    rows = _rows(con, STABLE_SQL, {"study": study})
+    rows = query_rows(con, STABLE_SQL, {"study": study})
     if not rows:
-        raise MissingEvidence(f"stable-state audit needs episodes{_for_study(study)}; the store has none")
+        raise MissingEvidence(f"stable-state audit needs episodes{of_study(study)}; the store has none")
     rank = {name: index for index, name in enumerate(method_order(row["method"] for row in rows))}
     rows.sort(key=lambda row: (row["task"], rank[row["method"]]))
     return TableResult("Stable-final-state audit over all replay families (% of episodes)",
@@ -235,9 +225,9 @@ GROUP BY task, method, family HAVING count(visual_cost) > 0
 def visual_audit(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
     """Per task x method x family: mean visual cost (kNN distance to the successful-nominal manifold) of the
     scored episodes, beside their event success."""
-    rows = _rows(con, VISUAL_SQL, {"study": study})
+    rows = query_rows(con, VISUAL_SQL, {"study": study})
     if not rows:
-        raise MissingEvidence(f"visual audit needs episodes with a visual_cost{_for_study(study)}; none has one — "
+        raise MissingEvidence(f"visual audit needs episodes with a visual_cost{of_study(study)}; none has one — "
                               "the frozen-CLIP manifold audit has not been run on this store")
     rank = {name: index for index, name in enumerate(method_order(row["method"] for row in rows))}
     order = {name: index for index, name in enumerate(FAMILIES)}
@@ -397,7 +387,7 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
             ("pgsim version", _version()), ("Generated", generated),
             ("Contents", f"{len(report.tables)} tables, {len(report.figures)} figures, "
                          f"{len(report.missing)} missing-evidence items, {len(report.errors)} errors")]
-    parts = [f"<h1>Evidence bundle{html.escape(_for_study(study))}</h1>", '<table class="meta"><tbody>',
+    parts = [f"<h1>Evidence bundle{html.escape(of_study(study))}</h1>", '<table class="meta"><tbody>',
              *(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in meta), "</tbody></table>"]
     for key, heading, minimum, why in SECTIONS:
         if key == "other" and not blocks[key]:
@@ -419,7 +409,7 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
         parts.append('<section id="errors"><h2 class="error">Errors</h2><ul class="error">'
                      + "".join(f"<li><b>{html.escape(item)}</b>: {html.escape(error)}</li>"
                                for item, error in report.errors) + "</ul></section>")
-    title = f"pgsim evidence bundle{_for_study(study)}"
+    title = f"pgsim evidence bundle{of_study(study)}"
     report.html = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
                    f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
                    f"<title>{html.escape(title)}</title><style>{CSS}</style></head>\n<body>\n"

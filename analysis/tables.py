@@ -152,11 +152,21 @@ def materialize_aggregates(con: duckdb.DuckDBPyConnection) -> None:
         con.execute(materialized_aggregate_sql(name, MATERIALIZED_PREFIX))
 
 
-def _fetch(con: duckdb.DuckDBPyConnection, sql: str, params: dict[str, Any]) -> list[dict[str, Any]]:
-    materialize_aggregates(con)
-    cursor = con.execute(sql.format(**{name: _relation(name) for name in AGGREGATE_SELECTS}), params)
+def query_rows(con: duckdb.DuckDBPyConnection, sql: str, params: dict[str, Any]) -> list[dict[str, Any]]:
+    """The rows of one query as dicts by column name."""
+    cursor = con.execute(sql, params)
     names = [column[0] for column in cursor.description]
     return [dict(zip(names, values)) for values in cursor.fetchall()]
+
+
+def of_study(study: str | None) -> str:
+    """' of study 'x'' for a message, or nothing when all studies are in scope."""
+    return f" of study {study!r}" if study else ""
+
+
+def _fetch(con: duckdb.DuckDBPyConnection, sql: str, params: dict[str, Any]) -> list[dict[str, Any]]:
+    materialize_aggregates(con)
+    return query_rows(con, sql.format(**{name: _relation(name) for name in AGGREGATE_SELECTS}), params)
 
 
 @dataclass(frozen=True)
@@ -268,8 +278,8 @@ class Evidence:
         if self.complete:
             return
         if not self.scope:
-            of_study = f" of study {self.study!r}" if self.study else ""
-            raise MissingEvidence(f"Table {self.table} needs {self.needs}; the store has no episodes{of_study}"
+            raise MissingEvidence(f"Table {self.table} needs {self.needs}; the store has no episodes"
+                                  f"{of_study(self.study)}"
                                   + (f" ({hint})" if hint else ""))
         tasks = list(dict.fromkeys(self.where(slot) for slot, _ in self.missing))
         raise MissingEvidence(f"Table {self.table} needs {self.needs} on {_join_and(tasks)}: the store has "
@@ -593,7 +603,8 @@ def _method_means(con, study: str | None, table: str, needs: str) -> tuple[Evide
     return evidence, means, budget
 
 
-def _label(method: str) -> str:
+def short_label(method: str) -> str:
+    """A method's short name in tables and figures (Vanilla, PG, ...); overrides keep their own name."""
     return SHORT_METHOD_LABELS.get(method, method)
 
 
@@ -614,7 +625,7 @@ def table_xvi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Table
             row.append("n/a" if np.isnan(rho) else f"{rho + 0.0:.2f}")
         for k in range(3):
             top = metric[:, k].max()
-            row.append("/".join(_label(m) for m, v in zip(methods, metric[:, k]) if v >= top - TIE_TOLERANCE))
+            row.append("/".join(short_label(m) for m, v in zip(methods, metric[:, k]) if v >= top - TIE_TOLERANCE))
         body.append(row)
     notes = evidence.notes() + (["n/a: a metric is the same for every method, so its rank correlation is undefined"]
                                 if undefined else [])
@@ -639,8 +650,8 @@ def table_xvii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Tabl
             result = selector_regret(metric[:, 0], metric[:, k], TIE_TOLERANCE)
             tied |= result.selector_tied
             body.append([slot.task, *cells(slot), name,
-                         _label(methods[result.pick]) + (" (tie)" if result.selector_tied else ""),
-                         _label(methods[result.oracle]), f"{100 * metric[result.pick, 0]:.1f}",
+                         short_label(methods[result.pick]) + (" (tie)" if result.selector_tied else ""),
+                         short_label(methods[result.oracle]), f"{100 * metric[result.pick, 0]:.1f}",
                          f"{100 * result.picked_value:.1f}", f"{100 * result.regret + 0.0:.1f}"])
     notes = evidence.notes() + (["(tie): several methods share the top source success; the pick is the tied one "
                                  "with the lowest target (no credit for a lucky order)"] if tied else [])

@@ -129,7 +129,7 @@ def test_strict_replay_heatmap_equals_a_numpy_recomputation(con, episode_rows):
     expected = per_seed_family(episode_rows, set(figures.STRICT_FAMILIES))
     for task in TASKS:
         panel = data[task]
-        assert panel["families"] == figures.STRICT_FAMILIES
+        assert panel["families"] == list(figures.STRICT_FAMILIES)
         assert panel["methods"][:7] == ["vanilla", "smooth", "dr", "pg", "pg+dr", "l1", "energy"]
         assert set(panel["methods"]) == {m["name"] for m in SYNTHETIC_METHODS}
         for i, method in enumerate(panel["methods"]):
@@ -143,7 +143,7 @@ def test_true_dynamics_figure_picks_the_best_non_pg_baseline(con, episode_rows):
     data = figures.true_dynamics_baselines(con, STUDY).data
     expected = per_seed_family(episode_rows, set(figures.TRUE_DYNAMICS_FAMILIES))
     for task in TASKS:
-        assert list(data[task]) == figures.TRUE_DYNAMICS_FAMILIES
+        assert list(data[task]) == list(figures.TRUE_DYNAMICS_FAMILIES)
         for family, panel in data[task].items():
             def seeds(method):
                 return [100 * v[0] for (t, m, _, f), v in expected.items() if (t, m, f) == (task, method, family)]
