@@ -6,7 +6,7 @@ import json
 import sys
 from importlib import resources
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 from rich.console import Console
@@ -108,6 +108,33 @@ def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: 
         raise typer.Exit(1)
 
 
+def existing_ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
+    """The ledger's rows when there is a ledger; a reading command (query, report) never creates one."""
+    has_ledger = ledger_url or (store.paths.is_local and (Path(store.paths.root) / "ledger.sqlite").exists())
+    return open_ledger(store, ledger_url).rows() if has_ledger else []
+
+
+def build_each(registry: dict, wanted: list[str], con, study: str | None) -> tuple[list[tuple[str, Any]], list[str]]:
+    """Each wanted table or figure that the store has the inputs for, and the missing-evidence messages of the rest."""
+    from pgsim.analysis.tables import MissingEvidence
+
+    built, missing = [], []
+    for name in wanted:
+        try:
+            built.append((name, registry[name](con, study)))
+        except MissingEvidence as exc:
+            missing.append(str(exc))
+    return built, missing
+
+
+def report_missing(missing: list[str], produced: int) -> None:
+    """Missing evidence on stderr; exit 1 when nothing at all could be produced."""
+    for message in missing:
+        errors.print(f"missing evidence: {message}", highlight=False, markup=False)
+    if not produced:
+        raise typer.Exit(1)
+
+
 @app.command()
 def validate(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted.")):
     """Check a spec and print its cell counts by kind; nothing runs."""
@@ -198,10 +225,7 @@ def query(sql: str = typer.Argument(..., help="One read-only SQL statement over 
     if output_format not in {"table", "csv", "json"}:
         fail(f"--format {output_format!r}: expected table, csv or json")
     the_store = open_store(store, must_exist=True)
-    # A query reads the ledger if there is one; it never creates one.
-    has_ledger = ledger or (the_store.paths.is_local and (Path(the_store.paths.root) / "ledger.sqlite").exists())
-    ledger_rows = open_ledger(the_store, ledger).rows() if has_ledger else []
-    con = connect(the_store, ledger_rows)
+    con = connect(the_store, existing_ledger_rows(the_store, ledger))
     try:
         result = run_query(con, sql)
     except QueryRefused as exc:
@@ -240,7 +264,7 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
            out: Optional[Path] = typer.Option(None, "--out", help="Write one file per table here (table-VII.md, "
                                               "...) and print the paths, instead of printing the tables.")):
     """Print the paper's tables that the store has the rows for; a table whose inputs are missing says so."""
-    from pgsim.analysis.tables import TABLES, MissingEvidence, store_studies
+    from pgsim.analysis.tables import TABLES, store_studies
     from pgsim.store.duck import connect
 
     if output_format not in ("md", "csv", "tex"):
@@ -258,13 +282,8 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
         if study not in known:
             fail(f"--study {study!r}: the store has no episodes of it; it has {', '.join(known) or 'no studies'} "
                  "(leave out --study for all of them)")
-    printed, missing = 0, []
-    for name in wanted:
-        try:
-            table = TABLES[name](con, study)
-        except MissingEvidence as exc:
-            missing.append(str(exc))
-            continue
+    built, missing = build_each(TABLES, wanted, con, study)
+    for name, table in built:
         text = table.render(output_format)
         if out is None:
             sys.stdout.write(text + "\n\n")
@@ -276,18 +295,8 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
         if output_format == "csv":  # csv holds the rows only; its notes go beside it
             for note in table.notes:
                 errors.print(f"note: Table {name}: {note}", highlight=False, markup=False)
-        printed += 1
     sys.stdout.flush()
-    for message in missing:
-        errors.print(f"missing evidence: {message}", highlight=False, markup=False)
-    if not printed:
-        raise typer.Exit(1)
-
-
-def existing_ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
-    """The ledger's rows when there is a ledger; an analysis command never creates one."""
-    has_ledger = ledger_url or (store.paths.is_local and (Path(store.paths.root) / "ledger.sqlite").exists())
-    return open_ledger(store, ledger_url).rows() if has_ledger else []
+    report_missing(missing, len(built))
 
 
 @app.command()
@@ -322,7 +331,6 @@ def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """Write the paper's figures that the store has the rows for, as PNG and SVG; a figure whose inputs are
     missing says so."""
     from pgsim.analysis.figures import FIGURES
-    from pgsim.analysis.tables import MissingEvidence
     from pgsim.store.duck import connect
 
     wanted = [name.strip() for name in only.split(",")] if only else list(FIGURES)
@@ -331,21 +339,11 @@ def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
         fail(f"--only {only!r}: no figure {', '.join(unknown)}; available: {', '.join(FIGURES)}")
     if out.exists() and not out.is_dir():
         fail(f"--out {str(out)!r} is a file; give a folder for the figures")
-    con = connect(open_store(store, must_exist=True))
-    written, missing = 0, []
-    for name in wanted:
-        try:
-            result = FIGURES[name](con, study)
-        except MissingEvidence as exc:
-            missing.append(str(exc))
-            continue
+    built, missing = build_each(FIGURES, wanted, connect(open_store(store, must_exist=True)), study)
+    for _, result in built:
         for path in result.save(out):
             console.print(str(path), highlight=False, markup=False)
-        written += 1
-    for message in missing:
-        errors.print(f"missing evidence: {message}", highlight=False, markup=False)
-    if not written:
-        raise typer.Exit(1)
+    report_missing(missing, len(built))
 
 
 @app.command()
