@@ -45,6 +45,18 @@ def result_rows(store_root: str | Path, table: str) -> list[tuple]:
     return sorted(rows, key=repr)
 
 
+def run_in_process(spec, store_root) -> tuple[list, dict[str, dict]]:
+    """Every cell of a resolved spec, run in this process in plan order (each replay after its train cell):
+    returns the cells and their manifests by cell id."""
+    from pgsim.schema.cells import expand_cells
+    from pgsim.workers.run import run_cell
+
+    cells, manifests = expand_cells(spec), {}
+    for cell in cells:
+        manifests[cell.cell_id] = run_cell(cell.payload(), str(store_root), {d: manifests[d] for d in cell.deps})
+    return cells, manifests
+
+
 @pytest.fixture(scope="session")
 def ray_cluster():
     import logging

@@ -9,10 +9,9 @@ from pgsim.schema.registry import DEFAULT_VARIANTS, MANISKILL_ENV_DEFAULTS, PHYS
 from pgsim.schema.spec import parse_spec
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv, resolve_sim_backend
 from pgsim.workers.replay import replay_checkpoint
-from pgsim.workers.run import run_cell
 from pgsim.workers.train import Agent
 
-from conftest import result_rows
+from conftest import result_rows, run_in_process
 
 SETTINGS = dict(MANISKILL_ENV_DEFAULTS)
 
@@ -94,9 +93,7 @@ def test_train_and_replay_a_maniskill_cell(tmp_path):
     spec = parse_spec({"study": "ms", "tasks": ["PullCube-v1"], "methods": ["l1"], "seeds": [1], "budgets": [256],
                        "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1},
                        "replay": {"families": ["nominal", "restitution"], "episodes": 2}})
-    manifests = {}
-    for cell in expand_cells(spec):
-        manifests[cell.cell_id] = run_cell(cell.payload(), str(tmp_path), {d: manifests[d] for d in cell.deps})
+    run_in_process(spec, tmp_path)
     rows = [dict(row) for row in result_rows(tmp_path, "episodes")]
     assert len(rows) == 2 + 2 * len(DEFAULT_VARIANTS["restitution"])
     assert {row["variant"] for row in rows} == {"nominal", "restitution_0.5", "restitution_0.9"}
@@ -140,9 +137,7 @@ def test_replay_saves_small_frames_when_asked(tmp_path):
     without = parse_spec({**spec.model_dump(by_alias=True), "replay": {"families": ["nominal"], "episodes": 2}})
     replay_ids = {c.cell_id for c in expand_cells(spec) if c.kind == "replay"}
     assert replay_ids.isdisjoint(c.cell_id for c in expand_cells(without))
-    manifests = {}
-    for cell in expand_cells(spec):
-        manifests[cell.cell_id] = run_cell(cell.payload(), str(tmp_path), {d: manifests[d] for d in cell.deps})
+    run_in_process(spec, tmp_path)
     parts = str(tmp_path / "frames" / "**" / "*.parquet")
     rows = duckdb.connect().execute(f"SELECT episode, step, png FROM read_parquet('{parts}') ORDER BY ALL").fetchall()
     assert [(episode, step) for episode, step, _ in rows] == [(0, 25), (0, 50), (1, 25), (1, 50)]
@@ -155,9 +150,7 @@ def test_any_other_maniskill_task_by_prefix(tmp_path):
                        "budgets": [256], "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2,
                                                  "update_epochs": 1},
                        "replay": {"families": ["nominal"], "episodes": 1}})
-    manifests = {}
-    for cell in expand_cells(spec):
-        manifests[cell.cell_id] = run_cell(cell.payload(), str(tmp_path), {d: manifests[d] for d in cell.deps})
+    run_in_process(spec, tmp_path)
     (row,) = [dict(r) for r in result_rows(tmp_path, "episodes")]
     assert row["length"] == 50 and row["torque_abs"] > 0
     with pytest.raises(Exception, match="does not apply to task 'maniskill:PickCube-v1'"):

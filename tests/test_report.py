@@ -19,12 +19,11 @@ import pytest
 from pgsim.analysis import report as report_module
 from pgsim.analysis.report import build_report, write_report
 from pgsim.analysis.tables import TABLES, MissingEvidence
-from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
-from pgsim.workers.run import run_cell
 
+from conftest import run_in_process
 from test_figures import episode_trace, toy_positions, write_trajectories
 
 CHROMIUM = "/usr/bin/chromium"
@@ -130,9 +129,7 @@ def toy_store(tmp_path_factory):
     folder = tmp_path_factory.mktemp("toy")
     spec_path = folder / "toy.yaml"
     spec_path.write_text(TOY_SPEC)
-    manifests = {}
-    for cell in expand_cells(load_spec(spec_path)):
-        manifests[cell.cell_id] = run_cell(cell.payload(), str(folder / "store"), {d: manifests[d] for d in cell.deps})
+    run_in_process(load_spec(spec_path), folder / "store")
     return folder / "store"
 
 

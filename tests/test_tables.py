@@ -20,14 +20,12 @@ from pgsim.analysis.tables import (FAMILY_LABELS, FAMILY_SHORT_LABELS, PAPER_TAS
                                    table_xii, table_xiv, table_xv, table_xvi, table_xvii, table_xxi)
 from pgsim.analysis.render import tex_escape
 from pgsim.orchestrator.cli import app
-from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.store.duck import connect, run_query
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
-from pgsim.workers.run import run_cell
 
-from conftest import write_spec
+from conftest import run_in_process, write_spec
 
 METHOD = {m["name"]: m for m in SYNTHETIC_METHODS}
 ONE_DECIMAL = 0.05 + 1e-6  # a printed .1f value is within this of the exact one
@@ -39,9 +37,7 @@ TWO_DECIMALS = 0.005 + 1e-6
 def tiny_store(tmp_path_factory):
     folder = tmp_path_factory.mktemp("tables")
     spec = load_spec(write_spec(folder, methods="[vanilla, pg]", seeds="[0, 1, 2]", budgets="[512]"))
-    manifests = {}
-    for cell in expand_cells(spec):
-        manifests[cell.cell_id] = run_cell(cell.payload(), str(folder / "store"), {d: manifests[d] for d in cell.deps})
+    run_in_process(spec, folder / "store")
     return folder / "store"
 
 

@@ -18,15 +18,13 @@ from typer.testing import CliRunner
 from pgsim.analysis.verdict import (CI_WIDTH_THRESHOLD_PP, SEED_SD_THRESHOLD_PP, VerdictError, judge,
                                     render_text)
 from pgsim.orchestrator.cli import app
-from pgsim.schema.cells import expand_cells
 from pgsim.schema.registry import DEFAULT_VARIANTS, METHODS
 from pgsim.schema.spec import load_spec
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
-from pgsim.workers.run import run_cell
 
-from conftest import write_spec
+from conftest import run_in_process, write_spec
 from test_stats import resample_seeds
 
 TASK = "PushCube-v1"
@@ -412,9 +410,7 @@ def toy_store(tmp_path_factory):
     folder = tmp_path_factory.mktemp("verdict toy")
     # 2,048 steps: enough that the toy's success rates are neither all 0 nor all 100 (about 5 s on one core).
     spec = load_spec(write_spec(folder, methods="[vanilla, pg]", seeds="[0, 1, 2]", budgets="[2048]"))
-    manifests = {}
-    for cell in expand_cells(spec):
-        manifests[cell.cell_id] = run_cell(cell.payload(), str(folder / "store"), {d: manifests[d] for d in cell.deps})
+    run_in_process(spec, folder / "store")
     return folder / "store"
 
 

@@ -8,10 +8,9 @@ from pgsim.workers.costs import action_cost
 from pgsim.workers.envs.action_channel import ActionChannel
 from pgsim.workers.envs.point_mass import GOAL_HIGH, GOAL_LOW, PointMass1D
 from pgsim.workers.replay import episode_metrics
-from pgsim.workers.run import run_cell
 from pgsim.workers.train import compute_gae
 
-from conftest import result_rows, write_spec
+from conftest import result_rows, run_in_process, write_spec
 
 
 def gae_reference(rewards, values, dones, next_value, next_done, gamma, lam):
@@ -117,12 +116,7 @@ def test_stable_and_exploit_metrics_from_trajectories():
 
 
 def run_study_in_process(spec_path, store_root):
-    cells = expand_cells(load_spec(spec_path))
-    manifests = {}
-    for cell in cells:
-        inputs = {dep: manifests[dep] for dep in cell.deps}
-        manifests[cell.cell_id] = run_cell(cell.payload(), str(store_root), inputs)
-    return cells, manifests
+    return run_in_process(load_spec(spec_path), store_root)
 
 
 def test_same_cell_ids_give_bit_identical_rows_on_rerun(tmp_path):
@@ -146,9 +140,7 @@ def test_ppo_runs_on_a_plain_gymnasium_env(tmp_path):
     spec = parse_spec({"study": "gym", "tasks": ["gym:Pendulum-v1"], "methods": ["energy"], "seeds": [0],
                        "budgets": [256], "env": {"max_episode_steps": 40},
                        "ppo": {"num_envs": 4, "num_steps": 64, "update_epochs": 1}, "replay": {"episodes": 2}})
-    manifests = {}
-    for cell in expand_cells(spec):
-        manifests[cell.cell_id] = run_cell(cell.payload(), str(tmp_path), {d: manifests[d] for d in cell.deps})
+    run_in_process(spec, tmp_path)
     rows = result_rows(tmp_path, "episodes")
     assert len(rows) == 2 * (1 + 5)  # nominal + five action_shift variants, two episodes each
     row = dict(rows[0])
