@@ -8,7 +8,7 @@ from pgsim.workers.costs import action_cost
 from pgsim.workers.envs.action_channel import ActionChannel
 from pgsim.workers.envs.point_mass import GOAL_HIGH, GOAL_LOW, PointMass1D
 from pgsim.workers.replay import episode_metrics
-from pgsim.workers.train import compute_gae
+from pgsim.workers.train import Agent, compute_gae
 
 from conftest import result_rows, run_in_process, write_spec
 
@@ -44,6 +44,44 @@ def test_gae_hand_computed_single_step():
     advantages, _ = compute_gae(np.array([[1.0]]), np.array([[0.5]]), np.zeros((1, 1)), np.array([2.0]),
                                 np.array([0.0]), 0.9, 0.95)
     assert advantages[0, 0] == pytest.approx(1.0 + 0.9 * 2.0 - 0.5)
+
+
+def test_numpy_policy_and_written_out_gaussian_match_torch():
+    """The rollout's numpy forward passes equal the torch networks, its log-probs equal the update's, and the
+    update's written-out Normal terms equal torch.distributions'."""
+    import torch
+    from torch.distributions.normal import Normal
+
+    torch.manual_seed(3)
+    agent = Agent(35, 8, 64, init_log_std=-0.4)
+    with torch.no_grad():
+        agent.actor_mean[-1].weight.mul_(100.0)  # a non-trivial mean (the init scales the last layer by 0.01)
+        agent.actor_logstd.copy_(torch.linspace(-1.0, 0.5, 8).reshape(1, 8))
+    obs = np.random.default_rng(0).normal(size=(16, 35)).astype(np.float32)
+    policy = agent.numpy_policy()
+    with torch.no_grad():
+        x = torch.as_tensor(obs)
+        torch_mean, torch_value = agent.actor_mean(x).numpy(), agent.critic(x).numpy()[:, 0]
+    assert np.abs(torch_mean).max() > 0.1
+    np.testing.assert_allclose(policy.mean(obs), torch_mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(policy.value(obs), torch_value, rtol=1e-5, atol=1e-6)
+
+    action, log_prob, value = policy.sample(obs, np.random.default_rng(1))
+    np.testing.assert_allclose(value, torch_value, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():
+        terms = agent.gaussian_terms(x, torch.as_tensor(action))
+        reference = Normal(agent.actor_mean(x), agent.actor_logstd.expand(16, 8).exp())
+        np.testing.assert_allclose(terms[0].numpy(), reference.log_prob(torch.as_tensor(action)).sum(1).numpy(),
+                                   rtol=1e-5)
+        np.testing.assert_allclose(terms[1].numpy(), reference.entropy().sum(1).numpy(), rtol=1e-6)
+    np.testing.assert_allclose(log_prob, terms[0].numpy(), rtol=1e-5, atol=1e-5)
+
+    # the noise is N(0, std) per dimension: 4,096 draws of one observation
+    many = np.repeat(obs[:1], 4096, axis=0)
+    draws, _, _ = policy.sample(many, np.random.default_rng(2))
+    std = np.exp(np.linspace(-1.0, 0.5, 8))
+    np.testing.assert_allclose(draws.std(axis=0) / std, 1.0, atol=0.05)
+    assert np.all(np.abs(draws.mean(axis=0) - torch_mean[0]) < 4 * std / np.sqrt(4096))
 
 
 def test_action_costs_hand_computed():

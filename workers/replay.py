@@ -12,7 +12,6 @@ import time
 from typing import Any
 
 import numpy as np
-import torch
 
 from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS, STABLE_WINDOW
 from pgsim.workers.costs import action_cost
@@ -43,15 +42,14 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray, frame_every: int | No
 def _rollout_batch(agent: Agent, env, seeds: np.ndarray, frame_every: int | None,
                    trace: bool = False) -> dict[str, np.ndarray]:
     observation = env.reset(seeds)
+    policy = agent.numpy_policy()
     horizon = env.max_episode_steps
     keys = ("action", "reward", "success", "torque", "joint_velocity", "speed") + (("position", "velocity") if trace else ())
     record: dict[str, list] = {key: [] for key in keys}
     if frame_every:
         record["frames"] = []
     for step in range(horizon):
-        with torch.no_grad():
-            mean = agent.act_deterministic(torch.as_tensor(observation, dtype=torch.float32)).numpy()
-        action = np.clip(mean.astype(np.float64), env.action_low, env.action_high)
+        action = np.clip(policy.mean(observation).astype(np.float64), env.action_low, env.action_high)
         observation, reward, _, _, info = env.step(action)
         record["action"].append(action)
         record["reward"].append(reward)

@@ -16,7 +16,6 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
-from torch.distributions.normal import Normal
 
 from pgsim.workers.costs import action_cost
 from pgsim.workers.envs.action_channel import ActionChannel
@@ -43,18 +42,61 @@ class Agent(nn.Module):
         )
         self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
 
-    def get_value(self, x: torch.Tensor) -> torch.Tensor:
-        return self.critic(x)
-
-    def get_action_and_value(self, x: torch.Tensor, action: torch.Tensor | None = None):
+    def gaussian_terms(self, x: torch.Tensor, action: torch.Tensor):
+        """(log-prob of `action`, entropy, value) with the Normal distribution's formulas written out: the
+        `torch.distributions` object re-validates its arguments on every call, a third of a small minibatch's cost."""
         mean = self.actor_mean(x)
-        probs = Normal(mean, self.actor_logstd.expand_as(mean).exp())
-        if action is None:
-            action = probs.sample()
-        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
+        log_std = self.actor_logstd.expand_as(mean)
+        log_prob = -((action - mean) ** 2) / (2 * torch.exp(2 * log_std)) - log_std - LOG_SQRT_2PI
+        entropy = (0.5 + LOG_SQRT_2PI + log_std).sum(1)
+        return log_prob.sum(1), entropy, self.critic(x)
 
-    def act_deterministic(self, x: torch.Tensor) -> torch.Tensor:
-        return self.actor_mean(x)
+    def numpy_policy(self) -> NumpyPolicy:
+        """A numpy snapshot of the current weights for stepping environments (see NumpyPolicy)."""
+        return NumpyPolicy(self)
+
+
+LOG_SQRT_2PI = 0.5 * float(np.log(2 * np.pi))
+
+
+class NumpyPolicy:
+    """The actor and critic as float32 numpy matrices, for the per-step forward passes of rollouts.
+
+    A rollout evaluates the networks on a handful of observations at a time, where torch's per-operator dispatch
+    costs more than the arithmetic (about 0.45 ms per batch of 16 against 0.14 ms here). Training takes a new
+    snapshot after every update; the update itself (batched, with gradients) stays in torch.
+    """
+
+    def __init__(self, agent: Agent):
+        def layers(sequential: nn.Sequential) -> list[tuple[np.ndarray, np.ndarray]]:
+            return [(module.weight.detach().numpy().T.copy(), module.bias.detach().numpy().copy())
+                    for module in sequential if isinstance(module, nn.Linear)]
+
+        self.actor, self.critic = layers(agent.actor_mean), layers(agent.critic)
+        self.log_std = agent.actor_logstd.detach().numpy().reshape(-1).copy()
+        self.std = np.exp(self.log_std)
+
+    @staticmethod
+    def _forward(net: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+        for weight, bias in net[:-1]:
+            x = np.tanh(x @ weight + bias)
+        weight, bias = net[-1]
+        return x @ weight + bias
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        return self._forward(self.actor, np.asarray(obs, dtype=np.float32))
+
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        return self._forward(self.critic, np.asarray(obs, dtype=np.float32))[:, 0]
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(action, log-prob, value) for a batch of observations; actions drawn from N(mean, std) with `rng`."""
+        obs = np.asarray(obs, dtype=np.float32)
+        mean = self._forward(self.actor, obs)
+        noise = rng.standard_normal(mean.shape, dtype=np.float32)
+        action = mean + self.std * noise
+        log_prob = (-0.5 * noise ** 2 - self.log_std - np.float32(LOG_SQRT_2PI)).sum(1)
+        return action, log_prob, self._forward(self.critic, obs)[:, 0]
 
 
 def compute_gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, next_value: np.ndarray,
@@ -110,8 +152,12 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
     low, high = env.action_low, env.action_high
     gamma = ppo["gamma"]
 
+    rng = np.random.default_rng(seed)  # exploration noise of the rollouts
     agent = Agent(env.obs_dim, env.act_dim, ppo["hidden_size"], ppo["init_log_std"])
-    optimizer = torch.optim.Adam(agent.parameters(), lr=ppo["learning_rate"], eps=1e-5, foreach=True)
+    # fused: one kernel for the whole Adam step (a third of the cost of foreach on these small tensors)
+    parameters = list(agent.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=ppo["learning_rate"], eps=1e-5, fused=True)
+    policy = agent.numpy_policy()
     meta = {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "hidden_size": ppo["hidden_size"]}
 
     obs_buf = np.zeros((num_steps, num_envs, env.obs_dim), dtype=np.float32)
@@ -140,12 +186,11 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
             global_step += num_envs
             obs_buf[step] = next_obs
             done_buf[step] = next_done
-            with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(torch.as_tensor(next_obs, dtype=torch.float32))
-            act_buf[step] = action.numpy()
-            logprob_buf[step] = logprob.numpy()
-            value_buf[step] = value.flatten().numpy()
-            commanded = np.clip(action.numpy().astype(np.float64), low, high)
+            action, logprob, value = policy.sample(next_obs, rng)
+            act_buf[step] = action
+            logprob_buf[step] = logprob
+            value_buf[step] = value
+            commanded = np.clip(action.astype(np.float64), low, high)
             previous_action[first_step] = commanded[first_step]
             cost = action_cost(cost_form, commanded, previous_action)
             next_obs, reward, terminated, truncated, info = env.step(commanded)
@@ -156,9 +201,7 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
             if truncated.any():
                 # ManiSkill's PPO: a time-limit is not a terminal state, so bootstrap the final observation.
                 bootstrap = truncated & ~terminated
-                with torch.no_grad():
-                    final_values = agent.get_value(torch.as_tensor(info["final_obs"], dtype=torch.float32)).flatten()
-                shaped = shaped + gamma * final_values.numpy() * bootstrap
+                shaped = shaped + gamma * policy.value(info["final_obs"]) * bootstrap
             reward_buf[step] = shaped
             previous_action = commanded
             first_step = done.copy()
@@ -170,8 +213,7 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
             next_done = done.astype(np.float32)
 
         # -- GAE ----------------------------------------------------------------------------------------------
-        with torch.no_grad():
-            next_value = agent.get_value(torch.as_tensor(next_obs, dtype=torch.float32)).flatten().numpy()
+        next_value = policy.value(next_obs)
         advantages, returns = compute_gae(reward_buf, value_buf, done_buf, next_value, next_done, gamma,
                                           ppo["gae_lambda"])
 
@@ -181,17 +223,17 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
         b_logprobs = torch.as_tensor(logprob_buf.reshape(-1))
         b_advantages = torch.as_tensor(advantages.reshape(-1), dtype=torch.float32)
         b_returns = torch.as_tensor(returns.reshape(-1), dtype=torch.float32)
-        clip_fractions, approx_kl = [], torch.zeros(())
+        clipped, approx_kl = torch.zeros(()), torch.zeros(())
         for _ in range(ppo["update_epochs"]):
             order = torch.randperm(batch_size)
             for start in range(0, batch_size, minibatch_size):
                 index = order[start:start + minibatch_size]
-                _, new_logprob, entropy, new_value = agent.get_action_and_value(b_obs[index], b_actions[index])
+                new_logprob, entropy, new_value = agent.gaussian_terms(b_obs[index], b_actions[index])
                 log_ratio = new_logprob - b_logprobs[index]
                 ratio = log_ratio.exp()
                 with torch.no_grad():
                     approx_kl = ((ratio - 1) - log_ratio).mean()
-                    clip_fractions.append(((ratio - 1.0).abs() > ppo["clip_coef"]).float().mean().item())
+                    clipped += ((ratio - 1.0).abs() > ppo["clip_coef"]).sum()
                 mb_adv = b_advantages[index]
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
                 pg_loss = torch.max(-mb_adv * ratio,
@@ -201,8 +243,9 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
                 loss = pg_loss - ppo["ent_coef"] * entropy_loss + ppo["vf_coef"] * v_loss
                 optimizer.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), ppo["max_grad_norm"])
+                nn.utils.clip_grad_norm_(parameters, ppo["max_grad_norm"])
                 optimizer.step()
+        policy = agent.numpy_policy()
 
         # -- log ----------------------------------------------------------------------------------------------
         on_iteration({
@@ -211,7 +254,7 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
             "success_rate": float(np.mean(finished_successes)) if finished_successes else None,
             "policy_loss": float(pg_loss.item()), "value_loss": float(v_loss.item()),
             "entropy": float(entropy_loss.item()), "approx_kl": float(approx_kl.item()),
-            "clip_fraction": float(np.mean(clip_fractions)),
+            "clip_fraction": float(clipped.item()) / (ppo["update_epochs"] * batch_size),
             "steps_per_s": batch_size / (time.perf_counter() - started),
         })
 

@@ -41,7 +41,7 @@ def resolve_sim_backend(requested: str) -> str:
 
 def _to_numpy(value) -> np.ndarray:
     if hasattr(value, "detach"):
-        value = value.detach().cpu().numpy()
+        return value.numpy() if value.device.type == "cpu" and not value.requires_grad else value.detach().cpu().numpy()
     return np.asarray(value)
 
 
@@ -192,11 +192,12 @@ class ManiSkillBatchEnv(SlotLoop):
                 speed[index] = np.nan if body is None else float(np.linalg.norm(body.linear_velocity))
                 if entity is not None and goal is not None:
                     distance[index] = float(np.linalg.norm(entity.pose.p[:2] - goal.pose.p[:2]))
-            success[index] = bool(_to_numpy(info["success"]).reshape(-1)[0])
+            # one-element tensors (numpy arrays on other backends): .item() reads them without a conversion
+            success[index] = info["success"].item()
             observation = _to_numpy(observation).reshape(-1)
-            rewards[index] = float(_to_numpy(reward).reshape(-1)[0])
-            terminated[index] = bool(_to_numpy(term).reshape(-1)[0])
-            truncated[index] = bool(_to_numpy(trunc).reshape(-1)[0])
+            rewards[index] = reward.item()
+            terminated[index] = term.item()
+            truncated[index] = trunc.item()
             if self.autoreset and (terminated[index] or truncated[index]):
                 finals[index] = observation
                 observation = self._next_episode(index)
