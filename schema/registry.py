@@ -9,8 +9,8 @@ from __future__ import annotations
 from typing import Any
 
 # Bump when a worker change alters results: it is part of every cell id, so old rows are never mistaken
-# for new ones.
-WORKER_SEMANTICS_VERSION = 1
+# for new ones. 2: rollouts draw their exploration noise from numpy (the cell's seed), not torch's generator.
+WORKER_SEMANTICS_VERSION = 2
 
 COST_FORMS: dict[str, str] = {
     "none": "no action cost",
