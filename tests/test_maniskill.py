@@ -155,3 +155,25 @@ def test_any_other_maniskill_task_by_prefix(tmp_path):
     assert row["length"] == 50 and row["torque_abs"] > 0
     with pytest.raises(Exception, match="does not apply to task 'maniskill:PickCube-v1'"):
         parse_spec({**spec.model_dump(by_alias=True), "replay": {"families": ["true_friction"]}})
+
+
+def test_probe_script_trains_replays_and_refuses_bad_settings():
+    """scripts/probe_ppo.py end to end on a tiny budget: one JSON line with a success rate per budget, the env
+    override applied; invalid PPO settings exit non-zero naming the field."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "probe_ppo.py"
+    done = subprocess.run([sys.executable, str(script), "PushCube-v1", "l1", "0", "--steps", "2048", "--episodes",
+                           "4", "--env", '{"control_mode": "pd_ee_delta_pos"}'], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["env"]["control_mode"] == "pd_ee_delta_pos"
+    assert set(result["success_once"]) == {"1024", "2048"}
+    assert all(0.0 <= value <= 1.0 for value in result["success_once"].values())
+    bad = subprocess.run([sys.executable, str(script), "PushCube-v1", "l1", "0", "--ppo", '{"num_envs": 0}'],
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode != 0 and "num_envs" in bad.stderr
