@@ -43,8 +43,8 @@ class Agent(nn.Module):
         self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
 
     def gaussian_terms(self, x: torch.Tensor, action: torch.Tensor):
-        """(log-prob of `action`, entropy, value) with the Normal distribution's formulas written out: the
-        `torch.distributions` object re-validates its arguments on every call, a third of a small minibatch's cost."""
+        """(log-prob of `action`, entropy, value) with the Normal distribution's formulas written out: building a
+        `torch.distributions.Normal` per minibatch (argument checks included) was ~20% of its forward pass."""
         mean = self.actor_mean(x)
         log_std = self.actor_logstd.expand_as(mean)
         log_prob = -((action - mean) ** 2) / (2 * torch.exp(2 * log_std)) - log_std - LOG_SQRT_2PI
