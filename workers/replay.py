@@ -18,7 +18,7 @@ from pgsim.workers.costs import action_cost
 from pgsim.workers.envs import make_env
 from pgsim.workers.envs.action_channel import ActionChannel
 from pgsim.workers.envs.base import episode_seed
-from pgsim.workers.train import Agent
+from pgsim.workers.train import Agent, NumpyPolicy
 
 
 def rollout_episodes(agent: Agent, env, seeds: np.ndarray, frame_every: int | None = None,
@@ -29,20 +29,20 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray, frame_every: int | No
     dropped, so every episode's outcome depends only on its own seed.
     """
     slots = env.num_envs
+    policy = agent.numpy_policy()  # the weights are frozen: one snapshot serves every batch
     batches = []
     for start in range(0, len(seeds), slots):
         chunk = list(seeds[start:start + slots])
         padding = slots - len(chunk)
         chunk += [int(chunk[-1]) + 1 + i for i in range(padding)]
-        batch = _rollout_batch(agent, env, np.array(chunk), frame_every, trace)
+        batch = _rollout_batch(policy, env, np.array(chunk), frame_every, trace)
         batches.append({key: value[:slots - padding] for key, value in batch.items()})
     return {key: np.concatenate([batch[key] for batch in batches]) for key in batches[0]}
 
 
-def _rollout_batch(agent: Agent, env, seeds: np.ndarray, frame_every: int | None,
+def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, frame_every: int | None,
                    trace: bool = False) -> dict[str, np.ndarray]:
     observation = env.reset(seeds)
-    policy = agent.numpy_policy()
     horizon = env.max_episode_steps
     keys = ("action", "reward", "success", "torque", "joint_velocity", "speed") + (("position", "velocity") if trace else ())
     record: dict[str, list] = {key: [] for key in keys}
