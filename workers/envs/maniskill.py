@@ -41,7 +41,7 @@ def resolve_sim_backend(requested: str) -> str:
 
 def _to_numpy(value) -> np.ndarray:
     if hasattr(value, "detach"):
-        return value.numpy() if value.device.type == "cpu" and not value.requires_grad else value.detach().cpu().numpy()
+        value = value.detach().cpu().numpy()
     return np.asarray(value)
 
 
