@@ -16,12 +16,28 @@ import time
 
 import numpy as np
 
-from pgsim.schema.registry import MANISKILL_ENV_DEFAULTS, METHODS
+from pydantic import ValidationError
+
+from pgsim.schema.registry import METHODS, TASKS, task_info
 from pgsim.schema.spec import EnvConfig, PPOConfig
+from pgsim.workers.envs import make_env
 from pgsim.workers.envs.base import episode_seed
-from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
-from pgsim.workers.replay import rollout_episodes
+from pgsim.workers.replay import episode_metrics, rollout_episodes
 from pgsim.workers.train import load_checkpoint, train_ppo
+
+
+def settings(parser: argparse.ArgumentParser, option: str, text: str, model):
+    """The --ppo / --env JSON validated by the spec's own model; a bad value is one line naming the field."""
+    try:
+        return model(**json.loads(text))
+    except json.JSONDecodeError as exc:
+        parser.error(f"{option}: not a JSON object ({exc.msg} at character {exc.pos})")
+    except TypeError:
+        parser.error(f"{option}: expected a JSON object such as '{{\"num_envs\": 8}}', got {text!r}")
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(part) for part in first["loc"])
+        parser.error(f"{option}: {field}: {first['msg']} (got {first.get('input')!r})")
 
 
 def main() -> None:
@@ -35,21 +51,26 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=60)
     args = parser.parse_args()
 
-    ppo = PPOConfig(**json.loads(args.ppo)).model_dump()
-    env_settings = EnvConfig(**json.loads(args.env)).resolve(MANISKILL_ENV_DEFAULTS)
+    info = task_info(args.task)
+    if info is None:
+        parser.error(f"task {args.task!r}: unknown; expected one of {', '.join(TASKS)} or a gym:/maniskill: id")
+    ppo = settings(parser, "--ppo", args.ppo, PPOConfig).model_dump()
+    env_settings = settings(parser, "--env", args.env, EnvConfig).resolve(info)
     method = {"name": args.method, **METHODS[args.method]}
     budgets = sorted({args.steps // 2, args.steps})
     started = time.perf_counter()
-    env = ManiSkillBatchEnv(args.task, ppo["num_envs"], env_settings, base_seed=args.seed)
+    env = make_env(args.task, env_settings, num_envs=ppo["num_envs"], base_seed=args.seed)
     checkpoints: dict[int, bytes] = {}
     log: list[dict] = []
     train_ppo(env, ppo, method, args.seed, budgets, lambda budget, data: checkpoints.update({budget: data}),
               log.append)
     del env
-    replay_env = ManiSkillBatchEnv(args.task, 4, env_settings, autoreset=False)
+    replay_env = make_env(args.task, env_settings, num_envs=4, autoreset=False)
     seeds = np.array([episode_seed("probe", i) for i in range(args.episodes)])
-    success = {budget: float(rollout_episodes(load_checkpoint(checkpoints[budget]), replay_env, seeds)["success"]
-                             .astype(bool).any(axis=1).mean()) for budget in budgets}
+    success = {}
+    for budget in budgets:
+        trajectory = rollout_episodes(load_checkpoint(checkpoints[budget]), replay_env, seeds)
+        success[budget] = float(episode_metrics(trajectory, method["cost"], None)["success_once"].mean())
     print(json.dumps({"task": args.task, "method": args.method, "seed": args.seed, "ppo": json.loads(args.ppo),
                       "env": env_settings, "success_once": success,
                       "training_success_last_iteration": log[-1]["success_rate"],

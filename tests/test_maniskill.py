@@ -177,3 +177,4 @@ def test_probe_script_trains_replays_and_refuses_bad_settings():
     bad = subprocess.run([sys.executable, str(script), "PushCube-v1", "l1", "0", "--ppo", '{"num_envs": 0}'],
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode != 0 and "num_envs" in bad.stderr
+    assert "--ppo: num_envs: Input should be greater than 0" in bad.stderr and "Traceback" not in bad.stderr
