@@ -10,6 +10,9 @@ import pytest
 
 from pgsim.schema.tables import TIMING_COLUMNS
 
+# Server fixtures that live in their own modules (each also usable as a plain context manager by benchmarks).
+pytest_plugins: list[str] = []
+
 TINY_SPEC = """\
 study: {study}
 tasks: [PointMass1D-v0]
