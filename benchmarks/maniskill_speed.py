@@ -2,7 +2,11 @@
 
 1. PPO training steps/s vs the raw simulator stepping the same batch env with random actions (goal >= 0.85).
 2. Replay episodes/s vs the raw simulator running the same episodes (same seeds, same length) (goal >= 0.9).
-3. Two train cells on the 2-core local Ray cluster: aggregate env steps/s vs one cell alone (goal >= 1.7).
+3. Two train cells on the 2-core local Ray cluster: aggregate env steps/s vs one cell alone (goal >= 1.7). Both
+   sides run the same Ray task in the same (pre-started) worker processes: scene build, one untimed PPO iteration,
+   a file barrier, then the timed steps; reported as steady state and end to end (set-up included), alternating
+   alone and together rounds so load from elsewhere hits both. An earlier version timed the lone cell differently
+   from the pair and printed a ratio of 2.59 on two cores, which no fair measurement can give.
 
 Scene builds happen before each timer starts, on both sides of a ratio, and the process is warmed up first:
 torch imports its compiler stack (~1.6 s) the first time an optimizer is built, a one-off per worker process that
@@ -13,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import tempfile
 import time
 
 import numpy as np
@@ -97,31 +103,77 @@ def compare_replay(task: str, episodes: int, slots: int = 4) -> None:
           f"(same {episodes} seeds, 50 steps) -> ratio {raw_s / replay_s:.2f} (goal >= 0.9)")
 
 
-def compare_two_cells(task: str, steps: int) -> None:
+def wait_at_barrier(folder: str, name: str, parties: int, timeout_s: float = 600.0) -> None:
+    """Mark `name` ready in `folder`, then wait until `parties` cells are ready, so every cell of a round starts its
+    clock within a few milliseconds of the others and the timed windows overlap whole."""
+    open(os.path.join(folder, f"{name}.ready"), "w").close()
+    deadline = time.monotonic() + timeout_s
+    while len([entry for entry in os.listdir(folder) if entry.endswith(".ready")]) < parties:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"barrier {folder}: fewer than {parties} cells ready after {timeout_s:.0f} s")
+        time.sleep(0.005)
+
+
+def timed_cell(task: str, seed: int, steps: int, barrier: str, parties: int) -> dict[str, float]:
+    """One train cell as a Ray task, the same code on both sides of the ratio: scene build and one untimed PPO
+    iteration (the warm-up), the barrier, then `steps` timed steps of a fresh training run on the same envs."""
+    ppo = PPOConfig().model_dump()
+    setup_started = time.time()
+    torch.set_num_threads(ppo["torch_threads"])
+    warm_up()
+    env = ManiSkillBatchEnv(task, ppo["num_envs"], SETTINGS, base_seed=seed)
+    env.reset()
+    train_ppo(env, ppo, METHOD, seed, [ppo["num_envs"] * ppo["num_steps"]], lambda budget, data: None,
+              lambda row: None)
+    wait_at_barrier(barrier, str(seed), parties)
+    started = time.time()
+    train_ppo(env, ppo, METHOD, seed, [steps], lambda budget, data: None, lambda row: None)
+    return {"setup_started": setup_started, "started": started, "finished": time.time()}
+
+
+def run_round(remote, task: str, seeds: list[int], steps: int) -> dict[str, float]:
+    """Run len(seeds) cells at once; aggregate steps/s over the common timed window (steady state) and from
+    submission to the last result (end to end: scene builds and warm-up included, the same work on both sides)."""
     import ray
 
-    ppo = PPOConfig().model_dump()
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as barrier:
+        submitted = time.time()
+        spans = ray.get([remote.remote(task, seed, steps, barrier, len(seeds)) for seed in seeds])
+        returned = time.time()
+    total = steps * len(seeds)
+    window = max(span["finished"] for span in spans) - min(span["started"] for span in spans)
+    return {"steady": total / window, "end_to_end": total / (returned - submitted),
+            "load": max(load_before, os.getloadavg()[0])}
 
-    def one_cell(seed: int, budget: int) -> tuple[float, float]:
-        """Training start and end times (scene builds before the clock, as on the other ratios)."""
-        torch.set_num_threads(ppo["torch_threads"])
-        warm_up()
-        env = ManiSkillBatchEnv(task, ppo["num_envs"], SETTINGS, base_seed=seed)
-        env.reset()
-        started = time.time()
-        train_ppo(env, ppo, METHOD, seed, [budget], lambda budget, data: None, lambda row: None)
-        return started, time.time()
 
-    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(one_cell)
-    ray.get([remote.remote(98, ppo["num_envs"] * ppo["num_steps"]), remote.remote(99, ppo["num_envs"] * ppo["num_steps"])])  # start both workers before timing
-    started, finished = ray.get(remote.remote(0, steps))
-    alone = steps / (finished - started)
-    spans = ray.get([remote.remote(1, steps), remote.remote(2, steps)])
-    together = 2 * steps / (max(end for _, end in spans) - min(start for start, _ in spans))
+def compare_two_cells(task: str, steps: int, rounds: int) -> None:
+    """Both sides are Ray tasks on the same 2-CPU local cluster running `timed_cell`: one cell alone, then two at
+    once, alternated `rounds` times so a change in load from elsewhere on the machine hits both sides."""
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
+             _node_ip_address="127.0.0.1")
+    remote = ray.remote(num_cpus=1)(timed_cell)
+    run_round(remote, task, [98, 99], 1024)  # starts and warms both worker processes; not timed
+    alone, together = [], []
+    for index in range(rounds):
+        alone.append(run_round(remote, task, [2 * index], steps))
+        together.append(run_round(remote, task, [2 * index + 100, 2 * index + 101], steps))
     ray.shutdown()
-    print(f"{task} two cells on the 2-core local cluster: {together:.0f} steps/s aggregate vs {alone:.0f} alone "
-          f"-> ratio {together / alone:.2f} (goal >= 1.7; torch threads 1 per cell)")
+    for index, (one, two) in enumerate(zip(alone, together)):
+        print(f"  round {index + 1}: alone {one['steady']:.0f} steps/s steady, {one['end_to_end']:.0f} end to end "
+              f"(load {one['load']:.1f}); two cells {two['steady']:.0f} steady, {two['end_to_end']:.0f} end to end "
+              f"(load {two['load']:.1f})")
+    for measure, label in (("steady", "steady state, timed after an identical warm-up"),
+                           ("end_to_end", "end to end, scene builds and warm-up included")):
+        alone_rate = float(np.median([one[measure] for one in alone]))
+        together_rate = float(np.median([two[measure] for two in together]))
+        ratio = together_rate / alone_rate
+        suspect = " -- above 2 on 2 cores: load changed between the sides, rerun" if ratio > 2.0 else ""
+        print(f"{task} two cells on the 2-core local cluster ({label}): {together_rate:.0f} steps/s aggregate vs "
+              f"{alone_rate:.0f} alone -> ratio {ratio:.2f} (goal >= 1.7; torch threads 1 per cell; median of "
+              f"{rounds} rounds){suspect}")
 
 
 def main() -> None:
@@ -129,12 +181,13 @@ def main() -> None:
     parser.add_argument("--task", default="PushCube-v1")
     parser.add_argument("--steps", type=int, default=8192)
     parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--rounds", type=int, default=2, help="alone/two-cells rounds, alternated")
     parser.add_argument("--skip-ray", action="store_true")
     args = parser.parse_args()
     compare_training(args.task, args.steps)
     compare_replay(args.task, args.episodes)
     if not args.skip_ray:
-        compare_two_cells(args.task, args.steps)
+        compare_two_cells(args.task, args.steps, args.rounds)
 
 
 if __name__ == "__main__":
