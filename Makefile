@@ -16,6 +16,8 @@ $(STAMP): pyproject.toml
 	scripts/ensure_vulkan.sh $(BIN)/python
 	# The report test opens the HTML bundle in headless Chromium (Debian's package).
 	scripts/ensure_chromium.sh
+	# The ledger tests start a throwaway PostgreSQL on 127.0.0.1 (Debian's postgresql-15 binaries).
+	scripts/ensure_postgres.sh
 	touch $(STAMP)
 
 install: $(STAMP)
