@@ -259,11 +259,49 @@ class EnvConfig(_Strict):
         return {key: getattr(self, key) if getattr(self, key) is not None else task_defaults[key] for key in keys}
 
 
+class KindResources(_Strict):
+    """What one kind of cell (train or replay) asks the scheduler for; unset fields take the study-wide value."""
+
+    num_cpus: float | None = Field(default=None, gt=0)
+    """CPUs declared per cell of this kind."""
+    num_gpus: float | None = Field(default=None, ge=0)
+    """GPUs declared per cell of this kind (ManiSkill's GPU simulation; 0 on CPU clusters)."""
+    memory_gb: float | None = Field(default=None, gt=0)
+    """Memory reserved per cell of this kind, in GiB (Ray's `memory` resource); unset reserves nothing."""
+
+
+CELL_KINDS = ("train", "replay", "noop")
+
+
 class Resources(_Strict):
+    """Resources declared to Ray per cell, study-wide and per kind (`train:` / `replay:` override the top level).
+
+    They change where and how many cells run at once, never their results, so they are not part of any cell id.
+    """
+
     num_cpus: float = Field(default=1.0, gt=0)
     """CPUs declared per cell to the scheduler."""
+    num_gpus: float = Field(default=0.0, ge=0)
+    """GPUs declared per cell."""
+    memory_gb: float | None = Field(default=None, gt=0)
+    """Memory reserved per cell, in GiB; unset reserves nothing."""
     max_retries: int = Field(default=3, ge=0)
     """Times Ray reruns a cell whose worker process died (exceptions in cell code are not retried)."""
+    train: KindResources = Field(default_factory=KindResources)
+    replay: KindResources = Field(default_factory=KindResources)
+
+    def for_kind(self, kind: str) -> dict[str, Any]:
+        """The request of one cell kind as the executors take it: num_cpus, num_gpus, memory (bytes), max_retries."""
+        own = getattr(self, kind) if kind in ("train", "replay") else KindResources()
+        memory_gb = own.memory_gb if own.memory_gb is not None else self.memory_gb
+        return {"num_cpus": own.num_cpus if own.num_cpus is not None else self.num_cpus,
+                "num_gpus": own.num_gpus if own.num_gpus is not None else self.num_gpus,
+                "memory": None if memory_gb is None else int(memory_gb * 2**30),
+                "max_retries": self.max_retries}
+
+    def by_kind(self) -> dict[str, dict[str, Any]]:
+        """Every cell kind's request, keyed by kind (what `run_cells` takes)."""
+        return {kind: self.for_kind(kind) for kind in CELL_KINDS}
 
 
 _STUDY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -407,7 +445,8 @@ def _model_fields() -> dict[str, list[str]]:
     def keys(model: type[BaseModel]) -> list[str]:
         return [info.alias or name for name, info in model.model_fields.items()]
     return {"(top level)": keys(StudySpec), "replay": keys(ReplayConfig), "ppo": keys(PPOConfig),
-            "env": keys(EnvConfig), "resources": keys(Resources)}
+            "env": keys(EnvConfig), "resources": keys(Resources), "resources.train": keys(KindResources),
+            "resources.replay": keys(KindResources)}
 
 
 def parse_spec(data: Any, source: str = "<spec>") -> StudySpec:
@@ -471,3 +510,35 @@ def parse_spec_text(text: str, source: str) -> StudySpec:
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise SpecError([f"{source}: {where}not valid YAML ({problem})"]) from None
     return parse_spec(data, source)
+
+
+def with_resource_overrides(spec: StudySpec, overrides: list[str]) -> StudySpec:
+    """The spec with command-line resource settings applied over `resources:`, each `FIELD=VALUE` or
+    `KIND.FIELD=VALUE` (e.g. `train.num_gpus=1`, `max_retries=5`); a bad one raises SpecError naming it."""
+    if not overrides:
+        return spec
+    data = spec.resources.model_dump()
+    for override in overrides:
+        key, equals, value = override.partition("=")
+        path = key.strip().split(".")
+        if not equals or not all(path) or len(path) > 2:
+            raise SpecError([f"--resource {override!r}: expected FIELD=VALUE or KIND.FIELD=VALUE, e.g. "
+                             "train.num_gpus=1 or replay.memory_gb=2"])
+        try:
+            parsed = yaml.safe_load(value)
+        except yaml.YAMLError:
+            parsed = value
+        target = data
+        if len(path) == 2:
+            if path[0] not in ("train", "replay"):
+                raise SpecError([f"--resource {override!r}: unknown cell kind {path[0]!r}; expected train or replay"])
+            target = data[path[0]]
+        target[path[-1]] = parsed
+    try:
+        resources = Resources.model_validate(data)
+    except ValidationError as exc:
+        fields = _model_fields()
+        located = [{**error, "loc": ("resources", *error["loc"])} for error in exc.errors()]
+        raise SpecError([f"--resource: {_field_path(error['loc'])}: {_describe(error, fields)}"
+                         for error in located]) from None
+    return spec.model_copy(update={"resources": resources})
