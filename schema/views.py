@@ -24,6 +24,11 @@ def parquet_view_sql(view: str, glob: str, schema: pa.Schema) -> str:
             f"hive_partitioning = true, hive_types_autocast = false, union_by_name = true)")
 
 
+def relation_view_sql(view: str, relation: str, schema: pa.Schema) -> str:
+    """A view over a registered relation that already has the schema (an S3 store's Arrow dataset)."""
+    return f"CREATE OR REPLACE VIEW {view} AS SELECT {column_list(schema)} FROM {relation}"
+
+
 def empty_view_sql(view: str, schema: pa.Schema) -> str:
     """The same columns with no rows, for a table no cell has written yet."""
     columns = ", ".join(f'CAST(NULL AS {_DUCKDB_TYPES[f.type]}) AS "{f.name}"' for f in schema)

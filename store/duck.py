@@ -2,15 +2,26 @@
 
 Workers never write DuckDB; it only reads the Parquet parts they committed. The `cells` view comes from the
 ledger (any SQLAlchemy URL), loaded into an in-memory Arrow table, so no DuckDB extension is needed.
+
+A local store is read by DuckDB's own `read_parquet` over a glob. An S3 store is read through Arrow datasets over
+the store's own pyarrow S3FileSystem, registered with the connection: DuckDB's httpfs extension cannot be
+installed here (and would need credentials of its own), while Arrow's filesystem already reads the standard AWS
+environment/config the writers use, streams in C++ with projection and partition pushdown, and needs no
+extension. The dataset is built from one listing of committed `*.parquet` parts (a part still uploading is
+either an unfinished multipart upload or a temporary name, never listed), with the table's schema from
+schema/tables.py and the hive partition values taken from each part's path, so no part is opened to build it.
+DuckDB itself then touches no file at all, and file access is locked the same way for both kinds of store.
 """
 
 from __future__ import annotations
 
 import duckdb
 import pyarrow as pa
+import pyarrow.dataset as ds
 
 from pgsim.schema.tables import LEDGER_COLUMNS, TABLES
-from pgsim.schema.views import AGGREGATE_VIEWS, empty_view_sql, parquet_view_sql, sql_string_literal
+from pgsim.schema.views import (AGGREGATE_VIEWS, empty_view_sql, parquet_view_sql, relation_view_sql,
+                                sql_string_literal)
 from pgsim.store.files import Store
 
 ALLOWED_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
@@ -40,10 +51,15 @@ def connect(store: Store, ledger_rows: list[dict] | None = None, *,
     # it; the cache keeps the footers (checked against each file's modification time) for the connection.
     con.execute("SET parquet_metadata_cache = true")
     for name, (schema, _) in TABLES.items():
-        if store.list_files(store.paths.join(name)):
-            con.execute(parquet_view_sql(name, store.paths.table_glob(name), schema))
+        if store.paths.is_local:
+            has_parts = bool(store.list_files(store.paths.join(name)))
+            sql = parquet_view_sql(name, store.paths.table_glob(name), schema) if has_parts else None
         else:
-            con.execute(empty_view_sql(name, schema))
+            dataset = parts_dataset(store, name)
+            if dataset is not None:
+                con.register(f"_{name}_parts", dataset)
+            sql = relation_view_sql(name, f"_{name}_parts", schema) if dataset is not None else None
+        con.execute(sql or empty_view_sql(name, schema))
     for sql in AGGREGATE_VIEWS.values() if aggregate_views else ():
         con.execute(sql)
     rows = [{key: row.get(key) for key in LEDGER_COLUMNS} for row in (ledger_rows or [])]
@@ -51,9 +67,46 @@ def connect(store: Store, ledger_rows: list[dict] | None = None, *,
     con.execute("CREATE OR REPLACE VIEW cells AS SELECT * FROM _ledger")
     if store.paths.is_local:
         con.execute(f"SET allowed_directories = [{sql_string_literal(store.paths.root + '/')}]")
-        con.execute("SET enable_external_access = false")
+    # An S3 store's rows come through registered Arrow datasets, so DuckDB needs no file at all there.
+    con.execute("SET enable_external_access = false")
     con.execute("SET lock_configuration = true")
     return con
+
+
+def parts_dataset(store: Store, table: str) -> ds.Dataset | None:
+    """The committed parts of `table` as one Arrow dataset over the store's filesystem; None when it has none.
+
+    Each part's partition values come from its hive folders (`study=S/task=T/...`, raw as the writer names them),
+    so building the dataset opens no file; a file outside the table's partition layout is left out.
+    """
+    schema, partition_keys = TABLES[table]
+    folder = store.table_folder(table)
+    paths, partitions = [], []
+    for path in store.table_files(table):
+        expression = partition_expression(path[len(folder) + 1:], schema, partition_keys)
+        if expression is not None:
+            paths.append(path)
+            partitions.append(expression)
+    if not paths:
+        return None
+    return ds.FileSystemDataset.from_paths(paths, schema=schema, format=ds.ParquetFileFormat(),
+                                           filesystem=store.fs, partitions=partitions)
+
+
+def partition_expression(relative_path: str, schema: pa.Schema,
+                         partition_keys: tuple[str, ...]) -> ds.Expression | None:
+    """`study=s/task=t/part-x.parquet` -> (study == 's') & (task == 't'); None unless the folders are exactly the
+    table's partition keys in order."""
+    folders = relative_path.split("/")[:-1]
+    pairs = [folder.split("=", 1) for folder in folders]
+    if len(pairs) != len(partition_keys) or any(len(pair) != 2 for pair in pairs):
+        return None
+    if [key for key, _ in pairs] != list(partition_keys):
+        return None
+    expression = ds.scalar(True)
+    for key, value in pairs:
+        expression = expression & (ds.field(key) == pa.scalar(value).cast(schema.field(key).type))
+    return expression
 
 
 def check_read_only(con: duckdb.DuckDBPyConnection, sql: str) -> None:

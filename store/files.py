@@ -10,32 +10,52 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
+import re
 import uuid
 from typing import Any
+from urllib.parse import urlsplit
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 from pyarrow import fs as pafs
 
 from pgsim.schema.tables import TABLES
-from pgsim.store.paths import StorePaths
+from pgsim.store.paths import CREDENTIALS_HINT, OPTIONS_HINT, StoreError, StorePaths
+
+AWS_ERROR = re.compile(r"AWS Error (\w+)")
+DENIED = ("ACCESS_DENIED", "INVALID_ACCESS_KEY_ID", "SIGNATURE_DOES_NOT_MATCH", "EXPIRED_TOKEN", "INVALID_TOKEN")
+
+
+class ArtifactError(StoreError):
+    """An artifact that is missing or whose bytes no longer match its digest."""
 
 
 class Store:
     def __init__(self, root: str):
         self.paths = StorePaths.at(root)
-        self.fs, _ = self.paths.filesystem()
+        try:
+            self.fs, self._base = self.paths.filesystem()
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise StoreError(f"store {self.paths.root}: {str(exc).splitlines()[0]}") from None
 
     # -- low level -------------------------------------------------------------------------------------------
     def _inner(self, path: str) -> str:
         """Path as the filesystem object wants it (URIs lose their scheme)."""
         if self.paths.is_local:
             return path
-        return self.paths.filesystem()[1] + path[len(self.paths.root):]
+        return self._base + path[len(self.paths.root):]
 
     def write_bytes(self, path: str, data: bytes) -> None:
+        """Write under a temporary name (never *.parquet or *.json), then move it into place.
+
+        On S3 the temporary object appears only once its upload completed (a killed upload leaves an unfinished
+        multipart upload, which no listing shows), and the move is a server-side copy, so readers, which list
+        *.parquet parts and manifests only, see the whole object or nothing. S3 has no directories to create.
+        """
         inner = self._inner(path)
-        self.fs.create_dir(inner.rsplit("/", 1)[0], recursive=True)
+        if self.paths.is_local:
+            self.fs.create_dir(inner.rsplit("/", 1)[0], recursive=True)
         temporary = f"{inner}.tmp-{uuid.uuid4().hex}"
         with self.fs.open_output_stream(temporary) as stream:
             stream.write(data)
@@ -51,6 +71,44 @@ class Store:
     def list_files(self, folder: str) -> list[str]:
         selector = pafs.FileSelector(self._inner(folder), recursive=True, allow_not_found=True)
         return sorted(info.path for info in self.fs.get_file_info(selector) if info.type == pafs.FileType.File)
+
+    def table_files(self, table: str) -> list[str]:
+        """The committed Parquet parts of a table (paths as the filesystem wants them): temporaries excluded."""
+        return [path for path in self.list_files(self.paths.join(table)) if path.endswith(".parquet")]
+
+    def table_folder(self, table: str) -> str:
+        """The folder of a table, as the filesystem wants it (the base of its hive partitions)."""
+        return self._inner(self.paths.join(table))
+
+    # -- access ----------------------------------------------------------------------------------------------
+    def check_access(self, write: bool = False) -> None:
+        """Raise a one-line StoreError unless this store can be listed (and written, with `write`).
+
+        The CLI calls it before any cell runs, so a bucket that does not exist or denies access is one clear
+        error instead of a grid of failed cells. On S3 it asks for the bucket, lists the prefix and, with `write`,
+        puts and deletes a probe object (not *.parquet / *.json, so no reader ever sees it).
+        """
+        if self.paths.is_local:
+            check_local_access(self.paths.root, write)
+            return
+        try:
+            bucket = self.fs.get_file_info(self.paths.bucket)
+            if bucket.type == pafs.FileType.NotFound:
+                raise StoreError(f"store {self.paths.root}: bucket {self.paths.bucket!r} does not exist at "
+                                 f"{s3_endpoint()}; create it, or fix --store or {OPTIONS_HINT}")
+            self.fs.get_file_info(pafs.FileSelector(self._base, recursive=False, allow_not_found=True))
+            if write:
+                probe = f"{self._base}/.pgsim-access-probe-{uuid.uuid4().hex}"
+                with self.fs.open_output_stream(probe) as stream:
+                    stream.write(b"probe")
+                self.fs.delete_file(probe)
+        except OSError as exc:
+            raise access_error(self.paths, exc, write) from None
+
+    def is_empty(self) -> bool:
+        """True when nothing is stored under the root yet (a fresh prefix, or a missing/empty directory)."""
+        selector = pafs.FileSelector(self._base, recursive=False, allow_not_found=True)
+        return not self.fs.get_file_info(selector)
 
     # -- tables ----------------------------------------------------------------------------------------------
     def write_part(self, table_name: str, rows: list[dict[str, Any]], cell_id: str) -> str:
@@ -79,9 +137,14 @@ class Store:
         return digest
 
     def get_artifact(self, digest: str) -> bytes:
-        data = self.read_bytes(self.paths.artifact(digest))
+        """The artifact's bytes, checked against their digest: a changed or missing object is an ArtifactError."""
+        try:
+            data = self.read_bytes(self.paths.artifact(digest))
+        except FileNotFoundError:
+            raise ArtifactError(f"artifact sha256 {digest} is missing from {self.paths.root}") from None
         if hashlib.sha256(data).hexdigest() != digest:
-            raise ValueError(f"artifact {digest} in {self.paths.root} is corrupt: its content hash differs")
+            raise ArtifactError(f"artifact sha256 {digest} in {self.paths.root} is corrupt: its content hash "
+                                f"differs ({hashlib.sha256(data).hexdigest()[:12]}...)")
         return data
 
     # -- manifests and attempts ------------------------------------------------------------------------------
@@ -106,3 +169,41 @@ class Store:
                 with self.fs.open_input_stream(path) as stream:
                     records.append(json.loads(stream.read()))
         return sorted(records, key=lambda record: record.get("started_at", 0))
+
+
+# -- access errors -------------------------------------------------------------------------------------------------
+def s3_endpoint() -> str:
+    """The S3 endpoint clients here use, for error messages (scheme, host and port only)."""
+    url = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    if not url:
+        return "AWS S3"
+    parts = urlsplit(url)
+    return f"{parts.scheme}://{parts.hostname}" + (f":{parts.port}" if parts.port else "")
+
+
+def access_error(paths: StorePaths, exc: OSError, write: bool) -> StoreError:
+    """One line for an S3 failure: denied, unreachable or else; AWS messages carry no secret, but only their
+    error code and first clause are kept."""
+    message = str(exc)
+    code = AWS_ERROR.search(message)
+    code = code.group(1) if code else ""
+    if code in DENIED:
+        need = "read and write" if write else "read"
+        return StoreError(f"store {paths.root}: access denied by {s3_endpoint()} ({code}); give this machine "
+                          f"credentials that may {need} s3://{paths.bucket} in {CREDENTIALS_HINT}")
+    if code == "NETWORK_CONNECTION" or "curlCode" in message:
+        return StoreError(f"store {paths.root}: cannot reach {s3_endpoint()}; check the network and {OPTIONS_HINT}")
+    first = message.splitlines()[0].split(";")[0] if message else type(exc).__name__
+    return StoreError(f"store {paths.root}: {first}")
+
+
+def check_local_access(root: str, write: bool) -> None:
+    if os.path.exists(root) and not os.path.isdir(root):
+        raise StoreError(f"store {root!r} is a file, not a directory")
+    if write:
+        try:
+            os.makedirs(root, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"store {root!r} cannot be created ({exc.strerror}); choose a writable folder") from None
+        if not os.access(root, os.W_OK | os.X_OK):
+            raise StoreError(f"store {root!r} is not writable; choose a writable folder")

@@ -4,13 +4,49 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from pyarrow import fs as pafs
+
+# Where pgsim takes what an S3 URI must not carry: the standard AWS environment/config of each node.
+CREDENTIALS_HINT = ("the AWS environment/config (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, AWS_PROFILE or an "
+                    "instance role)")
+OPTIONS_HINT = "the AWS environment/config (AWS_ENDPOINT_URL, AWS_DEFAULT_REGION)"
+CREDENTIAL_WORDS = ("access_key", "secret", "session_token", "token", "password", "credential")
+
+
+class StoreError(ValueError):
+    """A store that cannot be used as named: one line naming the store and the fix, never a secret."""
+
+
+def _parse_object_store_uri(uri: str) -> str:
+    """`s3://bucket/prefix` with no trailing slash; anything else a URI could carry is refused, without echoing it.
+
+    The URI names a place only: credentials, endpoint and region come from the AWS environment/config that every
+    node of a cluster has (as with instance roles), so the URI can be stored, logged and shown safely.
+    """
+    parts = urlsplit(uri)
+    if parts.scheme != "s3":
+        raise StoreError(f"store {parts.scheme}://...: unsupported scheme; a store is a local directory or "
+                         "s3://bucket/prefix")
+    bucket = parts.netloc.rsplit("@", 1)[-1]
+    shown = f"s3://{bucket}{parts.path}".rstrip("/")
+    query_keys = [item.split("=", 1)[0].lower() for item in parts.query.split("&") if item]
+    if "@" in parts.netloc or any(word in key for key in query_keys for word in CREDENTIAL_WORDS):
+        raise StoreError(f"store {shown}: the URI carries credentials; pass just {shown} and put them in "
+                         f"{CREDENTIALS_HINT}")
+    if parts.query or parts.fragment:
+        options = ", ".join(query_keys) or "#fragment"
+        raise StoreError(f"store {shown}: the URI carries options ({options}); pass just {shown} and set them in "
+                         f"{OPTIONS_HINT}")
+    if not bucket or ":" in bucket:
+        raise StoreError(f"store {shown}: expected s3://bucket/prefix (an endpoint goes in AWS_ENDPOINT_URL)")
+    return shown
 
 
 @dataclass(frozen=True)
 class StorePaths:
-    """Layout of a store (all relative to `root`, a local directory or a pyarrow.fs URI such as s3://bucket/x).
+    """Layout of a store (all relative to `root`, a local directory or s3://bucket/prefix).
 
     episodes/study=S/task=T/family=F/part-<cell_id>.parquet   one part per replay cell
     train_log/study=S/task=T/part-<cell_id>.parquet           one part per train cell
@@ -18,7 +54,7 @@ class StorePaths:
     manifests/<cell_id>.json                                  written last: the cell is committed
     attempts/<cell_id>/<attempt>.json                         one file per attempt (host, pid, start)
     studies/<study>.yaml                                      the spec text each run was given
-    ledger.sqlite                                             the default ledger
+    ledger.sqlite                                             the default ledger (local stores only)
     """
 
     root: str
@@ -27,18 +63,29 @@ class StorePaths:
     def at(cls, root: str | Path) -> StorePaths:
         root = str(root)
         if "://" not in root:
-            root = str(Path(root).expanduser().resolve())
-        return cls(root.rstrip("/"))
+            return cls(str(Path(root).expanduser().resolve()).rstrip("/") or "/")
+        return cls(_parse_object_store_uri(root))
 
     @property
     def is_local(self) -> bool:
         return "://" not in self.root
 
+    @property
+    def bucket(self) -> str:
+        """The S3 bucket of an object-store root ('' for a local store)."""
+        return "" if self.is_local else self.root.split("://", 1)[1].split("/", 1)[0]
+
     def filesystem(self) -> tuple[pafs.FileSystem, str]:
-        """The pyarrow filesystem and the root path inside it."""
+        """The pyarrow filesystem and the root path inside it.
+
+        For S3, `from_uri` of the bucket: it reads the standard AWS environment and config (AWS_ENDPOINT_URL
+        included, which the plain S3FileSystem constructor ignores) and, with a region configured, makes no request.
+        The prefix is appended as is (a key may hold spaces or quotes, which a URI may not).
+        """
         if self.is_local:
             return pafs.LocalFileSystem(), self.root
-        return pafs.FileSystem.from_uri(self.root)
+        filesystem, _ = pafs.FileSystem.from_uri(f"s3://{self.bucket}")
+        return filesystem, self.root.split("://", 1)[1]
 
     def join(self, *parts: str) -> str:
         return "/".join([self.root, *parts])
@@ -63,7 +110,13 @@ class StorePaths:
         return self.join("studies", f"{study}.yaml")
 
     @property
-    def ledger_url(self) -> str:
+    def ledger_path(self) -> Path:
+        """The default ledger's SQLite file; an object store has none (SQLite needs a local file with locks)."""
         if not self.is_local:
-            raise ValueError(f"store {self.root} is not a local directory: pass --ledger URL for the ledger")
-        return f"sqlite:///{self.root}/ledger.sqlite"
+            raise StoreError(f"store {self.root} is not a local directory, so it holds no ledger: pass --ledger URL "
+                             "(e.g. postgresql://user@host/db, or sqlite:////path/ledger.sqlite on the driver's disk)")
+        return Path(self.root) / "ledger.sqlite"
+
+    @property
+    def ledger_url(self) -> str:
+        return f"sqlite:///{self.ledger_path}"
