@@ -10,10 +10,23 @@ from __future__ import annotations
 import os
 import socket
 import time
+import traceback
 from typing import Any
 
 from pgsim.schema.registry import task_info
-from pgsim.store.files import Store
+from pgsim.store.files import ArtifactError, Store
+
+
+class CellError(RuntimeError):
+    """A cell failure whose message is the whole story, on one line (which cell, what is wrong, what to do):
+    executors record the message alone, not a traceback through pgsim's code."""
+
+
+def describe_failure(exc: BaseException) -> str:
+    """What the ledger records for a failed cell: a CellError's line, any other exception's traceback."""
+    if isinstance(exc, CellError):
+        return str(exc)
+    return "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
 
 
 def worker_name() -> str:
@@ -66,7 +79,6 @@ def _train(payload: dict[str, Any], store: Store) -> dict[str, Any]:
 
 def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> dict[str, Any]:
     from pgsim.workers.replay import replay_checkpoint
-    from pgsim.workers.train import load_checkpoint
 
     identity = payload["identity"]
     train_manifest = inputs.get(identity["train_cell_id"]) or store.read_manifest(identity["train_cell_id"])
@@ -74,7 +86,7 @@ def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> d
         raise RuntimeError(f"replay cell {payload['cell_id']}: train cell {identity['train_cell_id']} has no "
                            f"committed manifest in {store.paths.root}")
     digest = train_manifest["checkpoints"][str(identity["budget"])]
-    agent = load_checkpoint(store.get_artifact(digest))
+    agent = _frozen_policy(store, digest, payload["cell_id"], identity["train_cell_id"])
     # The toy steps episodes as numpy arrays, so wide batches are free; a ManiSkill slot is a whole simulator that
     # is stepped in a loop, so a few slots suffice and each extra one costs a scene build.
     max_slots = 4 if task_info(payload["labels"]["task"])["kind"] == "maniskill" else 64
@@ -89,6 +101,33 @@ def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> d
         parts.append(store.write_part("trajectories", trajectory_rows, payload["cell_id"]))
     return {"checkpoint": digest, "parts": parts, "rows": len(rows), "frames": len(frame_rows),
             "trajectories": len(trajectory_rows)}
+
+
+def _frozen_policy(store: Store, digest: str, cell_id: str, train_cell_id: str):
+    """The checkpoint a replay evaluates, or a one-line CellError: its bytes must match the digest its train cell
+    recorded, and they must load as plain weights (torch.load(weights_only=True) runs no pickled code)."""
+    from pgsim.workers.train import load_checkpoint
+
+    try:
+        data = store.get_artifact(digest)
+    except ArtifactError as exc:
+        raise CellError(f"replay cell {cell_id}: checkpoint of train cell {train_cell_id} not loaded: {exc}; "
+                        "it changed after it was written: restore it, or rerun the study into a fresh store") from None
+    try:
+        return load_checkpoint(data)
+    except Exception as exc:  # noqa: BLE001 - whatever the bytes are, they are not a checkpoint this code wrote
+        raise CellError(f"replay cell {cell_id}: checkpoint sha256 {digest} of train cell {train_cell_id} is not "
+                        f"a plain weights file: torch.load(weights_only=True) refused it ({_first_reason(exc)})"
+                        ) from None
+
+
+def _first_reason(exc: Exception) -> str:
+    """The line of torch's refusal that says what was refused (its advice to load untrusted files is left out)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    for line in lines:
+        if "WeightsUnpickler error:" in line:
+            return line.split("WeightsUnpickler error:", 1)[1].strip()
+    return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
 
 
 def _noop(payload: dict[str, Any]) -> dict[str, Any]:
