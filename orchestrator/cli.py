@@ -1,4 +1,4 @@
-"""`pgsim` command line: validate, run, status, resume, query, tables, report, figures."""
+"""`pgsim` command line: validate, run, submit, jobs, logs, status, resume, query, tables, report, figures."""
 
 from __future__ import annotations
 
@@ -14,10 +14,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pgsim.orchestrator.driver import run_cells
-from pgsim.orchestrator.executors import make_executor
+from pgsim.orchestrator.executors import ExecutorError, make_executor
 from pgsim.orchestrator.ledger import Ledger, LedgerError, sqlite_url
 from pgsim.schema.cells import count_by_kind, expand_cells
-from pgsim.schema.spec import SpecError, StudySpec, load_spec, parse_spec_text
+from pgsim.schema.spec import SpecError, StudySpec, load_spec, parse_spec_text, with_resource_overrides
 from pgsim.store.files import Store
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -27,6 +27,11 @@ errors = Console(stderr=True, soft_wrap=True)
 
 STORE_HELP = "Store directory (created if missing)."
 LEDGER_HELP = "Ledger database URL (default: SQLite file inside the store)."
+ADDRESS_HELP = ("Join this Ray cluster: auto, HOST:PORT (the head's GCS) or ray://HOST:10001. Without it a private "
+                "local cluster is started, bound to 127.0.0.1.")
+RESOURCE_HELP = ("Resource per cell over the spec's resources:, as FIELD=VALUE or KIND.FIELD=VALUE (kinds train, "
+                 "replay; fields num_cpus, num_gpus, memory_gb, max_retries); repeatable.")
+DASHBOARD_HELP = "The Ray dashboard serving the Jobs API, e.g. http://HEAD:8265."
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -63,9 +68,9 @@ def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) 
         fail(str(exc))
 
 
-def load(spec_path: Path) -> StudySpec:
+def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudySpec:
     try:
-        return load_spec(spec_path)
+        return with_resource_overrides(load_spec(spec_path), resource_overrides or [])
     except SpecError as exc:
         for line in exc.lines:
             errors.print(line, highlight=False, markup=False, soft_wrap=True)
@@ -74,11 +79,24 @@ def load(spec_path: Path) -> StudySpec:
 
 def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: Ledger, executor_kind: str,
             address: str | None, num_cpus: int, show_progress: bool) -> None:
+    from pgsim.store.paths import StoreError
+
     cells = expand_cells(spec)
-    ledger.record_study(spec.study, spec_text, source)
+    try:
+        store.check_access(write=True)  # a missing bucket or a denied write fails here, not in every cell
+        ledger.record_study(spec.study, spec_text, source)
+    except (StoreError, LedgerError) as exc:
+        fail(str(exc))
     store.write_bytes(store.paths.study_spec(spec.study), spec_text.encode())
-    executor = make_executor(executor_kind, store.paths.root, address=address, num_cpus=num_cpus)
-    resources_ = spec.resources.model_dump()
+    resources_ = spec.resources.by_kind()
+    executor = None
+    try:
+        executor = make_executor(executor_kind, store.paths.root, address=address, num_cpus=num_cpus)
+        executor.check_resources({kind: resources_[kind] for kind in count_by_kind(cells)})
+    except ExecutorError as exc:
+        if executor is not None:
+            executor.close()
+        fail(str(exc))
     try:
         if show_progress:
             with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -150,13 +168,14 @@ def validate(spec: Path = typer.Argument(None, help="Study spec (YAML); the pack
 def run(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted."),
         store: str = typer.Option(..., "--store", help=STORE_HELP),
         ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-        address: Optional[str] = typer.Option(None, "--address", help="Join this Ray cluster (e.g. auto, ray://h:10001)."),
+        address: Optional[str] = typer.Option(None, "--address", help=ADDRESS_HELP),
         num_cpus: int = typer.Option(2, "--num-cpus", help="CPUs of the local Ray cluster."),
         executor: str = typer.Option("ray", "--executor", help="ray, or inprocess to debug cells one by one."),
+        resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
         progress: bool = typer.Option(True, "--progress/--no-progress")):
     """Run every cell of SPEC that the store does not have yet."""
     spec_path = spec or default_spec_path()
-    study = load(spec_path)
+    study = load(spec_path, resource)
     the_store = open_store(store)
     execute(study, spec_path.read_text(), str(spec_path), the_store, open_ledger(the_store, ledger), executor,
             address, num_cpus, progress)
@@ -166,9 +185,10 @@ def run(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged 
 def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
            ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
            study: Optional[str] = typer.Option(None, "--study", help="Study to resume (default: the latest run)."),
-           address: Optional[str] = typer.Option(None, "--address"),
+           address: Optional[str] = typer.Option(None, "--address", help=ADDRESS_HELP),
            num_cpus: int = typer.Option(2, "--num-cpus"),
            executor: str = typer.Option("ray", "--executor"),
+           resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
            progress: bool = typer.Option(True, "--progress/--no-progress")):
     """Rerun the failed and missing cells of the spec this store recorded."""
     the_store = open_store(store, must_exist=True)
@@ -181,6 +201,10 @@ def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
         spec = parse_spec_text(record.spec_text, record.spec_source)
     except SpecError as exc:
         fail(f"the spec recorded for study {record.name!r} no longer validates: {exc.lines[0]}")
+    try:
+        spec = with_resource_overrides(spec, resource)
+    except SpecError as exc:
+        fail(exc.lines[0])
     execute(spec, record.spec_text, record.spec_source, the_store, the_ledger, executor, address, num_cpus, progress)
 
 
@@ -376,6 +400,78 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
     else:
         console.print(render_text(result), highlight=False, markup=False)
     raise typer.Exit(result.exit_code)
+
+
+@app.command()
+def submit(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted."),
+           address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
+           store: str = typer.Option(..., "--store", help="Store every node reaches, e.g. s3://bucket/prefix."),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP)):
+    """Submit the study's driver to a Ray cluster as a Ray Job; prints the job id. Resubmitting is idempotent:
+    the job skips what the store already has."""
+    from pgsim.orchestrator.jobs import JobsError, submit_study
+
+    spec_path = spec or default_spec_path()
+    study = load(spec_path, resource)
+    try:
+        job = submit_study(address, study.study, spec_path.read_text(), store, ledger, resource)
+    except JobsError as exc:
+        fail(str(exc))
+    console.print(f"submitted {study.study} as Ray job {job.job_id}", highlight=False)
+    console.print(f"  follow it:  pgsim logs {job.job_id} --address {address} --follow", highlight=False)
+    console.print(f"  all jobs:   pgsim jobs --address {address}", highlight=False)
+    console.print(f"  its cells:  pgsim status --store {store}" + (f" --ledger {ledger}" if ledger else ""),
+                  highlight=False, markup=False)
+
+
+@app.command()
+def jobs(address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
+         output_format: str = typer.Option("table", "--format", help="table or json")):
+    """The cluster's Ray Jobs, newest first: id, status, study, start, end."""
+    import time as clock
+
+    from pgsim.orchestrator.jobs import JobsError, list_jobs
+
+    if output_format not in {"table", "json"}:
+        fail(f"--format {output_format!r}: expected table or json")
+    try:
+        rows = list_jobs(address)
+    except JobsError as exc:
+        fail(str(exc))
+    if output_format == "json":
+        sys.stdout.write(json.dumps(rows) + "\n")
+        return
+    table = Table(title=f"Ray jobs at {address}")
+    for column in ("job", "status", "study", "started", "ended"):
+        table.add_column(column)
+
+    def when(epoch):
+        return clock.strftime("%Y-%m-%d %H:%M:%S", clock.localtime(epoch)) if epoch else ""
+
+    for row in rows:
+        table.add_row(row["job_id"], row["status"], row["study"], when(row["start"]), when(row["end"]))
+    console.print(table)
+
+
+@app.command()
+def logs(job_id: str = typer.Argument(..., help="The job id `pgsim submit` printed."),
+         address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
+         follow: bool = typer.Option(False, "--follow", "-f", help="Keep printing until the job ends.")):
+    """A Ray Job's driver output; exit 0 if it succeeded or is still running, 1 if it failed or was stopped."""
+    from pgsim.orchestrator.jobs import JobsError, job_logs
+
+    def write(text: str) -> None:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+
+    try:
+        final = job_logs(address, job_id, follow, write)
+    except JobsError as exc:
+        fail(str(exc))
+    if final in ("FAILED", "STOPPED"):
+        errors.print(f"job {job_id}: {final}", highlight=False, markup=False)
+        raise typer.Exit(1)
 
 
 def main() -> None:

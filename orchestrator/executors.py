@@ -1,22 +1,40 @@
 """Executors run cells; the driver knows nothing else about them (submitit's core/backend split).
 
-`RayExecutor` is the real backend: each cell is a Ray task with declared CPUs; Ray reruns a task whose worker
-process died (`max_retries`) but not one whose code raised (`retry_exceptions=False`), so a bug fails its cell
-once, with its traceback. `InProcessExecutor` runs the same cells one by one in this process, for pdb and tests.
+Every executor has the shape of `Executor`: `submit` a cell with its kind's resources, `wait` for some to finish,
+`close`. `RayExecutor` is the real backend: each cell is a Ray task with declared CPUs, GPUs and memory; Ray reruns
+a task whose worker process died (`max_retries`) but not one whose code raised (`retry_exceptions=False`), so a
+bug fails its cell once, with its traceback. `InProcessExecutor` runs the same cells one by one in this process,
+for pdb and tests.
+
+Where the Ray cluster comes from (`RayExecutor(address=...)`):
+- no address: a private local cluster of this process alone (`ray.init(address="local")`, so a cluster started
+  with `ray start` on the same machine is never joined by accident), every port bound to 127.0.0.1;
+- `auto`: the cluster `ray start` runs on this machine (or `RAY_ADDRESS`);
+- `HOST:PORT`: that cluster's GCS; `ray://HOST:PORT`: through Ray Client.
+Every address is checked before a cell is submitted: unreachable, or no node able to hold a cell's request, is one
+`ExecutorError` line, not a hang.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import re
-import traceback
+import socket
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Hashable, Protocol
 
-from pgsim.workers.run import run_cell
-
+from pgsim.workers.run import describe_failure, run_cell
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
+CONNECT_TIMEOUT_S = 5.0
+# Ray picks the node's IP from the route to the outside and binds its servers to it; with this set, the node IP of
+# a local cluster is 127.0.0.1 and gcs_server, raylet, the agents and every worker listen on loopback only.
+_LOOPBACK_ONLY = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+class ExecutorError(RuntimeError):
+    """A cluster that cannot run the grid: unreachable, or no node can hold a cell's resource request."""
 
 
 @dataclass
@@ -26,6 +44,24 @@ class Outcome:
     error: str | None = None
 
 
+class Executor(Protocol):
+    """What the driver needs from a backend."""
+
+    name: str
+
+    def check_resources(self, requests: dict[str, dict[str, Any]]) -> None:
+        """Raise ExecutorError if some kind's request (num_cpus, num_gpus, memory) fits no node."""
+
+    def submit(self, payload: dict, inputs: dict, resources: dict) -> Hashable:
+        """Start one cell; `inputs` maps each dependency's id to its manifest; returns a handle for `wait`."""
+
+    def wait(self, handles: list, timeout: float) -> list[tuple[Hashable, Outcome]]:
+        """Those of `handles` that finished within `timeout` seconds (at least one if any can finish)."""
+
+    def close(self) -> None:
+        """Release what the executor started (a local cluster)."""
+
+
 class InProcessExecutor:
     name = "inprocess"
 
@@ -33,6 +69,9 @@ class InProcessExecutor:
         self.store_root = store_root
         self._queue: dict[int, tuple[dict, dict]] = {}
         self._next = 0
+
+    def check_resources(self, requests: dict[str, dict[str, Any]]) -> None:
+        pass  # cells run here, one at a time, whatever they declare
 
     def submit(self, payload: dict, inputs: dict, resources: dict) -> int:
         self._next += 1
@@ -46,8 +85,8 @@ class InProcessExecutor:
         payload, inputs = self._queue.pop(handle)
         try:
             return [(handle, Outcome(True, manifest=run_cell(payload, self.store_root, inputs)))]
-        except Exception:  # noqa: BLE001 - a failing cell is recorded, the grid goes on
-            return [(handle, Outcome(False, error=traceback.format_exc()))]
+        except Exception as exc:  # noqa: BLE001 - a failing cell is recorded, the grid goes on
+            return [(handle, Outcome(False, error=describe_failure(exc)))]
 
     def close(self) -> None:
         pass
@@ -58,8 +97,82 @@ def _remote_run_cell(payload: dict, store_root: str, inputs: dict) -> dict:
     # Ray's wrapped and colored rendering of it.
     try:
         return {"manifest": run_cell(payload, store_root, inputs)}
-    except Exception:  # noqa: BLE001
-        return {"error": traceback.format_exc()}
+    except Exception as exc:  # noqa: BLE001
+        return {"error": describe_failure(exc)}
+
+
+def _host_port(text: str) -> tuple[str, int] | None:
+    host, colon, port = text.rpartition(":")
+    if not colon or not host or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def check_reachable(address: str, what: str = "--address") -> None:
+    """One TCP connect to HOST:PORT, bounded in time, so a wrong address fails in seconds with one line."""
+    target = _host_port(address.removeprefix("ray://"))
+    if target is None:
+        raise ExecutorError(f"{what} {address!r}: expected auto, HOST:PORT (the head's GCS port, e.g. "
+                            "127.0.0.1:6379) or ray://HOST:10001")
+    try:
+        with socket.create_connection(target, timeout=CONNECT_TIMEOUT_S):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise ExecutorError(f"{what} {address}: no Ray cluster answers there ({reason}); start one with "
+                            "`ray start --head` or check the host and port") from None
+
+
+def start_local_ray(num_cpus: int | None) -> None:
+    """A private Ray cluster for this process, every port on 127.0.0.1, no dashboard."""
+    import ray
+    from ray._private import ray_constants
+
+    os.environ[_LOOPBACK_ONLY] = "0"  # inherited by gcs_server, raylet and the workers this starts
+    ray_constants.ENABLE_RAY_CLUSTER = False  # ray read the variable at import, which may have been earlier
+    ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, logging_level=logging.WARNING,
+             log_to_driver=False)
+
+
+def connect_ray(address: str) -> None:
+    """Join an existing cluster: `auto`, `HOST:PORT` or `ray://HOST:PORT`; ExecutorError when that fails."""
+    import ray
+
+    if address.startswith(("http://", "https://")):
+        raise ExecutorError(f"--address {address}: that is a dashboard (Jobs API) address; `pgsim run` joins a "
+                            "cluster by its GCS address (HOST:6379, auto or ray://HOST:10001), `pgsim submit` "
+                            "takes the dashboard's")
+    if address != "auto":
+        check_reachable(address)
+    try:
+        ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        first = _ANSI.sub("", str(exc)).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ExecutorError(f"--address {address}: cannot join the Ray cluster ({first})") from None
+
+
+def _describe_request(request: dict[str, Any]) -> str:
+    parts = [f"num_cpus={request['num_cpus']:g}"]
+    if request.get("num_gpus"):
+        parts.append(f"num_gpus={request['num_gpus']:g}")
+    if request.get("memory"):
+        parts.append(f"memory_gb={request['memory'] / 2**30:g}")
+    return ", ".join(parts)
+
+
+def _fits(request: dict[str, Any], node: dict[str, float]) -> bool:
+    return (node.get("CPU", 0) >= request["num_cpus"] and node.get("GPU", 0) >= (request.get("num_gpus") or 0)
+            and node.get("memory", 0) >= (request.get("memory") or 0))
+
+
+def check_requests_fit(requests: dict[str, dict[str, Any]], nodes: list[dict[str, float]], where: str) -> None:
+    """ExecutorError naming the first kind whose request no node can hold, with what the nodes have."""
+    for kind, request in requests.items():
+        if not any(_fits(request, node) for node in nodes):
+            have = "; ".join(f"CPU {node.get('CPU', 0):g}, GPU {node.get('GPU', 0):g}, memory "
+                             f"{node.get('memory', 0) / 2**30:.1f} GiB" for node in nodes) or "no alive nodes"
+            raise ExecutorError(f"resources.{kind}: {_describe_request(request)} fits no node of {where} "
+                                f"({have}); lower it in the spec's resources: or with --resource {kind}.FIELD=VALUE")
 
 
 class RayExecutor:
@@ -70,20 +183,29 @@ class RayExecutor:
 
         self.ray = ray
         self.store_root = store_root
+        self.address = address
         self.started_cluster = False
         if not ray.is_initialized():
             if address:
-                ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
+                connect_ray(address)
             else:
-                # The local two-core cluster; no dashboard, so nothing listens beyond this machine.
-                ray.init(num_cpus=num_cpus, include_dashboard=False, logging_level=logging.WARNING,
-                         log_to_driver=False)
+                start_local_ray(num_cpus)
                 self.started_cluster = True
         self._remote = ray.remote(_remote_run_cell)
 
+    def check_resources(self, requests: dict[str, dict[str, Any]]) -> None:
+        nodes = [node["Resources"] for node in self.ray.nodes() if node.get("Alive")]
+        where = f"the Ray cluster at {self.address}" if self.address else "the local Ray cluster"
+        check_requests_fit(requests, nodes, where)
+
     def submit(self, payload: dict, inputs: dict, resources: dict):
-        return self._remote.options(num_cpus=resources["num_cpus"], max_retries=resources["max_retries"],
-                                    retry_exceptions=False).remote(payload, self.store_root, inputs)
+        options = {"num_cpus": resources["num_cpus"], "max_retries": resources["max_retries"],
+                   "retry_exceptions": False}
+        if resources.get("num_gpus"):
+            options["num_gpus"] = resources["num_gpus"]
+        if resources.get("memory"):
+            options["memory"] = resources["memory"]
+        return self._remote.options(**options).remote(payload, self.store_root, inputs)
 
     def wait(self, handles: list, timeout: float) -> list[tuple[Any, Outcome]]:
         if not handles:
@@ -105,9 +227,11 @@ class RayExecutor:
             self.ray.shutdown()
 
 
-def make_executor(kind: str, store_root: str, address: str | None = None, num_cpus: int | None = 2):
+def make_executor(kind: str, store_root: str, address: str | None = None, num_cpus: int | None = 2) -> Executor:
     if kind == "ray":
         return RayExecutor(store_root, address=address, num_cpus=num_cpus)
     if kind == "inprocess":
+        if address:
+            raise ExecutorError("--executor inprocess runs cells in this process; it takes no --address")
         return InProcessExecutor(store_root)
-    raise ValueError(f"unknown executor {kind!r}; expected ray or inprocess")
+    raise ExecutorError(f"--executor {kind!r}: expected ray or inprocess")

@@ -1,0 +1,109 @@
+"""`pgsim run` against clusters as a user meets them: the private local cluster, wrong addresses, requests no node
+can hold. Real Ray, real subprocesses."""
+
+import ipaddress
+import socket
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+
+from conftest import write_spec
+
+PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
+
+
+def pgsim(*args, timeout=300, env=None):
+    return subprocess.run(PGSIM + [str(a) for a in args], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def is_loopback(host: str) -> bool:
+    address = ipaddress.ip_address(host.split("%")[0])
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        address = address.ipv4_mapped
+    return address.is_loopback
+
+
+def listening_sockets(root_pid: int) -> list[tuple[str, int, str]]:
+    """(host, port, process name) of every TCP socket listening in the process tree under root_pid."""
+    try:
+        root = psutil.Process(root_pid)
+        tree = {root.pid: root, **{child.pid: child for child in root.children(recursive=True)}}
+    except psutil.NoSuchProcess:
+        return []
+    found = []
+    for connection in psutil.net_connections(kind="tcp"):
+        if connection.status == psutil.CONN_LISTEN and connection.pid in tree:
+            try:
+                name = tree[connection.pid].name()
+            except psutil.NoSuchProcess:
+                continue
+            found.append((connection.laddr.ip, connection.laddr.port, name))
+    return found
+
+
+def closed_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@pytest.mark.timeout(240)
+def test_local_mode_listens_on_loopback_only(tmp_path):
+    spec = write_spec(tmp_path, methods="[vanilla, pg]", seeds="[0]", budgets="[8192]")
+    driver = subprocess.Popen(PGSIM + ["run", str(spec), "--store", str(tmp_path / "store"), "--no-progress"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    seen: dict[tuple[str, int], str] = {}
+    try:
+        while driver.poll() is None:
+            for host, port, name in listening_sockets(driver.pid):
+                seen[(host, port)] = name
+            time.sleep(0.2)
+        output = driver.stdout.read()
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    assert driver.returncode == 0, output
+    names = set(seen.values())
+    # the cluster's own servers were seen, so the check below covered them
+    assert {"gcs_server", "raylet"} <= names, names
+    outside = {address: name for address, name in seen.items() if not is_loopback(address[0])}
+    assert not outside, f"listening beyond 127.0.0.1: {outside}"
+
+
+def test_is_loopback_tells_the_addresses_apart():
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("::ffff:127.0.0.1")
+    assert not is_loopback("0.0.0.0") and not is_loopback("::") and not is_loopback("192.0.2.2")
+
+
+@pytest.mark.parametrize("address, expected", [
+    (f"127.0.0.1:{closed_port()}", "no Ray cluster answers there"),
+    (f"ray://127.0.0.1:{closed_port()}", "no Ray cluster answers there"),
+    ("http://127.0.0.1:8265", "that is a dashboard (Jobs API) address"),
+    ("not-an-address", "expected auto, HOST:PORT"),
+])
+def test_a_wrong_address_is_one_line_and_exit_2_before_anything_runs(tmp_path, address, expected):
+    spec = write_spec(tmp_path)
+    started = time.time()
+    out = pgsim("run", spec, "--store", tmp_path / "store", "--address", address, "--no-progress", timeout=60)
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    assert expected in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "Traceback" not in out.stderr
+    assert time.time() - started < 30
+    assert not list((tmp_path / "store").glob("manifests/*.json"))
+
+
+def test_a_request_no_node_can_hold_is_refused_before_any_cell(tmp_path):
+    spec = write_spec(tmp_path)
+    out = pgsim("run", spec, "--store", tmp_path / "store", "--resource", "train.num_gpus=1", "--no-progress",
+                timeout=120)
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    line = out.stderr.strip()
+    assert "resources.train: num_cpus=1, num_gpus=1 fits no node of the local Ray cluster" in line, line
+    assert len(line.splitlines()) == 1
+    assert not list((tmp_path / "store").glob("manifests/*.json"))
+    assert not list((tmp_path / "store").glob("attempts/*"))
+    bad = pgsim("run", spec, "--store", tmp_path / "store", "--resource", "replay.gpus=1", timeout=60)
+    assert bad.returncode == 2 and "--resource: resources.replay.gpus: unknown key 'gpus'" in bad.stderr, bad.stderr
