@@ -128,10 +128,20 @@ def start_local_ray(num_cpus: int | None) -> None:
     import ray
     from ray._private import ray_constants
 
-    os.environ[_LOOPBACK_ONLY] = "0"  # inherited by gcs_server, raylet and the workers this starts
+    # Set only while the cluster starts: gcs_server and raylet inherit it (and the raylet passes it to every worker
+    # it spawns), while processes this one starts later, such as `ray start` nodes of another cluster, do not.
+    saved_variable, saved_constant = os.environ.get(_LOOPBACK_ONLY), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[_LOOPBACK_ONLY] = "0"
     ray_constants.ENABLE_RAY_CLUSTER = False  # ray read the variable at import, which may have been earlier
-    ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, logging_level=logging.WARNING,
-             log_to_driver=False)
+    try:
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, logging_level=logging.WARNING,
+                 log_to_driver=False)
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = saved_constant
+        if saved_variable is None:
+            os.environ.pop(_LOOPBACK_ONLY, None)
+        else:
+            os.environ[_LOOPBACK_ONLY] = saved_variable
 
 
 def connect_ray(address: str) -> None:

@@ -62,11 +62,11 @@ def run_in_process(spec, store_root) -> tuple[list, dict[str, dict]]:
 
 @pytest.fixture(scope="session")
 def ray_cluster():
-    import logging
-
     import ray
 
-    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+    from pgsim.orchestrator.executors import start_local_ray
+
+    start_local_ray(num_cpus=2)  # the same private loopback-only cluster `pgsim run` starts
     yield ray
     ray.shutdown()
 
