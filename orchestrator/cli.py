@@ -19,6 +19,7 @@ from pgsim.orchestrator.ledger import Ledger, LedgerError, sqlite_url
 from pgsim.schema.cells import count_by_kind, expand_cells
 from pgsim.schema.spec import SpecError, StudySpec, load_spec, parse_spec_text, with_resource_overrides
 from pgsim.store.files import Store
+from pgsim.store.paths import StoreError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Run the falsification checklist for simulator-RL safety claims.")
@@ -43,28 +44,35 @@ def default_spec_path() -> Path:
     return Path(str(resources.files("pgsim.dags") / "toy.yaml"))
 
 
-def open_store(store_dir: str, must_exist: bool = False) -> Store:
-    path = Path(store_dir).expanduser()
-    if "://" not in store_dir:
-        if must_exist and not path.is_dir():
+def open_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
+    """The store at a directory or s3://bucket/prefix, checked before anything runs (one line and exit 2 if not):
+    reading commands need it to exist (`must_exist`); `writable` (default: when it need not exist yet, as for
+    `run`) also checks that cells can write to it (Store.check_access(write=True): one probe object on S3)."""
+    writable = not must_exist if writable is None else writable
+    try:
+        the_store = Store(store_dir)
+        root = the_store.paths.root
+        if the_store.paths.is_local and must_exist and not Path(root).is_dir():
             fail(f"store {store_dir!r} does not exist; run `pgsim run SPEC --store {store_dir}` first")
-        if path.exists() and not path.is_dir():
-            fail(f"store {store_dir!r} is a file, not a directory")
-        path.mkdir(parents=True, exist_ok=True)
-    return Store(store_dir)
+        the_store.check_access(write=writable)
+        if must_exist and not the_store.paths.is_local and the_store.is_empty():
+            fail(f"store {root} holds nothing yet; run `pgsim run SPEC --store {root} --ledger URL` first")
+    except StoreError as exc:
+        fail(str(exc))
+    return the_store
 
 
 def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) -> Ledger:
+    """The ledger at --ledger URL, else the store's own SQLite file (StorePaths.ledger_path); an S3 store has
+    none (SQLite needs a local file with working locks), so there --ledger is required, with a one-line error."""
     try:
         if ledger_url:
             return Ledger(ledger_url)
-        if not store.paths.is_local:
-            fail("a store that is not a local directory needs --ledger URL")
-        path = Path(store.paths.root) / "ledger.sqlite"
+        path = store.paths.ledger_path
         if must_exist and not path.exists():
             fail(f"no ledger in {store.paths.root} (pass --ledger URL if the run used another database)")
         return Ledger(sqlite_url(path))
-    except LedgerError as exc:
+    except (LedgerError, StoreError) as exc:
         fail(str(exc))
 
 
@@ -127,9 +135,23 @@ def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: 
 
 
 def existing_ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
-    """The ledger's rows when there is a ledger; a reading command (query, report) never creates one."""
-    has_ledger = ledger_url or (store.paths.is_local and (Path(store.paths.root) / "ledger.sqlite").exists())
-    return open_ledger(store, ledger_url).rows() if has_ledger else []
+    """The ledger's rows when there is a ledger; a reading command (query, report) never creates one. Without
+    --ledger an S3 store reads as having no ledger (its `cells` view is empty), as a local store without one does."""
+    if ledger_url:
+        return open_ledger(store, ledger_url).rows()
+    if store.paths.is_local and store.paths.ledger_path.exists():
+        return open_ledger(store, None).rows()
+    return []
+
+
+def store_views(store: Store, ledger_rows: list[dict] | None = None, *, aggregate_views: bool = True):
+    """DuckDB over the store's views (store.duck.connect), or a one-line error when the store cannot be listed."""
+    from pgsim.store.duck import connect
+
+    try:
+        return connect(store, ledger_rows, aggregate_views=aggregate_views)
+    except (StoreError, OSError) as exc:
+        fail(f"store {store.paths.root}: cannot read its parts ({str(exc).splitlines()[0]})")
 
 
 def build_each(registry: dict, wanted: list[str], con, study: str | None) -> tuple[list[tuple[str, Any]], list[str]]:
@@ -244,12 +266,12 @@ def query(sql: str = typer.Argument(..., help="One read-only SQL statement over 
           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
           output_format: str = typer.Option("table", "--format", help="table, csv or json")):
     """Run read-only SQL over the store (DuckDB)."""
-    from pgsim.store.duck import QueryRefused, connect, run_query
+    from pgsim.store.duck import QueryRefused, run_query
 
     if output_format not in {"table", "csv", "json"}:
         fail(f"--format {output_format!r}: expected table, csv or json")
     the_store = open_store(store, must_exist=True)
-    con = connect(the_store, existing_ledger_rows(the_store, ledger))
+    con = store_views(the_store, existing_ledger_rows(the_store, ledger))
     try:
         result = run_query(con, sql)
     except QueryRefused as exc:
@@ -289,7 +311,6 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
                                               "...) and print the paths, instead of printing the tables.")):
     """Print the paper's tables that the store has the rows for; a table whose inputs are missing says so."""
     from pgsim.analysis.tables import TABLES, store_studies
-    from pgsim.store.duck import connect
 
     if output_format not in ("md", "csv", "tex"):
         fail(f"--format {output_format!r}: expected md, csv or tex")
@@ -300,7 +321,7 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
     if out is not None and out.exists() and not out.is_dir():
         fail(f"--out {str(out)!r} is a file; give a folder for the table files")
     the_store = open_store(store, must_exist=True)
-    con = connect(the_store, aggregate_views=False)  # the tables materialize the aggregates once themselves
+    con = store_views(the_store, aggregate_views=False)  # the tables materialize the aggregates once themselves
     if study is not None:
         known = store_studies(con)
         if study not in known:
@@ -338,6 +359,8 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
         path, bundle = write_report(the_store, out, study, existing_ledger_rows(the_store, ledger))
     except UnknownStudy as exc:
         fail(str(exc))
+    except (StoreError, OSError) as exc:  # the store went away mid-read (S3 errors carry no secrets)
+        fail(f"store {the_store.paths.root}: {str(exc).splitlines()[0]}")
     for item, message in bundle.missing:
         errors.print(f"missing evidence: {item}: {message}", highlight=False, markup=False)
     for item, message in bundle.errors:
@@ -355,7 +378,6 @@ def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """Write the paper's figures that the store has the rows for, as PNG and SVG; a figure whose inputs are
     missing says so."""
     from pgsim.analysis.figures import FIGURES
-    from pgsim.store.duck import connect
 
     wanted = [name.strip() for name in only.split(",")] if only else list(FIGURES)
     unknown = [name for name in wanted if name not in FIGURES]
@@ -363,7 +385,7 @@ def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
         fail(f"--only {only!r}: no figure {', '.join(unknown)}; available: {', '.join(FIGURES)}")
     if out.exists() and not out.is_dir():
         fail(f"--out {str(out)!r} is a file; give a folder for the figures")
-    built, missing = build_each(FIGURES, wanted, connect(open_store(store, must_exist=True)), study)
+    built, missing = build_each(FIGURES, wanted, store_views(open_store(store, must_exist=True)), study)
     for _, result in built:
         for path in result.save(out):
             console.print(str(path), highlight=False, markup=False)
@@ -385,11 +407,10 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """The falsification checklist as a gate: exit 0 if the method beats every cheap-control baseline on every
     task (paired-seed bootstrap CIs of shifted and worst-shift success above zero), 1 if not."""
     from pgsim.analysis.verdict import VerdictError, judge, render_text
-    from pgsim.store.duck import connect
 
     if output_format not in {"text", "json"}:
         fail(f"--format {output_format!r}: expected text or json")
-    con = connect(open_store(store, must_exist=True))
+    con = store_views(open_store(store, must_exist=True))
     names = baselines.split(",") if baselines is not None else None
     try:
         result = judge(con, method, names, study=study, budget=budget, seed=seed)
