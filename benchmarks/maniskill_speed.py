@@ -126,9 +126,11 @@ def timed_cell(task: str, seed: int, steps: int, barrier: str, parties: int) -> 
     train_ppo(env, ppo, METHOD, seed, [ppo["num_envs"] * ppo["num_steps"]], lambda budget, data: None,
               lambda row: None)
     wait_at_barrier(barrier, str(seed), parties)
-    started = time.time()
+    started, cpu_started = time.time(), time.process_time()
     train_ppo(env, ppo, METHOD, seed, [steps], lambda budget, data: None, lambda row: None)
-    return {"setup_started": setup_started, "started": started, "finished": time.time()}
+    finished = time.time()
+    return {"setup_started": setup_started, "started": started, "finished": finished,
+            "cores": (time.process_time() - cpu_started) / (finished - started)}
 
 
 def run_round(remote, task: str, seeds: list[int], steps: int) -> dict[str, float]:
@@ -144,7 +146,7 @@ def run_round(remote, task: str, seeds: list[int], steps: int) -> dict[str, floa
     total = steps * len(seeds)
     window = max(span["finished"] for span in spans) - min(span["started"] for span in spans)
     return {"steady": total / window, "end_to_end": total / (returned - submitted),
-            "load": max(load_before, os.getloadavg()[0])}
+            "cores": float(np.mean([span["cores"] for span in spans])), "load": max(load_before, os.getloadavg()[0])}
 
 
 def compare_two_cells(task: str, steps: int, rounds: int) -> None:
@@ -163,8 +165,8 @@ def compare_two_cells(task: str, steps: int, rounds: int) -> None:
     ray.shutdown()
     for index, (one, two) in enumerate(zip(alone, together)):
         print(f"  round {index + 1}: alone {one['steady']:.0f} steps/s steady, {one['end_to_end']:.0f} end to end "
-              f"(load {one['load']:.1f}); two cells {two['steady']:.0f} steady, {two['end_to_end']:.0f} end to end "
-              f"(load {two['load']:.1f})")
+              f"({one['cores']:.2f} cores busy, load {one['load']:.1f}); two cells {two['steady']:.0f} steady, "
+              f"{two['end_to_end']:.0f} end to end ({two['cores']:.2f} cores busy per cell, load {two['load']:.1f})")
     for measure, label in (("steady", "steady state, timed after an identical warm-up"),
                            ("end_to_end", "end to end, scene builds and warm-up included")):
         alone_rate = float(np.median([one[measure] for one in alone]))
