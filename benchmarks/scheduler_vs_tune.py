@@ -5,7 +5,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import tempfile
 import time
@@ -14,7 +13,8 @@ import ray
 from ray import tune
 
 from pgsim.orchestrator.driver import run_cells
-from pgsim.orchestrator.executors import RayExecutor
+from pgsim.orchestrator.executors import RayExecutor, start_local_ray
+from pgsim.schema.spec import Resources
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.cells import noop_cell
 from pgsim.store.files import Store
@@ -31,13 +31,13 @@ def main() -> None:
                         help="stop Tune after this long and rate it on the trials it finished")
     args = parser.parse_args()
     os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")
-    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+    start_local_ray(num_cpus=2)  # the cluster `pgsim run` starts; Tune runs on the same one
     with tempfile.TemporaryDirectory() as folder:
         store = Store(os.path.join(folder, "store"))
         ledger = Ledger(sqlite_url(os.path.join(folder, "store", "ledger.sqlite")))
         cells = [noop_cell(i, study="bench") for i in range(args.cells)]
         started = time.perf_counter()
-        summary = run_cells(cells, store, ledger, RayExecutor(store.paths.root), {"num_cpus": 1, "max_retries": 3})
+        summary = run_cells(cells, store, ledger, RayExecutor(store.paths.root), Resources().by_kind())
         pgsim_s = time.perf_counter() - started
         assert summary.done == args.cells and ledger.counts() == {"done": args.cells}
 

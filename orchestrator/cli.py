@@ -465,7 +465,7 @@ def jobs(address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
         return
     table = Table(title=f"Ray jobs at {address}")
     for column in ("job", "status", "study", "started", "ended"):
-        table.add_column(column)
+        table.add_column(column, overflow="fold")
 
     def when(epoch):
         return clock.strftime("%Y-%m-%d %H:%M:%S", clock.localtime(epoch)) if epoch else ""

@@ -39,8 +39,11 @@ def dashboard_client(address: str):
     if not address.startswith(("http://", "https://")):
         raise JobsError(f"--address {address!r}: expected the dashboard's URL, e.g. http://HEAD:8265 (the Jobs API "
                         "is served there; `pgsim run --address HOST:6379` joins a cluster directly)")
+    import logging
+
     from ray.job_submission import JobSubmissionClient
 
+    logging.getLogger("ray").setLevel(logging.WARNING)  # the SDK logs each package upload at INFO on stderr
     try:
         return JobSubmissionClient(address)
     except Exception as exc:  # noqa: BLE001 - ConnectionError, requests' errors, version mismatches

@@ -107,3 +107,33 @@ def test_a_request_no_node_can_hold_is_refused_before_any_cell(tmp_path):
     assert not list((tmp_path / "store").glob("attempts/*"))
     bad = pgsim("run", spec, "--store", tmp_path / "store", "--resource", "replay.gpus=1", timeout=60)
     assert bad.returncode == 2 and "--resource: resources.replay.gpus: unknown key 'gpus'" in bad.stderr, bad.stderr
+
+
+def _attempt_windows(store, cells) -> list[tuple[float, float]]:
+    """(start, end) of each cell's one attempt, from the attempt records and the manifests' finish times."""
+    windows = []
+    for cell in cells:
+        (attempt,) = store.attempts(cell.cell_id)
+        windows.append((attempt["started_at"], attempt["started_at"] + cell.identity["sleep_s"]))
+    return sorted(windows)
+
+
+@pytest.mark.parametrize("num_cpus, overlap", [(1.0, True), (2.0, False)])
+def test_declared_cpus_reach_ray(ray_cluster, tmp_path, num_cpus, overlap):
+    """On the 2-CPU session cluster, two 1.5 s cells declaring 1 CPU each run side by side; declaring 2 CPUs
+    each, one waits for the other."""
+    from pgsim.orchestrator.driver import run_cells
+    from pgsim.orchestrator.executors import RayExecutor
+    from pgsim.orchestrator.ledger import Ledger, sqlite_url
+    from pgsim.schema.cells import noop_cell
+    from pgsim.schema.spec import Resources
+    from pgsim.store.files import Store
+
+    store = Store(str(tmp_path))
+    cells = [noop_cell(i, sleep_s=1.5, study=f"cpus{num_cpus}") for i in range(2)]
+    resources = Resources(num_cpus=num_cpus).by_kind()
+    summary = run_cells(cells, store, Ledger(sqlite_url(tmp_path / "ledger.sqlite")), RayExecutor(str(tmp_path)),
+                        resources)
+    assert summary.ok
+    (first_start, first_end), (second_start, _) = _attempt_windows(store, cells)
+    assert (second_start < first_end) is overlap, (first_start, first_end, second_start)
