@@ -1,26 +1,39 @@
-"""The ledger: one row per cell (status, attempts, error, worker, timings), in any SQLAlchemy database.
+"""The ledger: one row per cell (status, attempts, error, worker, timings) and its claim, in any SQLAlchemy database.
 
-Only the driver writes it, in batches, inside transactions. SQLite (the default, inside the store) runs in WAL
-mode so `pgsim status` can read while a run writes.
+SQLite (the default, inside the store) runs in WAL mode so `pgsim status` can read while a run writes; PostgreSQL
+(or any server database) lets drivers on several machines share one study. Drivers write in batches, inside
+transactions; several drivers may work one study at once, and claims (see `claim`) keep them off each other's
+cells. Every database error reaches the user as one `LedgerError` line naming the URL with its password hidden.
 """
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
 import json
+import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
-from sqlalchemy import create_engine, event, func, select, update
+from sqlalchemy import create_engine, delete, event, func, insert, select, text, update
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.exc import ArgumentError, NoSuchModuleError, OperationalError
+from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModuleError
 from sqlalchemy.orm import Session
 
-from pgsim.schema.cells import Cell
-from pgsim.schema.ledger_models import Base, CellRecord, StudyRecord
+from pgsim.schema.cells import Cell, expand_cells
+from pgsim.schema.ledger_models import Base, CellRecord, ClaimRecord, StudyRecord
+from pgsim.schema.spec import SpecError, parse_spec_text
 from pgsim.schema.tables import LEDGER_COLUMNS
 
 CHUNK = 500  # ids per IN (...) clause: well under SQLite's variable limit
+CONNECT_TIMEOUT_S = 5  # a server that is down or unreachable is reported in seconds, not after TCP's minutes
+RETRIES = 5  # of a transaction that lost a deadlock or its connection
+SCHEMA_LOCK_KEY = 0x70677369  # "pgsi": the advisory lock that serializes creating the ledger's tables
+TRANSIENT_SQLSTATES = {"40001", "40P01", "55P03"}  # serialization failure, deadlock detected, lock not available
+T = TypeVar("T")
 
 
 class LedgerError(RuntimeError):
@@ -31,21 +44,90 @@ def sqlite_url(path: str | Path) -> URL:
     return URL.create("sqlite", database=str(path))
 
 
+@dataclass(frozen=True)
+class CellResult:
+    """What the driver records about one cell that finished, failed, or cannot run."""
+
+    cell_id: str
+    status: str  # "done" | "failed"
+    attempts: int
+    error: str | None = None
+    worker: str | None = None
+    started_at: float | None = None
+    finished_at: float | None = None
+    manifest: dict[str, Any] | None = None
+
+    @classmethod
+    def done(cls, cell_id: str, manifest: dict[str, Any], attempts: int, worker: str | None = None) -> CellResult:
+        return cls(cell_id, "done", max(attempts, 1), None, manifest.get("worker", worker),
+                   manifest.get("started_at"), manifest.get("finished_at"), manifest)
+
+    @classmethod
+    def blocked(cls, cell_id: str, failed_dep: str) -> CellResult:
+        return cls(cell_id, "failed", 0, f"not run: it depends on cell {failed_dep}, which failed")
+
+    def values(self) -> dict[str, Any]:
+        """The `cells` columns this result sets."""
+        wall_s = self.finished_at - self.started_at if self.started_at and self.finished_at else None
+        manifest = None if self.manifest is None else json.dumps(self.manifest, sort_keys=True)
+        return {"status": self.status, "attempts": self.attempts, "error": self.error, "worker": self.worker,
+                "started_at": self.started_at, "finished_at": self.finished_at, "wall_s": wall_s,
+                "manifest": manifest}
+
+
+@dataclass
+class Claimed:
+    """What `claim` found for the cells asked for: every cell asked for is in exactly one of the four."""
+
+    won: list[str] = field(default_factory=list)
+    """Now held by this driver: run them."""
+    taken_over: set[str] = field(default_factory=set)
+    """The subset of `won` whose claim had expired under another driver: it may have committed them before dying."""
+    finished: dict[str, CellRecord] = field(default_factory=dict)
+    """Recorded by another driver since this run began (done, or failed); detached records."""
+    held: list[str] = field(default_factory=list)
+    """Under another live driver's claim: wait for them."""
+    spare: list[str] = field(default_factory=list)
+    """Free, but beyond the limit asked for."""
+
+
+def study_digest(spec_text: str, source: str) -> str:
+    """What makes two specs the same study: the ids of their cells (comments, key order and resources do not
+    count; anything that changes results does)."""
+    ids = sorted(cell.cell_id for cell in expand_cells(parse_spec_text(spec_text, source)))
+    return hashlib.sha256("\n".join(ids).encode()).hexdigest()
+
+
+def _resolve_url(url: str | URL) -> URL:
+    try:
+        resolved = make_url(url) if isinstance(url, str) else url
+    except ArgumentError:
+        raise LedgerError(f"--ledger {url!r} is not a database URL (expected e.g. sqlite:///path/ledger.sqlite "
+                          "or postgresql://user@host/db)") from None
+    if resolved.drivername == "postgres":  # the spelling of Heroku and libpq; SQLAlchemy knows only postgresql
+        resolved = resolved.set(drivername="postgresql")
+    if resolved.drivername == "postgresql" and importlib.util.find_spec("psycopg2") is None:
+        resolved = resolved.set(drivername="postgresql+psycopg")  # SQLAlchemy's default driver is psycopg2
+    return resolved
+
+
 class Ledger:
-    def __init__(self, url: str | URL):
-        try:
-            self.url = make_url(url) if isinstance(url, str) else url
-        except ArgumentError:
-            raise LedgerError(f"--ledger {url!r} is not a database URL (expected e.g. sqlite:///path/ledger.sqlite "
-                              "or postgresql://user@host/db)") from None
-        if self.url.get_backend_name() == "sqlite" and self.url.database not in (None, "", ":memory:"):
+    def __init__(self, url: str | URL, connect_timeout_s: int = CONNECT_TIMEOUT_S):
+        self.url = _resolve_url(url)
+        self.shown_url = self.url.render_as_string(hide_password=True)
+        self._claims_lock = threading.Lock()  # a driver's heartbeat thread and its loop never lock rows together
+        backend = self.url.get_backend_name()
+        if backend == "sqlite" and self.url.database not in (None, "", ":memory:"):
             Path(self.url.database).parent.mkdir(parents=True, exist_ok=True)
+        options: dict[str, Any] = {}
+        if backend == "postgresql":
+            options = {"connect_args": {"connect_timeout": connect_timeout_s}, "pool_pre_ping": True}
         try:
-            self.engine = create_engine(self.url)
+            self.engine = create_engine(self.url, **options)
         except (ArgumentError, NoSuchModuleError, ImportError) as exc:
-            raise LedgerError(f"--ledger {self.url.render_as_string(hide_password=True)!r}: cannot use this "
-                              f"database ({exc}); expected e.g. sqlite:///path/ledger.sqlite") from None
-        if self.url.get_backend_name() == "sqlite":
+            raise LedgerError(f"--ledger {self.shown_url!r}: cannot use this database ({self._scrub(exc)}); "
+                              "expected e.g. sqlite:///path/ledger.sqlite or postgresql://user@host/db") from None
+        if backend == "sqlite":
             @event.listens_for(self.engine, "connect")
             def _sqlite_pragmas(connection, _record):
                 cursor = connection.cursor()
@@ -54,90 +136,258 @@ class Ledger:
                 cursor.execute("PRAGMA busy_timeout=30000")
                 cursor.close()
         try:
-            Base.metadata.create_all(self.engine)
-        except OperationalError as exc:
-            raise LedgerError(f"cannot open the ledger {self.url.render_as_string(hide_password=True)}: "
-                              f"{str(exc.orig)}") from None
+            self._create_tables()
+        except DBAPIError as exc:
+            raise LedgerError(f"cannot open the ledger {self.shown_url}: {self._first_line(exc)}; check that its "
+                              "server runs and accepts this URL's host, port, user, password and database, or "
+                              "pass another --ledger URL") from None
+
+    def _create_tables(self) -> None:
+        """Create missing tables; drivers starting at once on a new database must not race to create them."""
+        for attempt in range(3):
+            try:
+                with self.engine.begin() as connection:
+                    if self.engine.dialect.name == "postgresql":  # held until commit; other drivers wait here
+                        connection.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": SCHEMA_LOCK_KEY})
+                    Base.metadata.create_all(connection)
+                return
+            except DBAPIError as exc:  # SQLite has no such lock: the loser of the race finds the tables made
+                if "already exists" not in str(exc.orig) or attempt == 2:
+                    raise
+
+    # -- plumbing --------------------------------------------------------------------------------------------
+    def _scrub(self, message: Any) -> str:
+        message = str(message)
+        return message.replace(self.url.password, "***") if self.url.password else message
+
+    def _first_line(self, exc: DBAPIError) -> str:
+        lines = str(exc.orig).strip().splitlines() or [type(exc.orig).__name__]
+        return self._scrub(lines[0].strip())
+
+    def _transaction(self, work: Callable[[Session], T]) -> T:
+        """Run `work(session)` in one transaction; rerun it when it lost a deadlock or its connection."""
+        for attempt in range(RETRIES):
+            try:
+                with Session(self.engine, expire_on_commit=False) as session, session.begin():
+                    return work(session)
+            except DBAPIError as exc:
+                transient = exc.connection_invalidated or getattr(exc.orig, "sqlstate", None) in TRANSIENT_SQLSTATES
+                if not transient or attempt == RETRIES - 1:
+                    raise LedgerError(f"the ledger {self.shown_url} failed: {self._first_line(exc)}") from None
+                time.sleep(0.05 * 2 ** attempt)
+        raise AssertionError("unreachable")
+
+    def _now(self, session: Session) -> float:
+        """The database's clock where there is a server (so drivers on skewed hosts agree), else this host's."""
+        if self.engine.dialect.name == "postgresql":
+            return float(session.scalar(text("SELECT extract(epoch FROM clock_timestamp())")))
+        return time.time()
+
+    def _insert_missing(self, session: Session, model, rows: list[dict]) -> None:
+        """Insert rows whose primary key is not there yet; rows another driver inserted first are left alone."""
+        if not rows:
+            return
+        dialect = self.engine.dialect.name
+        if dialect in ("postgresql", "sqlite"):
+            module = __import__(f"sqlalchemy.dialects.{dialect}", fromlist=["insert"])
+            session.execute(module.insert(model).on_conflict_do_nothing(), rows)
+            return
+        for row in rows:  # any other database: one savepoint per row
+            try:
+                with session.begin_nested():
+                    session.execute(insert(model), [row])
+            except IntegrityError:
+                pass
 
     # -- studies ---------------------------------------------------------------------------------------------
     def record_study(self, name: str, spec_text: str, source: str) -> None:
-        with Session(self.engine) as session, session.begin():
-            session.merge(StudyRecord(name=name, spec_text=spec_text, spec_source=source, updated_at=time.time()))
+        """Record (or re-record) the spec of a study; refuse a different spec under a name the ledger has."""
+        def work(session: Session) -> None:
+            self._insert_missing(session, StudyRecord, [{"name": name, "spec_text": spec_text, "spec_source": source,
+                                                         "updated_at": time.time()}])
+            record = session.scalars(select(StudyRecord).where(StudyRecord.name == name).with_for_update()).one()
+            if record.spec_text != spec_text and not self._same_study(record, spec_text, source):
+                raise LedgerError(
+                    f"study {name!r} is already in the ledger {self.shown_url} with a different spec (recorded "
+                    f"from {record.spec_source}); its cells would mix with this spec's: rename the study (the "
+                    f"`study:` field of {source}) or pass another --ledger")
+            record.spec_text, record.spec_source, record.updated_at = spec_text, source, time.time()
+
+        self._transaction(work)
+
+    @staticmethod
+    def _same_study(record: StudyRecord, spec_text: str, source: str) -> bool:
+        try:
+            recorded = study_digest(record.spec_text, record.spec_source)
+        except SpecError:
+            return True  # the recorded spec no longer validates, so it cannot be resumed: the new one replaces it
+        return recorded == study_digest(spec_text, source)
 
     def study(self, name: str | None) -> StudyRecord:
-        with Session(self.engine) as session:
+        def work(session: Session) -> StudyRecord | None:
             if name is None:
-                record = session.scalars(select(StudyRecord).order_by(StudyRecord.updated_at.desc())).first()
-                if record is None:
-                    raise LedgerError("this ledger records no study yet: run `pgsim run SPEC --store DIR` first")
-            else:
-                record = session.get(StudyRecord, name)
-                if record is None:
-                    known = ", ".join(session.scalars(select(StudyRecord.name))) or "none"
-                    raise LedgerError(f"no study named {name!r} in this ledger (studies: {known})")
-            session.expunge(record)
-            return record
+                return session.scalars(select(StudyRecord).order_by(StudyRecord.updated_at.desc())).first()
+            return session.get(StudyRecord, name)
+
+        record = self._transaction(work)
+        if record is None and name is None:
+            raise LedgerError("this ledger records no study yet: run `pgsim run SPEC --store DIR` first")
+        if record is None:
+            known = ", ".join(self.studies()) or "none"
+            raise LedgerError(f"no study named {name!r} in this ledger (studies: {known})")
+        return record
 
     def studies(self) -> list[str]:
-        with Session(self.engine) as session:
-            return list(session.scalars(select(StudyRecord.name).order_by(StudyRecord.updated_at)))
+        return self._transaction(lambda session: list(
+            session.scalars(select(StudyRecord.name).order_by(StudyRecord.updated_at))))
 
     # -- cells -----------------------------------------------------------------------------------------------
     def ensure_cells(self, cells: list[Cell]) -> dict[str, CellRecord]:
         """Insert missing cells as pending; return every cell's record (detached), keyed by id."""
-        records: dict[str, CellRecord] = {}
-        ids = [cell.cell_id for cell in cells]
-        with Session(self.engine, expire_on_commit=False) as session, session.begin():
+        rows = sorted(({"cell_id": cell.cell_id, "study": cell.identity.get("study", ""), "kind": cell.kind,
+                        "status": "pending", "attempts": 0} for cell in cells), key=lambda row: row["cell_id"])
+        ids = [row["cell_id"] for row in rows]
+
+        def work(session: Session) -> dict[str, CellRecord]:
+            records: dict[str, CellRecord] = {}
+            for start in range(0, len(rows), CHUNK):
+                self._insert_missing(session, CellRecord, rows[start:start + CHUNK])
             for start in range(0, len(ids), CHUNK):
-                chunk = ids[start:start + CHUNK]
-                for record in session.scalars(select(CellRecord).where(CellRecord.cell_id.in_(chunk))):
+                for record in session.scalars(select(CellRecord).where(CellRecord.cell_id.in_(ids[start:start + CHUNK]))):
                     records[record.cell_id] = record
-            missing = [CellRecord(cell_id=cell.cell_id, study=cell.identity.get("study", ""), kind=cell.kind,
-                                  status="pending", attempts=0) for cell in cells if cell.cell_id not in records]
-            session.add_all(missing)
-            records.update({record.cell_id: record for record in missing})
-            session.flush()
             session.expunge_all()
-        return records
+            return records
 
-    def mark_running(self, cell_ids: Iterable[str], at: float) -> None:
-        ids = list(cell_ids)
-        with Session(self.engine) as session, session.begin():
-            for start in range(0, len(ids), CHUNK):
-                session.execute(update(CellRecord).where(CellRecord.cell_id.in_(ids[start:start + CHUNK]))
-                                .values(status="running", started_at=at, error=None))
+        return self._transaction(work)
 
-    def mark_finished(self, results: list[dict]) -> None:
-        """results: dicts with cell_id, status ('done' | 'failed'), attempts, error, worker, started_at,
-        finished_at, manifest (dict or None)."""
+    def mark_finished(self, results: list[CellResult], driver: str | None = None) -> None:
+        """Record results and release this driver's claims on them, in one transaction. A failure never
+        overwrites `done`: a driver whose lease lapsed may report late on a cell another driver committed."""
         if not results:
             return
-        with Session(self.engine) as session, session.begin():
-            for result in results:
-                values = {key: result.get(key) for key in ("status", "attempts", "error", "worker", "started_at",
-                                                            "finished_at")}
-                if result.get("started_at") and result.get("finished_at"):
-                    values["wall_s"] = result["finished_at"] - result["started_at"]
-                manifest = result.get("manifest")
-                values["manifest"] = None if manifest is None else json.dumps(manifest, sort_keys=True)
-                session.execute(update(CellRecord).where(CellRecord.cell_id == result["cell_id"]).values(**values))
+        ordered = sorted(results, key=lambda result: result.cell_id)  # rows locked in one order by every driver
 
+        def work(session: Session) -> None:
+            if driver is not None:  # claims before cells, as in `claim`, so two drivers never wait on each other
+                ids = [result.cell_id for result in ordered]
+                for start in range(0, len(ids), CHUNK):
+                    session.execute(delete(ClaimRecord).where(ClaimRecord.cell_id.in_(ids[start:start + CHUNK]),
+                                                              ClaimRecord.driver == driver))
+            done = [{"cell_id": result.cell_id, **result.values()} for result in ordered if result.status == "done"]
+            if done:  # one executemany by primary key
+                session.execute(update(CellRecord), done)
+            for result in ordered:
+                if result.status != "done":
+                    session.execute(update(CellRecord).where(CellRecord.cell_id == result.cell_id,
+                                                             CellRecord.status != "done").values(**result.values()))
+
+        with self._claims_lock:
+            self._transaction(work)
+
+    # -- claims ----------------------------------------------------------------------------------------------
+    def claim(self, cell_ids: list[str], driver: str, ttl_s: float, limit: int,
+              failed_before: dict[str, float | None]) -> Claimed:
+        """Claim up to `limit` of these cells for `driver` (in their order) and mark them running.
+
+        A cell is free when nobody claims it, its claim expired, or `driver` holds it already, and it is neither
+        done nor failed since this run began (`failed_before`: finished_at of the cells that had failed when it
+        began, which this run retries). On PostgreSQL the claim rows are locked with FOR UPDATE SKIP LOCKED, so a
+        row another driver is claiming this instant counts as held, not waited for; SQLite has one writer at a
+        time, and this transaction's first statement is a write, so it holds that lock throughout.
+        """
+        cell_ids = list(dict.fromkeys(cell_ids))
+        wanted = sorted(cell_ids)
+        claimed = Claimed()
+
+        def work(session: Session) -> None:
+            now = self._now(session)
+            rows = {}
+            for start in range(0, len(wanted), CHUNK):
+                chunk = wanted[start:start + CHUNK]
+                self._insert_missing(session, ClaimRecord, [{"cell_id": cell_id, "driver": None,
+                                                             "lease_expires_at": 0.0} for cell_id in chunk])
+                query = (select(ClaimRecord.cell_id, ClaimRecord.driver, ClaimRecord.lease_expires_at, CellRecord)
+                         .join(CellRecord, CellRecord.cell_id == ClaimRecord.cell_id)
+                         .where(ClaimRecord.cell_id.in_(chunk))
+                         .with_for_update(skip_locked=True, of=ClaimRecord))
+                rows.update({row[0]: row for row in session.execute(query)})
+            for cell_id in cell_ids:
+                self._sort_claim(cell_id, rows.get(cell_id), driver, now, limit, failed_before, claimed)
+            finished = sorted(claimed.finished)  # free claim rows of finished cells would only linger
+            for start in range(0, len(finished), CHUNK):
+                session.execute(delete(ClaimRecord).where(ClaimRecord.cell_id.in_(finished[start:start + CHUNK]),
+                                                          ClaimRecord.driver.is_(None)))
+            for start in range(0, len(claimed.won), CHUNK):
+                chunk = sorted(claimed.won[start:start + CHUNK])
+                session.execute(update(ClaimRecord).where(ClaimRecord.cell_id.in_(chunk))
+                                .values(driver=driver, lease_expires_at=now + ttl_s))
+                session.execute(update(CellRecord).where(CellRecord.cell_id.in_(chunk))
+                                .values(status="running", started_at=time.time(), error=None))
+            session.expunge_all()
+
+        with self._claims_lock:
+            self._transaction(work)
+        return claimed
+
+    @staticmethod
+    def _sort_claim(cell_id: str, row, driver: str, now: float, limit: int, failed_before: dict[str, float | None],
+                    claimed: Claimed) -> None:
+        if row is None:  # locked by a driver claiming it right now
+            claimed.held.append(cell_id)
+            return
+        _, holder, expires_at, record = row
+        if record.status == "done" or (record.status == "failed" and (
+                cell_id not in failed_before or failed_before[cell_id] != record.finished_at)):
+            claimed.finished[cell_id] = record
+        elif holder not in (None, driver) and expires_at > now:
+            claimed.held.append(cell_id)
+        elif len(claimed.won) >= limit:
+            claimed.spare.append(cell_id)
+        else:
+            claimed.won.append(cell_id)
+            if holder not in (None, driver):
+                claimed.taken_over.add(cell_id)
+
+    def renew(self, driver: str, ttl_s: float) -> int:
+        """Extend every lease `driver` holds; returns how many it still holds."""
+        def work(session: Session) -> int:
+            now = self._now(session)
+            return session.execute(update(ClaimRecord).where(ClaimRecord.driver == driver)
+                                   .values(lease_expires_at=now + ttl_s)).rowcount
+
+        with self._claims_lock:
+            return self._transaction(work)
+
+    def release(self, driver: str) -> None:
+        """Give up every claim `driver` still holds (its cells did not finish), for other drivers to take now."""
+        with self._claims_lock:
+            self._transaction(lambda session: session.execute(delete(ClaimRecord).where(ClaimRecord.driver == driver)))
+
+    def claims(self) -> dict[str, tuple[str | None, float]]:
+        """cell_id -> (driver, lease_expires_at) of every claim row: for `pgsim status` and tests."""
+        return self._transaction(lambda session: {cell_id: (driver, expires) for cell_id, driver, expires in
+                                                  session.execute(select(ClaimRecord.cell_id, ClaimRecord.driver,
+                                                                         ClaimRecord.lease_expires_at))})
+
+    # -- reading ---------------------------------------------------------------------------------------------
     def manifests(self, cell_ids: Iterable[str]) -> dict[str, dict]:
         ids = list(cell_ids)
-        found: dict[str, dict] = {}
-        with Session(self.engine) as session:
+
+        def work(session: Session) -> dict[str, dict]:
+            found: dict[str, dict] = {}
             for start in range(0, len(ids), CHUNK):
                 rows = session.execute(select(CellRecord.cell_id, CellRecord.manifest).where(
                     CellRecord.cell_id.in_(ids[start:start + CHUNK]), CellRecord.manifest.is_not(None)))
-                found.update({cell_id: json.loads(text) for cell_id, text in rows})
-        return found
+                found.update({cell_id: json.loads(manifest) for cell_id, manifest in rows})
+            return found
+
+        return self._transaction(work)
 
     def counts(self, study: str | None = None) -> dict[str, int]:
         query = select(CellRecord.status, func.count()).group_by(CellRecord.status)
         if study is not None:
             query = query.where(CellRecord.study == study)
-        with Session(self.engine) as session:
-            return {status: count for status, count in session.execute(query)}
+        return self._transaction(lambda session: {status: count for status, count in session.execute(query)})
 
     def rows(self, study: str | None = None, status: str | None = None) -> list[dict]:
         query = select(CellRecord).order_by(CellRecord.kind.desc(), CellRecord.cell_id)
@@ -145,6 +395,5 @@ class Ledger:
             query = query.where(CellRecord.study == study)
         if status is not None:
             query = query.where(CellRecord.status == status)
-        with Session(self.engine) as session:
-            return [{column: getattr(record, column) for column in LEDGER_COLUMNS}
-                    for record in session.scalars(query)]
+        return self._transaction(lambda session: [{column: getattr(record, column) for column in LEDGER_COLUMNS}
+                                                  for record in session.scalars(query)])

@@ -44,6 +44,10 @@ class Plan:
             taken.append(self.cells[self.ready.popleft()])
         return taken
 
+    def put_back(self, cells: list[Cell]) -> None:
+        """Return taken cells that were not run after all (another driver may hold them), first in line again."""
+        self.ready.extendleft(cell.cell_id for cell in reversed(cells))
+
     def finished(self, cell_id: str) -> None:
         self.done.add(cell_id)
         self.waiting_on.pop(cell_id, None)

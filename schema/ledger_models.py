@@ -39,3 +39,18 @@ class CellRecord(Base):
     wall_s: Mapped[float | None] = mapped_column(Float, nullable=True)
     manifest: Mapped[str | None] = mapped_column(Text, nullable=True)
     """JSON the worker returned: parts written, checkpoint digests by budget."""
+
+
+class ClaimRecord(Base):
+    """Which driver runs a cell now. A driver runs a cell only while it holds an unexpired claim on it, renews its
+    claims by heartbeat while it lives and releases them as it records each cell, so two drivers on one ledger
+    never run one cell twice, and the claims of a driver that was killed expire for another to take over. A table
+    of its own, so ledgers written before claims existed gain it without touching their `cells` table."""
+
+    __tablename__ = "claims"
+
+    cell_id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    driver: Mapped[str | None] = mapped_column(String(200), nullable=True, index=True)
+    """host:pid:token of the driver holding the claim; NULL when free."""
+    lease_expires_at: Mapped[float] = mapped_column(Float, default=0.0)
+    """Seconds since the epoch on the ledger database's clock (PostgreSQL's, so hosts with skewed clocks agree)."""

@@ -15,7 +15,9 @@ from pgsim.store.files import Store
 
 from conftest import result_rows, write_spec
 
-RESOURCES = {"num_cpus": 1, "max_retries": 3}
+# What run_cells takes: each cell kind's request to the executor.
+RESOURCES = {kind: {"num_cpus": 1, "num_gpus": 0, "memory": None, "max_retries": 3}
+             for kind in ("train", "replay", "noop")}
 
 
 def ledger_for(root) -> Ledger:
