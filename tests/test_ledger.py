@@ -250,3 +250,40 @@ def test_cells_of_a_sigkilled_driver_are_taken_over_after_its_lease_expires(post
     for cell_id in (running, queued, refilled):  # taken over only once the dead driver's lease had lapsed
         assert attempts[cell_id][-1]["started_at"] >= held[cell_id] - 0.05
     assert summary.done == 3  # the cell the killed driver finished was not rerun
+
+
+def test_heartbeats_keep_a_long_cell_from_being_taken_over(tmp_path):
+    store_root = tmp_path / "store"
+    url = sqlite_url(store_root / "ledger.sqlite")
+    cells = [noop_cell(0, sleep_s=3.0, study="long")]  # three times the lease TTL
+    store, first_summary = Store(str(store_root)), []
+    first = threading.Thread(target=lambda: first_summary.append(run_cells(
+        cells, store, Ledger(url), InProcessExecutor(str(store_root)), RESOURCES, lease_ttl_s=1.0)))
+    first.start()
+    deadline = time.monotonic() + 30
+    while not store.attempts(cells[0].cell_id):
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    second = run_cells(cells, store, Ledger(url), InProcessExecutor(str(store_root)), RESOURCES, lease_ttl_s=1.0)
+    first.join(timeout=30)
+    assert first_summary[0].done == 1 and second.done == 0 and second.by_others == 1
+    assert len(store.attempts(cells[0].cell_id)) == 1
+
+
+class InterruptedExecutor(InProcessExecutor):
+    """Stops the driver with an exception once cells are claimed, as Ctrl-C would."""
+
+    def wait(self, handles, timeout):
+        raise KeyboardInterrupt
+
+
+def test_a_driver_that_stops_early_releases_its_claims_at_once(ledger_url, tmp_path):
+    cells = [noop_cell(i, study="stop") for i in range(3)]
+    ledger = Ledger(ledger_url)
+    with pytest.raises(KeyboardInterrupt):
+        run_cells(cells, Store(str(tmp_path)), ledger, InterruptedExecutor(str(tmp_path)), RESOURCES,
+                  lease_ttl_s=600.0)
+    assert not any(holder for holder, _ in ledger.claims().values())
+    started = time.monotonic()  # another driver need not wait out the 600 s lease
+    assert run_cells(cells, Store(str(tmp_path)), ledger, InProcessExecutor(str(tmp_path)), RESOURCES).done == 3
+    assert time.monotonic() - started < 30
