@@ -1,12 +1,14 @@
-"""ManiSkill3 worker speed, each ratio measured side by side in one process on the same task and control mode.
+"""ManiSkill3 worker speed, each ratio measured side by side in one run on the same task and control mode.
 
 1. PPO training steps/s vs the raw simulator stepping the same batch env with random actions (goal >= 0.85).
 2. Replay episodes/s vs the raw simulator running the same episodes (same seeds, same length) (goal >= 0.9).
 3. Two train cells on the 2-core local Ray cluster: aggregate env steps/s vs one cell alone (goal >= 1.7). Both
    sides run the same Ray task in the same (pre-started) worker processes: scene build, one untimed PPO iteration,
-   a file barrier, then the timed steps; reported as steady state and end to end (set-up included), alternating
-   alone and together rounds so load from elsewhere hits both. An earlier version timed the lone cell differently
-   from the pair and printed a ratio of 2.59 on two cores, which no fair measurement can give.
+   a file barrier, then the timed steps; reported as steady state and end to end (set-up included), in alternated
+   alone/together rounds, medians. The machine's 2 cores are shared, so each round also prints the CPU share every
+   timed cell got, and steps per busy CPU-second (alone vs together: what two cells cost each other, whatever else
+   ran). An earlier version timed each side once, one after the other, with nothing to show what else was running:
+   it printed a ratio of 2.59 on two cores, which no fair measurement can give.
 
 Scene builds happen before each timer starts, on both sides of a ratio, and the process is warmed up first:
 torch imports its compiler stack (~1.6 s) the first time an optimizer is built, a one-off per worker process that
@@ -16,7 +18,6 @@ a 131k-step cell amortises but a short benchmark would charge to PPO.
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import tempfile
 import time
@@ -24,6 +25,7 @@ import time
 import numpy as np
 import torch
 
+from pgsim.orchestrator.executors import start_local_ray
 from pgsim.schema.registry import MANISKILL_ENV_DEFAULTS
 from pgsim.schema.spec import PPOConfig
 from pgsim.workers.envs.base import episode_seed
@@ -118,7 +120,6 @@ def timed_cell(task: str, seed: int, steps: int, barrier: str, parties: int) -> 
     """One train cell as a Ray task, the same code on both sides of the ratio: scene build and one untimed PPO
     iteration (the warm-up), the barrier, then `steps` timed steps of a fresh training run on the same envs."""
     ppo = PPOConfig().model_dump()
-    setup_started = time.time()
     torch.set_num_threads(ppo["torch_threads"])
     warm_up()
     env = ManiSkillBatchEnv(task, ppo["num_envs"], SETTINGS, base_seed=seed)
@@ -129,8 +130,7 @@ def timed_cell(task: str, seed: int, steps: int, barrier: str, parties: int) -> 
     started, cpu_started = time.time(), time.process_time()
     train_ppo(env, ppo, METHOD, seed, [steps], lambda budget, data: None, lambda row: None)
     finished = time.time()
-    return {"setup_started": setup_started, "started": started, "finished": finished,
-            "cores": (time.process_time() - cpu_started) / (finished - started)}
+    return {"started": started, "finished": finished, "cpu_seconds": time.process_time() - cpu_started}
 
 
 def run_round(remote, task: str, seeds: list[int], steps: int) -> dict[str, float]:
@@ -145,8 +145,9 @@ def run_round(remote, task: str, seeds: list[int], steps: int) -> dict[str, floa
         returned = time.time()
     total = steps * len(seeds)
     window = max(span["finished"] for span in spans) - min(span["started"] for span in spans)
+    cpu_seconds = sum(span["cpu_seconds"] for span in spans)
     return {"steady": total / window, "end_to_end": total / (returned - submitted),
-            "cores": float(np.mean([span["cores"] for span in spans])), "load": max(load_before, os.getloadavg()[0])}
+            "per_cpu_second": total / cpu_seconds, "cores": cpu_seconds / window / len(seeds), "load": max(load_before, os.getloadavg()[0])}
 
 
 def compare_two_cells(task: str, steps: int, rounds: int) -> None:
@@ -154,8 +155,7 @@ def compare_two_cells(task: str, steps: int, rounds: int) -> None:
     once, alternated `rounds` times so a change in load from elsewhere on the machine hits both sides."""
     import ray
 
-    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
-             _node_ip_address="127.0.0.1")
+    start_local_ray(num_cpus=2)  # the private loopback-only cluster `pgsim run` starts
     remote = ray.remote(num_cpus=1)(timed_cell)
     run_round(remote, task, [98, 99], 1024)  # starts and warms both worker processes; not timed
     alone, together = [], []
@@ -167,14 +167,17 @@ def compare_two_cells(task: str, steps: int, rounds: int) -> None:
         print(f"  round {index + 1}: alone {one['steady']:.0f} steps/s steady, {one['end_to_end']:.0f} end to end "
               f"({one['cores']:.2f} cores busy, load {one['load']:.1f}); two cells {two['steady']:.0f} steady, "
               f"{two['end_to_end']:.0f} end to end ({two['cores']:.2f} cores busy per cell, load {two['load']:.1f})")
-    for measure, label in (("steady", "steady state, timed after an identical warm-up"),
-                           ("end_to_end", "end to end, scene builds and warm-up included")):
+    measures = (("steady", "steady state, timed after an identical warm-up", "steps/s aggregate", "goal >= 1.7"),
+                ("end_to_end", "end to end, scene builds and warm-up included", "steps/s aggregate", "goal >= 1.7"),
+                ("per_cpu_second", "per busy CPU-second: what two cells cost each other", "steps/CPU-s",
+                 "1.00 = nothing; the 1.7 goal on two free cores needs >= 0.85"))
+    for measure, label, unit, goal in measures:
         alone_rate = float(np.median([one[measure] for one in alone]))
         together_rate = float(np.median([two[measure] for two in together]))
         ratio = together_rate / alone_rate
         suspect = " -- above 2 on 2 cores: load changed between the sides, rerun" if ratio > 2.0 else ""
-        print(f"{task} two cells on the 2-core local cluster ({label}): {together_rate:.0f} steps/s aggregate vs "
-              f"{alone_rate:.0f} alone -> ratio {ratio:.2f} (goal >= 1.7; torch threads 1 per cell; median of "
+        print(f"{task} two cells on the 2-core local cluster ({label}): {together_rate:.0f} {unit} vs "
+              f"{alone_rate:.0f} alone -> ratio {ratio:.2f} ({goal}; torch threads 1 per cell; median of "
               f"{rounds} rounds){suspect}")
 
 
