@@ -147,7 +147,8 @@ def run_round(remote, task: str, seeds: list[int], steps: int) -> dict[str, floa
     window = max(span["finished"] for span in spans) - min(span["started"] for span in spans)
     cpu_seconds = sum(span["cpu_seconds"] for span in spans)
     return {"steady": total / window, "end_to_end": total / (returned - submitted),
-            "per_cpu_second": total / cpu_seconds, "cores": cpu_seconds / window / len(seeds), "load": max(load_before, os.getloadavg()[0])}
+            "per_cpu_second": total / cpu_seconds, "cores": cpu_seconds / window / len(seeds),
+            "load": max(load_before, os.getloadavg()[0])}
 
 
 def compare_two_cells(task: str, steps: int, rounds: int) -> None:
