@@ -11,7 +11,7 @@ import pytest
 from pgsim.schema.tables import TIMING_COLUMNS
 
 # Server fixtures that live in their own modules (each also usable as a plain context manager by benchmarks).
-pytest_plugins: list[str] = ["pg_server", "s3_server"]
+pytest_plugins: list[str] = ["pg_server", "ray_nodes", "s3_server"]
 
 TINY_SPEC = """\
 study: {study}
