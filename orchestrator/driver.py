@@ -57,10 +57,15 @@ ProgressCallback = Callable[[dict], None]
 
 def lease_ttl(seconds: float | None = None) -> float:
     """The lease TTL: the argument, else $PGSIM_LEASE_TTL_S, else LEASE_TTL_S."""
-    value = seconds if seconds is not None else float(os.environ.get("PGSIM_LEASE_TTL_S", LEASE_TTL_S))
-    if value <= 0:
-        raise ValueError(f"lease TTL must be positive seconds, got {value}")
-    return value
+    if seconds is None:
+        setting = os.environ.get("PGSIM_LEASE_TTL_S", str(LEASE_TTL_S))
+        try:
+            seconds = float(setting)
+        except ValueError:
+            raise ValueError(f"PGSIM_LEASE_TTL_S={setting!r}: expected the lease TTL in seconds, e.g. 30") from None
+    if not seconds > 0:
+        raise ValueError(f"the lease TTL must be a positive number of seconds, not {seconds}")
+    return seconds
 
 
 def new_driver_id() -> str:

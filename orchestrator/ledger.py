@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from sqlalchemy import create_engine, delete, event, func, insert, select, text, update
+from sqlalchemy.dialects.postgresql import insert as postgresql_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModuleError
 from sqlalchemy.orm import Session
@@ -121,7 +123,9 @@ class Ledger:
             Path(self.url.database).parent.mkdir(parents=True, exist_ok=True)
         options: dict[str, Any] = {}
         if backend == "postgresql":
-            options = {"connect_args": {"connect_timeout": connect_timeout_s}, "pool_pre_ping": True}
+            options = {"pool_pre_ping": True}
+            if "connect_timeout" not in self.url.query:  # the URL's own setting wins
+                options["connect_args"] = {"connect_timeout": connect_timeout_s}
         try:
             self.engine = create_engine(self.url, **options)
         except (ArgumentError, NoSuchModuleError, ImportError) as exc:
@@ -187,10 +191,9 @@ class Ledger:
         """Insert rows whose primary key is not there yet; rows another driver inserted first are left alone."""
         if not rows:
             return
-        dialect = self.engine.dialect.name
-        if dialect in ("postgresql", "sqlite"):
-            module = __import__(f"sqlalchemy.dialects.{dialect}", fromlist=["insert"])
-            session.execute(module.insert(model).on_conflict_do_nothing(), rows)
+        dialect_insert = {"postgresql": postgresql_insert, "sqlite": sqlite_insert}.get(self.engine.dialect.name)
+        if dialect_insert is not None:
+            session.execute(dialect_insert(model).on_conflict_do_nothing(), rows)
             return
         for row in rows:  # any other database: one savepoint per row
             try:
@@ -253,8 +256,9 @@ class Ledger:
             for start in range(0, len(rows), CHUNK):
                 self._insert_missing(session, CellRecord, rows[start:start + CHUNK])
             for start in range(0, len(ids), CHUNK):
-                for record in session.scalars(select(CellRecord).where(CellRecord.cell_id.in_(ids[start:start + CHUNK]))):
-                    records[record.cell_id] = record
+                chunk = ids[start:start + CHUNK]
+                records.update({record.cell_id: record for record in
+                                session.scalars(select(CellRecord).where(CellRecord.cell_id.in_(chunk)))})
             session.expunge_all()
             return records
 
@@ -268,7 +272,7 @@ class Ledger:
         ordered = sorted(results, key=lambda result: result.cell_id)  # rows locked in one order by every driver
 
         def work(session: Session) -> None:
-            if driver is not None:  # claims before cells, as in `claim`, so two drivers never wait on each other
+            if driver is not None:  # claims before cells, in the order `claim` locks them: no deadlock between drivers
                 ids = [result.cell_id for result in ordered]
                 for start in range(0, len(ids), CHUNK):
                     session.execute(delete(ClaimRecord).where(ClaimRecord.cell_id.in_(ids[start:start + CHUNK]),
@@ -297,10 +301,9 @@ class Ledger:
         """
         cell_ids = list(dict.fromkeys(cell_ids))
         wanted = sorted(cell_ids)
-        claimed = Claimed()
 
-        def work(session: Session) -> None:
-            now = self._now(session)
+        def work(session: Session) -> Claimed:
+            claimed, now = Claimed(), self._now(session)
             rows = {}
             for start in range(0, len(wanted), CHUNK):
                 chunk = wanted[start:start + CHUNK]
@@ -324,10 +327,10 @@ class Ledger:
                 session.execute(update(CellRecord).where(CellRecord.cell_id.in_(chunk))
                                 .values(status="running", started_at=time.time(), error=None))
             session.expunge_all()
+            return claimed
 
         with self._claims_lock:
-            self._transaction(work)
-        return claimed
+            return self._transaction(work)
 
     @staticmethod
     def _sort_claim(cell_id: str, row, driver: str, now: float, limit: int, failed_before: dict[str, float | None],
