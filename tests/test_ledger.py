@@ -121,6 +121,21 @@ def test_same_study_name_with_another_spec_is_refused(ledger_url, tmp_path):
     assert ledger.study("shared").spec_source == "again.yaml"  # the refused spec changed nothing
 
 
+def test_cli_refuses_another_spec_under_a_recorded_study_name_with_exit_2(postgres_server, tmp_path):
+    url = postgres_server.new_database()
+    first = write_spec(tmp_path, study="named", seeds="[0]")
+    Ledger(url).record_study("named", first.read_text(), str(first))
+    other = write_spec(tmp_path / "..", study="named", seeds="[0, 1]")
+    pgsim = Path(sys.executable).with_name("pgsim")
+    result = subprocess.run([str(pgsim), "run", str(other), "--store", str(tmp_path / "store"), "--ledger",
+                             url.render_as_string(hide_password=False), "--executor", "inprocess", "--no-progress"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "rename the study" in result.stderr, result.stderr
+    assert postgres_server.password not in result.stderr + result.stdout
+    assert not (tmp_path / "store" / "attempts").exists()  # refused before any cell ran
+
+
 # -- claims ----------------------------------------------------------------------------------------------------
 def test_claims_are_exclusive_expire_and_skip_finished_cells(ledger_url):
     first, second = Ledger(ledger_url), Ledger(ledger_url)  # two drivers, each with its own connections
