@@ -76,21 +76,21 @@ def connect(store: Store, ledger_rows: list[dict] | None = None, *,
 def parts_dataset(store: Store, table: str) -> ds.Dataset | None:
     """The committed parts of `table` as one Arrow dataset over the store's filesystem; None when it has none.
 
-    Each part's partition values come from its hive folders (`study=S/task=T/...`, raw as the writer names them),
-    so building the dataset opens no file; a file outside the table's partition layout is left out.
+    Each part's partition values come from its hive folders (`study=S/task=T/...`, raw as the writer names them)
+    and its size from the listing, so building the dataset opens no file, and reading one costs no HEAD request
+    (on S3: a footer GET and a data GET per part). A file outside the table's partition layout is left out.
     """
     schema, partition_keys = TABLES[table]
     folder = store.table_folder(table)
-    paths, partitions = [], []
-    for path in store.table_files(table):
-        expression = partition_expression(path[len(folder) + 1:], schema, partition_keys)
+    file_format = ds.ParquetFileFormat()
+    fragments = []
+    for part in store.table_parts(table):
+        expression = partition_expression(part.path[len(folder) + 1:], schema, partition_keys)
         if expression is not None:
-            paths.append(path)
-            partitions.append(expression)
-    if not paths:
+            fragments.append(file_format.make_fragment(part.path, store.fs, expression, file_size=part.size))
+    if not fragments:
         return None
-    return ds.FileSystemDataset.from_paths(paths, schema=schema, format=ds.ParquetFileFormat(),
-                                           filesystem=store.fs, partitions=partitions)
+    return ds.FileSystemDataset(fragments, schema=schema, format=file_format, filesystem=store.fs)
 
 
 def partition_expression(relative_path: str, schema: pa.Schema,

@@ -72,9 +72,16 @@ class Store:
         selector = pafs.FileSelector(self._inner(folder), recursive=True, allow_not_found=True)
         return sorted(info.path for info in self.fs.get_file_info(selector) if info.type == pafs.FileType.File)
 
+    def table_parts(self, table: str) -> list[pafs.FileInfo]:
+        """The committed Parquet parts of a table, with their sizes (paths as the filesystem wants them), from one
+        listing: temporaries (`*.parquet.tmp-*`) and folder markers excluded."""
+        selector = pafs.FileSelector(self._inner(self.paths.join(table)), recursive=True, allow_not_found=True)
+        parts = [info for info in self.fs.get_file_info(selector)
+                 if info.type == pafs.FileType.File and info.path.endswith(".parquet")]
+        return sorted(parts, key=lambda info: info.path)
+
     def table_files(self, table: str) -> list[str]:
-        """The committed Parquet parts of a table (paths as the filesystem wants them): temporaries excluded."""
-        return [path for path in self.list_files(self.paths.join(table)) if path.endswith(".parquet")]
+        return [info.path for info in self.table_parts(table)]
 
     def table_folder(self, table: str) -> str:
         """The folder of a table, as the filesystem wants it (the base of its hive partitions)."""
