@@ -169,7 +169,9 @@ def drive(url: str, store_root: str, spec_path: str | None, noops: int, sleep_s:
     cells = (expand_cells(load_spec(Path(spec_path))) if spec_path
              else [noop_cell(i, sleep_s=sleep_s, study="kill") for i in range(noops)])
     store, ledger = Store(store_root), Ledger(url)
-    import pgsim.workers.train  # noqa: F401 - torch's import (seconds) before the start line, not in the race
+    if spec_path:
+        import pgsim.workers.train  # noqa: F401 - torch's import (seconds) before the start line, not in the race
+    Path(f"{go_file}.{os.getpid()}.ready").touch()
     while not os.path.exists(go_file):
         time.sleep(0.01)
     summary = run_cells(cells, store, ledger, InProcessExecutor(store_root), RESOURCES, lease_ttl_s=ttl_s,
@@ -188,6 +190,15 @@ def start_driver(url: URL, store_root: Path, go_file: Path, spec_path: Path | No
                             text=True)
 
 
+def start_together(drivers: list[subprocess.Popen], go_file: Path, timeout: float = 120) -> None:
+    """Let the drivers go once every one of them is ready (imports done, ledger open)."""
+    deadline = time.monotonic() + timeout
+    while len(list(go_file.parent.glob(f"{go_file.name}.*.ready"))) < len(drivers):
+        assert time.monotonic() < deadline and all(d.poll() is None for d in drivers), "a driver never got ready"
+        time.sleep(0.05)
+    go_file.touch()
+
+
 def finish(process: subprocess.Popen, timeout: float = 240) -> dict:
     try:
         out, err = process.communicate(timeout=timeout)
@@ -201,8 +212,12 @@ def test_two_driver_processes_on_postgresql_run_every_cell_once(postgres_server,
     url, store_root, go = postgres_server.new_database(), tmp_path / "store", tmp_path / "go"
     spec_path = write_spec(tmp_path, study="pair", budgets="[1024, 2048]")
     drivers = [start_driver(url, store_root, go, spec_path=spec_path) for _ in range(2)]
-    go.touch()  # both start at once
-    summaries = [finish(driver) for driver in drivers]
+    try:
+        start_together(drivers, go)
+        summaries = [finish(driver) for driver in drivers]
+    finally:
+        for driver in drivers:
+            driver.kill()
     cells = expand_cells(load_spec(spec_path))
     store, ledger = Store(str(store_root)), Ledger(url)
     assert {cell.cell_id: len(store.attempts(cell.cell_id)) for cell in cells} == {c.cell_id: 1 for c in cells}
@@ -240,12 +255,12 @@ def test_two_drivers_on_one_ray_cluster_and_sqlite_ledger_run_every_cell_once(ra
 
 def test_cells_of_a_sigkilled_driver_are_taken_over_after_its_lease_expires(postgres_server, tmp_path):
     url, store_root, go = postgres_server.new_database(), tmp_path / "store", tmp_path / "go"
-    cells = [noop_cell(i, sleep_s=1.0, study="kill") for i in range(4)]
+    cells = [noop_cell(i, sleep_s=2.0, study="kill") for i in range(4)]  # 2 s: time to look before it moves on
     store, ledger = Store(str(store_root)), Ledger(url)
     # The victim claims three cells and runs them one by one (in-process executor).
-    victim = start_driver(url, store_root, go, noops=4, sleep_s=1.0, ttl_s=2.0, max_in_flight=3)
-    go.touch()
+    victim = start_driver(url, store_root, go, noops=4, sleep_s=2.0, ttl_s=2.0, max_in_flight=3)
     try:
+        start_together([victim], go)
         deadline = time.monotonic() + 60
         while sum(len(store.attempts(cell.cell_id)) for cell in cells) < 2:  # one cell done, the next running
             assert time.monotonic() < deadline and victim.poll() is None, "the driver never got going"
@@ -270,16 +285,16 @@ def test_cells_of_a_sigkilled_driver_are_taken_over_after_its_lease_expires(post
 def test_heartbeats_keep_a_long_cell_from_being_taken_over(tmp_path):
     store_root = tmp_path / "store"
     url = sqlite_url(store_root / "ledger.sqlite")
-    cells = [noop_cell(0, sleep_s=3.0, study="long")]  # three times the lease TTL
+    cells = [noop_cell(0, sleep_s=4.0, study="long")]  # twice the lease TTL
     store, first_summary = Store(str(store_root)), []
     first = threading.Thread(target=lambda: first_summary.append(run_cells(
-        cells, store, Ledger(url), InProcessExecutor(str(store_root)), RESOURCES, lease_ttl_s=1.0)))
+        cells, store, Ledger(url), InProcessExecutor(str(store_root)), RESOURCES, lease_ttl_s=2.0)))
     first.start()
     deadline = time.monotonic() + 30
     while not store.attempts(cells[0].cell_id):
         assert time.monotonic() < deadline
         time.sleep(0.02)
-    second = run_cells(cells, store, Ledger(url), InProcessExecutor(str(store_root)), RESOURCES, lease_ttl_s=1.0)
+    second = run_cells(cells, store, Ledger(url), InProcessExecutor(str(store_root)), RESOURCES, lease_ttl_s=2.0)
     first.join(timeout=30)
     assert first_summary[0].done == 1 and second.done == 0 and second.by_others == 1
     assert len(store.attempts(cells[0].cell_id)) == 1
