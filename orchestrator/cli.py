@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 from importlib import resources
@@ -13,7 +14,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from pgsim.orchestrator.driver import run_cells
+from pgsim.orchestrator.driver import MAX_IN_FLIGHT, run_cells
 from pgsim.orchestrator.executors import ExecutorError, make_executor
 from pgsim.orchestrator.ledger import Ledger, LedgerError, sqlite_url
 from pgsim.schema.cells import count_by_kind, expand_cells
@@ -85,6 +86,22 @@ def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudyS
         raise typer.Exit(2)
 
 
+@contextlib.contextmanager
+def progress_bar(description: str, total: int):
+    """A progress bar for the duration of a run; yields the callback the driver reports its counts to."""
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("failed {task.fields[failed]}  in flight {task.fields[running]}"),
+                  TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console,
+                  transient=False) as bar:
+        task = bar.add_task(description, total=total, failed=0, running=0)
+
+        def on_progress(counts: dict) -> None:
+            bar.update(task, completed=counts["done"] + counts["failed"], failed=counts["failed"],
+                       running=counts["running"])
+
+        yield on_progress
+
+
 def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: Ledger, executor_kind: str,
             address: str | None, num_cpus: int, show_progress: bool) -> None:
     from pgsim.store.paths import StoreError
@@ -105,26 +122,20 @@ def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: 
         if executor is not None:
             executor.close()
         fail(str(exc))
+    # The in-process executor runs one cell at a time, so it claims one at a time: drivers sharing a ledger then
+    # share the work instead of the first claiming every ready cell.
+    max_in_flight = 1 if executor.name == "inprocess" else MAX_IN_FLIGHT
     try:
-        if show_progress:
-            with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                          TextColumn("failed {task.fields[failed]}  in flight {task.fields[running]}"),
-                          TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console,
-                          transient=False) as bar:
-                task = bar.add_task(spec.study, total=len(cells), failed=0, running=0)
-
-                def on_progress(counts: dict) -> None:
-                    bar.update(task, completed=counts["done"] + counts["failed"], failed=counts["failed"],
-                               running=counts["running"])
-
-                summary = run_cells(cells, store, ledger, executor, resources_, on_progress)
-        else:
-            summary = run_cells(cells, store, ledger, executor, resources_)
+        with progress_bar(spec.study, len(cells)) if show_progress else contextlib.nullcontext() as on_progress:
+            summary = run_cells(cells, store, ledger, executor, resources_, on_progress, max_in_flight=max_in_flight)
+    except LedgerError as exc:  # the ledger's server went away mid-run; what was committed stays committed
+        fail(f"{exc}; `pgsim resume` picks up where this run stopped")
     finally:
         executor.close()
+    others = f", {summary.by_others} finished by another driver" if summary.by_others else ""
     console.print(f"{spec.study}: {summary.total} cells — {summary.skipped} already done, {summary.adopted} "
-                  f"recovered from the store, {summary.done} ran, {len(summary.failed)} failed, {summary.blocked} "
-                  f"blocked by a failure ({summary.wall_s:.1f} s)", highlight=False)
+                  f"recovered from the store, {summary.done} ran{others}, {len(summary.failed)} failed, "
+                  f"{summary.blocked} blocked by a failure ({summary.wall_s:.1f} s)", highlight=False)
     for failure in summary.failed[:10]:
         last = (failure["error"] or "").strip().splitlines()[-1:] or [""]
         console.print(f"  failed {failure['kind']} {failure['cell_id']}: {last[0]}", highlight=False, markup=False)
@@ -464,7 +475,9 @@ def jobs(address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
         sys.stdout.write(json.dumps(rows) + "\n")
         return
     table = Table(title=f"Ray jobs at {address}")
-    for column in ("job", "status", "study", "started", "ended"):
+    longest = max((len(row["job_id"]) for row in rows), default=3)
+    table.add_column("job", no_wrap=True, min_width=longest)  # ids are copied into `pgsim logs`: never cut
+    for column in ("status", "study", "started", "ended"):
         table.add_column(column, overflow="fold")
 
     def when(epoch):

@@ -43,7 +43,10 @@ def dashboard_client(address: str):
 
     from ray.job_submission import JobSubmissionClient
 
-    logging.getLogger("ray").setLevel(logging.WARNING)  # the SDK logs each package upload at INFO on stderr
+    # The SDK's modules set their own loggers to INFO and log each package upload and websocket close on stderr.
+    for name in ("ray.dashboard.modules.dashboard_sdk", "ray.dashboard.modules.job.sdk",
+                 "ray._private.runtime_env.packaging"):
+        logging.getLogger(name).setLevel(logging.WARNING)
     try:
         return JobSubmissionClient(address)
     except Exception as exc:  # noqa: BLE001 - ConnectionError, requests' errors, version mismatches
