@@ -42,6 +42,8 @@ TABLES = ("episodes", "train_log")
 LOOPBACK_IPS = {"127.0.0.1", "::ffff:127.0.0.1", "::1"}
 LEASE_TTL_S = "3"  # a killed driver's claims lapse in 3 s instead of 30, so each restart takes over at once
 RUN_TIMEOUT_S = 240
+# Each test's timeout covers the module's start-up too (~30 s on a loaded 2-core machine) when it runs first, and
+# uses SIGALRM ("signal"): the test fails and the fixtures still stop every server and node by PID.
 
 
 # -- the world: namespace, S3, PostgreSQL, two Ray nodes ----------------------------------------------------
@@ -162,7 +164,7 @@ def assert_all_done(ledger: Ledger, cells: list) -> None:
 
 
 # -- the tests ----------------------------------------------------------------------------------------------
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(240, method="signal")
 def test_every_listening_socket_of_the_cluster_and_its_servers_is_on_loopback(world):
     cluster = world.cluster
     sockets = cluster.listening_sockets()
@@ -181,7 +183,7 @@ def test_every_listening_socket_of_the_cluster_and_its_servers_is_on_loopback(wo
     assert local and local <= LOOPBACK_IPS, listing
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(240, method="signal")
 def test_dashboard_serves_the_jobs_api_on_loopback_behind_ray_token(world):
     import urllib.error
     import urllib.request
@@ -196,7 +198,7 @@ def test_dashboard_serves_the_jobs_api_on_loopback_behind_ray_token(world):
         assert json.loads(response.read())["ray_version"]
 
 
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(420, method="signal")
 def test_sigkill_of_the_worker_nodes_raylet_mid_grid_reschedules_its_cells(world, grid, tmp_path):
     cluster, store, log = world.cluster, tmp_path / "store", tmp_path / "driver.log"
     worker = cluster.workers[0]
@@ -233,7 +235,7 @@ def test_sigkill_of_the_worker_nodes_raylet_mid_grid_reschedules_its_cells(world
     assert_all_done(Ledger(sqlite_url(store / "ledger.sqlite")), grid["cells"])
 
 
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(420, method="signal")
 def test_sigkill_of_a_tenth_of_the_cell_workers_commits_every_cell_once(world, grid, tmp_path):
     cluster, store, log = world.cluster, tmp_path / "store", tmp_path / "driver.log"
     rng = random.Random(20260916)
@@ -245,13 +247,13 @@ def test_sigkill_of_a_tenth_of_the_cell_workers_commits_every_cell_once(world, g
         running = wait_until(lambda: {cell_id: attempt for cell_id, attempt in running_attempts(store).items()
                                       if cell_id not in killed}, "a cell to kill", driver, log)
         cell_id = rng.choice(sorted(running))
-        time.sleep(rng.uniform(0.0, 0.3))  # a random moment of its run
+        time.sleep(rng.uniform(0.0, 0.15))  # a random moment of its run (replay cells last ~0.1 s)
         latest = running_attempts(store).get(cell_id)
         if latest is None or latest["pid"] != running[cell_id]["pid"] or not psutil.pid_exists(latest["pid"]):
             continue  # it finished (or moved on) meanwhile: pick another
         os.kill(latest["pid"], signal.SIGKILL)
         killed[cell_id] = latest["pid"]
-        time.sleep(rng.uniform(0.2, 1.5))
+        time.sleep(rng.uniform(0.1, 0.8))
     finish(driver, log)
 
     the_store = Store(store)
@@ -269,7 +271,7 @@ def test_sigkill_of_a_tenth_of_the_cell_workers_commits_every_cell_once(world, g
     assert_all_done(Ledger(sqlite_url(store / "ledger.sqlite")), grid["cells"])
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(600, method="signal")
 def test_sigkill_of_the_driver_at_five_random_points_then_resume_converges_on_s3_and_postgres(world, grid,
                                                                                              tmp_path):
     cluster, s3, log = world.cluster, world.s3, tmp_path / "driver.log"
