@@ -17,7 +17,6 @@ import pwd
 import secrets
 import shutil
 import signal
-import socket
 import subprocess
 import tempfile
 import time
@@ -27,6 +26,8 @@ from pathlib import Path
 
 import pytest
 from sqlalchemy.engine import URL
+
+from processes import free_port, stop_process
 
 PG_BIN = Path(os.environ.get("PGSIM_PG_BIN", "/usr/lib/postgresql/15/bin"))
 USER = "pgsim"
@@ -66,12 +67,6 @@ def _run_as() -> dict:
     return {"user": "nobody", "group": pwd.getpwnam("nobody").pw_gid, "extra_groups": []}
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def _init_cluster(folder: Path, password: str) -> Path:
     data = folder / "data"
     password_file = folder / "password"
@@ -109,13 +104,7 @@ def _children(pid: int) -> list[int]:
 def _stop(process: subprocess.Popen) -> None:
     """Fast shutdown by PID; SIGKILL for it and whatever children are left when that takes too long."""
     children = _children(process.pid)
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=STOP_TIMEOUT_S)
+    stop_process(process, STOP_TIMEOUT_S, first_signal=signal.SIGINT)
     for child in children:  # they exit on postmaster death by themselves; this is for when they do not
         with contextlib.suppress(ProcessLookupError):
             os.kill(child, signal.SIGKILL)
@@ -160,7 +149,7 @@ def postgres_server() -> Iterator[PostgresServer]:
             for path in (sockets, log):
                 os.chown(path, nobody.pw_uid, nobody.pw_gid)
         for _ in range(3):  # the free port can be taken between probing it and postgres binding it
-            port = _free_port()
+            port = free_port()
             process = _start(data, sockets, port, log)
             if _wait_until_ready(process, port, password, log):
                 break

@@ -38,6 +38,8 @@ from pathlib import Path
 import psutil
 import pytest
 
+from processes import free_port
+
 LOOPBACK = "127.0.0.1"
 RAY = str(Path(sys.executable).with_name("ray"))
 START_TIMEOUT_S = 90.0
@@ -123,12 +125,6 @@ def loopback_namespace() -> Iterator[LoopbackNamespace]:
 
 
 # -- ports ---------------------------------------------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind((LOOPBACK, 0))
-        return probe.getsockname()[1]
-
-
 def _port_is_free(port: int) -> bool:
     with socket.socket() as probe:
         try:

@@ -19,8 +19,6 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,6 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+from processes import free_port, stop_process
 
 START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 10.0
@@ -82,12 +82,6 @@ def client_env(endpoint: str) -> dict[str, str]:
     }
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def _server_env(enforce_auth: bool) -> dict[str, str]:
     env = {key: value for key, value in os.environ.items() if not key.startswith("AWS_")}
     if enforce_auth:
@@ -125,16 +119,6 @@ def _wait_until_ready(process: subprocess.Popen, endpoint: str, log: Path) -> bo
                        + log.read_text(errors="replace")[-2000:])
 
 
-def _stop(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=STOP_TIMEOUT_S)
-
-
 @contextlib.contextmanager
 def moto_server(enforce_auth: bool = False) -> Iterator[MotoServer]:
     """Start moto's S3 server on 127.0.0.1 (free port), yield it, stop it by PID."""
@@ -143,18 +127,18 @@ def moto_server(enforce_auth: bool = False) -> Iterator[MotoServer]:
     process = None
     try:
         for _ in range(3):  # the free port can be taken between probing it and moto binding it
-            port = _free_port()
+            port = free_port()
             endpoint = f"http://127.0.0.1:{port}"
             process = _start(port, log, enforce_auth)
             if _wait_until_ready(process, endpoint, log):
                 break
-            _stop(process)
+            stop_process(process, STOP_TIMEOUT_S)
         else:
             raise RuntimeError("moto exited at start three times; its log:\n" + log.read_text(errors="replace")[-2000:])
         yield MotoServer(endpoint=endpoint, env=client_env(endpoint), pid=process.pid)
     finally:
         if process is not None:
-            _stop(process)
+            stop_process(process, STOP_TIMEOUT_S)
         with contextlib.suppress(OSError):
             log.unlink()
             folder.rmdir()

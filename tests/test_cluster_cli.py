@@ -2,7 +2,6 @@
 can hold. Real Ray, real subprocesses."""
 
 import ipaddress
-import socket
 import subprocess
 import sys
 import time
@@ -11,6 +10,7 @@ import psutil
 import pytest
 
 from conftest import write_spec
+from processes import free_port
 
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 
@@ -44,12 +44,6 @@ def listening_sockets(root_pid: int) -> list[tuple[str, int, str]]:
     return found
 
 
-def closed_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 @pytest.mark.timeout(240)
 def test_local_mode_listens_on_loopback_only(tmp_path):
     spec = write_spec(tmp_path, methods="[vanilla, pg]", seeds="[0]", budgets="[8192]")
@@ -79,8 +73,8 @@ def test_is_loopback_tells_the_addresses_apart():
 
 
 @pytest.mark.parametrize("address, expected", [
-    (f"127.0.0.1:{closed_port()}", "no Ray cluster answers there"),
-    (f"ray://127.0.0.1:{closed_port()}", "no Ray cluster answers there"),
+    (f"127.0.0.1:{free_port()}", "no Ray cluster answers there"),
+    (f"ray://127.0.0.1:{free_port()}", "no Ray cluster answers there"),
     ("http://127.0.0.1:8265", "that is a dashboard (Jobs API) address"),
     ("not-an-address", "expected auto, HOST:PORT"),
 ])

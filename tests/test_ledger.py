@@ -25,7 +25,7 @@ from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
 
 from conftest import write_spec
-from pg_server import _free_port
+from processes import free_port
 
 TESTS = Path(__file__).parent
 RESOURCES = {kind: {"num_cpus": 1, "num_gpus": 0, "memory": None, "max_retries": 3}
@@ -74,7 +74,7 @@ def test_plain_postgresql_url_uses_psycopg_and_round_trips(postgres_server):
 
 
 def test_server_that_is_down_is_one_line_naming_the_url_without_its_password():
-    port = _free_port()  # nothing listens there
+    port = free_port()  # nothing listens there
     started = time.monotonic()
     message = one_line_error(lambda: Ledger(f"postgresql://alice:s3cret-pw@127.0.0.1:{port}/studies"))
     assert time.monotonic() - started < 10
@@ -93,7 +93,7 @@ def test_wrong_password_and_missing_database_never_show_the_password(postgres_se
 
 
 def test_cli_refuses_a_ledger_that_is_down_with_exit_2_and_one_line(tmp_path):
-    port = _free_port()
+    port = free_port()
     pgsim = Path(sys.executable).with_name("pgsim")
     result = subprocess.run([str(pgsim), "run", str(write_spec(tmp_path)), "--store", str(tmp_path / "store"),
                              "--ledger", f"postgresql://bob:hunter2-pw@127.0.0.1:{port}/db", "--executor",
