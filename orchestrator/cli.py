@@ -104,13 +104,11 @@ def progress_bar(description: str, total: int):
 
 def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: Ledger, executor_kind: str,
             address: str | None, num_cpus: int, show_progress: bool) -> None:
-    from pgsim.store.paths import StoreError
-
+    """Run a study's cells; the store was checked writable by open_store before this."""
     cells = expand_cells(spec)
     try:
-        store.check_access(write=True)  # a missing bucket or a denied write fails here, not in every cell
         ledger.record_study(spec.study, spec_text, source)
-    except (StoreError, LedgerError) as exc:
+    except LedgerError as exc:
         fail(str(exc))
     store.write_bytes(store.paths.study_spec(spec.study), spec_text.encode())
     resources_ = spec.resources.by_kind()
@@ -224,7 +222,7 @@ def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
            resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
            progress: bool = typer.Option(True, "--progress/--no-progress")):
     """Rerun the failed and missing cells of the spec this store recorded."""
-    the_store = open_store(store, must_exist=True)
+    the_store = open_store(store, must_exist=True, writable=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
     try:
         record = the_ledger.study(study)
