@@ -40,6 +40,9 @@ bench: install
 	$(BIN)/python benchmarks/smoke_study.py
 	$(BIN)/python benchmarks/bootstrap_vs_scipy.py
 	$(BIN)/python benchmarks/tables_1m.py
+	$(BIN)/python benchmarks/noop_cells_cluster.py
+	$(BIN)/python benchmarks/toy_s3_postgres.py
+	$(BIN)/python benchmarks/tables_s3.py
 
 clean:
 	rm -rf $(VENV) runs build dist *.egg-info

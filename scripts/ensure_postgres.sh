@@ -19,6 +19,14 @@ fi
 
 echo "$INITDB is missing: installing Debian's postgresql-15 package" >&2
 export DEBIAN_FRONTEND=noninteractive
+# The package would create and start its own cluster on port 5432; the tests start their own server instead, so
+# nothing is started while it installs (policy-rc.d exit 101 = "action forbidden"), unless a policy already exists.
+policy=/usr/sbin/policy-rc.d
+if [ ! -e "$policy" ]; then
+  printf '#!/bin/sh\nexit 101\n' > "$policy"
+  chmod +x "$policy"
+  trap 'rm -f "$policy"' EXIT
+fi
 # A fresh image has empty package lists; update only when apt does not know the package yet.
 if ! apt-cache show postgresql-15 >/dev/null 2>&1; then
   apt-get update -qq
