@@ -5,6 +5,7 @@ from __future__ import annotations
 import textwrap
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -37,15 +38,26 @@ def write_spec(folder: Path, study: str = "tiny", methods: str = "[vanilla, pg]"
     return path
 
 
-def result_rows(store_root: str | Path, table: str) -> list[tuple]:
-    """Every row of a table in a store, timing columns dropped, sorted: for exact comparisons of runs."""
-    files = sorted(Path(store_root, table).rglob("*.parquet"))
+def read_part(source) -> pa.Table:
+    """One Parquet part (a path or a file object), read on the calling thread. pyarrow's I/O pool threads keep the
+    network namespace they were started in: a pool started while a test runs inside tests/ray_nodes.py's
+    loopback namespace would make every later S3 request of this process fail with "could not connect"."""
+    return pq.read_table(source, partitioning=None, use_threads=False, pre_buffer=False)
+
+
+def rows_without_timing(parts, table: str) -> list[tuple]:
+    """The rows of Parquet parts of `table`, timing columns dropped, sorted: for exact comparisons of runs."""
     rows = []
-    for file in files:
-        data = pq.read_table(file, partitioning=None)
+    for data in parts:
         keep = [name for name in data.column_names if name not in TIMING_COLUMNS[table]]
         rows.extend(tuple(sorted(row.items())) for row in data.select(keep).to_pylist())
     return sorted(rows, key=repr)
+
+
+def result_rows(store_root: str | Path, table: str) -> list[tuple]:
+    """Every row of a table in a local store, timing columns dropped, sorted."""
+    return rows_without_timing((read_part(file) for file in sorted(Path(store_root, table).rglob("*.parquet"))),
+                               table)
 
 
 def run_in_process(spec, store_root) -> tuple[list, dict[str, dict]]:

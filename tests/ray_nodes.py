@@ -11,7 +11,10 @@ refuses to start under it. So by default the cluster runs in a private network n
 `lo`: there Ray finds no outward IP, takes 127.0.0.1 for every node, and binds every server to it. The calling
 thread enters the namespace for the `with` block, and everything it starts inside (the nodes, pgsim drivers, a
 moto or PostgreSQL server) inherits it and reaches only the others. Start such servers inside the block, or
-inside an enclosing `loopback_namespace()`: a server started outside is unreachable from in here.
+inside an enclosing `loopback_namespace()`: a server started outside is unreachable from in here. The same holds
+for threads: a pool that starts its threads inside (pyarrow's I/O pool, on a threaded Parquet read) keeps them
+there after the block, and later network requests on them fail; tests/conftest.py's `read_part` reads on the
+calling thread for that reason.
 
 Usable as a plain context manager (`with ray_nodes(num_workers=1) as cluster:`) by benchmarks, and as the
 `ray_nodes_cluster` fixture by tests.

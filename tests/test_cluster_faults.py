@@ -22,9 +22,8 @@ from collections import Counter
 from pathlib import Path
 
 import psutil
-import pyarrow.parquet as pq
 import pytest
-from conftest import result_rows, run_in_process, write_spec
+from conftest import read_part, result_rows, rows_without_timing, run_in_process, write_spec
 from pg_server import postgres_server
 from ray_nodes import loopback_namespace, ray_nodes
 from s3_server import moto_server
@@ -32,7 +31,6 @@ from s3_server import moto_server
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
-from pgsim.schema.tables import TIMING_COLUMNS
 from pgsim.store.files import Store
 
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
@@ -135,12 +133,7 @@ def running_attempts(store: Path) -> dict[str, dict]:
 
 def blob_rows(blobs: list[bytes], table: str) -> list[tuple]:
     """result_rows for Parquet parts given as bytes (an S3 store's objects)."""
-    rows = []
-    for blob in blobs:
-        data = pq.read_table(io.BytesIO(blob), partitioning=None)
-        keep = [name for name in data.column_names if name not in TIMING_COLUMNS[table]]
-        rows.extend(tuple(sorted(row.items())) for row in data.select(keep).to_pylist())
-    return sorted(rows, key=repr)
+    return rows_without_timing((read_part(io.BytesIO(blob)) for blob in blobs), table)
 
 
 def compare_rows(got: dict[str, list], clean: dict[str, list]) -> tuple[int, int]:
