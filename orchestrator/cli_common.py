@@ -1,0 +1,98 @@
+"""What every `pgsim` command shares: the typer app, the consoles, one-line failures, and opening a spec, a store
+and a ledger with errors a user can act on."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from pgsim.orchestrator.ledger import Ledger, LedgerError, sqlite_url
+from pgsim.schema.spec import SpecError, StudySpec, load_spec, with_resource_overrides
+from pgsim.store.files import Store
+from pgsim.store.paths import StoreError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Run the falsification checklist for simulator-RL safety claims.")
+console = Console(soft_wrap=True)
+errors = Console(stderr=True, soft_wrap=True)
+
+STORE_HELP = "Store directory (created if missing)."
+LEDGER_HELP = "Ledger database URL (default: SQLite file inside the store)."
+ADDRESS_HELP = ("Join this Ray cluster: auto, HOST:PORT (the head's GCS) or ray://HOST:10001. Without it a private "
+                "local cluster is started, bound to 127.0.0.1.")
+RESOURCE_HELP = ("Resource per cell over the spec's resources:, as FIELD=VALUE or KIND.FIELD=VALUE (kinds train, "
+                 "replay; fields num_cpus, num_gpus, memory_gb, max_retries); repeatable.")
+DASHBOARD_HELP = "The Ray dashboard serving the Jobs API, e.g. http://HEAD:8265."
+
+
+def fail(message: str, code: int = 2) -> None:
+    errors.print(f"[red]error:[/red] {message}", highlight=False, markup=True, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def default_spec_path() -> Path:
+    return Path(str(resources.files("pgsim.dags") / "toy.yaml"))
+
+
+def open_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
+    """The store at a directory or s3://bucket/prefix, checked before anything runs (one line and exit 2 if not):
+    reading commands need it to exist (`must_exist`); `writable` (default: when it need not exist yet, as for
+    `run`) also checks that cells can write to it (Store.check_access(write=True): one probe object on S3)."""
+    writable = not must_exist if writable is None else writable
+    try:
+        the_store = Store(store_dir)
+        root = the_store.paths.root
+        if the_store.paths.is_local and must_exist and not Path(root).is_dir():
+            fail(f"store {store_dir!r} does not exist; run `pgsim run SPEC --store {store_dir}` first")
+        the_store.check_access(write=writable)
+        if must_exist and not the_store.paths.is_local and the_store.is_empty():
+            fail(f"store {root} holds nothing yet; run `pgsim run SPEC --store {root} --ledger URL` first")
+    except StoreError as exc:
+        fail(str(exc))
+    return the_store
+
+
+def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) -> Ledger:
+    """The ledger at --ledger URL, else the store's own SQLite file (StorePaths.ledger_path); an S3 store has
+    none (SQLite needs a local file with working locks), so there --ledger is required, with a one-line error."""
+    try:
+        if ledger_url:
+            return Ledger(ledger_url)
+        path = store.paths.ledger_path
+        if must_exist and not path.exists():
+            fail(f"no ledger in {store.paths.root} (pass --ledger URL if the run used another database)")
+        return Ledger(sqlite_url(path))
+    except (LedgerError, StoreError) as exc:
+        fail(str(exc))
+
+
+def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudySpec:
+    try:
+        return with_resource_overrides(load_spec(spec_path), resource_overrides or [])
+    except SpecError as exc:
+        for line in exc.lines:
+            errors.print(line, highlight=False, markup=False, soft_wrap=True)
+        raise typer.Exit(2)
+
+
+def existing_ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
+    """The ledger's rows when there is a ledger; a reading command (query, report) never creates one. Without
+    --ledger an S3 store reads as having no ledger (its `cells` view is empty), as a local store without one does."""
+    if ledger_url:
+        return open_ledger(store, ledger_url).rows()
+    if store.paths.is_local and store.paths.ledger_path.exists():
+        return open_ledger(store, None).rows()
+    return []
+
+
+def store_views(store: Store, ledger_rows: list[dict] | None = None, *, aggregate_views: bool = True):
+    """DuckDB over the store's views (store.duck.connect), or a one-line error when the store cannot be listed."""
+    from pgsim.store.duck import connect
+
+    try:
+        return connect(store, ledger_rows, aggregate_views=aggregate_views)
+    except (StoreError, OSError) as exc:
+        fail(f"store {store.paths.root}: cannot read its parts ({str(exc).splitlines()[0]})")

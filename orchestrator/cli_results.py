@@ -1,0 +1,198 @@
+"""`pgsim query / tables / report / figures / verdict`: what a store shows, read-only."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.table import Table
+
+from pgsim.orchestrator.cli_common import (LEDGER_HELP, STORE_HELP, app, console, errors, existing_ledger_rows, fail,
+                                           open_store, store_views)
+
+
+@app.command()
+def query(sql: str = typer.Argument(..., help="One read-only SQL statement over episodes, train_log, cells."),
+          store: str = typer.Option(..., "--store", help=STORE_HELP),
+          ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+          output_format: str = typer.Option("table", "--format", help="table, csv or json")):
+    """Run read-only SQL over the store (DuckDB)."""
+    from pgsim.store.duck import QueryRefused, run_query
+
+    if output_format not in {"table", "csv", "json"}:
+        fail(f"--format {output_format!r}: expected table, csv or json")
+    the_store = open_store(store, must_exist=True)
+    con = store_views(the_store, existing_ledger_rows(the_store, ledger))
+    try:
+        result = run_query(con, sql)
+    except QueryRefused as exc:
+        fail(str(exc))
+    except Exception as exc:  # DuckDB's own errors: bad column, syntax, ...
+        fail(f"query failed: {str(exc).splitlines()[0]}")
+    print_arrow(result, output_format)
+
+
+def print_arrow(result, output_format: str) -> None:
+    rows = result.to_pylist()
+    if output_format == "json":
+        sys.stdout.write(json.dumps(rows, default=str) + "\n")
+    elif output_format == "csv":
+        import csv
+
+        writer = csv.writer(sys.stdout)
+        writer.writerow(result.column_names)
+        for row in rows:
+            writer.writerow([row[name] for name in result.column_names])
+    else:
+        table = Table()
+        for name in result.column_names:
+            table.add_column(name)
+        for row in rows:
+            table.add_row(*("" if row[name] is None else str(row[name]) for name in result.column_names))
+        console.print(table)
+
+
+def build_each(registry: dict, wanted: list[str], con, study: str | None) -> tuple[list[tuple[str, Any]], list[str]]:
+    """Each wanted table or figure that the store has the inputs for, and the missing-evidence messages of the rest."""
+    from pgsim.analysis.tables import MissingEvidence
+
+    built, missing = [], []
+    for name in wanted:
+        try:
+            built.append((name, registry[name](con, study)))
+        except MissingEvidence as exc:
+            missing.append(str(exc))
+    return built, missing
+
+
+def report_missing(missing: list[str], produced: int) -> None:
+    """Missing evidence on stderr; exit 1 when nothing at all could be produced."""
+    for message in missing:
+        errors.print(f"missing evidence: {message}", highlight=False, markup=False)
+    if not produced:
+        raise typer.Exit(1)
+
+
+@app.command()
+def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           study: Optional[str] = typer.Option(None, "--study", help="One study of the store (default: all)."),
+           only: Optional[str] = typer.Option(None, "--only", help="Comma-separated table numbers, e.g. VII,X."),
+           output_format: str = typer.Option("md", "--format", help="md, csv or tex (a booktabs tabular)."),
+           out: Optional[Path] = typer.Option(None, "--out", help="Write one file per table here (table-VII.md, "
+                                              "...) and print the paths, instead of printing the tables.")):
+    """Print the paper's tables that the store has the rows for; a table whose inputs are missing says so."""
+    from pgsim.analysis.tables import TABLES, store_studies
+
+    if output_format not in ("md", "csv", "tex"):
+        fail(f"--format {output_format!r}: expected md, csv or tex")
+    wanted = [name.strip().upper() for name in only.split(",") if name.strip()] if only else list(TABLES)
+    unknown = [name for name in wanted if name not in TABLES]
+    if unknown or not wanted:
+        fail(f"--only {only!r}: no table {', '.join(unknown) or '(none named)'}; known tables: {', '.join(TABLES)}")
+    if out is not None and out.exists() and not out.is_dir():
+        fail(f"--out {str(out)!r} is a file; give a folder for the table files")
+    the_store = open_store(store, must_exist=True)
+    con = store_views(the_store, aggregate_views=False)  # the tables materialize the aggregates once themselves
+    if study is not None:
+        known = store_studies(con)
+        if study not in known:
+            fail(f"--study {study!r}: the store has no episodes of it; it has {', '.join(known) or 'no studies'} "
+                 "(leave out --study for all of them)")
+    built, missing = build_each(TABLES, wanted, con, study)
+    for name, table in built:
+        text = table.render(output_format)
+        if out is None:
+            sys.stdout.write(text + "\n\n")
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            path = out / f"table-{name}.{output_format}"
+            path.write_text(text + "\n")
+            sys.stdout.write(f"{path}\n")
+        if output_format == "csv":  # csv holds the rows only; its notes go beside it
+            for note in table.notes:
+                errors.print(f"note: Table {name}: {note}", highlight=False, markup=False)
+    sys.stdout.flush()
+    report_missing(missing, len(built))
+
+
+@app.command()
+def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
+           out: Path = typer.Option(Path("report.html"), "--out", help="HTML file to write."),
+           study: Optional[str] = typer.Option(None, "--study", help="One study of the store (default: all)."),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP)):
+    """Write the evidence bundle (paper Table IV) as one self-contained HTML file: tables, figures, missing evidence."""
+    from pgsim.analysis.report import UnknownStudy, write_report
+
+    if out.exists() and out.is_dir():
+        fail(f"--out {str(out)!r} is a directory; give the HTML file to write, e.g. --out {out / 'report.html'}")
+    the_store = open_store(store, must_exist=True)
+    try:
+        path, bundle = write_report(the_store, out, study, existing_ledger_rows(the_store, ledger))
+    except UnknownStudy as exc:
+        fail(str(exc))
+    except (StoreError, OSError) as exc:  # the store went away mid-read (S3 errors carry no secrets)
+        fail(f"store {the_store.paths.root}: {str(exc).splitlines()[0]}")
+    for item, message in bundle.missing:
+        errors.print(f"missing evidence: {item}: {message}", highlight=False, markup=False)
+    for item, message in bundle.errors:
+        errors.print(f"[red]error:[/red] {item} failed: {message}", highlight=False)
+    console.print(f"{len(bundle.tables)} tables, {len(bundle.figures)} figures, {len(bundle.missing)} missing, "
+                  f"{len(bundle.errors)} errors", highlight=False)
+    console.print(str(path), highlight=False, markup=False)
+
+
+@app.command()
+def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
+            out: Path = typer.Option(..., "--out", help="Folder for the PNG and SVG files (created if missing)."),
+            study: Optional[str] = typer.Option(None, "--study"),
+            only: Optional[str] = typer.Option(None, "--only", help="Comma-separated figures, e.g. 3,4,learning.")):
+    """Write the paper's figures that the store has the rows for, as PNG and SVG; a figure whose inputs are
+    missing says so."""
+    from pgsim.analysis.figures import FIGURES
+
+    wanted = [name.strip() for name in only.split(",")] if only else list(FIGURES)
+    unknown = [name for name in wanted if name not in FIGURES]
+    if unknown:
+        fail(f"--only {only!r}: no figure {', '.join(unknown)}; available: {', '.join(FIGURES)}")
+    if out.exists() and not out.is_dir():
+        fail(f"--out {str(out)!r} is a file; give a folder for the figures")
+    built, missing = build_each(FIGURES, wanted, store_views(open_store(store, must_exist=True)), study)
+    for _, result in built:
+        for path in result.save(out):
+            console.print(str(path), highlight=False, markup=False)
+    report_missing(missing, len(built))
+
+
+@app.command()
+def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
+            method: str = typer.Option(..., "--method", help="The method to judge, as the store names it (e.g. pg)."),
+            baselines: Optional[str] = typer.Option(
+                None, "--baselines", help="Comma-separated cheap-control baselines (default: vanilla, smooth, dr, "
+                "pg, l1, energy, minus the method)."),
+            study: Optional[str] = typer.Option(None, "--study", help="One study of the store (default: all)."),
+            budget: Optional[int] = typer.Option(
+                None, "--budget", help="Training budget to judge (default: per task, the method's largest with "
+                "action_shift episodes)."),
+            seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resampling."),
+            output_format: str = typer.Option("text", "--format", help="text or json")):
+    """The falsification checklist as a gate: exit 0 if the method beats every cheap-control baseline on every
+    task (paired-seed bootstrap CIs of shifted and worst-shift success above zero), 1 if not."""
+    from pgsim.analysis.verdict import VerdictError, judge, render_text
+
+    if output_format not in {"text", "json"}:
+        fail(f"--format {output_format!r}: expected text or json")
+    con = store_views(open_store(store, must_exist=True))
+    names = baselines.split(",") if baselines is not None else None
+    try:
+        result = judge(con, method, names, study=study, budget=budget, seed=seed)
+    except VerdictError as exc:
+        fail(str(exc))
+    if output_format == "json":
+        sys.stdout.write(json.dumps(result.to_dict()) + "\n")
+    else:
+        console.print(render_text(result), highlight=False, markup=False)
+    raise typer.Exit(result.exit_code)

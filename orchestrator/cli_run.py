@@ -1,0 +1,238 @@
+"""`pgsim validate / run / resume / status` and the cluster commands `submit / jobs / logs`."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from pgsim.orchestrator.cli_common import (ADDRESS_HELP, DASHBOARD_HELP, LEDGER_HELP, RESOURCE_HELP, STORE_HELP, app,
+                                           console, default_spec_path, errors, fail, load, open_ledger, open_store)
+from pgsim.orchestrator.driver import MAX_IN_FLIGHT, run_cells
+from pgsim.orchestrator.executors import ExecutorError, make_executor
+from pgsim.orchestrator.ledger import Ledger, LedgerError
+from pgsim.schema.cells import count_by_kind, expand_cells
+from pgsim.schema.spec import SpecError, StudySpec, parse_spec_text, with_resource_overrides
+from pgsim.store.files import Store
+
+
+@contextlib.contextmanager
+def progress_bar(description: str, total: int):
+    """A progress bar for the duration of a run; yields the callback the driver reports its counts to."""
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("failed {task.fields[failed]}  in flight {task.fields[running]}"),
+                  TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console,
+                  transient=False) as bar:
+        task = bar.add_task(description, total=total, failed=0, running=0)
+
+        def on_progress(counts: dict) -> None:
+            bar.update(task, completed=counts["done"] + counts["failed"], failed=counts["failed"],
+                       running=counts["running"])
+
+        yield on_progress
+
+
+def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: Ledger, executor_kind: str,
+            address: str | None, num_cpus: int, show_progress: bool) -> None:
+    """Run a study's cells; the store was checked writable by open_store before this."""
+    cells = expand_cells(spec)
+    try:
+        ledger.record_study(spec.study, spec_text, source)
+    except LedgerError as exc:
+        fail(str(exc))
+    store.write_bytes(store.paths.study_spec(spec.study), spec_text.encode())
+    resources_ = spec.resources.by_kind()
+    executor = None
+    try:
+        executor = make_executor(executor_kind, store.paths.root, address=address, num_cpus=num_cpus)
+        executor.check_resources({kind: resources_[kind] for kind in count_by_kind(cells)})
+    except ExecutorError as exc:
+        if executor is not None:
+            executor.close()
+        fail(str(exc))
+    # The in-process executor runs one cell at a time, so it claims one at a time: drivers sharing a ledger then
+    # share the work instead of the first claiming every ready cell.
+    max_in_flight = 1 if executor.name == "inprocess" else MAX_IN_FLIGHT
+    try:
+        with progress_bar(spec.study, len(cells)) if show_progress else contextlib.nullcontext() as on_progress:
+            summary = run_cells(cells, store, ledger, executor, resources_, on_progress, max_in_flight=max_in_flight)
+    except LedgerError as exc:  # the ledger's server went away mid-run; what was committed stays committed
+        fail(f"{exc}; `pgsim resume` picks up where this run stopped")
+    finally:
+        executor.close()
+    others = f", {summary.by_others} finished by another driver" if summary.by_others else ""
+    console.print(f"{spec.study}: {summary.total} cells — {summary.skipped} already done, {summary.adopted} "
+                  f"recovered from the store, {summary.done} ran{others}, {len(summary.failed)} failed, "
+                  f"{summary.blocked} blocked by a failure ({summary.wall_s:.1f} s)", highlight=False)
+    for failure in summary.failed[:10]:
+        last = (failure["error"] or "").strip().splitlines()[-1:] or [""]
+        console.print(f"  failed {failure['kind']} {failure['cell_id']}: {last[0]}", highlight=False, markup=False)
+    console.print(f"store: {store.paths.root}", highlight=False)
+    if not summary.ok:
+        console.print("run `pgsim status --store ...` for the errors and `pgsim resume --store ...` to retry them")
+        raise typer.Exit(1)
+
+
+@app.command()
+def validate(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted.")):
+    """Check a spec and print its cell counts by kind; nothing runs."""
+    spec_path = spec or default_spec_path()
+    study = load(spec_path)
+    cells = expand_cells(study)
+    counts = count_by_kind(cells)
+    detail = ", ".join(f"{count} {kind}" for kind, count in counts.items())
+    console.print(f"{spec_path}: study {study.study!r} is valid: {len(cells)} cells ({detail})", highlight=False)
+
+
+@app.command()
+def run(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted."),
+        store: str = typer.Option(..., "--store", help=STORE_HELP),
+        ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+        address: Optional[str] = typer.Option(None, "--address", help=ADDRESS_HELP),
+        num_cpus: int = typer.Option(2, "--num-cpus", help="CPUs of the local Ray cluster."),
+        executor: str = typer.Option("ray", "--executor", help="ray, or inprocess to debug cells one by one."),
+        resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
+        progress: bool = typer.Option(True, "--progress/--no-progress")):
+    """Run every cell of SPEC that the store does not have yet."""
+    spec_path = spec or default_spec_path()
+    study = load(spec_path, resource)
+    the_store = open_store(store)
+    execute(study, spec_path.read_text(), str(spec_path), the_store, open_ledger(the_store, ledger), executor,
+            address, num_cpus, progress)
+
+
+@app.command()
+def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           study: Optional[str] = typer.Option(None, "--study", help="Study to resume (default: the latest run)."),
+           address: Optional[str] = typer.Option(None, "--address", help=ADDRESS_HELP),
+           num_cpus: int = typer.Option(2, "--num-cpus"),
+           executor: str = typer.Option("ray", "--executor"),
+           resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
+           progress: bool = typer.Option(True, "--progress/--no-progress")):
+    """Rerun the failed and missing cells of the spec this store recorded."""
+    the_store = open_store(store, must_exist=True, writable=True)
+    the_ledger = open_ledger(the_store, ledger, must_exist=True)
+    try:
+        record = the_ledger.study(study)
+    except LedgerError as exc:
+        fail(str(exc))
+    try:
+        spec = parse_spec_text(record.spec_text, record.spec_source)
+    except SpecError as exc:
+        fail(f"the spec recorded for study {record.name!r} no longer validates: {exc.lines[0]}")
+    try:
+        spec = with_resource_overrides(spec, resource)
+    except SpecError as exc:
+        fail(exc.lines[0])
+    execute(spec, record.spec_text, record.spec_source, the_store, the_ledger, executor, address, num_cpus, progress)
+
+
+@app.command()
+def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           study: Optional[str] = typer.Option(None, "--study")):
+    """Counts by state, and each failed cell with its error."""
+    the_store = open_store(store, must_exist=True)
+    the_ledger = open_ledger(the_store, ledger, must_exist=True)
+    try:
+        record = the_ledger.study(study)
+    except LedgerError as exc:
+        fail(str(exc))
+    spec = parse_spec_text(record.spec_text, record.spec_source)
+    cell_ids = {cell.cell_id for cell in expand_cells(spec)}
+    rows = [row for row in the_ledger.rows(record.name) if row["cell_id"] in cell_ids]
+    counts = {state: 0 for state in ("done", "failed", "running", "pending")}
+    for row in rows:
+        counts[row["status"]] = counts.get(row["status"], 0) + 1
+    counts["missing"] = len(cell_ids) - len(rows)
+    table = Table(title=f"study {record.name} ({len(cell_ids)} cells)")
+    for state in counts:
+        table.add_column(state, justify="right")
+    table.add_row(*(str(count) for count in counts.values()))
+    console.print(table)
+    for row in rows:
+        if row["status"] == "failed":
+            console.print(f"[red]failed[/red] {row['kind']} {row['cell_id']} (attempts {row['attempts']}, "
+                          f"worker {row['worker']}):", highlight=False)
+            console.print("    " + (row["error"] or "").strip().replace("\n", "\n    "), highlight=False, markup=False)
+
+
+@app.command()
+def submit(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted."),
+           address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
+           store: str = typer.Option(..., "--store", help="Store every node reaches, e.g. s3://bucket/prefix."),
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP)):
+    """Submit the study's driver to a Ray cluster as a Ray Job; prints the job id. Resubmitting is idempotent:
+    the job skips what the store already has."""
+    from pgsim.orchestrator.jobs import JobsError, submit_study
+
+    spec_path = spec or default_spec_path()
+    study = load(spec_path, resource)
+    try:
+        job = submit_study(address, study.study, spec_path.read_text(), store, ledger, resource)
+    except JobsError as exc:
+        fail(str(exc))
+    console.print(f"submitted {study.study} as Ray job {job.job_id}", highlight=False)
+    console.print(f"  follow it:  pgsim logs {job.job_id} --address {address} --follow", highlight=False)
+    console.print(f"  all jobs:   pgsim jobs --address {address}", highlight=False)
+    console.print(f"  its cells:  pgsim status --store {store}" + (f" --ledger {ledger}" if ledger else ""),
+                  highlight=False, markup=False)
+
+
+@app.command()
+def jobs(address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
+         output_format: str = typer.Option("table", "--format", help="table or json")):
+    """The cluster's Ray Jobs, newest first: id, status, study, start, end."""
+    import time as clock
+
+    from pgsim.orchestrator.jobs import JobsError, list_jobs
+
+    if output_format not in {"table", "json"}:
+        fail(f"--format {output_format!r}: expected table or json")
+    try:
+        rows = list_jobs(address)
+    except JobsError as exc:
+        fail(str(exc))
+    if output_format == "json":
+        sys.stdout.write(json.dumps(rows) + "\n")
+        return
+    table = Table(title=f"Ray jobs at {address}")
+    longest = max((len(row["job_id"]) for row in rows), default=3)
+    table.add_column("job", no_wrap=True, min_width=longest)  # ids are copied into `pgsim logs`: never cut
+    for column in ("status", "study", "started", "ended"):
+        table.add_column(column, overflow="fold")
+
+    def when(epoch):
+        return clock.strftime("%Y-%m-%d %H:%M:%S", clock.localtime(epoch)) if epoch else ""
+
+    for row in rows:
+        table.add_row(row["job_id"], row["status"], row["study"], when(row["start"]), when(row["end"]))
+    console.print(table)
+
+
+@app.command()
+def logs(job_id: str = typer.Argument(..., help="The job id `pgsim submit` printed."),
+         address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
+         follow: bool = typer.Option(False, "--follow", "-f", help="Keep printing until the job ends.")):
+    """A Ray Job's driver output; exit 0 if it succeeded or is still running, 1 if it failed or was stopped."""
+    from pgsim.orchestrator.jobs import JobsError, job_logs
+
+    def write(text: str) -> None:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+
+    try:
+        final = job_logs(address, job_id, follow, write)
+    except JobsError as exc:
+        fail(str(exc))
+    if final in ("FAILED", "STOPPED"):
+        errors.print(f"job {job_id}: {final}", highlight=False, markup=False)
+        raise typer.Exit(1)
