@@ -34,8 +34,9 @@ from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
 
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
-# 6 train cells (~1 s each: long enough to be killed mid-run) and 24 replay cells.
-GRID = {"methods": "[vanilla, pg]", "seeds": "[0, 1, 2]", "budgets": "[4096, 8192]"}
+# 6 train cells (~2 s each: long enough to be killed mid-run, and to outlast a worker whose raylet died) and 24
+# replay cells.
+GRID = {"methods": "[vanilla, pg]", "seeds": "[0, 1, 2]", "budgets": "[4096, 16384]"}
 TABLES = ("episodes", "train_log")
 LOOPBACK_IPS = {"127.0.0.1", "::ffff:127.0.0.1", "::1"}
 LEASE_TTL_S = "3"  # a killed driver's claims lapse in 3 s instead of 30, so each restart takes over at once
@@ -200,29 +201,47 @@ def test_sigkill_of_the_worker_nodes_raylet_mid_grid_reschedules_its_cells(world
 
     kinds = {cell.cell_id: cell.kind for cell in grid["cells"]}
 
-    def cell_on_worker_node() -> str | None:
-        """Once cells have been committed, a train cell (seconds long, so still running when the raylet dies)
-        running on the worker node."""
+    def running_on_worker_node() -> set[str]:
+        return {cell_id for cell_id, attempt in running_attempts(store).items() if worker.owns(attempt["pid"])}
+
+    def fresh_train_cell_on_worker_node() -> str | None:
+        """Once cells have been committed, a train cell that started on the worker node under half a second ago
+        (train cells run about two seconds, so it is still running when its worker notices the raylet is gone)."""
         if len(list((store / "manifests").glob("*.json"))) < 2:
             return None
         for cell_id, attempt in running_attempts(store).items():
-            if kinds[cell_id] == "train" and worker.owns(attempt["pid"]):
+            if (kinds[cell_id] == "train" and time.time() - attempt["started_at"] < 0.5
+                    and worker.owns(attempt["pid"])):
                 return cell_id
         return None
 
-    victim = wait_until(cell_on_worker_node, "a cell ran on the worker node", driver, log)
+    wait_until(fresh_train_cell_on_worker_node, "a train cell starting on the worker node", driver, log)
+    on_node = running_on_worker_node()
     committed_at_kill = len(list((store / "manifests").glob("*.json")))
     os.kill(worker.raylet_pid(), signal.SIGKILL)
+    cut_short = {cell_id for cell_id in on_node if not (store / "manifests" / f"{cell_id}.json").exists()}
     finish(driver, log)
 
     assert not worker.alive()  # the node went down with its raylet
     assert committed_at_kill < len(grid["cells"])  # killed mid-grid
-    attempts = len(Store(store).attempts(victim))
-    assert attempts >= 2, f"cell {victim}, in flight on the killed node, ran {attempts} time(s)"
+    assert cut_short, f"no cell was in flight on the worker node when it died: {on_node}"
+    # A cell in flight there when the node died either ran again elsewhere, or was finished by the very worker that
+    # ran it (a worker outlives its raylet for a moment, and a small result goes straight to the driver): once
+    # either way, never lost.
+    rerun, finished_by_survivor = set(), set()
+    for cell_id in cut_short:
+        attempts = Store(store).attempts(cell_id)
+        manifest = json.loads((store / "manifests" / f"{cell_id}.json").read_text())
+        if len(attempts) >= 2:
+            rerun.add(cell_id)
+        else:
+            assert manifest["worker"] == attempts[0]["worker"], (cell_id, manifest, attempts)
+            finished_by_survivor.add(cell_id)
+    assert rerun, f"no cell cut short on the dead node was rescheduled: {sorted(finished_by_survivor)}"
     got = {table: result_rows(store, table) for table in TABLES}
     lost, duplicated = compare_rows(got, grid["rows"])
     report("raylet SIGKILL", len(grid["cells"]), 1, lost, duplicated, committed_at_kill=committed_at_kill,
-           attempts_of_the_cell_on_the_node=attempts)
+           cells_cut_short=len(cut_short), rerun_elsewhere=len(rerun), finished_by_their_worker=len(finished_by_survivor))
     assert (lost, duplicated) == (0, 0)
     assert got == grid["rows"]
     assert_all_done(Ledger(sqlite_url(store / "ledger.sqlite")), grid["cells"])
