@@ -114,7 +114,7 @@ def _attempt_windows(store, cells) -> list[tuple[float, float]]:
 
 @pytest.mark.parametrize("num_cpus, overlap", [(1.0, True), (2.0, False)])
 def test_declared_cpus_reach_ray(ray_cluster, tmp_path, num_cpus, overlap):
-    """On the 2-CPU session cluster, two 1.5 s cells declaring 1 CPU each run side by side; declaring 2 CPUs
+    """On the 2-CPU session cluster, two 3 s cells declaring 1 CPU each run side by side; declaring 2 CPUs
     each, one waits for the other."""
     from pgsim.orchestrator.driver import run_cells
     from pgsim.orchestrator.executors import RayExecutor
@@ -124,7 +124,7 @@ def test_declared_cpus_reach_ray(ray_cluster, tmp_path, num_cpus, overlap):
     from pgsim.store.files import Store
 
     store = Store(str(tmp_path))
-    cells = [noop_cell(i, sleep_s=1.5, study=f"cpus{num_cpus}") for i in range(2)]
+    cells = [noop_cell(i, sleep_s=3.0, study=f"cpus{num_cpus}") for i in range(2)]
     resources = Resources(num_cpus=num_cpus).by_kind()
     summary = run_cells(cells, store, Ledger(sqlite_url(tmp_path / "ledger.sqlite")), RayExecutor(str(tmp_path)),
                         resources)
