@@ -22,12 +22,15 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
 
 from pgsim.orchestrator.ledger import CellResult, Claimed, Ledger, LedgerError
 from pgsim.orchestrator.planner import Plan
 from pgsim.schema.cells import Cell
 from pgsim.store.files import Store
+
+if TYPE_CHECKING:  # the driver only calls the interface; importing it would pull in the workers
+    from pgsim.orchestrator.executors import Executor
 
 MAX_IN_FLIGHT = 1024  # enough to keep any cluster busy without handing Ray a 100,000-task queue at once
 BATCH_WAIT_S = 0.25  # how long one wait gathers finished cells before the ledger is written in one transaction
@@ -125,7 +128,7 @@ class _Run:
     plan: Plan
     store: Store
     ledger: Ledger
-    executor: Any
+    executor: Executor
     resources: Mapping[str, dict]
     driver: str
     ttl_s: float
@@ -232,7 +235,7 @@ class _Run:
         time.sleep(max(self.next_poll - time.monotonic(), 0.05))
 
 
-def run_cells(cells: list[Cell], store: Store, ledger: Ledger, executor, resources: Mapping[str, dict],
+def run_cells(cells: list[Cell], store: Store, ledger: Ledger, executor: Executor, resources: Mapping[str, dict],
               on_progress: ProgressCallback | None = None, *, lease_ttl_s: float | None = None,
               max_in_flight: int = MAX_IN_FLIGHT, driver: str | None = None) -> RunSummary:
     """Run every cell the ledger does not have as done. `resources` maps a cell kind (train, replay, noop) to what

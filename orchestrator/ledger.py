@@ -135,9 +135,11 @@ class Ledger:
             @event.listens_for(self.engine, "connect")
             def _sqlite_pragmas(connection, _record):
                 cursor = connection.cursor()
+                # The busy timeout first: switching a new file to WAL takes a lock that a second driver opening the
+                # same ledger at that moment would otherwise meet with an immediate "database is locked".
+                cursor.execute("PRAGMA busy_timeout=30000")
                 cursor.execute("PRAGMA journal_mode=WAL")
                 cursor.execute("PRAGMA synchronous=NORMAL")
-                cursor.execute("PRAGMA busy_timeout=30000")
                 cursor.close()
         try:
             self._create_tables()
