@@ -10,7 +10,8 @@ from typing import Any
 
 # Bump when a worker change alters results: it is part of every cell id, so old rows are never mistaken
 # for new ones. 2: rollouts draw their exploration noise from numpy (the cell's seed), not torch's generator.
-WORKER_SEMANTICS_VERSION = 2
+# 3: content-addressed cell pool: no study in ids or rows, train cells are checkpoint segments that resume.
+WORKER_SEMANTICS_VERSION = 3
 
 COST_FORMS: dict[str, str] = {
     "none": "no action cost",
