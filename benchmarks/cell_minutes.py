@@ -15,7 +15,8 @@ from pgsim.schema.spec import PPOConfig
 from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 from pgsim.workers.replay import rollout_episodes
-from pgsim.workers.train import load_checkpoint, train_ppo
+from pgsim.schema.spec import ResolvedMethod
+from pgsim.workers.train import load_checkpoint, train_segment
 
 METHOD = {"name": "energy", "cost": "energy", "lambda": 0.05, "dr": None}
 
@@ -25,18 +26,16 @@ def main() -> None:
     parser.add_argument("--tasks", default="PushCube-v1,PullCube-v1,PokeCube-v1")
     parser.add_argument("--steps", type=int, default=131072)
     args = parser.parse_args()
-    ppo = PPOConfig().model_dump()
-    torch.set_num_threads(ppo["torch_threads"])
+    ppo = PPOConfig(checkpoint_every=args.steps)  # one segment: what one train cell of this size runs
+    torch.set_num_threads(ppo.torch_threads)
     for task in args.tasks.split(","):
         started = time.perf_counter()
-        env = ManiSkillBatchEnv(task, ppo["num_envs"], dict(MANISKILL_ENV_DEFAULTS), base_seed=0)
-        checkpoint: dict[int, bytes] = {}
-        train_ppo(env, ppo, METHOD, 0, [args.steps], lambda budget, data: checkpoint.update({budget: data}),
-                  lambda row: None)
+        env = ManiSkillBatchEnv(task, ppo.num_envs, dict(MANISKILL_ENV_DEFAULTS), base_seed=0)
+        output = train_segment(env, ppo, ResolvedMethod.model_validate(METHOD), 0, 0, None, lambda row: None)
         trained = time.perf_counter() - started
         del env
         started = time.perf_counter()
-        agent = load_checkpoint(checkpoint[args.steps])
+        agent = load_checkpoint(output.checkpoint)
         replay_env = ManiSkillBatchEnv(task, 4, dict(MANISKILL_ENV_DEFAULTS), autoreset=False)
         variants = DEFAULT_VARIANTS["nominal"] + DEFAULT_VARIANTS["action_shift"]
         seeds = np.array([episode_seed("minutes", i) for i in range(20 * len(variants))])

@@ -31,7 +31,8 @@ from pgsim.schema.spec import PPOConfig
 from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 from pgsim.workers.replay import rollout_episodes
-from pgsim.workers.train import Agent, train_ppo
+from pgsim.schema.spec import ResolvedMethod
+from pgsim.workers.train import Agent, train_segment
 
 SETTINGS = dict(MANISKILL_ENV_DEFAULTS)
 METHOD = {"name": "energy", "cost": "energy", "lambda": 0.05, "dr": None}
@@ -64,19 +65,19 @@ def warm_up() -> None:
 def compare_training(task: str, steps: int) -> None:
     """Interleaved: after every PPO iteration the raw side steps as many env steps on its own copy of the batch
     env, so load from anything else on the machine hits both sides alike."""
-    ppo = PPOConfig().model_dump()
-    torch.set_num_threads(ppo["torch_threads"])
+    ppo = PPOConfig(checkpoint_every=steps)
+    torch.set_num_threads(ppo.torch_threads)
     warm_up()
-    env = ManiSkillBatchEnv(task, ppo["num_envs"], SETTINGS, base_seed=0)
+    env = ManiSkillBatchEnv(task, ppo.num_envs, SETTINGS, base_seed=0)
     env.reset()
-    raw = RawStepper(ManiSkillBatchEnv(task, ppo["num_envs"], SETTINGS, base_seed=1))
-    batch = ppo["num_envs"] * ppo["num_steps"]
+    raw = RawStepper(ManiSkillBatchEnv(task, ppo.num_envs, SETTINGS, base_seed=1))
+    batch = ppo.batch_size
     started = time.perf_counter()
-    train_ppo(env, ppo, METHOD, 0, [steps], lambda budget, data: None, lambda row: raw.run(batch))
+    train_segment(env, ppo, ResolvedMethod.model_validate(METHOD), 0, 0, None, lambda row: raw.run(batch))
     ppo_s = time.perf_counter() - started - raw.seconds
     trained, raw_rate = steps / ppo_s, steps / raw.seconds
     print(f"{task} training: PPO {trained:.0f} steps/s vs raw simulator {raw_rate:.0f} steps/s "
-          f"(random actions, {ppo['num_envs']} envs, {steps} steps, interleaved per iteration) "
+          f"(random actions, {ppo.num_envs} envs, {steps} steps, interleaved per iteration) "
           f"-> ratio {trained / raw_rate:.2f} (goal >= 0.85)")
 
 
@@ -119,16 +120,17 @@ def wait_at_barrier(folder: str, name: str, parties: int, timeout_s: float = 600
 def timed_cell(task: str, seed: int, steps: int, barrier: str, parties: int) -> dict[str, float]:
     """One train cell as a Ray task, the same code on both sides of the ratio: scene build and one untimed PPO
     iteration (the warm-up), the barrier, then `steps` timed steps of a fresh training run on the same envs."""
-    ppo = PPOConfig().model_dump()
-    torch.set_num_threads(ppo["torch_threads"])
+    method = ResolvedMethod.model_validate(METHOD)
+    warm = PPOConfig()
+    warm = warm.model_copy(update={"checkpoint_every": warm.batch_size})
+    torch.set_num_threads(warm.torch_threads)
     warm_up()
-    env = ManiSkillBatchEnv(task, ppo["num_envs"], SETTINGS, base_seed=seed)
+    env = ManiSkillBatchEnv(task, warm.num_envs, SETTINGS, base_seed=seed)
     env.reset()
-    train_ppo(env, ppo, METHOD, seed, [ppo["num_envs"] * ppo["num_steps"]], lambda budget, data: None,
-              lambda row: None)
+    train_segment(env, warm, method, seed, 0, None, lambda row: None)
     wait_at_barrier(barrier, str(seed), parties)
     started, cpu_started = time.time(), time.process_time()
-    train_ppo(env, ppo, METHOD, seed, [steps], lambda budget, data: None, lambda row: None)
+    train_segment(env, PPOConfig(checkpoint_every=steps), method, seed, 0, None, lambda row: None)
     finished = time.time()
     return {"started": started, "finished": finished, "cpu_seconds": time.process_time() - cpu_started}
 

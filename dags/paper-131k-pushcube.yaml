@@ -1,6 +1,7 @@
-# The PushCube slice of paper-131k (Table VII rows for vanilla, pg, l1, energy). Same study name and settings, so
-# its cells are the very cells of dags/paper-131k.yaml: running the full grid later reuses them.
-study: paper-131k
+# The PushCube slice of paper-131k (Table VII rows for vanilla, pg, l1, energy). Same settings, so its cells are
+# the very cells of dags/paper-131k.yaml (cell ids hash content, not the study name): running the full grid into the
+# same store later reuses them.
+study: paper-131k-pushcube
 tasks: [PushCube-v1]
 methods: [vanilla, pg, l1, energy]
 seeds: [0, 1, 2, 3, 4]

@@ -14,3 +14,4 @@ ppo:
   num_steps: 64
   num_minibatches: 4
   update_epochs: 2
+  checkpoint_every: 1024   # one segment per run

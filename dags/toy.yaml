@@ -18,3 +18,4 @@ ppo:
   gae_lambda: 0.95
   num_minibatches: 4
   update_epochs: 4
+  checkpoint_every: 65536   # three segments of the 196608-step run (a toy segment takes seconds)

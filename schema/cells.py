@@ -1,16 +1,23 @@
-"""Cells and their identity: a cell id is the hash of the canonical, fully resolved cell.
+"""Cells and their identity: a cell id is the hash of the canonical, fully resolved cell, and nothing else.
 
-A train cell is one PPO run of (task, method, seed) that cuts a checkpoint at every budget of the study. A replay
-cell replays one of those checkpoints under one family (all its variants). The canonical form is JSON with sorted
-keys and no spaces, so key order and formatting in the YAML never change an id; every value that changes results
-(method with its defaults filled in, PPO and env settings, variants, episode count, worker semantics version)
-does.
+A training run is one (task, method, seed, PPO and env settings); its budgets are checkpoints along it, cut every
+`ppo.checkpoint_every` env steps. A **train cell** is one segment of a run: it continues the run from the previous
+checkpoint (its one dependency, the train cell of the segment before) to `budget`, and commits the checkpoint there
+together with the state the next segment resumes from. A **replay cell** replays the checkpoint of one train cell
+under one family (all its variants).
+
+No study name is hashed: a study is a named selection of cells (the store's `study_cells`), so two studies that
+ask for the same run or the same replay share one cell, and a study asking for a larger budget than any before it
+trains only the segments no study has trained yet. The canonical form is JSON with sorted keys and no spaces, so key
+order and formatting in the YAML never change an id; every value that changes results (method with its defaults
+filled in, PPO and env settings, the checkpoint boundary, variants, episode count, worker semantics version) does.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,17 +29,30 @@ ID_LENGTH = 20  # hex characters of sha256: 80 bits, collision-free for any grid
 
 @dataclass(frozen=True, slots=True)
 class Cell:
-    """One unit of work. `identity` is what is hashed; `labels` repeat facts of the parent for the rows."""
+    """One unit of work. `identity` is what is hashed. `parent` is the identity of the train cell a replay
+    evaluates (its id is in the replay's identity, so the parent's content is too; the worker checks the hash)."""
 
     cell_id: str
     kind: str  # "train" | "replay" | "noop"
     identity: dict[str, Any]
-    labels: dict[str, Any] = field(default_factory=dict)
     deps: tuple[str, ...] = ()
+    parent: dict[str, Any] | None = field(default=None, compare=False)
+
+    @property
+    def steps(self) -> int:
+        """Env steps this cell trains (a train cell's segment); 0 for the others."""
+        if self.kind != "train":
+            return 0
+        return self.identity["ppo"]["checkpoint_every"]
+
+    @property
+    def run_id(self) -> str | None:
+        identity = self.parent if self.kind == "replay" else self.identity
+        return None if identity is None or identity.get("kind") != "train" else run_id_of(identity)
 
     def payload(self) -> dict[str, Any]:
         """What a worker receives: plain JSON-able data."""
-        return {"cell_id": self.cell_id, "kind": self.kind, "identity": self.identity, "labels": self.labels,
+        return {"cell_id": self.cell_id, "kind": self.kind, "identity": self.identity, "parent": self.parent,
                 "deps": list(self.deps)}
 
 
@@ -49,30 +69,51 @@ def cell_id_of(identity: dict[str, Any]) -> str:
     return hash_canonical(canonical_json(identity))
 
 
+def run_id_of(train_identity: dict[str, Any]) -> str:
+    """The id of the training run a train cell is a segment of: its identity without the budget."""
+    run = {key: value for key, value in train_identity.items() if key != "budget"}
+    return hash_canonical(canonical_json({**run, "kind": "run"}))
+
+
+def segment_identity(train_identity: dict[str, Any], budget: int) -> dict[str, Any]:
+    """The identity of the same run's train cell that ends at `budget` (a checkpoint boundary)."""
+    return {**train_identity, "budget": budget}
+
+
+def previous_budgets(train_identity: dict[str, Any]) -> list[int]:
+    """Checkpoint boundaries before this train cell's budget, latest first (where a resume can start)."""
+    every = train_identity["ppo"]["checkpoint_every"]
+    return list(range(train_identity["budget"] - every, 0, -every))
+
+
 def _object_from_fragments(fragments: dict[str, str]) -> str:
     """Canonical JSON of a mapping whose values are already canonical JSON strings (same as canonical_json)."""
     return "{" + ",".join(f"{json.dumps(key)}:{fragments[key]}" for key in sorted(fragments)) + "}"
 
 
 def expand_cells(spec: StudySpec) -> list[Cell]:
-    """All cells of a study, train cells first; a replay cell depends on the train cell of its checkpoint.
+    """All cells of a study, train cells first (each run's segments in order); a replay cell depends on the train
+    cell of its checkpoint, a train cell on the segment before it.
 
     Shared fragments (method, PPO and env settings, variants) are serialized once, so a 100,000-cell grid
     expands in about a second.
     """
     version = json.dumps(WORKER_SEMANTICS_VERSION)
-    study = json.dumps(spec.study)
     ppo_dict = spec.ppo.model_dump()
     ppo = canonical_json(ppo_dict)
-    budgets = canonical_json(spec.budgets)
+    every = spec.ppo.checkpoint_every
+    boundaries = list(range(every, max(spec.budgets) + 1, every))
+    replayed = set(spec.budgets)
     methods = [(m, canonical_json(m)) for m in spec.resolved_methods()]
     families = [(name, variants, canonical_json(variants)) for name, variants in spec.replay.resolved_families().items()]
     episodes = json.dumps(spec.replay.episodes)
     frames_dict = None if spec.replay.frames is None else spec.replay.frames.model_dump()
-    frames = {} if frames_dict is None else {"frames": canonical_json(frames_dict)}  # absent when off: old ids hold
+    extras = {} if frames_dict is None else {"frames": canonical_json(frames_dict)}  # absent when off
+    replay_extras = {} if frames_dict is None else {"frames": frames_dict}
     traced = spec.replay.trajectories
-    if traced:  # absent when off, as frames: ids of studies without it are unchanged
-        frames["trajectories"] = json.dumps(traced)
+    if traced:  # absent when off, as frames
+        extras["trajectories"] = json.dumps(traced)
+        replay_extras["trajectories"] = traced
     train_kind, replay_kind = json.dumps("train"), json.dumps("replay")
 
     train_cells: list[Cell] = []
@@ -83,38 +124,45 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
         task_json = json.dumps(task)
         for method, method_json in methods:
             for seed in spec.seeds:
-                train_fragments = {"budgets": budgets, "env": env, "kind": train_kind, "method": method_json,
-                                   "ppo": ppo, "seed": json.dumps(seed), "study": study, "task": task_json,
-                                   "version": version}
-                train_id = hash_canonical(_object_from_fragments(train_fragments))
-                labels = {"study": spec.study, "task": task, "method": method, "seed": seed}
-                train_cells.append(Cell(train_id, "train", {
-                    "kind": "train", "study": spec.study, "task": task, "method": method, "seed": seed,
-                    "budgets": list(spec.budgets), "ppo": ppo_dict, "env": env_dict,
-                    "version": WORKER_SEMANTICS_VERSION}, labels))
-                for budget in spec.budgets:
+                run_fragments = {"env": env, "kind": train_kind, "method": method_json, "ppo": ppo,
+                                 "seed": json.dumps(seed), "task": task_json, "version": version}
+                previous: tuple[str, ...] = ()
+                for budget in boundaries:
                     budget_json = json.dumps(budget)
+                    train_id = hash_canonical(_object_from_fragments({**run_fragments, "budget": budget_json}))
+                    identity = {"kind": "train", "task": task, "method": method, "seed": seed, "budget": budget,
+                                "ppo": ppo_dict, "env": env_dict, "version": WORKER_SEMANTICS_VERSION}
+                    train_cells.append(Cell(train_id, "train", identity, previous))
+                    previous = (train_id,)
+                    if budget not in replayed:
+                        continue
                     for family, variants, variants_json in families:
                         replay_fragments = {"budget": budget_json, "episodes": episodes, "family": json.dumps(family),
-                                            "kind": replay_kind, "study": study,
-                                            "train_cell_id": json.dumps(train_id), "variants": variants_json,
-                                            "version": version, **frames}
+                                            "kind": replay_kind, "train_cell_id": json.dumps(train_id),
+                                            "variants": variants_json, "version": version, **extras}
                         replay_id = hash_canonical(_object_from_fragments(replay_fragments))
                         replay_cells.append(Cell(replay_id, "replay", {
-                            "kind": "replay", "study": spec.study, "train_cell_id": train_id, "budget": budget,
-                            "family": family, "variants": variants, "episodes": spec.replay.episodes,
-                            "version": WORKER_SEMANTICS_VERSION,
-                            **({} if frames_dict is None else {"frames": frames_dict}),
-                            **({"trajectories": traced} if traced else {})},
-                            {**labels, "env": env_dict}, (train_id,)))
+                            "kind": "replay", "train_cell_id": train_id, "budget": budget, "family": family,
+                            "variants": variants, "episodes": spec.replay.episodes,
+                            "version": WORKER_SEMANTICS_VERSION, **replay_extras}, (train_id,), identity))
     return train_cells + replay_cells
 
 
+def distinct_cells(cell_lists: Iterable[list[Cell]]) -> list[Cell]:
+    """The union of several studies' cells, each id once, in first-seen order (train segments stay in order)."""
+    seen: dict[str, Cell] = {}
+    for cells in cell_lists:
+        for cell in cells:
+            seen.setdefault(cell.cell_id, cell)
+    return list(seen.values())
+
+
 def noop_cell(index: int, *, sleep_s: float = 0.0, fail: bool = False, study: str = "noop") -> Cell:
-    """A cell that does nothing (or raises): for scheduler benchmarks and failure-handling tests."""
+    """A cell that does nothing (or raises): for scheduler benchmarks and failure-handling tests. `study` only
+    keeps the noop cells of different tests or benchmarks apart."""
     identity = {"kind": "noop", "study": study, "index": index, "sleep_s": sleep_s, "fail": fail,
                 "version": WORKER_SEMANTICS_VERSION}
-    return Cell(cell_id_of(identity), "noop", identity, {"study": study})
+    return Cell(cell_id_of(identity), "noop", identity)
 
 
 def count_by_kind(cells: list[Cell]) -> dict[str, int]:

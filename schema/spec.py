@@ -118,6 +118,15 @@ class MethodEntry(_Strict):
         return {"name": name, "cost": cost, "lambda": lam, "dr": dr}
 
 
+class ResolvedMethod(_Strict):
+    """A method as a cell identity holds it (MethodEntry.resolve()), typed for the workers."""
+
+    name: str
+    cost: str
+    lambda_: float = Field(alias="lambda", ge=0)
+    dr: DomainRandomization | None = None
+
+
 class Variant(_Strict):
     """One replay variant. Action channel: a_exec = scale * a + bias + noise * N(0, 1). Physics (ManiSkill): the
     keys of its family (see workers/envs/maniskill.py); unset keys stay nominal."""
@@ -226,6 +235,10 @@ class PPOConfig(_Strict):
     """Initial log standard deviation of the Gaussian policy."""
     torch_threads: PositiveInt = 1
     """torch threads per cell: cells run side by side, one per core."""
+    checkpoint_every: PositiveInt = 16384
+    """Env steps between checkpoint boundaries of a run: every budget is a multiple of it, each train cell trains
+    one such segment, and a killed or extended run continues from its last boundary. At a boundary every env is
+    truncated and reseeded, so no simulator state crosses it (see README, "Runs are prefixes")."""
 
     @property
     def batch_size(self) -> int:
@@ -240,6 +253,11 @@ class PPOConfig(_Strict):
         if self.batch_size % self.num_minibatches:
             raise ValueError(
                 f"num_minibatches ({self.num_minibatches}) must divide num_envs * num_steps ({self.batch_size})")
+        if self.checkpoint_every % self.batch_size:
+            nearest = max(self.batch_size, self.checkpoint_every // self.batch_size * self.batch_size)
+            raise _FieldError("ppo.checkpoint_every", f"{self.checkpoint_every} is not a multiple of the PPO batch "
+                              f"num_envs * num_steps = {self.batch_size}; checkpoints are cut between PPO "
+                              f"iterations: use e.g. {nearest}")
         return self
 
 
@@ -250,8 +268,18 @@ class EnvConfig(_Strict):
     """ManiSkill controller (default pd_joint_delta_pos)."""
     reward_mode: str | None = None
     """ManiSkill reward (default normalized_dense)."""
-    sim_backend: Literal["auto", "cpu", "physx_cuda"] | None = None
-    """ManiSkill simulation: cpu (default), physx_cuda, or auto (physx_cuda when CUDA is present)."""
+    sim_backend: Literal["cpu"] | None = None
+    """ManiSkill simulation: cpu, the only backend this worker drives (one CPU simulator per PPO slot, stepped in a
+    loop); ManiSkill's GPU simulation batches envs inside one scene, which needs a different worker."""
+
+    @field_validator("sim_backend", mode="before")
+    @classmethod
+    def _cpu_only(cls, value: Any) -> Any:
+        if value in ("auto", "gpu", "cuda", "physx_cuda"):
+            raise ValueError(f"sim_backend {value!r} is not supported: pgsim's ManiSkill worker steps one CPU "
+                             "simulator per PPO slot; use cpu (GPU cells can still run on a GPU node with "
+                             "sim_backend cpu)")
+        return value
 
     def resolve(self, task_defaults: dict[str, Any]) -> dict[str, Any]:
         """The env settings of one task: this config over the task's defaults, only keys the task knows."""
@@ -311,12 +339,14 @@ class StudySpec(_Strict):
     """A study: tasks x methods x seeds x budgets, each checkpoint replayed under every family."""
 
     study: str
-    """Study name: letters, digits, '_', '-', '.'; part of every cell id."""
+    """Study name: letters, digits, '_', '-', '.'. It names the study's selection of cells in a store; it is in no
+    cell id, so studies that ask for the same cells share them."""
     tasks: list[str]
     methods: list[str | MethodEntry]
     seeds: list[Annotated[int, Field(ge=0)]]
     budgets: list[PositiveInt]
-    """Training budgets in environment steps; one run per (task, method, seed) cuts a checkpoint at each."""
+    """Training budgets in environment steps, each a multiple of ppo.checkpoint_every; one run per (task, method,
+    seed) is replayed at each."""
     replay: ReplayConfig = Field(default_factory=ReplayConfig)
     ppo: PPOConfig = Field(default_factory=PPOConfig)
     env: EnvConfig = Field(default_factory=EnvConfig)
@@ -361,11 +391,14 @@ class StudySpec(_Strict):
 
     @model_validator(mode="after")
     def _cross_checks(self) -> StudySpec:
-        batch = self.ppo.batch_size
+        every = self.ppo.checkpoint_every
         for budget in self.budgets:
-            if budget % batch:
-                raise _FieldError("budgets", f"budget {budget} is not a multiple of the PPO batch "
-                                  f"num_envs * num_steps = {batch}; checkpoints are cut between PPO iterations")
+            if budget % every:
+                lower = budget // every * every
+                hint = f"{lower} or {lower + every}" if lower else f"{every}"
+                raise _FieldError("budgets", f"budget {budget} is not a checkpoint boundary of the run: budgets "
+                                  f"must be multiples of ppo.checkpoint_every = {every} (e.g. {hint}), or set "
+                                  "ppo.checkpoint_every to a divisor of every budget")
         names = [m["name"] for m in self.resolved_methods()]
         repeated = sorted({n for n in names if names.count(n) > 1})
         if repeated:

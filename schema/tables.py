@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-# Hive partition columns: part of the directory path, not of the file.
-EPISODE_PARTITIONS = ("study", "task", "family")
-TRAIN_LOG_PARTITIONS = ("study", "task")
+# Hive partition columns: part of the directory path, not of the file. No stored row names a study: a cell belongs
+# to every study whose spec expands to it, and the `study_cells` table says which (the views join it, see
+# store/duck.py, so every view still has a `study` column, first).
+EPISODE_PARTITIONS = ("task", "family")
+TRAIN_LOG_PARTITIONS = ("task",)
 
 EPISODES = pa.schema([
-    ("study", pa.string()),
     ("cell_id", pa.string()),
-    ("train_cell_id", pa.string()),
+    ("train_cell_id", pa.string()),  # the train cell whose checkpoint this replays (the run's segment at `budget`)
+    ("run_id", pa.string()),  # the training run (task, method, seed, settings), whatever its budget
     ("task", pa.string()),
     ("method", pa.string()),
     ("cost", pa.string()),
@@ -48,8 +50,8 @@ EPISODES = pa.schema([
 ])
 
 TRAIN_LOG = pa.schema([
-    ("study", pa.string()),
-    ("cell_id", pa.string()),
+    ("cell_id", pa.string()),  # the train cell (one checkpoint segment of the run) that logged this iteration
+    ("run_id", pa.string()),
     ("task", pa.string()),
     ("method", pa.string()),
     ("seed", pa.int64()),
@@ -67,7 +69,6 @@ TRAIN_LOG = pa.schema([
 
 # Per-step replay tables (frames, trajectories) share their key: which replayed episode, and which step of it.
 _REPLAY_STEP_KEY = [
-    ("study", pa.string()),
     ("cell_id", pa.string()),
     ("task", pa.string()),
     ("method", pa.string()),
@@ -79,10 +80,10 @@ _REPLAY_STEP_KEY = [
     ("step", pa.int64()),  # 1-based: after the step-th action
 ]
 
-FRAME_PARTITIONS = ("study", "task", "family")
+FRAME_PARTITIONS = ("task", "family")
 FRAMES = pa.schema([*_REPLAY_STEP_KEY, ("png", pa.binary())])
 
-TRAJECTORY_PARTITIONS = ("study", "task", "family")
+TRAJECTORY_PARTITIONS = ("task", "family")
 TRAJECTORIES = pa.schema([
     *_REPLAY_STEP_KEY,
     ("position", pa.float64()),  # the task's progress coordinate: the toy's x; a ManiSkill object's distance to goal
@@ -93,8 +94,24 @@ TRAJECTORIES = pa.schema([
 # Columns that measure the machine, not the policy: everything else is bit-identical on a rerun of a cell.
 TIMING_COLUMNS = {"episodes": ("wall_s",), "train_log": ("steps_per_s",), "frames": (), "trajectories": ()}
 
+# Which cells each study has: written by the driver from the expanded spec (one part per study), read by every view.
+STUDY_CELL_PARTITIONS = ("study",)
+STUDY_CELLS = pa.schema([
+    ("study", pa.string()),
+    ("cell_id", pa.string()),
+    ("kind", pa.string()),
+])
+
+# Tables the workers write, one part per cell.
 TABLES = {"episodes": (EPISODES, EPISODE_PARTITIONS), "train_log": (TRAIN_LOG, TRAIN_LOG_PARTITIONS),
           "frames": (FRAMES, FRAME_PARTITIONS), "trajectories": (TRAJECTORIES, TRAJECTORY_PARTITIONS)}
+# Everything written as Parquet parts: the worker tables and the driver's study_cells.
+STORED_TABLES = {**TABLES, "study_cells": (STUDY_CELLS, STUDY_CELL_PARTITIONS)}
+
+
+def view_schema(table: str) -> pa.Schema:
+    """Columns of a worker table's view: `study` (from study_cells) first, then the stored columns."""
+    return pa.schema([("study", pa.string()), *TABLES[table][0]])
 
 LEDGER_COLUMNS = ("cell_id", "study", "kind", "status", "attempts", "error", "worker", "started_at",
                   "finished_at", "wall_s")

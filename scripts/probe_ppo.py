@@ -23,7 +23,7 @@ from pgsim.schema.spec import EnvConfig, PPOConfig
 from pgsim.workers.envs import make_env
 from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.replay import episode_metrics, rollout_episodes
-from pgsim.workers.train import load_checkpoint, train_ppo
+from pgsim.workers.train import load_checkpoint, train_run
 
 
 def settings(parser: argparse.ArgumentParser, option: str, text: str, model):
@@ -59,12 +59,10 @@ def main() -> None:
     method = {"name": args.method, **METHODS[args.method]}
     budgets = sorted({args.steps // 2, args.steps})
     started = time.perf_counter()
-    env = make_env(args.task, env_settings, num_envs=ppo["num_envs"], base_seed=args.seed)
     checkpoints: dict[int, bytes] = {}
     log: list[dict] = []
-    train_ppo(env, ppo, method, args.seed, budgets, lambda budget, data: checkpoints.update({budget: data}),
-              log.append)
-    del env
+    train_run(lambda base_seed: make_env(args.task, env_settings, num_envs=ppo["num_envs"], base_seed=base_seed),
+              ppo, method, args.seed, budgets, lambda budget, data: checkpoints.update({budget: data}), log.append)
     replay_env = make_env(args.task, env_settings, num_envs=4, autoreset=False)
     seeds = np.array([episode_seed("probe", i) for i in range(args.episodes)])
     success = {}

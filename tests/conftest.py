@@ -27,6 +27,7 @@ ppo:
   num_envs: 8
   num_steps: 32
   update_epochs: 2
+  checkpoint_every: 512
 """
 
 

@@ -14,6 +14,7 @@ BASE = {
     "methods": ["vanilla", "pg"],
     "seeds": [0, 1],
     "budgets": [1024],
+    "ppo": {"num_envs": 8, "checkpoint_every": 512},  # batch 8 x 64 = 512 = one segment
 }
 
 
@@ -52,7 +53,12 @@ MALFORMED = [
     (("methods", [{"method": "pg", "lambda": "0.05"}]), "methods[0].lambda", "valid number, got '0.05'"),
     (("methods", ["pg", "pg"]), "methods", "method names repeat: pg"),
     (("methods", [{"method": "dr", "dr": {"scale": [1.4, 0.6]}}]), "methods[0].dr.scale", "0 < low <= high"),
-    (("budgets", [1000]), "budgets", "not a multiple of the PPO batch"),
+    (("budgets", [1000]), "budgets", "not a checkpoint boundary of the run: budgets must be multiples of "
+                                     "ppo.checkpoint_every = 512 (e.g. 512 or 1024)"),
+    (("ppo.checkpoint_every", 1000), "ppo.checkpoint_every", "not a multiple of the PPO batch num_envs * num_steps "
+                                                             "= 512"),
+    (("env.sim_backend", "physx_cuda"), "env.sim_backend", "not supported: pgsim's ManiSkill worker steps one CPU"),
+    (("env.sim_backend", "auto"), "env.sim_backend", "use cpu"),
     (("budgets", [0]), "budgets[0]", "greater than 0"),
     (("budgets", [1024, 1024]), "budgets", "duplicate budgets: 1024"),
     (("replay.families", ["nominal", "wind"]), "replay.families", "unknown family 'wind'; expected one of nominal"),
@@ -106,7 +112,7 @@ def test_cli_validate_prints_counts_and_errors_without_traceback(tmp_path):
     out = subprocess.run([sys.executable, "-m", "pgsim.orchestrator", "validate", str(good)], capture_output=True,
                          text=True)
     assert out.returncode == 0, out.stderr
-    assert "12 cells (4 train, 8 replay)" in out.stdout
+    assert "16 cells (8 train, 8 replay)" in out.stdout  # 4 runs x 2 segments; 4 checkpoints x 2 families
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump(with_change("seeds", [3, 3])))
     out = subprocess.run([sys.executable, "-m", "pgsim.orchestrator", "validate", str(bad)], capture_output=True,
@@ -124,17 +130,19 @@ def test_cosmetic_changes_keep_ids_and_result_changes_alter_them():
     base = ids(BASE)
     reordered = dict(reversed(list(BASE.items())))
     assert ids(reordered) == base
-    assert ids({**BASE, "ppo": {}}) == base  # defaults spelled out or not
+    spelled_out = {"num_envs": 8, "checkpoint_every": 512, "num_steps": 64, "gamma": 0.8}
+    assert ids({**BASE, "ppo": spelled_out}) == base  # defaults spelled out or not
     assert ids({**BASE, "methods": ["vanilla", {"method": "pg", "lambda": 0.05}]}) == base
     assert ids({**BASE, "methods": ["vanilla", {"method": "pg", "lambda": 0.05}]}) == base
     int_lambda = ids({**BASE, "methods": [{"method": "vanilla", "lambda": 0}, "pg"]})
     assert int_lambda == base  # 0 and 0.0 are the same lambda
     for changed in ({**BASE, "methods": ["vanilla", {"method": "pg", "lambda": 0.1}]},
-                    {**BASE, "ppo": {"learning_rate": 0.001}},
+                    {**BASE, "ppo": {**BASE["ppo"], "learning_rate": 0.001}},
+                    {**BASE, "ppo": {**BASE["ppo"], "checkpoint_every": 1024}},
                     {**BASE, "env": {"max_episode_steps": 40}},
-                    {**BASE, "replay": {"episodes": 7}},
-                    {**BASE, "study": "other"}):
+                    {**BASE, "replay": {"episodes": 7}}):
         assert set(ids(changed)) != set(base)
+    assert ids({**BASE, "study": "other"}) == base  # a study is a selection of cells, not part of their identity
     # a new seed adds cells and keeps the old ones
     assert set(base) < set(ids({**BASE, "seeds": [0, 1, 2]}))
 
@@ -142,7 +150,7 @@ def test_cosmetic_changes_keep_ids_and_result_changes_alter_them():
 def test_fast_ids_equal_reference_hash_of_canonical_cell():
     cells = expand_cells(parse_spec({**BASE, "budgets": [1024, 2048],
                                      "replay": {"families": ["nominal", "action_shift", "action_ood"]}}))
-    assert count_by_kind(cells) == {"train": 4, "replay": 24}
+    assert count_by_kind(cells) == {"train": 16, "replay": 24}  # 4 runs x 4 segments of 512 steps
     for cell in cells:
         assert cell.cell_id == cell_id_of(cell.identity)
     assert len({cell.cell_id for cell in cells}) == len(cells)
@@ -156,8 +164,34 @@ def test_replay_cells_depend_on_their_train_cell():
     for cell in cells:
         if cell.kind == "replay":
             (dep,) = cell.deps
-            assert train[dep].identity["seed"] == cell.labels["seed"]
-            assert train[dep].identity["method"] == cell.labels["method"]
+            assert train[dep].identity == cell.parent  # the worker checks this hash too
+            assert train[dep].identity["budget"] == cell.identity["budget"]
+            assert cell.run_id == train[dep].run_id
+
+
+def test_train_cells_are_segments_chained_along_their_run():
+    cells = expand_cells(parse_spec({**BASE, "budgets": [512, 1536]}))
+    train = [cell for cell in cells if cell.kind == "train"]
+    by_run: dict[str, list] = {}
+    for cell in train:
+        by_run.setdefault(cell.run_id, []).append(cell)
+    assert len(by_run) == 4  # 2 methods x 2 seeds
+    for segments in by_run.values():
+        assert [cell.identity["budget"] for cell in segments] == [512, 1024, 1536]
+        assert segments[0].deps == ()
+        assert [cell.deps for cell in segments[1:]] == [(segments[0].cell_id,), (segments[1].cell_id,)]
+        assert all(cell.steps == 512 for cell in segments)
+    replayed = sorted({cell.identity["budget"] for cell in cells if cell.kind == "replay"})
+    assert replayed == [512, 1536]  # 1024 is trained through, not replayed
+
+
+def test_studies_share_cells_by_content():
+    """A smaller budget's cells are a prefix of a larger budget's; another study name changes nothing."""
+    short = {cell.cell_id for cell in expand_cells(parse_spec({**BASE, "budgets": [1024]}))}
+    long = {cell.cell_id for cell in expand_cells(parse_spec({**BASE, "study": "longer", "budgets": [1024, 2048]}))}
+    assert short < long
+    grown_methods = expand_cells(parse_spec({**BASE, "methods": ["vanilla", "pg", "l1"]}))
+    assert short < {cell.cell_id for cell in grown_methods}
 
 
 def test_method_resolution_fills_defaults():

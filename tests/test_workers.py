@@ -158,7 +158,7 @@ def run_study_in_process(spec_path, store_root):
 
 
 def test_same_cell_ids_give_bit_identical_rows_on_rerun(tmp_path):
-    spec = write_spec(tmp_path, methods="[pg+dr, smooth]", seeds="[3]", budgets="[256, 512]")
+    spec = write_spec(tmp_path, methods="[pg+dr, smooth]", seeds="[3]", budgets="[512, 1024]")
     cells_a, manifests_a = run_study_in_process(spec, tmp_path / "a")
     cells_b, manifests_b = run_study_in_process(spec, tmp_path / "b")
     assert [c.cell_id for c in cells_a] == [c.cell_id for c in cells_b]
@@ -168,8 +168,9 @@ def test_same_cell_ids_give_bit_identical_rows_on_rerun(tmp_path):
     train = [c for c in cells_a if c.kind == "train"]
     for cell in train:  # checkpoints too: same digest, so same bytes
         assert manifests_a[cell.cell_id]["checkpoints"] == manifests_b[cell.cell_id]["checkpoints"]
-    # the two budgets are different checkpoints of one run
-    assert len(set(manifests_a[train[0].cell_id]["checkpoints"].values())) == 2
+    # the two budgets are two segments of one run, with different checkpoints
+    assert len(train) == 4 and len({cell.run_id for cell in train}) == 2
+    assert len({digest for cell in train for digest in manifests_a[cell.cell_id]["checkpoints"].values()}) == 4
     episodes = pq.read_table(next((tmp_path / "a" / "episodes").rglob("*.parquet")))
     assert episodes.num_rows == 4 and len(set(episodes.column("episode_seed").to_pylist())) == 4
 
@@ -177,7 +178,7 @@ def test_same_cell_ids_give_bit_identical_rows_on_rerun(tmp_path):
 def test_ppo_runs_on_a_plain_gymnasium_env(tmp_path):
     spec = parse_spec({"study": "gym", "tasks": ["gym:Pendulum-v1"], "methods": ["energy"], "seeds": [0],
                        "budgets": [256], "env": {"max_episode_steps": 40},
-                       "ppo": {"num_envs": 4, "num_steps": 64, "update_epochs": 1}, "replay": {"episodes": 2}})
+                       "ppo": {"num_envs": 4, "num_steps": 64, "update_epochs": 1, "checkpoint_every": 256}, "replay": {"episodes": 2}})
     run_in_process(spec, tmp_path)
     rows = result_rows(tmp_path, "episodes")
     assert len(rows) == 2 * (1 + 5)  # nominal + five action_shift variants, two episodes each
@@ -187,8 +188,8 @@ def test_ppo_runs_on_a_plain_gymnasium_env(tmp_path):
 
 def test_trajectories_trace_the_first_episodes_of_every_variant(tmp_path):
     (tmp_path / "plain").mkdir()
-    plain = write_spec(tmp_path / "plain", methods="[vanilla]", seeds="[0]", budgets="[256]")
-    spec_path = write_spec(tmp_path, methods="[vanilla]", seeds="[0]", budgets="[256]")
+    plain = write_spec(tmp_path / "plain", methods="[vanilla]", seeds="[0]", budgets="[512]")
+    spec_path = write_spec(tmp_path, methods="[vanilla]", seeds="[0]", budgets="[512]")
     spec_path.write_text(spec_path.read_text().replace("  episodes: 4\n", "  episodes: 4\n  trajectories: 2\n"))
     traced_ids = {c.cell_id for c in expand_cells(load_spec(spec_path)) if c.kind == "replay"}
     plain_ids = {c.cell_id for c in expand_cells(load_spec(plain)) if c.kind == "replay"}

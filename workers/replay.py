@@ -13,7 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from pgsim.schema.cells import run_id_of
 from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS, STABLE_WINDOW
+from pgsim.schema.spec import ResolvedMethod
 from pgsim.workers.costs import action_cost
 from pgsim.workers.envs import make_env
 from pgsim.workers.envs.action_channel import ActionChannel
@@ -104,10 +106,11 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     """All `episodes` rows of one replay cell (payload from the planner). When the cell asks for frames, their
     `frames` rows (PNG bytes) are appended to `frame_rows`; when it asks for trajectories, the per-step rows of
     the first `trajectories` episodes of each variant are appended to `trajectory_rows`."""
-    identity, labels = cell["identity"], cell["labels"]
+    identity, train = cell["identity"], cell["parent"]  # the replay, and the train cell whose checkpoint it replays
     frames = identity.get("frames")
     traced = identity.get("trajectories", 0)
-    method = labels["method"]
+    method = ResolvedMethod.model_validate(train["method"])
+    run_id = run_id_of(train)
     count = identity["episodes"]
     rows: list[dict[str, Any]] = []
     scene, base = None, None
@@ -121,28 +124,27 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
         variant_scene = tuple((key, physics[key]) for key in SCENE_KEYS if key in physics)
         if base is None or variant_scene != scene:
             scene = variant_scene
-            base = make_env(labels["task"], labels["env"], num_envs=min(count, max_slots), autoreset=False,
+            base = make_env(train["task"], train["env"], num_envs=min(count, max_slots), autoreset=False,
                             physics=physics, render_size=frames["size"] if frames else None)
         elif physics:
             base.set_physics(physics)
         env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),
                             bias=variant.get("bias", 0.0))
         trajectory = rollout_episodes(agent, env, seeds, frames["every"] if frames else None, trace=bool(traced))
-        metrics = episode_metrics(trajectory, method["cost"], base.plausible_speed)
+        metrics = episode_metrics(trajectory, method.cost, base.plausible_speed)
         if frames and frame_rows is not None:
             frame_rows.extend(_frame_rows(trajectory["frames"], indices, frames["every"], cell["cell_id"],
-                                          identity, labels, variant["name"]))
+                                          identity, train, variant["name"]))
         if traced and trajectory_rows is not None:
-            trajectory_rows.extend(_trajectory_rows(trajectory, indices[:traced], cell["cell_id"], identity, labels,
+            trajectory_rows.extend(_trajectory_rows(trajectory, indices[:traced], cell["cell_id"], identity, train,
                                                     variant["name"]))
         wall_s = (time.perf_counter() - started) / count
         for row_index, (episode, seed) in enumerate(zip(indices, seeds)):
             row = {
-                "study": identity["study"], "cell_id": cell["cell_id"], "train_cell_id": identity["train_cell_id"],
-                "task": labels["task"], "method": method["name"], "cost": method["cost"],
-                "lambda": method["lambda"], "dr": None if method["dr"] is None else json.dumps(method["dr"],
-                                                                                             sort_keys=True),
-                "seed": labels["seed"], "budget": identity["budget"], "family": identity["family"],
+                "cell_id": cell["cell_id"], "train_cell_id": identity["train_cell_id"], "run_id": run_id,
+                "task": train["task"], "method": method.name, "cost": method.cost, "lambda": method.lambda_,
+                "dr": None if train["method"]["dr"] is None else json.dumps(train["method"]["dr"], sort_keys=True),
+                "seed": train["seed"], "budget": identity["budget"], "family": identity["family"],
                 "variant": variant["name"], "shift_scale": variant.get("scale", 1.0),
                 "shift_noise": variant.get("noise", 0.0), "shift_bias": variant.get("bias", 0.0),
                 "shift_params": json.dumps(physics, sort_keys=True) if physics else None,
@@ -156,7 +158,7 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     return rows
 
 
-def _frame_rows(frames: np.ndarray, episodes: np.ndarray, every: int, cell_id: str, identity: dict, labels: dict,
+def _frame_rows(frames: np.ndarray, episodes: np.ndarray, every: int, cell_id: str, identity: dict, train: dict,
                 variant: str) -> list[dict[str, Any]]:
     """`frames` rows from an (episodes, n_frames, H, W, 3) uint8 array, each frame PNG-encoded."""
     import io
@@ -168,23 +170,23 @@ def _frame_rows(frames: np.ndarray, episodes: np.ndarray, every: int, cell_id: s
         for index, frame in enumerate(episode_frames):
             buffer = io.BytesIO()
             Image.fromarray(frame).save(buffer, format="PNG")
-            rows.append({"study": identity["study"], "cell_id": cell_id, "task": labels["task"],
-                         "method": labels["method"]["name"], "seed": labels["seed"], "budget": identity["budget"],
+            rows.append({"cell_id": cell_id, "task": train["task"],
+                         "method": train["method"]["name"], "seed": train["seed"], "budget": identity["budget"],
                          "family": identity["family"], "variant": variant, "episode": int(episode),
                          "step": (index + 1) * every, "png": buffer.getvalue()})
     return rows
 
 
 def _trajectory_rows(trajectory: dict[str, np.ndarray], episodes: np.ndarray, cell_id: str, identity: dict,
-                     labels: dict, variant: str) -> list[dict[str, Any]]:
+                     train: dict, variant: str) -> list[dict[str, Any]]:
     """`trajectories` rows (one per step) of the first len(episodes) episodes of a variant's rollout arrays."""
     rows = []
     for row_index, episode in enumerate(episodes):
         position, velocity = trajectory["position"][row_index], trajectory["velocity"][row_index]
         in_goal = trajectory["success"][row_index]
         for step in range(position.shape[0]):
-            rows.append({"study": identity["study"], "cell_id": cell_id, "task": labels["task"],
-                         "method": labels["method"]["name"], "seed": labels["seed"], "budget": identity["budget"],
+            rows.append({"cell_id": cell_id, "task": train["task"],
+                         "method": train["method"]["name"], "seed": train["seed"], "budget": identity["budget"],
                          "family": identity["family"], "variant": variant, "episode": int(episode), "step": step + 1,
                          "position": None if np.isnan(position[step]) else float(position[step]),
                          "velocity": None if np.isnan(velocity[step]) else float(velocity[step]),

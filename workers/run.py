@@ -7,12 +7,14 @@ store alone. It returns the manifest (small: part paths and checkpoint digests).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import socket
 import time
 import traceback
 from typing import Any
 
+from pgsim.schema.cells import cell_id_of, previous_budgets, run_id_of, segment_identity
 from pgsim.schema.registry import task_info
 from pgsim.store.files import ArtifactError, Store
 
@@ -40,7 +42,7 @@ def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] |
     store.record_attempt(payload["cell_id"], {"worker": worker_name(), "pid": os.getpid(), "started_at": started_at})
     kind = payload["kind"]
     if kind == "train":
-        outputs = _train(payload, store)
+        outputs = _train(payload, store, inputs or {})
     elif kind == "replay":
         outputs = _replay(payload, store, inputs or {})
     elif kind == "noop":
@@ -55,41 +57,114 @@ def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] |
     return manifest
 
 
-def _train(payload: dict[str, Any], store: Store) -> dict[str, Any]:
-    from pgsim.workers.envs import make_env
-    from pgsim.workers.train import train_ppo
+def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> dict[str, Any]:
+    """One segment of a run: resume from the last good state before it, train to `budget`, commit the checkpoint
+    and the resume state there."""
+    from pgsim.schema.spec import PPOConfig, ResolvedMethod
+    from pgsim.workers.train import ResumeState, train_segment
 
     identity, cell_id = payload["identity"], payload["cell_id"]
-    ppo, method = identity["ppo"], identity["method"]
-    env = make_env(identity["task"], identity["env"], num_envs=ppo["num_envs"], base_seed=identity["seed"])
-    checkpoints: dict[str, str] = {}
+    ppo = PPOConfig.model_validate(identity["ppo"])
+    method = ResolvedMethod.model_validate(identity["method"])
+    run_id = run_id_of(identity)
+    start = identity["budget"] - ppo.checkpoint_every
+    resume, notes = _resume_point(store, identity, cell_id, inputs)
+    step = 0 if resume is None else resume.step
+    while step < start:  # a lost or corrupt resume state: recompute the segments since the last good one
+        output = _train_once(identity, ppo, method, segment_identity(identity, step + ppo.checkpoint_every), resume,
+                             lambda row: None)
+        resume = ResumeState.from_bytes(output.resume)
+        step = resume.step
+        notes.extend(_repair(store, identity, step, output))
+
     log_rows: list[dict[str, Any]] = []
 
-    def on_checkpoint(budget: int, data: bytes) -> None:
-        checkpoints[str(budget)] = store.put_artifact(data)
-
     def on_iteration(row: dict[str, Any]) -> None:
-        log_rows.append({"study": identity["study"], "cell_id": cell_id, "task": identity["task"],
-                         "method": method["name"], "seed": identity["seed"], **row})
+        log_rows.append({"cell_id": cell_id, "run_id": run_id, "task": identity["task"],
+                         "method": method.name, "seed": identity["seed"], **row})
 
-    train_ppo(env, ppo, method, identity["seed"], identity["budgets"], on_checkpoint, on_iteration)
+    output = _train_once(identity, ppo, method, identity, resume, on_iteration)
     part = store.write_part("train_log", log_rows, cell_id)
-    return {"checkpoints": checkpoints, "parts": [part]}
+    checkpoint, resume_digest = store.put_artifact(output.checkpoint), store.put_artifact(output.resume)
+    manifest = {"checkpoints": {str(identity["budget"]): checkpoint}, "resume": resume_digest, "run_id": run_id,
+                "parts": [part]}
+    if notes:
+        manifest["notes"] = notes
+    return manifest
+
+
+def _train_once(run_identity: dict[str, Any], ppo, method, identity: dict[str, Any], resume, on_iteration):
+    """Train the segment of `run_identity`'s run that ends at identity["budget"], in a fresh env."""
+    from pgsim.workers.envs import make_env
+    from pgsim.workers.train import segment_index, segment_seed, train_segment
+
+    start = identity["budget"] - ppo.checkpoint_every
+    base_seed = segment_seed(run_identity["seed"], segment_index(start, ppo), "env")
+    env = make_env(run_identity["task"], run_identity["env"], num_envs=ppo.num_envs, base_seed=base_seed)
+    return train_segment(env, ppo, method, run_identity["seed"], start, resume, on_iteration)
+
+
+def _resume_point(store: Store, identity: dict[str, Any], cell_id: str, inputs: dict[str, dict]):
+    """(the latest good resume state before this segment, or None to start at step 0; notes on any skipped).
+
+    The segment before is this cell's dependency, so its manifest is normally in `inputs`; if its resume state is
+    missing or corrupt the walk goes back one boundary at a time (a kill, a lost object), and the caller retrains
+    from there: training is deterministic, so the result is the same bytes.
+    """
+    from pgsim.workers.train import ResumeState
+
+    notes: list[str] = []
+    for budget in previous_budgets(identity):
+        previous_id = cell_id_of(segment_identity(identity, budget))
+        manifest = inputs.get(previous_id) or store.read_manifest(previous_id)
+        if manifest is None or "resume" not in manifest:
+            notes.append(f"train cell {previous_id} (step {budget}) has no committed resume state")
+            continue
+        try:
+            return ResumeState.from_bytes(store.get_artifact(manifest["resume"])), notes
+        except ArtifactError as exc:
+            notes.append(f"resume state of train cell {previous_id} (step {budget}) not used: {exc}")
+        except Exception as exc:  # noqa: BLE001 - bytes that match their digest but are not a resume state
+            notes.append(f"resume state of train cell {previous_id} (step {budget}) not used: it does not load "
+                         f"({_first_reason(exc)})")
+    if notes:
+        notes.append(f"cell {cell_id} retrained the run from step 0")
+    return None, notes
+
+
+def _repair(store: Store, identity: dict[str, Any], step: int, output) -> list[str]:
+    """After recomputing the segment that ends at `step`: say so, and put back its resume state when the recomputed
+    bytes are the ones its train cell committed (a different digest would mean training is not deterministic)."""
+    previous_id = cell_id_of(segment_identity(identity, step))
+    manifest = store.read_manifest(previous_id)
+    if manifest is None or "resume" not in manifest:
+        return [f"recomputed step {step} (train cell {previous_id} is not committed)"]
+    digest = hashlib.sha256(output.resume).hexdigest()
+    if digest != manifest["resume"]:
+        return [f"recomputed step {step}, but its resume state sha256 {digest[:12]}... differs from the "
+                f"{manifest['resume'][:12]}... train cell {previous_id} committed: training is not bit-reproducible "
+                "here (see README, Determinism)"]
+    store.write_bytes(store.paths.artifact(digest), output.resume)
+    return [f"recomputed step {step} and restored the resume state of train cell {previous_id}"]
 
 
 def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> dict[str, Any]:
     from pgsim.workers.replay import replay_checkpoint
 
-    identity = payload["identity"]
-    train_manifest = inputs.get(identity["train_cell_id"]) or store.read_manifest(identity["train_cell_id"])
+    identity, train_identity = payload["identity"], payload["parent"]
+    train_cell_id = identity["train_cell_id"]
+    if train_identity is None or cell_id_of(train_identity) != train_cell_id:
+        raise CellError(f"replay cell {payload['cell_id']}: the train identity it was given does not hash to its "
+                        f"train cell {train_cell_id}")
+    train_manifest = inputs.get(train_cell_id) or store.read_manifest(train_cell_id)
     if train_manifest is None:
-        raise RuntimeError(f"replay cell {payload['cell_id']}: train cell {identity['train_cell_id']} has no "
+        raise RuntimeError(f"replay cell {payload['cell_id']}: train cell {train_cell_id} has no "
                            f"committed manifest in {store.paths.root}")
     digest = train_manifest["checkpoints"][str(identity["budget"])]
-    agent = _frozen_policy(store, digest, payload["cell_id"], identity["train_cell_id"])
+    agent = _frozen_policy(store, digest, payload["cell_id"], train_cell_id)
     # The toy steps episodes as numpy arrays, so wide batches are free; a ManiSkill slot is a whole simulator that
     # is stepped in a loop, so a few slots suffice and each extra one costs a scene build.
-    max_slots = 4 if task_info(payload["labels"]["task"])["kind"] == "maniskill" else 64
+    max_slots = 4 if task_info(train_identity["task"])["kind"] == "maniskill" else 64
     frame_rows: list[dict[str, Any]] = []
     trajectory_rows: list[dict[str, Any]] = []
     rows = replay_checkpoint(agent, payload, max_slots=max_slots, frame_rows=frame_rows,

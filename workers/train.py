@@ -1,15 +1,20 @@
 """PPO for continuous actions (CleanRL `ppo_continuous_action`, with ManiSkill's truncation bootstrap) trained on
 the shaped return of the paper's eq. (1): per step r_t - lambda * c(a_t).
 
-`train_ppo` reads top to bottom: setup -> rollout -> GAE -> update -> log -> checkpoint. Checkpoints are cut at
-every budget of the cell; the schedule (constant learning rate, fixed batch) never looks at the total budget, so
-the 65k checkpoint of a 131k run is the checkpoint a 65k run would have produced.
+`train_segment` reads top to bottom: setup (or resume) -> rollout -> GAE -> update -> log -> checkpoint. It trains
+one segment of a run, from one checkpoint boundary to the next (`ppo.checkpoint_every` env steps). Everything a
+segment starts from is either carried in the resume state (weights, Adam moments and step counts, the PPO iteration)
+or derived from (seed, segment index) alone (the env seeds, the exploration-noise and minibatch generators), and
+every env is fresh at a boundary: a segment computes the same bytes whether the run got there a minute ago in
+another cell, a day ago in another study, or after a kill. The schedule (constant learning rate, fixed batch) never
+looks at the total budget, so a run's 65k checkpoint is the same whichever larger budget it goes on to.
 """
 
 from __future__ import annotations
 
 import io
 import time
+from dataclasses import dataclass
 from collections.abc import Callable
 from typing import Any
 
@@ -17,8 +22,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from pgsim.schema.spec import PPOConfig, ResolvedMethod
 from pgsim.workers.costs import action_cost
 from pgsim.workers.envs.action_channel import ActionChannel
+from pgsim.workers.envs.base import episode_seed
 
 
 def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
@@ -135,30 +142,83 @@ def load_checkpoint(data: bytes) -> Agent:
     return agent
 
 
-def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budgets: list[int],
-              on_checkpoint: Callable[[int, bytes], None], on_iteration: Callable[[dict[str, Any]], None]) -> None:
-    """Train one (task, method, seed) run; call `on_checkpoint(budget, bytes)` at each budget."""
-    # -- setup ----------------------------------------------------------------------------------------------
-    torch.set_num_threads(ppo["torch_threads"])
-    torch.manual_seed(seed)
-    np.random.seed(seed)
-    num_envs, num_steps = ppo["num_envs"], ppo["num_steps"]
-    batch_size = num_envs * num_steps
-    minibatch_size = batch_size // ppo["num_minibatches"]
-    dr = method["dr"]
-    if dr is not None:
-        env = ActionChannel(env, scale=tuple(dr["scale"]), noise=dr["noise"])
-    cost_form, cost_lambda = method["cost"], method["lambda"]
-    low, high = env.action_low, env.action_high
-    gamma = ppo["gamma"]
+@dataclass(frozen=True)
+class ResumeState:
+    """What the next segment of a run starts from, beyond what (seed, segment) determine: the weights, the whole
+    Adam state, and the step and iteration counters. Saved with torch.save and loaded with weights_only=True."""
 
-    rng = np.random.default_rng(seed)  # exploration noise of the rollouts
-    agent = Agent(env.obs_dim, env.act_dim, ppo["hidden_size"], ppo["init_log_std"])
+    agent: dict[str, Any]
+    optimizer: dict[str, Any]
+    meta: dict[str, Any]
+    step: int
+    iteration: int
+
+    def to_bytes(self) -> bytes:
+        buffer = io.BytesIO()
+        torch.save({"agent": self.agent, "optimizer": self.optimizer, "meta": self.meta, "step": self.step,
+                    "iteration": self.iteration}, buffer)
+        return buffer.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> ResumeState:
+        blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        missing = {"agent", "optimizer", "meta", "step", "iteration"} - set(blob)
+        if missing:
+            raise ValueError(f"resume state lacks {', '.join(sorted(missing))}")
+        return cls(blob["agent"], blob["optimizer"], blob["meta"], int(blob["step"]), int(blob["iteration"]))
+
+
+def segment_index(start_step: int, ppo: PPOConfig) -> int:
+    return start_step // ppo.checkpoint_every
+
+
+def segment_seed(seed: int, segment: int, stream: str) -> int:
+    """The seed of one random stream of one segment. Segment 0 uses the run's seed itself (as an unsegmented run
+    did); later ones a hash of (seed, stream, segment), so no segment repeats another's draws."""
+    return seed if segment == 0 else episode_seed(seed, stream, segment)
+
+
+@dataclass
+class SegmentOutput:
+    checkpoint: bytes  # the policy weights, for replay (load_checkpoint)
+    resume: bytes  # ResumeState.to_bytes(), for the next segment
+
+
+def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_step: int,
+                  resume: ResumeState | None, on_iteration: Callable[[dict[str, Any]], None]) -> SegmentOutput:
+    """Train one segment of a run: from `start_step` (where `resume` left it; None at step 0) for
+    `ppo.checkpoint_every` env steps. `env` must be fresh, built with base seed `segment_seed(seed, k, "env")`."""
+    # -- setup ----------------------------------------------------------------------------------------------
+    segment = segment_index(start_step, ppo)
+    if (resume is None) != (start_step == 0) or (resume is not None and resume.step != start_step):
+        raise ValueError(f"segment at step {start_step} got a resume state for step "
+                         f"{None if resume is None else resume.step}")
+    torch.set_num_threads(ppo.torch_threads)
+    torch.manual_seed(segment_seed(seed, segment, "torch"))  # minibatch order (randperm) and the initial weights
+    np.random.seed(segment_seed(seed, segment, "numpy"))
+    num_envs, num_steps = ppo.num_envs, ppo.num_steps
+    batch_size = ppo.batch_size
+    minibatch_size = ppo.minibatch_size
+    if method.dr is not None:
+        env = ActionChannel(env, scale=tuple(method.dr.scale), noise=method.dr.noise)
+    cost_form, cost_lambda = method.cost, method.lambda_
+    low, high = env.action_low, env.action_high
+    gamma = ppo.gamma
+
+    rng = np.random.default_rng(segment_seed(seed, segment, "exploration"))  # exploration noise of the rollouts
+    agent = Agent(env.obs_dim, env.act_dim, ppo.hidden_size, ppo.init_log_std)
     # fused: one kernel for the whole Adam step (a third of the cost of foreach on these small tensors)
     parameters = list(agent.parameters())
-    optimizer = torch.optim.Adam(parameters, lr=ppo["learning_rate"], eps=1e-5, fused=True)
+    optimizer = torch.optim.Adam(parameters, lr=ppo.learning_rate, eps=1e-5, fused=True)
+    meta = {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "hidden_size": ppo.hidden_size}
+    global_step, iteration = start_step, 0
+    if resume is not None:
+        if resume.meta != meta:
+            raise ValueError(f"resume state is for a network {resume.meta}, this run builds {meta}")
+        agent.load_state_dict(resume.agent)
+        optimizer.load_state_dict(resume.optimizer)
+        iteration = resume.iteration
     policy = agent.numpy_policy()
-    meta = {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "hidden_size": ppo["hidden_size"]}
 
     obs_buf = np.zeros((num_steps, num_envs, env.obs_dim), dtype=np.float32)
     act_buf = np.zeros((num_steps, num_envs, env.act_dim), dtype=np.float32)
@@ -173,10 +233,9 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
     first_step = np.ones(num_envs, dtype=bool)
     episode_return = np.zeros(num_envs)
     episode_success = np.zeros(num_envs, dtype=bool)
-    global_step, iteration = 0, 0
-    pending_budgets = sorted(budgets)
+    end_step = start_step + ppo.checkpoint_every
 
-    while pending_budgets:
+    while global_step < end_step:
         iteration += 1
         started = time.perf_counter()
         finished_returns: list[float] = []
@@ -213,9 +272,11 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
             next_done = done.astype(np.float32)
 
         # -- GAE ----------------------------------------------------------------------------------------------
+        # The last rollout of a segment bootstraps its unfinished episodes from V(next_obs) like any other: the
+        # boundary truncates them, and the next segment starts every env afresh.
         next_value = policy.value(next_obs)
         advantages, returns = compute_gae(reward_buf, value_buf, done_buf, next_value, next_done, gamma,
-                                          ppo["gae_lambda"])
+                                          ppo.gae_lambda)
 
         # -- update -------------------------------------------------------------------------------------------
         b_obs = torch.as_tensor(obs_buf.reshape(batch_size, -1))
@@ -224,7 +285,7 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
         b_advantages = torch.as_tensor(advantages.reshape(-1), dtype=torch.float32)
         b_returns = torch.as_tensor(returns.reshape(-1), dtype=torch.float32)
         clipped, approx_kl = torch.zeros(()), torch.zeros(())
-        for _ in range(ppo["update_epochs"]):
+        for _ in range(ppo.update_epochs):
             order = torch.randperm(batch_size)
             for start in range(0, batch_size, minibatch_size):
                 index = order[start:start + minibatch_size]
@@ -233,17 +294,17 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
                 ratio = log_ratio.exp()
                 with torch.no_grad():
                     approx_kl = ((ratio - 1) - log_ratio).mean()
-                    clipped += ((ratio - 1.0).abs() > ppo["clip_coef"]).sum()
+                    clipped += ((ratio - 1.0).abs() > ppo.clip_coef).sum()
                 mb_adv = b_advantages[index]
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
                 pg_loss = torch.max(-mb_adv * ratio,
-                                    -mb_adv * torch.clamp(ratio, 1 - ppo["clip_coef"], 1 + ppo["clip_coef"])).mean()
+                                    -mb_adv * torch.clamp(ratio, 1 - ppo.clip_coef, 1 + ppo.clip_coef)).mean()
                 v_loss = 0.5 * ((new_value.view(-1) - b_returns[index]) ** 2).mean()
                 entropy_loss = entropy.mean()
-                loss = pg_loss - ppo["ent_coef"] * entropy_loss + ppo["vf_coef"] * v_loss
+                loss = pg_loss - ppo.ent_coef * entropy_loss + ppo.vf_coef * v_loss
                 optimizer.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(parameters, ppo["max_grad_norm"])
+                nn.utils.clip_grad_norm_(parameters, ppo.max_grad_norm)
                 optimizer.step()
         policy = agent.numpy_policy()
 
@@ -254,10 +315,29 @@ def train_ppo(env, ppo: dict[str, Any], method: dict[str, Any], seed: int, budge
             "success_rate": float(np.mean(finished_successes)) if finished_successes else None,
             "policy_loss": float(pg_loss.item()), "value_loss": float(v_loss.item()),
             "entropy": float(entropy_loss.item()), "approx_kl": float(approx_kl.item()),
-            "clip_fraction": float(clipped.item()) / (ppo["update_epochs"] * batch_size),
+            "clip_fraction": float(clipped.item()) / (ppo.update_epochs * batch_size),
             "steps_per_s": batch_size / (time.perf_counter() - started),
         })
 
-        # -- checkpoint ---------------------------------------------------------------------------------------
-        while pending_budgets and global_step >= pending_budgets[0]:
-            on_checkpoint(pending_budgets.pop(0), checkpoint_bytes(agent, meta))
+    # -- checkpoint -----------------------------------------------------------------------------------------------
+    state = ResumeState(agent.state_dict(), optimizer.state_dict(), meta, global_step, iteration)
+    return SegmentOutput(checkpoint_bytes(agent, meta), state.to_bytes())
+
+
+def train_run(build_env: Callable[[int], Any], ppo: PPOConfig | dict[str, Any], method: ResolvedMethod | dict[str, Any],
+              seed: int, budgets: list[int], on_checkpoint: Callable[[int, bytes], None],
+              on_iteration: Callable[[dict[str, Any]], None]) -> None:
+    """A whole run in this process, segment by segment exactly as the train cells run it (for scripts and
+    benchmarks): `build_env(base_seed)` returns a fresh env; `on_checkpoint(budget, bytes)` at each budget."""
+    ppo = ppo if isinstance(ppo, PPOConfig) else PPOConfig.model_validate(ppo)
+    method = method if isinstance(method, ResolvedMethod) else ResolvedMethod.model_validate(method)
+    resume = None
+    for start in range(0, max(budgets), ppo.checkpoint_every):
+        env = build_env(segment_seed(seed, segment_index(start, ppo), "env"))
+        try:
+            output = train_segment(env, ppo, method, seed, start, resume, on_iteration)
+        finally:
+            getattr(env, "close", lambda: None)()
+        resume = ResumeState.from_bytes(output.resume)
+        if resume.step in budgets:
+            on_checkpoint(resume.step, output.checkpoint)
