@@ -13,15 +13,16 @@ import json
 import os
 import re
 import uuid
-from typing import Any
+from collections.abc import Iterable
+from typing import Any, Protocol
 from urllib.parse import urlsplit
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 from pyarrow import fs as pafs
 
-from pgsim.schema.tables import TABLES
-from pgsim.store.paths import CREDENTIALS_HINT, OPTIONS_HINT, StoreError, StorePaths
+from pgsim.schema.tables import STORED_TABLES
+from pgsim.store.paths import CREDENTIALS_HINT, OPTIONS_HINT, STORE_FORMAT, StoreError, StorePaths
 
 AWS_ERROR = re.compile(r"AWS Error (\w+)")
 DENIED = ("ACCESS_DENIED", "INVALID_ACCESS_KEY_ID", "SIGNATURE_DOES_NOT_MATCH", "EXPIRED_TOKEN", "INVALID_TOKEN")
@@ -29,6 +30,17 @@ DENIED = ("ACCESS_DENIED", "INVALID_ACCESS_KEY_ID", "SIGNATURE_DOES_NOT_MATCH", 
 
 class ArtifactError(StoreError):
     """An artifact that is missing or whose bytes no longer match its digest."""
+
+
+class StudyCell(Protocol):
+    """What a study records of each of its cells (a schema.cells.Cell is one)."""
+
+    cell_id: str
+    kind: str
+
+
+# Top-level folders that hold cells' output: a store with any of them but no format marker predates the marker.
+CELL_FOLDERS = ("manifests", *STORED_TABLES)
 
 
 class Store:
@@ -64,6 +76,11 @@ class Store:
     def read_bytes(self, path: str) -> bytes:
         with self.fs.open_input_stream(self._inner(path)) as stream:
             return stream.read()
+
+    def _open(self, inner_path: str) -> io.BytesIO:
+        """A file listed by list_files / table_parts (a path as the filesystem wants it), read into memory."""
+        with self.fs.open_input_stream(inner_path) as stream:
+            return io.BytesIO(stream.read())
 
     def exists(self, path: str) -> bool:
         return self.fs.get_file_info(self._inner(path)).type != pafs.FileType.NotFound
@@ -120,7 +137,7 @@ class Store:
     # -- tables ----------------------------------------------------------------------------------------------
     def write_part(self, table_name: str, rows: list[dict[str, Any]], cell_id: str) -> str:
         """Write one cell's rows of `table_name` as one Parquet part; returns the part's path."""
-        schema, partition_keys = TABLES[table_name]
+        schema, partition_keys = STORED_TABLES[table_name]
         if not rows:
             raise ValueError(f"cell {cell_id} produced no {table_name} rows")
         partitions = {key: str(rows[0][key]) for key in partition_keys}
@@ -134,6 +151,110 @@ class Store:
         path = self.paths.part(table_name, partitions, cell_id)
         self.write_bytes(path, buffer.getvalue())
         return path
+
+    # -- format ----------------------------------------------------------------------------------------------
+    def check_format(self) -> None:
+        """Refuse (one-line StoreError) a store written by a pgsim before the shared cell pool: its cells were
+        hashed with their study name and its rows carry it, so new rows must not land beside them. A store with
+        no cell output yet (new, or only a ledger) is fine; a marker of a newer format is refused too."""
+        marker = self.paths.format_marker
+        if self.exists(marker):
+            written = json.loads(self.read_bytes(marker)).get("format")
+            if written == STORE_FORMAT:
+                return
+            if isinstance(written, int) and written > STORE_FORMAT:
+                raise StoreError(f"store {self.paths.root} has format {written}, newer than this pgsim reads "
+                                 f"({STORE_FORMAT}); upgrade pgsim")
+        elif not self._holds_cell_output():
+            return
+        raise StoreError(f"store {self.paths.root} was written by an older pgsim (cells hashed with their study name, "
+                         "before the shared cell pool): its rows cannot be mixed with new ones; run into a new --store")
+
+    def _holds_cell_output(self) -> bool:
+        selector = pafs.FileSelector(self._base, recursive=False, allow_not_found=True)
+        names = {info.path.rstrip("/").rsplit("/", 1)[-1] for info in self.fs.get_file_info(selector)}
+        return bool(names & set(CELL_FOLDERS))
+
+    def mark_format(self) -> None:
+        """Write the format marker unless it is there (before any study's cells are recorded)."""
+        if not self.exists(self.paths.format_marker):
+            self.write_bytes(self.paths.format_marker, json.dumps({"format": STORE_FORMAT}).encode())
+
+    # -- studies ---------------------------------------------------------------------------------------------
+    def check_study(self, name: str, source: str, cells: Iterable[StudyCell]) -> set[str] | None:
+        """Refuse (one-line StoreError) a study name this store holds with other cells; returns the ids it holds
+        (None when the name is new). Reads only, so a driver checks the store before the ledger records anything."""
+        self.check_format()
+        ids = {cell.cell_id for cell in cells}
+        recorded = self.study_cell_ids(name)
+        if recorded and recorded != ids:
+            before = self.study_source(name) or "a spec whose source was not recorded"
+            raise StoreError(f"study {name!r} is already in store {self.paths.root} with other cells (recorded from "
+                             f"{before}; {source} has {len(ids)} cells, {len(ids & recorded)} of them shared): "
+                             f"rename the study (the `study:` field of {source}) or use another --store")
+        return recorded or None
+
+    def record_study(self, name: str, spec_text: str, source: str, cells: Iterable[StudyCell]) -> None:
+        """Record a study before its cells run: its spec (studies/<name>.yaml, with its source path beside it in
+        studies/<name>.json) and its study_cells part (every expanded cell), which the views select by.
+
+        Re-recording the same cells is a no-op apart from the spec text and source (comments, resources). A name
+        this store already holds with other cells is refused (check_study): the views would mix two selections
+        under one name.
+        """
+        cells = list(cells)
+        recorded = self.check_study(name, source, cells)
+        self.mark_format()
+        if recorded is None:
+            self.add_study_cells(name, cells)
+        ids = [cell.cell_id for cell in cells]
+        self.write_bytes(self.paths.study_spec(name), spec_text.encode())
+        self.write_bytes(self.paths.study_record(name), json.dumps({"source": source, "cells": len(set(ids)),
+                                                                    "digest": cell_ids_digest(ids)}).encode())
+
+    def add_study_cells(self, name: str, cells: Iterable[StudyCell]) -> str:
+        """Add cells to study `name`'s selection with no check (synthetic and hand-built stores; record_study
+        checks first): one study_cells part named by the digest of its ids, so the same cells replace their part."""
+        rows = sorted(({"study": name, "cell_id": cell.cell_id, "kind": cell.kind} for cell in cells),
+                      key=lambda row: row["cell_id"])
+        if not rows:
+            raise ValueError(f"study {name!r} has no cells")
+        self.mark_format()
+        return self.write_part("study_cells", rows, cell_ids_digest(row["cell_id"] for row in rows))
+
+    def studies(self) -> list[str]:
+        """The studies whose cells this store records, sorted."""
+        folder = self.table_folder("study_cells")
+        names = set()
+        for part in self.table_parts("study_cells"):
+            first = part.path[len(folder) + 1:].split("/", 1)[0]
+            if first.startswith("study="):
+                names.add(first[len("study="):])
+        return sorted(names)
+
+    def study_cells(self, name: str) -> dict[str, str]:
+        """cell_id -> kind of every cell study `name` records (empty when the store has no such study)."""
+        cells: dict[str, str] = {}
+        for part in self.list_files(self.paths.study_cells(name)):
+            if part.endswith(".parquet"):
+                table = pq.read_table(self._open(part), partitioning=None, use_threads=False, pre_buffer=False)
+                cells.update(zip(table.column("cell_id").to_pylist(), table.column("kind").to_pylist()))
+        return cells
+
+    def study_cell_ids(self, name: str) -> set[str]:
+        return set(self.study_cells(name))
+
+    def study_source(self, name: str) -> str | None:
+        """The path of the spec study `name` was last recorded from, if the store has it."""
+        path = self.paths.study_record(name)
+        return json.loads(self.read_bytes(path)).get("source") if self.exists(path) else None
+
+    def study_spec(self, name: str) -> tuple[str, str] | None:
+        """(spec text, source path) study `name` was last recorded with, or None."""
+        path = self.paths.study_spec(name)
+        if not self.exists(path):
+            return None
+        return self.read_bytes(path).decode(), self.study_source(name) or path
 
     # -- artifacts -------------------------------------------------------------------------------------------
     def put_artifact(self, data: bytes) -> str:
@@ -176,6 +297,11 @@ class Store:
                 with self.fs.open_input_stream(path) as stream:
                     records.append(json.loads(stream.read()))
         return sorted(records, key=lambda record: record.get("started_at", 0))
+
+
+def cell_ids_digest(cell_ids: Iterable[str]) -> str:
+    """A short digest of a set of cell ids (order and repeats do not count)."""
+    return hashlib.sha256("\n".join(sorted(set(cell_ids))).encode()).hexdigest()[:20]
 
 
 # -- access errors -------------------------------------------------------------------------------------------------

@@ -12,6 +12,10 @@ from pyarrow import fs as pafs
 CREDENTIALS_HINT = ("the AWS environment/config (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, AWS_PROFILE or an "
                     "instance role)")
 OPTIONS_HINT = "the AWS environment/config (AWS_ENDPOINT_URL, AWS_DEFAULT_REGION)"
+FORMAT_MARKER = "pgsim-store.json"
+STORE_FORMAT = 3
+"""The store's layout version, in the marker file. 3: the shared cell pool (content-addressed cells with no study
+in their ids or rows, studies as study_cells selections). Stores before it had no marker."""
 CREDENTIAL_WORDS = ("access_key", "secret", "session_token", "token", "password", "credential")
 
 
@@ -48,13 +52,15 @@ def _parse_object_store_uri(uri: str) -> str:
 class StorePaths:
     """Layout of a store (all relative to `root`, a local directory or s3://bucket/prefix).
 
-    episodes/study=S/task=T/family=F/part-<cell_id>.parquet   one part per replay cell
-    train_log/study=S/task=T/part-<cell_id>.parquet           one part per train cell
-    artifacts/sha256/ab/<digest>                              checkpoints, content-addressed
-    manifests/<cell_id>.json                                  written last: the cell is committed
-    attempts/<cell_id>/<attempt>.json                         one file per attempt (host, pid, start)
-    studies/<study>.yaml                                      the spec text each run was given
-    ledger.sqlite                                             the default ledger (local stores only)
+    pgsim-store.json                                      the store format ({"format": 3}), written first
+    episodes/task=T/family=F/part-<cell_id>.parquet       one part per replay cell (no study: cells are shared)
+    train_log/task=T/part-<cell_id>.parquet               one part per train cell (one segment of a run)
+    study_cells/study=S/part-<digest>.parquet             which cells study S has (cell_id, kind)
+    artifacts/sha256/ab/<digest>                          checkpoints, content-addressed
+    manifests/<cell_id>.json                              written last: the cell is committed
+    attempts/<cell_id>/<attempt>.json                     one file per attempt (host, pid, start)
+    studies/<study>.yaml, studies/<study>.json            the spec text a run was given; its source path
+    ledger.sqlite                                         the default ledger (local stores only)
     """
 
     root: str
@@ -108,6 +114,18 @@ class StorePaths:
 
     def study_spec(self, study: str) -> str:
         return self.join("studies", f"{study}.yaml")
+
+    def study_record(self, study: str) -> str:
+        """Where the spec came from and how many cells it has (beside the spec text)."""
+        return self.join("studies", f"{study}.json")
+
+    def study_cells(self, study: str) -> str:
+        """The folder of one study's study_cells part(s)."""
+        return self.join("study_cells", f"study={study}")
+
+    @property
+    def format_marker(self) -> str:
+        return self.join(FORMAT_MARKER)
 
     @property
     def ledger_path(self) -> Path:
