@@ -1,4 +1,10 @@
-"""SQL of the DuckDB views over the store: small pure builders, tested by exact string comparison."""
+"""SQL of the DuckDB views over the store: small pure builders, tested by exact string comparison.
+
+Stored rows name no study (a cell belongs to every study that expands to it), so each public view of a worker
+table is two layers: `_<table>_stored`, the parts as written, and `<table>`, which puts `study` first and keeps
+the rows of the selected study's cells (a semi-join on cell_id with the small `study_cells` table), or, with no
+study selected, joins every study's cells (a cell two studies share appears once under each).
+"""
 
 from __future__ import annotations
 
@@ -29,6 +35,27 @@ def relation_view_sql(view: str, relation: str, schema: pa.Schema) -> str:
     return f"CREATE OR REPLACE VIEW {view} AS SELECT {column_list(schema)} FROM {relation}"
 
 
+def stored_view_name(table: str) -> str:
+    """The view of a table's parts as stored (no study column), under its public view."""
+    return f"_{table}_stored"
+
+
+def study_selection_sql(view: str, relation: str, columns: list[str], study: str | None) -> str:
+    """A view with `columns` of `relation` (keyed by cell_id), its `study` column filled from study_cells.
+
+    With a study: only that study's cells, `study` a constant. With none: one row per (study, row) over every
+    study's cells; rows of a cell no study records keep `study` NULL.
+    """
+    if study is None:
+        select = ", ".join('c."study"' if name == "study" else f's."{name}"' for name in columns)
+        return (f"CREATE OR REPLACE VIEW {view} AS SELECT {select} FROM {relation} AS s LEFT JOIN "
+                '(SELECT DISTINCT "study", "cell_id" FROM study_cells) AS c ON s."cell_id" = c."cell_id"')
+    literal = sql_string_literal(study)
+    select = ", ".join(f'{literal} AS "study"' if name == "study" else f'"{name}"' for name in columns)
+    return (f'CREATE OR REPLACE VIEW {view} AS SELECT {select} FROM {relation} WHERE "cell_id" IN '
+            f'(SELECT "cell_id" FROM study_cells WHERE "study" = {literal})')
+
+
 def empty_view_sql(view: str, schema: pa.Schema) -> str:
     """The same columns with no rows, for a table no cell has written yet."""
     columns = ", ".join(f'CAST(NULL AS {_DUCKDB_TYPES[f.type]}) AS "{f.name}"' for f in schema)
@@ -37,8 +64,9 @@ def empty_view_sql(view: str, schema: pa.Schema) -> str:
 
 # Per-seed aggregates the tables use, as views a user's own `pgsim query` can use too. Each is a SELECT over the
 # relations named in braces, so the same SQL defines the view and (analysis.tables) a temp table materialized once
-# per connection. A train cell is one (study, task, method, seed) run; cost, lambda and dr identify its method.
-_CELL = 'study, task, method, cost, "lambda", dr, seed, budget, train_cell_id'
+# per connection. A train cell is one segment of a (task, method, seed) run, its checkpoint at `budget`; run_id
+# names the run across budgets; cost, lambda and dr identify its method.
+_CELL = 'study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id'
 
 _LINE = ",\n       "
 _EFFORT = ("action_l1", "action_energy", "action_norm", "action_delta", "torque_abs", "torque_power")

@@ -1,4 +1,8 @@
-"""DuckDB over the store: views `episodes`, `train_log`, `cells`, and a read-only query gate.
+"""DuckDB over the store: views `episodes`, `train_log`, `frames`, `trajectories`, `study_cells`, `cells`, the
+per-seed aggregates, and a read-only query gate.
+
+Stored rows name no study; every public view puts `study` first and shows the selected study's cells only
+(schema/views.py, `study_selection_sql`). `resolve_study` is the one rule every reader uses to pick the study.
 
 Workers never write DuckDB; it only reads the Parquet parts they committed. The `cells` view comes from the
 ledger (any SQLAlchemy URL), loaded into an in-memory Arrow table, so no DuckDB extension is needed.
@@ -19,10 +23,11 @@ import duckdb
 import pyarrow as pa
 import pyarrow.dataset as ds
 
-from pgsim.schema.tables import LEDGER_COLUMNS, TABLES
+from pgsim.schema.tables import LEDGER_COLUMNS, STORED_TABLES, TABLES, view_schema
 from pgsim.schema.views import (AGGREGATE_VIEWS, empty_view_sql, parquet_view_sql, relation_view_sql,
-                                sql_string_literal)
+                                sql_string_literal, stored_view_name, study_selection_sql)
 from pgsim.store.files import Store
+from pgsim.store.paths import StoreError
 
 ALLOWED_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
 
@@ -37,12 +42,28 @@ class QueryRefused(ValueError):
     """A statement `pgsim query` will not run: it writes, attaches, loads, copies or reads outside the store."""
 
 
-def connect(store: Store, ledger_rows: list[dict] | None = None, *,
+def resolve_study(store: Store, requested: str | None) -> str | None:
+    """The study a reader shows: `requested` if given (it must be one the store records), else the store's only
+    study; None when the store records none yet. Several and none requested is a one-line StoreError."""
+    studies = store.studies()
+    if requested is not None:
+        if requested not in studies:
+            held = f"it holds {', '.join(studies)}" if studies else "it holds no study yet"
+            raise StoreError(f"--study {requested!r}: store {store.paths.root} has no study of that name; {held}")
+        return requested
+    if len(studies) > 1:
+        raise StoreError(f"store {store.paths.root} holds several studies ({', '.join(studies)}): pass --study NAME")
+    return studies[0] if studies else None
+
+
+def connect(store: Store, ledger_rows: list[dict] | None = None, *, study: str | None = None,
             aggregate_views: bool = True) -> duckdb.DuckDBPyConnection:
     """An in-memory DuckDB with the store's views; file access is then locked to the store directory.
 
-    `aggregate_views=False` leaves out the per-seed aggregate views (schema/views.py): creating each one binds
-    the Parquet dataset again, which costs seconds on a store of thousands of parts, and `pgsim tables`
+    `study` selects whose cells the views show (resolve_study picks it for the CLI); None shows every study's,
+    one row per (study, row), each study's rows apart by the `study` column. `study_cells` always holds every
+    study. `aggregate_views=False` leaves out the per-seed aggregate views (schema/views.py): creating each one
+    binds the Parquet dataset again, which costs seconds on a store of thousands of parts, and `pgsim tables`
     materializes the same SELECTs into temp tables instead.
     """
     con = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
@@ -50,21 +71,15 @@ def connect(store: Store, ledger_rows: list[dict] | None = None, *,
     # Every statement over a view binds the Parquet dataset anew, and union_by_name reads each part's footer to do
     # it; the cache keeps the footers (checked against each file's modification time) for the connection.
     con.execute("SET parquet_metadata_cache = true")
-    for name, (schema, _) in TABLES.items():
-        if store.paths.is_local:
-            has_parts = bool(store.list_files(store.paths.join(name)))
-            sql = parquet_view_sql(name, store.paths.table_glob(name), schema) if has_parts else None
-        else:
-            dataset = parts_dataset(store, name)
-            if dataset is not None:
-                con.register(f"_{name}_parts", dataset)
-            sql = relation_view_sql(name, f"_{name}_parts", schema) if dataset is not None else None
-        con.execute(sql or empty_view_sql(name, schema))
+    con.execute(stored_view_sql(con, store, "study_cells", "study_cells"))
+    for name in TABLES:
+        con.execute(stored_view_sql(con, store, name, stored_view_name(name)))
+        con.execute(study_selection_sql(name, stored_view_name(name), view_schema(name).names, study))
     for sql in AGGREGATE_VIEWS.values() if aggregate_views else ():
         con.execute(sql)
     rows = [{key: row.get(key) for key in LEDGER_COLUMNS} for row in (ledger_rows or [])]
     con.register("_ledger", pa.Table.from_pylist(rows, schema=LEDGER_SCHEMA))
-    con.execute("CREATE OR REPLACE VIEW cells AS SELECT * FROM _ledger")
+    con.execute(study_selection_sql("cells", "_ledger", LEDGER_SCHEMA.names, study))
     if store.paths.is_local:
         con.execute(f"SET allowed_directories = [{sql_string_literal(store.paths.root + '/')}]")
     # An S3 store's rows come through registered Arrow datasets, so DuckDB needs no file at all there.
@@ -73,14 +88,29 @@ def connect(store: Store, ledger_rows: list[dict] | None = None, *,
     return con
 
 
+def stored_view_sql(con: duckdb.DuckDBPyConnection, store: Store, table: str, view: str) -> str:
+    """The view `view` over a stored table's parts as written: DuckDB's read_parquet over a local glob, or the
+    S3 parts' Arrow dataset registered as `_<table>_parts`; typed and empty when the table has no part yet."""
+    schema = STORED_TABLES[table][0]
+    if store.paths.is_local:
+        has_parts = bool(store.list_files(store.paths.join(table)))
+        return parquet_view_sql(view, store.paths.table_glob(table), schema) if has_parts else empty_view_sql(
+            view, schema)
+    dataset = parts_dataset(store, table)
+    if dataset is None:
+        return empty_view_sql(view, schema)
+    con.register(f"_{table}_parts", dataset)
+    return relation_view_sql(view, f"_{table}_parts", schema)
+
+
 def parts_dataset(store: Store, table: str) -> ds.Dataset | None:
     """The committed parts of `table` as one Arrow dataset over the store's filesystem; None when it has none.
 
-    Each part's partition values come from its hive folders (`study=S/task=T/...`, raw as the writer names them)
+    Each part's partition values come from its hive folders (`task=T/family=F/...`, raw as the writer names them)
     and its size from the listing, so building the dataset opens no file, and reading one costs no HEAD request
     (on S3: a footer GET and a data GET per part). A file outside the table's partition layout is left out.
     """
-    schema, partition_keys = TABLES[table]
+    schema, partition_keys = STORED_TABLES[table]
     folder = store.table_folder(table)
     file_format = ds.ParquetFileFormat()
     fragments = []
@@ -95,7 +125,7 @@ def parts_dataset(store: Store, table: str) -> ds.Dataset | None:
 
 def partition_expression(relative_path: str, schema: pa.Schema,
                          partition_keys: tuple[str, ...]) -> ds.Expression | None:
-    """`study=s/task=t/part-x.parquet` -> (study == 's') & (task == 't'); None unless the folders are exactly the
+    """`task=t/family=f/part-x.parquet` -> (task == 't') & (family == 'f'); None unless the folders are exactly the
     table's partition keys in order."""
     folders = relative_path.split("/")[:-1]
     pairs = [folder.split("=", 1) for folder in folders]

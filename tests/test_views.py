@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from pgsim.analysis.tables import MATERIALIZED_PREFIX, materialize_aggregates, table_vii
+from pgsim.schema.cells import Cell
 from pgsim.schema.tables import EPISODES
 from pgsim.schema.views import (AGGREGATE_SELECTS, AGGREGATE_VIEWS, aggregate_select_sql, aggregate_view_sql,
                                 materialized_aggregate_sql)
@@ -15,14 +16,14 @@ from pgsim.store.files import Store
 def test_aggregate_sql_builders_exactly():
     assert list(AGGREGATE_VIEWS) == ["variant_success", "family_success", "seed_summary", "seed_effort"]
     assert aggregate_select_sql("family_success", {"variant_success": "vs"}) == (
-        'SELECT study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, family,\n'
+        'SELECT study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id, family,\n'
         "       count(*) AS variants,\n"
         "       sum(episodes) AS episodes,\n"
         "       list_avg(list(success ORDER BY variant)) AS success,\n"
         "       min(success) AS worst,\n"
         "       list_avg(list(stable_success ORDER BY variant)) AS stable_success\n"
         "FROM vs\n"
-        'GROUP BY study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, family')
+        'GROUP BY study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id, family')
     assert aggregate_view_sql("seed_summary") == AGGREGATE_VIEWS["seed_summary"]
     assert AGGREGATE_VIEWS["seed_summary"].startswith("CREATE OR REPLACE VIEW seed_summary AS\nSELECT ")
     assert AGGREGATE_VIEWS["seed_summary"].splitlines()[-2] == "FROM variant_success"
@@ -64,7 +65,7 @@ def test_aggregates_are_bit_identical_across_connections(tmp_path):
 
 def episode(seed, family, variant, success, stable=False, l1=1.0, **extra):
     row = {field.name: None for field in EPISODES}
-    row.update({"study": "s", "cell_id": f"c-{seed}-{family}", "train_cell_id": f"t{seed}", "task": "T",
+    row.update({"cell_id": f"c-{seed}-{family}", "train_cell_id": f"t{seed}", "run_id": f"r{seed}", "task": "T",
                 "method": "pg", "cost": "norm", "lambda": 0.05, "dr": None, "seed": seed, "budget": 100,
                 "family": family, "variant": variant, "episode": 0, "success_once": success,
                 "stable_success": stable, "action_l1": l1, **extra})
@@ -86,6 +87,8 @@ def hand_store(tmp_path_factory):
                      + [episode(1, "nominal", "n2", False, l1=3.0) for _ in range(3)], "c-1-nominal")
     store.write_part("episodes", [episode(2, "nominal", "nominal", s, exploit=e, plausible=p) for s, e, p in
                                   ((True, True, False), (True, False, True), (False, False, False))], "c-2-nominal")
+    store.add_study_cells("s", [Cell(cell_id, "replay", {}) for cell_id in
+                                ("c-0-nominal", "c-0-action_shift", "c-1-nominal", "c-2-nominal")])
     return store
 
 
@@ -138,3 +141,42 @@ def test_tables_need_no_aggregate_views(hand_store):
     assert "episodes" in views and not views & set(AGGREGATE_SELECTS)
     table = table_vii(con)  # reads the temp tables it materializes
     assert table.rows == [["T", "PG-SimRL", 100, "0", "50.0", "50.0", "0.0"]]
+
+
+def test_views_show_the_selected_study_and_share_cells_between_studies(tmp_path):
+    """Stored rows name no study: study a has cells shared + a-only, study b shared + b-only. Each study's views
+    hold its cells with `study` filled; with no study selected every study's rows are there, a shared cell's once
+    under each study, and the per-seed aggregates of a shared cell are the same in both."""
+    store = Store(str(tmp_path))
+    for cell_id, seed, wins in (("shared", 0, (True, False)), ("a-only", 1, (True, True)), ("b-only", 2, (False,))):
+        store.write_part("episodes", [{**episode(seed, "nominal", "nominal", won), "cell_id": cell_id, "episode": i}
+                                      for i, won in enumerate(wins)], cell_id)
+    store.write_part("train_log", [{"cell_id": "t0", "run_id": "r0", "task": "T", "method": "pg", "seed": 0,
+                                    "iteration": 0, "step": 1}], "t0")
+    store.add_study_cells("a", [Cell("shared", "replay", {}), Cell("a-only", "replay", {}), Cell("t0", "train", {})])
+    store.add_study_cells("b", [Cell("shared", "replay", {}), Cell("b-only", "replay", {})])
+    ledger = [{"cell_id": cell_id, "study": "", "kind": "replay", "status": "done", "attempts": 1}
+              for cell_id in ("shared", "a-only", "b-only", "stray")]
+
+    a = connect(store, ledger, study="a")
+    assert rows(a, "SELECT study, cell_id, count(*) AS n FROM episodes GROUP BY ALL ORDER BY ALL") == [
+        {"study": "a", "cell_id": "a-only", "n": 2}, {"study": "a", "cell_id": "shared", "n": 2}]
+    assert rows(a, "SELECT study, cell_id FROM train_log") == [{"study": "a", "cell_id": "t0"}]
+    assert rows(a, "SELECT study, cell_id FROM cells ORDER BY cell_id") == [{"study": "a", "cell_id": "a-only"},
+                                                                           {"study": "a", "cell_id": "shared"}]
+    assert rows(a, "SELECT study, count(*) AS n FROM study_cells GROUP BY ALL ORDER BY ALL") == [
+        {"study": "a", "n": 3}, {"study": "b", "n": 2}]  # every study, whichever is selected
+    b = connect(store, ledger, study="b")
+    assert rows(b, "SELECT count(*) AS n FROM train_log") == [{"n": 0}]
+    shared_source = "SELECT source FROM seed_effort WHERE seed = 0"
+    assert rows(a, shared_source) == rows(b, shared_source) == [{"source": 0.5}]
+
+    every = connect(store, ledger)
+    assert rows(every, "SELECT study, count(*) AS n FROM episodes GROUP BY ALL ORDER BY ALL") == [
+        {"study": "a", "n": 4}, {"study": "b", "n": 3}]
+    assert rows(every, "SELECT study, seed, source FROM seed_effort ORDER BY ALL") == [
+        {"study": "a", "seed": 0, "source": 0.5}, {"study": "a", "seed": 1, "source": 1.0},
+        {"study": "b", "seed": 0, "source": 0.5}, {"study": "b", "seed": 2, "source": 0.0}]
+    assert rows(every, "SELECT study, cell_id FROM cells ORDER BY ALL") == [
+        {"study": "a", "cell_id": "a-only"}, {"study": "a", "cell_id": "shared"}, {"study": "b", "cell_id": "b-only"},
+        {"study": "b", "cell_id": "shared"}, {"study": None, "cell_id": "stray"}]  # in no study: study NULL
