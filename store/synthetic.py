@@ -1,9 +1,14 @@
-"""A synthetic store: `episodes` and `train_log` parts with the real schemas and layout, for tests, benchmarks
-and trying the analysis without training anything.
+"""A synthetic store: `episodes` and `train_log` parts with the real schemas and layout, the study's
+`study_cells` and the format marker, for tests, benchmarks and trying the analysis without training anything.
 
 Success is drawn per episode from a per-(task, method, seed) skill that each replay variant degrades, so
 methods, seeds and families differ the way real studies do. Nothing here is a result: the numbers are random
 draws, and every test that uses them recomputes its expectations from the rows.
+
+Each call writes one study (several calls may write several studies, or add cells to one). Its ids are digests
+of the study name and the grid, so the draws of two calls are always their own cells; a real store shares the
+cells of studies that ask for the same runs. A run's train cells here are one segment per budget (a real run
+has one per `ppo.checkpoint_every` steps).
 
     python -m pgsim.store.synthetic DIR --episodes 75 --seeds 10    # ~1,000,000 episode rows
 """
@@ -18,6 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from pgsim.schema.registry import DEFAULT_VARIANTS, METHODS, STABLE_WINDOW
+from pgsim.schema.cells import Cell
 from pgsim.store.files import Store
 
 SYNTHETIC_TASKS = ("PushCube-v1", "PullCube-v1", "PokeCube-v1")
@@ -48,7 +54,8 @@ def write_synthetic_store(root: str, *, study: str = "synthetic", tasks: Sequenc
                           budgets: Sequence[int] = (131072,), families: Sequence[str] = SYNTHETIC_FAMILIES,
                           episodes: int = 20, stable_rate: float = 0.0, train_iterations: int = 8,
                           rng: np.random.Generator | None = None) -> dict[str, int]:
-    """Write one part per (train cell, family) and one train_log part per train cell; returns row counts.
+    """Write one part per (train cell, family), one train_log part per train cell (a run's segment ending at a
+    budget) and study `study`'s study_cells part; returns row counts.
 
     `stable_rate` is the chance that a successful episode also holds the goal (0 reproduces the paper's all-zero
     stable-final-state evaluator).
@@ -56,13 +63,16 @@ def write_synthetic_store(root: str, *, study: str = "synthetic", tasks: Sequenc
     rng = rng if rng is not None else np.random.default_rng(0)
     store = Store(root)
     counts = {"episodes": 0, "train_log": 0, "parts": 0}
+    cells: list[Cell] = []
     for task_index, task in enumerate(tasks):
         for method in methods:
             name = method["name"]
             for seed in seeds:
-                train_cell = _digest(study, task, name, seed)
+                run_id = _digest(study, task, name, seed)[:20]
+                segments = {budget: _digest(run_id, budget)[:20] for budget in budgets}
                 skill = _SKILL.get(name, -1.0) - 0.6 * task_index + rng.normal(0.0, 0.8)
                 for budget_index, budget in enumerate(budgets):
+                    train_cell = segments[budget]
                     budget_skill = skill + 0.5 * budget_index
                     for family in families:
                         rows = []
@@ -79,8 +89,8 @@ def write_synthetic_store(root: str, *, study: str = "synthetic", tasks: Sequenc
                                 efforts = {"action_l1": l1, "action_energy": energy, "action_norm": norm,
                                            "action_delta": delta}
                                 rows.append({
-                                    "study": study, "cell_id": _digest(train_cell, budget, family),
-                                    "train_cell_id": train_cell, "task": task, "method": name,
+                                    "cell_id": _digest(train_cell, budget, family)[:20],
+                                    "train_cell_id": train_cell, "run_id": run_id, "task": task, "method": name,
                                     "cost": method["cost"], "lambda": float(method["lambda"]),
                                     "dr": None if method["dr"] is None else json.dumps(method["dr"], sort_keys=True),
                                     "seed": int(seed), "budget": int(budget), "family": family,
@@ -100,9 +110,10 @@ def write_synthetic_store(root: str, *, study: str = "synthetic", tasks: Sequenc
                                     "visual_cost": None, "wall_s": 0.01,
                                 })
                         store.write_part("episodes", rows, rows[0]["cell_id"])
+                        cells.append(Cell(rows[0]["cell_id"], "replay", {}))
                         counts["episodes"] += len(rows)
                         counts["parts"] += 1
-                log = [{"study": study, "cell_id": train_cell, "task": task, "method": name, "seed": int(seed),
+                log = [{"cell_id": None, "run_id": run_id, "task": task, "method": name, "seed": int(seed),
                         "iteration": i, "step": int((i + 1) * max(budgets) / train_iterations),
                         "episode_return": float(i * np.exp(skill) + rng.normal()),
                         "success_rate": float(min(1.0, max(0.0, i / train_iterations / (1 + np.exp(-skill))))),
@@ -110,10 +121,24 @@ def write_synthetic_store(root: str, *, study: str = "synthetic", tasks: Sequenc
                         "entropy": float(5 - i * 0.1), "approx_kl": float(rng.gamma(2.0, 0.005)),
                         "clip_fraction": float(rng.uniform(0, 0.2)), "steps_per_s": 800.0}
                        for i in range(train_iterations)]
-                store.write_part("train_log", log, train_cell)
-                counts["train_log"] += len(log)
+                counts["train_log"] += _write_segments(store, log, segments, cells)
+    store.add_study_cells(study, cells)
     assert STABLE_WINDOW == 5  # stable_success means the same here as in the workers
     return counts
+
+
+def _write_segments(store: Store, log: list[dict[str, Any]], segments: dict[int, str], cells: list[Cell]) -> int:
+    """A run's train_log rows as one part per segment: each iteration goes to the first budget at or past its
+    step (segments with no iteration write no part, but are cells of the study all the same)."""
+    by_budget: dict[int, list[dict[str, Any]]] = {budget: [] for budget in sorted(segments)}
+    for row in log:
+        budget = next(b for b in sorted(segments) if row["step"] <= b)
+        by_budget[budget].append({**row, "cell_id": segments[budget]})
+    for budget, rows in by_budget.items():
+        cells.append(Cell(segments[budget], "train", {}))
+        if rows:
+            store.write_part("train_log", rows, segments[budget])
+    return len(log)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -123,8 +148,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--budgets", default="131072", help="comma-separated")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the draws")
+    parser.add_argument("--study", default="synthetic", help="the study the cells are recorded under")
     args = parser.parse_args(argv)
-    counts = write_synthetic_store(args.root, seeds=range(args.seeds), episodes=args.episodes,
+    counts = write_synthetic_store(args.root, study=args.study, seeds=range(args.seeds), episodes=args.episodes,
                                    budgets=[int(b) for b in args.budgets.split(",")],
                                    rng=np.random.default_rng(args.seed))
     print(f"{args.root}: {counts['episodes']:,} episode rows in {counts['parts']:,} parts, "
