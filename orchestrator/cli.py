@@ -8,6 +8,7 @@ from __future__ import annotations
 
 # Importing them registers their commands, in this order in `pgsim --help`: running a study, then reading a store.
 from pgsim.orchestrator import cli_run  # noqa: F401  isort: skip
+from pgsim.orchestrator import cli_plan  # noqa: F401  isort: skip
 from pgsim.orchestrator import cli_results  # noqa: F401  isort: skip
 from pgsim.orchestrator.cli_common import app
 

@@ -1,0 +1,249 @@
+"""What a set of studies costs before it runs: cells, what they share, what a store already has, env steps still to
+train and an estimate of core-hours.
+
+Pure functions over expanded cells (schema.cells), the set of committed cell ids and measured rates; reading a store
+is cli_plan's job. Studies share cells by id (no study name is hashed), so the distinct cells of several studies are
+what running all of them costs, and a study given after another pays only for the cells it adds.
+
+The estimate is rate times work: a train cell costs its segment's env steps over the task's training steps/s, a
+replay cell its episodes (variants x episodes) times the task's seconds per replayed episode, each times the CPUs
+its study declares for that kind of cell. Rates come from the store's own `train_log.steps_per_s` and
+`episodes.wall_s` when it has rows for the task, else from the defaults below, and the plan says which. Cell
+start-up (building the simulator, writing parts) is not in the rates, so the estimate is a lower bound, closest for
+ManiSkill cells, whose start-up is a few seconds of a segment's minute.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pgsim.schema.cells import Cell, expand_cells
+from pgsim.schema.registry import task_info
+from pgsim.schema.spec import StudySpec
+
+# Defaults for the built-in tasks, measured on this project's 2-core machine at main a667ade: the median
+# per-iteration `steps_per_s` of one 16,384-step train segment (PPO defaults for ManiSkill, dags/toy.yaml's PPO for
+# the toy) and the median `wall_s` of its nominal + action_shift replays (120 episodes), as a store would give them.
+# Other tasks (gym:<id>, maniskill:<id>) have no default: only what a store measured.
+DEFAULT_TRAIN_STEPS_PER_S = {"PushCube-v1": 433.0, "PullCube-v1": 439.0, "PokeCube-v1": 166.0,
+                             "PointMass1D-v0": 53000.0}
+DEFAULT_REPLAY_S_PER_EPISODE = {"PushCube-v1": 0.15, "PullCube-v1": 0.15, "PokeCube-v1": 0.15,
+                                "PointMass1D-v0": 0.0003}
+KIND_LABELS = {"maniskill": "ManiSkill CPU", "toy": "the toy", "gym": "gymnasium"}
+DEFAULTS_MEASURED_AT = "measured at main a667ade on a 2-core machine"
+
+
+@dataclass(frozen=True)
+class Measured:
+    """A rate measured in a store: its median value over `rows` rows of `cells` cells (a sample of `of_cells`)."""
+
+    value: float
+    rows: int
+    cells: int
+    of_cells: int
+
+    def describe(self, what: str) -> str:
+        sample = f", a sample of the {self.of_cells:,}" if self.of_cells > self.cells else ""
+        return f"measured in the store (median of {self.rows:,} {what} of {self.cells:,} cells{sample})"
+
+
+@dataclass(frozen=True)
+class TaskRate:
+    """The rates one task's cells are estimated with, and where each came from."""
+
+    task: str
+    train_steps_per_s: float | None
+    train_source: str
+    replay_s_per_episode: float | None
+    replay_source: str
+
+    def as_dict(self) -> dict:
+        return {"task": self.task, "train_steps_per_s": self.train_steps_per_s, "train_source": self.train_source,
+                "replay_s_per_episode": self.replay_s_per_episode, "replay_source": self.replay_source}
+
+
+@dataclass
+class Cost:
+    """The work of a set of cells: counts by kind, committed, env steps, episodes and estimated core-seconds."""
+
+    cells: dict[str, int] = field(default_factory=dict)
+    committed: int = 0
+    train_steps: int = 0
+    steps_to_train: int = 0
+    episodes_to_replay: int = 0
+    core_seconds: float = 0.0
+    unestimated_cells: int = 0  # cells to run whose task has neither a measured nor a default rate
+
+    @property
+    def total(self) -> int:
+        return sum(self.cells.values())
+
+    def add(self, cell: Cell, committed: bool, seconds: float | None) -> None:
+        self.cells[cell.kind] = self.cells.get(cell.kind, 0) + 1
+        self.train_steps += cell.steps
+        if committed:
+            self.committed += 1
+            return
+        self.steps_to_train += cell.steps
+        self.episodes_to_replay += replay_episodes(cell)
+        if seconds is None:
+            self.unestimated_cells += 1
+        else:
+            self.core_seconds += seconds
+
+    def __iadd__(self, other: Cost) -> Cost:
+        for kind, count in other.cells.items():
+            self.cells[kind] = self.cells.get(kind, 0) + count
+        self.committed += other.committed
+        self.train_steps += other.train_steps
+        self.steps_to_train += other.steps_to_train
+        self.episodes_to_replay += other.episodes_to_replay
+        self.core_seconds += other.core_seconds
+        self.unestimated_cells += other.unestimated_cells
+        return self
+
+    def as_dict(self) -> dict:
+        return {"cells": dict(self.cells), "total": self.total, "committed": self.committed,
+                "train_steps": self.train_steps, "steps_to_train": self.steps_to_train,
+                "episodes_to_replay": self.episodes_to_replay, "core_hours": self.core_seconds / 3600,
+                "unestimated_cells": self.unestimated_cells}
+
+
+@dataclass
+class StudyPlan:
+    """One study's cost run on its own against the store, and what it shares with the other given studies."""
+
+    study: str
+    cost: Cost
+    shared: int  # its cells that at least one other given study also has
+    new: int  # its cells that no study given before it has: what it adds when the studies run in the given order
+    shared_with: dict[str, int]  # other study -> cells both have
+
+    def as_dict(self) -> dict:
+        return {"study": self.study, **self.cost.as_dict(), "shared_with_others": self.shared,
+                "new_after_earlier": self.new, "shared_with": dict(self.shared_with)}
+
+
+@dataclass
+class Plan:
+    studies: list[StudyPlan]
+    distinct: Cost  # every cell of the given studies once: what running them all costs
+    separately: Cost  # the sum over the studies, each as if no other existed
+    rates: list[TaskRate]
+
+    @property
+    def steps_ratio(self) -> float | None:
+        """Distinct env steps over the steps of the studies summed: the pool's saving (1.0 = nothing shared)."""
+        return self.distinct.train_steps / self.separately.train_steps if self.separately.train_steps else None
+
+    @property
+    def cells_ratio(self) -> float | None:
+        return self.distinct.total / self.separately.total if self.separately.total else None
+
+    def as_dict(self) -> dict:
+        return {"studies": [study.as_dict() for study in self.studies], "distinct": self.distinct.as_dict(),
+                "separately": self.separately.as_dict(), "steps_ratio": self.steps_ratio,
+                "cells_ratio": self.cells_ratio, "rates": [rate.as_dict() for rate in self.rates]}
+
+
+# -- the work of one cell ------------------------------------------------------------------------------------------
+def cell_task(cell: Cell) -> str:
+    """The task a train or replay cell runs (a replay's is its parent run's)."""
+    identity = cell.parent if cell.kind == "replay" else cell.identity
+    return identity["task"]
+
+
+def replay_episodes(cell: Cell) -> int:
+    """Episodes a replay cell rolls out: every variant of its family, `episodes` each; 0 for the other kinds."""
+    if cell.kind != "replay":
+        return 0
+    return len(cell.identity["variants"]) * cell.identity["episodes"]
+
+
+def cell_seconds(cell: Cell, rate: TaskRate) -> float | None:
+    """Seconds one cell computes on the rates of its task; None when the task has no rate for its kind."""
+    if cell.kind == "train":
+        return None if rate.train_steps_per_s is None else cell.steps / rate.train_steps_per_s
+    if cell.kind == "replay":
+        return None if rate.replay_s_per_episode is None else replay_episodes(cell) * rate.replay_s_per_episode
+    return 0.0
+
+
+# -- rates ---------------------------------------------------------------------------------------------------------
+def task_rate(task: str, train: Measured | None, replay: Measured | None) -> TaskRate:
+    """A task's rates: measured in the store where it has rows, else the task's default (or none)."""
+    kind = (task_info(task) or {}).get("kind", "unknown")
+    label = KIND_LABELS.get(kind, kind)
+    steps_per_s = train.value if train else DEFAULT_TRAIN_STEPS_PER_S.get(task)
+    if train:
+        train_source = train.describe("PPO iterations")
+    elif steps_per_s is not None:
+        train_source = f"default: {steps_per_s:,.0f} steps/s for {label} {task} ({DEFAULTS_MEASURED_AT})"
+    else:
+        train_source = f"no rate: the store has no train_log rows of {task}, and {label} tasks have no default"
+    seconds = replay.value if replay else DEFAULT_REPLAY_S_PER_EPISODE.get(task)
+    if replay:
+        replay_source = replay.describe("episodes")
+    elif seconds is not None:
+        replay_source = f"default: {seconds:g} s per episode for {label} {task} ({DEFAULTS_MEASURED_AT})"
+    else:
+        replay_source = f"no rate: the store has no episodes of {task}, and {label} tasks have no default"
+    return TaskRate(task, steps_per_s, train_source, seconds, replay_source)
+
+
+# -- the plan ------------------------------------------------------------------------------------------------------
+def plan_studies(specs: list[StudySpec], committed: set[str], measured_train: dict[str, Measured] | None = None,
+                 measured_replay: dict[str, Measured] | None = None) -> Plan:
+    """The plan of `specs` together against a store holding the `committed` cell ids and the measured rates
+    (task -> Measured; none: an empty store). Specs are taken in the given order for `StudyPlan.new`."""
+    expanded = [expand_cells(spec) for spec in specs]
+    return plan_cells([spec.study for spec in specs], expanded, [cpus_by_kind(spec) for spec in specs], committed,
+                      measured_train or {}, measured_replay or {})
+
+
+def cpus_by_kind(spec: StudySpec) -> dict[str, float]:
+    return {kind: request["num_cpus"] for kind, request in spec.resources.by_kind().items()}
+
+
+def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str, float]], committed: set[str],
+               measured_train: dict[str, Measured], measured_replay: dict[str, Measured]) -> Plan:
+    tasks = sorted({cell_task(cell) for cells in expanded for cell in cells if cell.kind in ("train", "replay")})
+    rates = {task: task_rate(task, measured_train.get(task), measured_replay.get(task)) for task in tasks}
+    owners = studies_by_cell(expanded)
+    distinct, separately, studies = Cost(), Cost(), []
+    for index, (name, cells) in enumerate(zip(names, expanded)):
+        cost, shared_with, shared, new = Cost(), {}, 0, 0
+        for cell in cells:
+            is_committed = cell.cell_id in committed
+            seconds = cell_seconds(cell, rates[cell_task(cell)]) if cell.kind in ("train", "replay") else 0.0
+            seconds = None if seconds is None else seconds * cpus[index].get(cell.kind, 1.0)
+            cost.add(cell, is_committed, seconds)
+            holders = owners[cell.cell_id]
+            if len(holders) > 1:
+                shared += 1
+                for other in holders:
+                    if other != index:
+                        shared_with[names[other]] = shared_with.get(names[other], 0) + 1
+            if holders[0] == index:  # the first study given that has it
+                new += 1
+                distinct.add(cell, is_committed, seconds)
+        separately += cost
+        studies.append(StudyPlan(name, cost, shared, new, shared_with))
+    return Plan(studies, distinct, separately, [rates[task] for task in tasks])
+
+
+def studies_by_cell(expanded: list[list[Cell]]) -> dict[str, list[int]]:
+    """Cell id -> the indexes of the studies that have it, in the given order (each once)."""
+    owners: dict[str, list[int]] = {}
+    for index, cells in enumerate(expanded):
+        for cell in cells:
+            holders = owners.setdefault(cell.cell_id, [])
+            if not holders or holders[-1] != index:
+                holders.append(index)
+    return owners
+
+
+def median(values: list[float]) -> float:
+    ordered = sorted(values)
+    middle = len(ordered) // 2
+    return ordered[middle] if len(ordered) % 2 else (ordered[middle - 1] + ordered[middle]) / 2

@@ -1,0 +1,205 @@
+"""`pgsim plan`: the paper's five studies share one cell pool, a study given after another pays only for what it
+adds, and a store's committed cells and measured rates go into what is left to train and its core-hours."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import duckdb
+import pytest
+from conftest import write_spec
+from typer.testing import CliRunner
+
+from pgsim.orchestrator.cli import app
+from pgsim.orchestrator.plan import DEFAULT_REPLAY_S_PER_EPISODE, DEFAULT_TRAIN_STEPS_PER_S, plan_studies
+from pgsim.schema.cells import canonical_json, expand_cells
+from pgsim.schema.spec import load_spec
+
+DAGS = Path(__file__).resolve().parents[1] / "dags"
+PAPER_STUDIES = ["paper-131k", "budget-262k", "selection-65k", "energy-sweep", "dr-tuning"]
+
+
+def paper_specs(*names: str):
+    return [load_spec(DAGS / f"{name}.yaml") for name in names or PAPER_STUDIES]
+
+
+def invoke(*args) -> object:
+    return CliRunner().invoke(app, ["plan", *map(str, args)])
+
+
+def longest_budget_per_run(specs) -> dict[str, int]:
+    """Each distinct training run (task, resolved method, seed, PPO and env settings) -> the largest budget any of
+    the specs asks of it: an account of the pool by runs, independent of cells and segments."""
+    runs: dict[str, int] = {}
+    for spec in specs:
+        for task in spec.tasks:
+            for method in spec.resolved_methods():
+                for seed in spec.seeds:
+                    key = canonical_json([task, method, seed, spec.ppo.model_dump(), spec.env.model_dump()])
+                    runs[key] = max(runs.get(key, 0), max(spec.budgets))
+    return runs
+
+
+# -- the paper's studies -------------------------------------------------------------------------------------------
+def test_the_paper_studies_train_each_run_once():
+    specs = paper_specs()
+    result = plan_studies(specs, committed=set())
+    summed = sum(len(spec.tasks) * len(spec.methods) * len(spec.seeds) * max(spec.budgets) for spec in specs)
+    distinct = sum(longest_budget_per_run(specs).values())
+    assert result.separately.train_steps == summed == 61_931_520
+    assert result.distinct.train_steps == distinct == 35_389_440  # 105 runs to 262k, 60 (sweep, DR) to 131k
+    assert result.steps_ratio == pytest.approx(distinct / summed) and result.steps_ratio <= 0.65  # 0.571
+    assert result.distinct.total == len({c.cell_id for s in specs for c in expand_cells(s)})
+    assert result.cells_ratio <= 0.65  # 4,065 / 6,510 = 0.624
+    # with nothing committed everything is still to train, and the new cells in order add up to the distinct ones
+    assert result.distinct.steps_to_train == distinct and result.distinct.committed == 0
+    assert sum(study.new for study in result.studies) == result.distinct.total
+    by_name = {study.study: study for study in result.studies}
+    assert by_name["paper-131k"].shared == by_name["paper-131k"].cost.total  # budget-262k holds all of it
+    assert by_name["budget-262k"].new == by_name["budget-262k"].cost.total - by_name["paper-131k"].cost.total
+    assert by_name["dr-tuning"].shared == 0  # its DR settings are neither the default's nor each other's
+
+
+def test_energy_sweep_after_paper_131k_trains_only_the_new_lambdas():
+    paper, sweep = paper_specs("paper-131k", "energy-sweep")
+    result = plan_studies([paper, sweep], committed=set())
+    sweep_plan = result.studies[1]
+    paper_ids = {cell.cell_id for cell in expand_cells(paper)}
+    new_cells = [cell for cell in expand_cells(sweep) if cell.cell_id not in paper_ids]
+    new_methods = {(cell.parent or cell.identity)["method"]["name"] for cell in new_cells}
+    assert new_methods == {"energy@0.02", "energy@0.1"}
+    assert sweep_plan.new == len(new_cells) == 300 and sweep_plan.shared_with == {"paper-131k": 450}
+    # the shared cells are pg, l1 and energy at 0.05: every train segment, and the nominal/action_shift replays
+    shared = [cell for cell in expand_cells(sweep) if cell.cell_id in paper_ids]
+    assert {(cell.parent or cell.identity)["method"]["name"] for cell in shared} == {"pg", "l1", "energy"}
+    # once paper-131k is in a store, the sweep's steps to train are the two new lambdas' runs only
+    after_paper = plan_studies([sweep], committed=paper_ids)
+    assert after_paper.distinct.steps_to_train == 2 * 3 * 5 * 131072
+    assert after_paper.distinct.committed == 450
+
+
+def test_plan_cli_on_the_paper_studies_text_and_json():
+    paths = [DAGS / f"{name}.yaml" for name in PAPER_STUDIES]
+    text = invoke(*paths)
+    assert text.exit_code == 0, text.output
+    assert "35,389,440" in text.stdout and "61,931,520" in text.stdout and "= 0.571" in text.stdout
+    assert "energy-sweep shares 450 of its 750 cells: 450 with paper-131k, 450 with budget-262k" in text.stdout
+    assert "no --store: planned as if nothing were committed" in text.stdout
+    push_default = DEFAULT_TRAIN_STEPS_PER_S["PushCube-v1"]
+    assert f"default: {push_default:,.0f} steps/s for ManiSkill CPU PushCube-v1" in text.stdout
+    document = json.loads(invoke(*paths, "--format", "json").stdout)
+    assert [study["study"] for study in document["studies"]] == PAPER_STUDIES
+    assert document["distinct"]["train_steps"] == 35_389_440 and document["distinct"]["cells"] == {
+        "train": 2160, "replay": 1905}
+    push = next(rate for rate in document["rates"] if rate["task"] == "PushCube-v1")
+    assert push["train_source"].startswith("default:")
+    # core-hours are the defaults' arithmetic: every train step over the task's rate, every replay episode at its cost
+    expected = sum(cell_cost(cell) for cell in distinct_cells_of(paper_specs()))
+    assert document["distinct"]["core_hours"] == pytest.approx(expected / 3600)
+
+
+def distinct_cells_of(specs):
+    return list({cell.cell_id: cell for spec in specs for cell in expand_cells(spec)}.values())
+
+
+def cell_cost(cell) -> float:
+    if cell.kind == "train":
+        return cell.identity["ppo"]["checkpoint_every"] / DEFAULT_TRAIN_STEPS_PER_S[cell.identity["task"]]
+    episodes = len(cell.identity["variants"]) * cell.identity["episodes"]
+    return episodes * DEFAULT_REPLAY_S_PER_EPISODE[cell.parent["task"]]
+
+
+# -- against a store -----------------------------------------------------------------------------------------------
+def tiny_spec(folder: Path, study: str, budgets: str) -> Path:
+    """A conftest tiny toy spec with one method and seed, cut into 512-step checkpoints (two PPO batches)."""
+    path = write_spec(folder, study=study, methods="[pg]", seeds="[0]", budgets=budgets)
+    text = path.read_text()
+    if "checkpoint_every" not in text:
+        path.write_text(text.replace("ppo:\n", "ppo:\n  checkpoint_every: 512\n", 1))
+    return path
+
+
+def test_a_store_with_committed_cells_and_its_measured_rates(tmp_path):
+    store = tmp_path / "store with 'quotes'"
+    short, longer = tiny_spec(tmp_path, "tiny-512", "[512]"), tiny_spec(tmp_path, "tiny-1536", "[512, 1536]")
+    ran = subprocess.run([sys.executable, "-m", "pgsim.orchestrator", "run", str(short), "--store", str(store),
+                          "--executor", "inprocess", "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert ran.returncode == 0, ran.stdout + ran.stderr
+    short_cells, longer_cells = expand_cells(load_spec(short)), expand_cells(load_spec(longer))
+    committed = {path.stem for path in (store / "manifests").glob("*.json")}
+    assert committed == {cell.cell_id for cell in short_cells}
+
+    document = json.loads(invoke(short, longer, "--store", store, "--format", "json").stdout)
+    assert document["store"] == {"root": str(store), "exists": True, "committed_cells": len(committed)}
+    short_plan, longer_plan = document["studies"]
+    assert short_plan["committed"] == len(short_cells) and short_plan["steps_to_train"] == 0
+    # the longer run continues the committed 512-step prefix: only its two later segments are still to train
+    to_train = [cell for cell in longer_cells if cell.cell_id not in committed]
+    assert longer_plan["committed"] == len(longer_cells) - len(to_train) == len(short_cells)
+    assert longer_plan["steps_to_train"] == sum(cell.steps for cell in to_train) == 1024
+    assert longer_plan["shared_with"] == {"tiny-512": len(short_cells)}
+
+    # the rates are the store's own medians, read here with DuckDB straight from the parts
+    con = duckdb.connect()
+    steps_per_s = con.execute("SELECT median(steps_per_s), count(*) FROM read_parquet(?)",
+                              [str(store / "train_log" / "**" / "*.parquet")]).fetchone()
+    wall_s = con.execute("SELECT median(wall_s), count(*) FROM read_parquet(?)",
+                         [str(store / "episodes" / "**" / "*.parquet")]).fetchone()
+    (rate,) = document["rates"]
+    assert rate["task"] == "PointMass1D-v0"
+    assert rate["train_steps_per_s"] == pytest.approx(steps_per_s[0])
+    assert rate["train_source"] == f"measured in the store (median of {steps_per_s[1]} PPO iterations of 1 cells)"
+    assert rate["replay_s_per_episode"] == pytest.approx(wall_s[0])
+    assert rate["replay_source"].startswith(f"measured in the store (median of {wall_s[1]} episodes of 2 cells")
+    episodes = sum(len(cell.identity["variants"]) * cell.identity["episodes"] for cell in to_train
+                   if cell.kind == "replay")
+    expected = 1024 / steps_per_s[0] + episodes * wall_s[0]
+    assert longer_plan["core_hours"] == pytest.approx(expected / 3600)
+
+    text = invoke(short, longer, "--store", store)
+    assert text.exit_code == 0, text.output
+    assert f"{len(committed)} committed cells, {len(committed)} of them in these studies" in text.stdout
+    assert "PointMass1D-v0: train" in text.stdout and "measured in the store" in text.stdout
+
+
+def test_a_missing_store_plans_as_empty(tmp_path):
+    spec = tiny_spec(tmp_path, "tiny", "[512, 1024]")
+    missing = tmp_path / "not there"
+    result = invoke(spec, "--store", missing)
+    assert result.exit_code == 0, result.output
+    assert f"store {missing} does not exist or holds nothing yet: planned as if empty" in result.stdout
+    assert not missing.exists()  # planning writes nothing
+    assert f"default: {DEFAULT_TRAIN_STEPS_PER_S['PointMass1D-v0']:,.0f} steps/s for the toy" in result.stdout
+
+
+# -- bad input -----------------------------------------------------------------------------------------------------
+def test_bad_input_is_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("study: bad\ntasks: [PushCube-v1]\nmethods: [vanilla]\nseeds: [0]\nbudgets: [1000]\n")
+    result = invoke(DAGS / "toy.yaml", bad)
+    assert result.exit_code == 2 and "budgets" in result.stderr and "checkpoint" in result.stderr
+    assert result.stdout == ""
+
+    one, other = tiny_spec(tmp_path, "same", "[512]"), tmp_path / "copy.yaml"
+    other.write_text(one.read_text().replace("budgets: [512]", "budgets: [1024]"))
+    result = invoke(one, other)
+    assert result.exit_code == 2 and f"{one} and {other} both name study 'same'" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+    result = invoke(one, "--format", "yaml")
+    assert result.exit_code == 2 and "--format 'yaml': expected text or json" in result.stderr
+
+    old_store = tmp_path / "old store"
+    (old_store / "manifests").mkdir(parents=True)
+    (old_store / "manifests" / "0123456789abcdef0123.json").write_text("{}")
+    result = invoke(one, "--store", old_store)
+    assert result.exit_code == 2 and "older pgsim" in result.stderr, result.output
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.output
+
+    a_file = tmp_path / "a file"
+    a_file.write_text("x")
+    result = invoke(one, "--store", a_file)
+    assert result.exit_code == 2 and "is a file, not a directory" in result.stderr
