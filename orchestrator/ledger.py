@@ -249,7 +249,9 @@ class Ledger:
     # -- cells -----------------------------------------------------------------------------------------------
     def ensure_cells(self, cells: list[Cell]) -> dict[str, CellRecord]:
         """Insert missing cells as pending; return every cell's record (detached), keyed by id."""
-        rows = sorted(({"cell_id": cell.cell_id, "study": cell.identity.get("study", ""), "kind": cell.kind,
+        # `study` is only a label of no-op cells now: a content cell belongs to every study that expands to it, and
+        # the store's study_cells says which. The column stays (non-null, "") so older ledger databases take rows.
+        rows = sorted(({"cell_id": cell.cell_id, "study": str(cell.identity.get("study", "")), "kind": cell.kind,
                         "status": "pending", "attempts": 0} for cell in cells), key=lambda row: row["cell_id"])
         ids = [row["cell_id"] for row in rows]
 
@@ -388,17 +390,35 @@ class Ledger:
 
         return self._transaction(work)
 
-    def counts(self, study: str | None = None) -> dict[str, int]:
-        query = select(CellRecord.status, func.count()).group_by(CellRecord.status)
-        if study is not None:
-            query = query.where(CellRecord.study == study)
-        return self._transaction(lambda session: {status: count for status, count in session.execute(query)})
+    def counts(self, cell_ids: Iterable[str] | None = None) -> dict[str, int]:
+        """Cells by status: of these cells (a study's), or of the whole ledger."""
+        if cell_ids is None:
+            query = select(CellRecord.status, func.count()).group_by(CellRecord.status)
+            return self._transaction(lambda session: {status: count for status, count in session.execute(query)})
+        counts: dict[str, int] = {}
+        for row in self.rows(cell_ids):
+            counts[row["status"]] = counts.get(row["status"], 0) + 1
+        return counts
 
-    def rows(self, study: str | None = None, status: str | None = None) -> list[dict]:
+    def rows(self, cell_ids: Iterable[str] | None = None, status: str | None = None) -> list[dict]:
+        """The `cells` rows (LEDGER_COLUMNS) of these cells (a study's; None: every cell), kind then id order."""
         query = select(CellRecord).order_by(CellRecord.kind.desc(), CellRecord.cell_id)
-        if study is not None:
-            query = query.where(CellRecord.study == study)
         if status is not None:
             query = query.where(CellRecord.status == status)
-        return self._transaction(lambda session: [{column: getattr(record, column) for column in LEDGER_COLUMNS}
-                                                  for record in session.scalars(query)])
+
+        def as_dicts(records) -> list[dict]:
+            return [{column: getattr(record, column) for column in LEDGER_COLUMNS} for record in records]
+
+        if cell_ids is None:
+            return self._transaction(lambda session: as_dicts(session.scalars(query)))
+        ids = sorted(set(cell_ids))
+
+        def work(session: Session) -> list[dict]:
+            found = []
+            for start in range(0, len(ids), CHUNK):
+                found += as_dicts(session.scalars(query.where(CellRecord.cell_id.in_(ids[start:start + CHUNK]))))
+            found.sort(key=lambda row: row["cell_id"])  # then a stable sort by kind: the order of `query`
+            return sorted(found, key=lambda row: row["kind"], reverse=True)
+
+        return self._transaction(work)
+

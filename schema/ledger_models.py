@@ -1,4 +1,4 @@
-"""Ledger tables (SQLAlchemy ORM): what the driver knows about each cell of each study."""
+"""Ledger tables (SQLAlchemy ORM): what the driver knows about each cell, and the specs of the studies it ran."""
 
 from __future__ import annotations
 
@@ -26,7 +26,9 @@ class CellRecord(Base):
     __tablename__ = "cells"
 
     cell_id: Mapped[str] = mapped_column(String(64), primary_key=True)
-    study: Mapped[str] = mapped_column(String(200), index=True)
+    study: Mapped[str] = mapped_column(String(200), index=True, default="")
+    """Only a grouping label of no-op cells (benchmarks, tests); "" for content cells, which belong to every study
+    that expands to them (the store's study_cells says which). Kept so ledgers written before still take rows."""
     kind: Mapped[str] = mapped_column(String(16))
     status: Mapped[str] = mapped_column(String(16), index=True, default="pending")
     attempts: Mapped[int] = mapped_column(Integer, default=0)
