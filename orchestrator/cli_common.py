@@ -21,6 +21,7 @@ errors = Console(stderr=True, soft_wrap=True)
 
 STORE_HELP = "Store directory (created if missing)."
 LEDGER_HELP = "Ledger database URL (default: SQLite file inside the store)."
+STUDY_HELP = "The study to show, of those the store holds (default: its only study)."
 ADDRESS_HELP = ("Join this Ray cluster: auto, HOST:PORT (the head's GCS) or ray://HOST:10001. Without it a private "
                 "local cluster is started, bound to 127.0.0.1.")
 RESOURCE_HELP = ("Resource per cell over the spec's resources:, as FIELD=VALUE or KIND.FIELD=VALUE (kinds train, "
@@ -50,9 +51,23 @@ def open_store(store_dir: str, must_exist: bool = False, writable: bool | None =
         the_store.check_access(write=writable)
         if must_exist and not the_store.paths.is_local and the_store.is_empty():
             fail(f"store {root} holds nothing yet; run `pgsim run SPEC --store {root} --ledger URL` first")
+        the_store.check_format()  # a store from before the shared cell pool: refused by every command
     except StoreError as exc:
         fail(str(exc))
+    except OSError as exc:  # listing or reading the marker failed after access was granted (S3 errors carry no secret)
+        fail(f"store {store_dir}: {str(exc).splitlines()[0]}")
     return the_store
+
+
+def select_study(store: Store, requested: str | None) -> str | None:
+    """The study a reading command shows (store.duck.resolve_study: --study, else the only one), or exit 2 with
+    one line; None when the store records no study yet."""
+    from pgsim.store.duck import resolve_study
+
+    try:
+        return resolve_study(store, requested)
+    except (StoreError, OSError) as exc:
+        fail(str(exc).splitlines()[0])
 
 
 def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) -> Ledger:
@@ -88,11 +103,13 @@ def existing_ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
     return []
 
 
-def store_views(store: Store, ledger_rows: list[dict] | None = None, *, aggregate_views: bool = True):
-    """DuckDB over the store's views (store.duck.connect), or a one-line error when the store cannot be listed."""
+def store_views(store: Store, ledger_rows: list[dict] | None = None, *, study: str | None = None,
+                aggregate_views: bool = True):
+    """DuckDB over the store's views of `study` (store.duck.connect), or a one-line error when the store cannot be
+    listed."""
     from pgsim.store.duck import connect
 
     try:
-        return connect(store, ledger_rows, aggregate_views=aggregate_views)
+        return connect(store, ledger_rows, study=study, aggregate_views=aggregate_views)
     except (StoreError, OSError) as exc:
         fail(f"store {store.paths.root}: cannot read its parts ({str(exc).splitlines()[0]})")

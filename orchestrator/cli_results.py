@@ -10,22 +10,26 @@ from typing import Any, Optional
 import typer
 from rich.table import Table
 
-from pgsim.orchestrator.cli_common import (LEDGER_HELP, STORE_HELP, app, console, errors, existing_ledger_rows, fail,
-                                           open_store, store_views)
+from pgsim.orchestrator.cli_common import (LEDGER_HELP, STORE_HELP, STUDY_HELP, app, console, errors,
+                                           existing_ledger_rows, fail, open_store, select_study, store_views)
+from pgsim.store.paths import StoreError
 
 
 @app.command()
-def query(sql: str = typer.Argument(..., help="One read-only SQL statement over episodes, train_log, cells."),
+def query(sql: str = typer.Argument(..., help="One read-only SQL statement over episodes, train_log, frames, "
+                                    "trajectories, cells, study_cells and the per-seed views."),
           store: str = typer.Option(..., "--store", help=STORE_HELP),
           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+          study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
           output_format: str = typer.Option("table", "--format", help="table, csv or json")):
-    """Run read-only SQL over the store (DuckDB)."""
+    """Run read-only SQL over one study of the store (DuckDB); study_cells lists every study's cells."""
     from pgsim.store.duck import QueryRefused, run_query
 
     if output_format not in {"table", "csv", "json"}:
         fail(f"--format {output_format!r}: expected table, csv or json")
     the_store = open_store(store, must_exist=True)
-    con = store_views(the_store, existing_ledger_rows(the_store, ledger))
+    selected = select_study(the_store, study)
+    con = store_views(the_store, existing_ledger_rows(the_store, ledger), study=selected)
     try:
         result = run_query(con, sql)
     except QueryRefused as exc:
@@ -79,13 +83,13 @@ def report_missing(missing: list[str], produced: int) -> None:
 @app.command()
 def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
            ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-           study: Optional[str] = typer.Option(None, "--study", help="One study of the store (default: all)."),
+           study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
            only: Optional[str] = typer.Option(None, "--only", help="Comma-separated table numbers, e.g. VII,X."),
            output_format: str = typer.Option("md", "--format", help="md, csv or tex (a booktabs tabular)."),
            out: Optional[Path] = typer.Option(None, "--out", help="Write one file per table here (table-VII.md, "
                                               "...) and print the paths, instead of printing the tables.")):
     """Print the paper's tables that the store has the rows for; a table whose inputs are missing says so."""
-    from pgsim.analysis.tables import TABLES, store_studies
+    from pgsim.analysis.tables import TABLES
 
     if output_format not in ("md", "csv", "tex"):
         fail(f"--format {output_format!r}: expected md, csv or tex")
@@ -96,13 +100,10 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
     if out is not None and out.exists() and not out.is_dir():
         fail(f"--out {str(out)!r} is a file; give a folder for the table files")
     the_store = open_store(store, must_exist=True)
-    con = store_views(the_store, aggregate_views=False)  # the tables materialize the aggregates once themselves
-    if study is not None:
-        known = store_studies(con)
-        if study not in known:
-            fail(f"--study {study!r}: the store has no episodes of it; it has {', '.join(known) or 'no studies'} "
-                 "(leave out --study for all of them)")
-    built, missing = build_each(TABLES, wanted, con, study)
+    selected = select_study(the_store, study)
+    # the tables materialize the aggregates once themselves
+    con = store_views(the_store, study=selected, aggregate_views=False)
+    built, missing = build_each(TABLES, wanted, con, selected)
     for name, table in built:
         text = table.render(output_format)
         if out is None:
@@ -122,7 +123,7 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
 @app.command()
 def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
            out: Path = typer.Option(Path("report.html"), "--out", help="HTML file to write."),
-           study: Optional[str] = typer.Option(None, "--study", help="One study of the store (default: all)."),
+           study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
            ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP)):
     """Write the evidence bundle (paper Table IV) as one self-contained HTML file: tables, figures, missing evidence."""
     from pgsim.analysis.report import UnknownStudy, write_report
@@ -130,8 +131,9 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
     if out.exists() and out.is_dir():
         fail(f"--out {str(out)!r} is a directory; give the HTML file to write, e.g. --out {out / 'report.html'}")
     the_store = open_store(store, must_exist=True)
+    selected = select_study(the_store, study)
     try:
-        path, bundle = write_report(the_store, out, study, existing_ledger_rows(the_store, ledger))
+        path, bundle = write_report(the_store, out, selected, existing_ledger_rows(the_store, ledger))
     except UnknownStudy as exc:
         fail(str(exc))
     except (StoreError, OSError) as exc:  # the store went away mid-read (S3 errors carry no secrets)
@@ -148,7 +150,7 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
 @app.command()
 def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
             out: Path = typer.Option(..., "--out", help="Folder for the PNG and SVG files (created if missing)."),
-            study: Optional[str] = typer.Option(None, "--study"),
+            study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
             only: Optional[str] = typer.Option(None, "--only", help="Comma-separated figures, e.g. 3,4,learning.")):
     """Write the paper's figures that the store has the rows for, as PNG and SVG; a figure whose inputs are
     missing says so."""
@@ -160,7 +162,9 @@ def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
         fail(f"--only {only!r}: no figure {', '.join(unknown)}; available: {', '.join(FIGURES)}")
     if out.exists() and not out.is_dir():
         fail(f"--out {str(out)!r} is a file; give a folder for the figures")
-    built, missing = build_each(FIGURES, wanted, store_views(open_store(store, must_exist=True)), study)
+    the_store = open_store(store, must_exist=True)
+    selected = select_study(the_store, study)
+    built, missing = build_each(FIGURES, wanted, store_views(the_store, study=selected), selected)
     for _, result in built:
         for path in result.save(out):
             console.print(str(path), highlight=False, markup=False)
@@ -173,7 +177,7 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
             baselines: Optional[str] = typer.Option(
                 None, "--baselines", help="Comma-separated cheap-control baselines (default: vanilla, smooth, dr, "
                 "pg, l1, energy, minus the method)."),
-            study: Optional[str] = typer.Option(None, "--study", help="One study of the store (default: all)."),
+            study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
             budget: Optional[int] = typer.Option(
                 None, "--budget", help="Training budget to judge (default: per task, the method's largest with "
                 "action_shift episodes)."),
@@ -185,10 +189,12 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
 
     if output_format not in {"text", "json"}:
         fail(f"--format {output_format!r}: expected text or json")
-    con = store_views(open_store(store, must_exist=True))
+    the_store = open_store(store, must_exist=True)
+    selected = select_study(the_store, study)
+    con = store_views(the_store, study=selected)
     names = baselines.split(",") if baselines is not None else None
     try:
-        result = judge(con, method, names, study=study, budget=budget, seed=seed)
+        result = judge(con, method, names, study=selected, budget=budget, seed=seed)
     except VerdictError as exc:
         fail(str(exc))
     if output_format == "json":

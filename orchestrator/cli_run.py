@@ -13,13 +13,15 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pgsim.orchestrator.cli_common import (ADDRESS_HELP, DASHBOARD_HELP, LEDGER_HELP, RESOURCE_HELP, STORE_HELP, app,
-                                           console, default_spec_path, errors, fail, load, open_ledger, open_store)
+                                           console, default_spec_path, errors, fail, load, open_ledger, open_store,
+                                           select_study)
 from pgsim.orchestrator.driver import MAX_IN_FLIGHT, run_cells
 from pgsim.orchestrator.executors import ExecutorError, make_executor
 from pgsim.orchestrator.ledger import Ledger, LedgerError
 from pgsim.schema.cells import count_by_kind, expand_cells
 from pgsim.schema.spec import SpecError, StudySpec, parse_spec_text, with_resource_overrides
 from pgsim.store.files import Store
+from pgsim.store.paths import StoreError
 
 
 @contextlib.contextmanager
@@ -42,11 +44,7 @@ def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: 
             address: str | None, num_cpus: int, show_progress: bool) -> None:
     """Run a study's cells; the store was checked writable by open_store before this."""
     cells = expand_cells(spec)
-    try:
-        ledger.record_study(spec.study, spec_text, source)
-    except LedgerError as exc:
-        fail(str(exc))
-    store.write_bytes(store.paths.study_spec(spec.study), spec_text.encode())
+    record_study(spec.study, spec_text, source, cells, store, ledger)
     resources_ = spec.resources.by_kind()
     executor = None
     try:
@@ -77,6 +75,17 @@ def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: 
     if not summary.ok:
         console.print("run `pgsim status --store ...` for the errors and `pgsim resume --store ...` to retry them")
         raise typer.Exit(1)
+
+
+def record_study(name: str, spec_text: str, source: str, cells, store: Store, ledger: Ledger) -> None:
+    """Record the study in the store (its spec and study_cells, which every reader selects by) and the ledger,
+    or exit 2 with one line: both are checked before either records anything, so a refusal changes nothing."""
+    try:
+        store.check_study(name, source, cells)
+        ledger.record_study(name, spec_text, source)
+        store.record_study(name, spec_text, source, cells)
+    except (StoreError, LedgerError) as exc:
+        fail(str(exc))
 
 
 @app.command()
@@ -110,7 +119,8 @@ def run(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged 
 @app.command()
 def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
            ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-           study: Optional[str] = typer.Option(None, "--study", help="Study to resume (default: the latest run)."),
+           study: Optional[str] = typer.Option(None, "--study", help="Study to resume (default: the store's only "
+                                               "study)."),
            address: Optional[str] = typer.Option(None, "--address", help=ADDRESS_HELP),
            num_cpus: int = typer.Option(2, "--num-cpus"),
            executor: str = typer.Option("ray", "--executor"),
@@ -119,40 +129,58 @@ def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """Rerun the failed and missing cells of the spec this store recorded."""
     the_store = open_store(store, must_exist=True, writable=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
+    name = recorded_study(the_store, study)
+    spec_text, source = recorded_spec(the_store, the_ledger, name)
     try:
-        record = the_ledger.study(study)
-    except LedgerError as exc:
-        fail(str(exc))
-    try:
-        spec = parse_spec_text(record.spec_text, record.spec_source)
+        spec = parse_spec_text(spec_text, source)
     except SpecError as exc:
-        fail(f"the spec recorded for study {record.name!r} no longer validates: {exc.lines[0]}")
+        fail(f"the spec recorded for study {name!r} no longer validates: {exc.lines[0]}")
     try:
         spec = with_resource_overrides(spec, resource)
     except SpecError as exc:
         fail(exc.lines[0])
-    execute(spec, record.spec_text, record.spec_source, the_store, the_ledger, executor, address, num_cpus, progress)
+    execute(spec, spec_text, source, the_store, the_ledger, executor, address, num_cpus, progress)
+
+
+def recorded_study(store: Store, requested: str | None) -> str:
+    """The study a command about one study works on (select_study's rule); exit 2 when the store has none."""
+    name = select_study(store, requested)
+    if name is None:
+        fail(f"store {store.paths.root} records no study yet: run `pgsim run SPEC --store {store.paths.root}` first")
+    return name
+
+
+def recorded_spec(store: Store, ledger: Ledger, name: str) -> tuple[str, str]:
+    """(spec text, source) the study was last run with: the store's copy, else the ledger's."""
+    try:
+        recorded = store.study_spec(name)
+        if recorded is not None:
+            return recorded
+        record = ledger.study(name)
+    except (StoreError, LedgerError, OSError) as exc:
+        fail(str(exc).splitlines()[0])
+    return record.spec_text, record.spec_source
 
 
 @app.command()
 def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
            ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-           study: Optional[str] = typer.Option(None, "--study")):
-    """Counts by state, and each failed cell with its error."""
+           study: Optional[str] = typer.Option(None, "--study", help="Study to show (default: the store's only "
+                                               "study).")):
+    """Counts by state of the study's cells, and each failed cell with its error."""
     the_store = open_store(store, must_exist=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
+    name = recorded_study(the_store, study)
+    cell_ids = the_store.study_cells(name)  # the study's expanded cells, recorded before any of them ran
     try:
-        record = the_ledger.study(study)
+        rows = the_ledger.rows(cell_ids)
     except LedgerError as exc:
         fail(str(exc))
-    spec = parse_spec_text(record.spec_text, record.spec_source)
-    cell_ids = {cell.cell_id for cell in expand_cells(spec)}
-    rows = [row for row in the_ledger.rows(record.name) if row["cell_id"] in cell_ids]
     counts = {state: 0 for state in ("done", "failed", "running", "pending")}
     for row in rows:
         counts[row["status"]] = counts.get(row["status"], 0) + 1
     counts["missing"] = len(cell_ids) - len(rows)
-    table = Table(title=f"study {record.name} ({len(cell_ids)} cells)")
+    table = Table(title=f"study {name} ({len(cell_ids)} cells)")
     for state in counts:
         table.add_column(state, justify="right")
     table.add_row(*(str(count) for count in counts.values()))
