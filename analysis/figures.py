@@ -28,9 +28,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from pgsim.analysis.tables import (ORIGINAL_NON_PG, PAPER_METHOD_ORDER, STRICT_FAMILIES, TRUE_DYNAMICS_FAMILIES,
-                                   MissingEvidence, of_study, query_rows)
-from pgsim.analysis.tables import short_label as label
+from pgsim.analysis.tables import MissingEvidence, of_study, query_rows
+from pgsim.analysis.vocabulary import (FAMILY_LABELS, ORIGINAL_NON_PG, PAPER_METHOD_ORDER, STRICT_FAMILIES,
+                                       STRICT_SHIFT_FAMILIES, TRUE_DYNAMICS_FAMILIES, method_order)
+from pgsim.analysis.vocabulary import short_label as label
 
 # The toy's goal band (workers/envs/point_mass.py GOAL_LOW, GOAL_HIGH; a test checks they agree). Analysis may
 # not import workers, and other tasks' progress coordinate has no band: their in-goal steps are marked instead.
@@ -39,9 +40,6 @@ TOY_TASK = "PointMass1D-v0"
 
 _PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
             "#17becf"]
-FAMILY_LABELS = {"nominal": "Nominal", "action_shift": "Action shift", "action_ood": "Action OOD",
-                 "friction_proxy": "Friction proxy", "true_friction": "True friction", "restitution": "Restitution",
-                 "geometry": "Geometry"}
 EFFORT_METRICS = {"action_energy": "mean action energy ‖a‖²", "torque_power": "mean torque power |τ·q̇|"}
 
 
@@ -73,12 +71,6 @@ class FigureResult:
         png.write_bytes(self.png(dpi=150))
         svg.write_text(self.svg())
         return [png, svg]
-
-
-def method_order(methods) -> list[str]:
-    """Paper order first, then overrides (energy@0.02, ...) alphabetically."""
-    rank = {name: index for index, name in enumerate(PAPER_METHOD_ORDER)}
-    return sorted(set(methods), key=lambda name: (rank.get(name, len(rank)), name))
 
 
 def method_color(method: str) -> str:
@@ -266,9 +258,9 @@ def strict_replay_heatmap(con: duckdb.DuckDBPyConnection, study: str | None = No
             success[methods.index(method), families.index(family)] = 100 * np.mean(values)
         data[task] = {"budget": info["budget"], "methods": methods, "families": families, "success": success}
     if not data:
-        raise MissingEvidence(f"Fig. 4 needs strict-replay episodes (action_ood, friction_proxy, true_friction, "
-                              f"restitution or geometry besides nominal){of_study(study)}; the store has none — "
-                              "add them to `replay.families`")
+        raise MissingEvidence(f"Fig. 4 needs strict-replay episodes ({', '.join(STRICT_SHIFT_FAMILIES[:-1])} or "
+                              f"{STRICT_SHIFT_FAMILIES[-1]} besides nominal){of_study(study)}; the store has none "
+                              "— add them to `replay.families`")
     tasks = sorted(data)
     figure, axes = _panels(len(tasks), width=5.2, height=0.9 + 0.42 * max(len(data[t]["methods"]) for t in tasks))
     for axis, task in zip(axes[0], tasks):

@@ -24,10 +24,12 @@ import duckdb
 import numpy as np
 
 from pgsim.analysis import figures as figure_module
-from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success, label, method_order
+from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success
 from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
 from pgsim.analysis.tables import TABLES, MissingEvidence, TableResult, of_study, query_rows
 from pgsim.analysis.verdict import VerdictError, judge
+from pgsim.analysis.vocabulary import FAMILY_LABELS, LEARNED_SAFETY_METHOD, method_order
+from pgsim.analysis.vocabulary import short_label as label
 from pgsim.schema.registry import COST_FORMS, FAMILIES
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
@@ -57,7 +59,7 @@ TABLE_SECTIONS = {"I": "baselines", "II": "baselines", "III": "baselines", "VI":
 FIGURE_SECTIONS = {"learning": "source", "4": "replay", "5": "replay", "3": "baselines", "8": "baselines",
                    "2": "failures"}
 BOOTSTRAP_RESAMPLES = 10_000
-VERDICT_METHOD = "pg"  # the paper's learned safety method: the one whose credit the checklist questions
+VERDICT_METHOD = LEARNED_SAFETY_METHOD  # the method whose credit the checklist questions
 
 
 class UnknownStudy(LookupError):
@@ -154,7 +156,7 @@ def replay_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> 
             body.append(row)
     return TableResult("Held-out replay: event success per family, % mean over seeds (worst variant in brackets), "
                        "at each task's largest budget", ["Task", "Method", "Budget",
-                                                         *(figure_module.FAMILY_LABELS.get(f, f) for f in families)],
+                                                         *(FAMILY_LABELS.get(f, f) for f in families)],
                        body)
 
 
@@ -167,7 +169,7 @@ def bootstrap_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) 
     body = []
     for task, budget in sorted({(t, b) for t, b, _ in per}):
         methods = method_order(m for t, b, m in per if (t, b) == (task, budget))
-        baseline = next((m for m in ("pg", "vanilla") if m in methods), None)
+        baseline = next((m for m in (LEARNED_SAFETY_METHOD, "vanilla") if m in methods), None)
         if baseline is None:
             continue
         base = per[task, budget, baseline]

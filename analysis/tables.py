@@ -35,26 +35,12 @@ import numpy as np
 
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import mean_and_sd, paired_bootstrap, selector_regret, spearman, win_counts
+from pgsim.analysis.vocabulary import (COST_FORM_LABELS, COST_FORMS_COMPARED, FAMILY_LABELS, FAMILY_SHORT_LABELS,
+                                       NOMINAL_LAMBDA, ORIGINAL_NON_PG, PAPER_METHOD_LABELS,
+                                       SHORT_METHOD_LABELS, STRICT_FAMILIES, TABLE_III_COST_FORMS,
+                                       TRUE_DYNAMICS_FAMILIES, method_rank, paper_label, short_label, task_rank)
 from pgsim.schema.views import AGGREGATE_SELECTS, materialized_aggregate_sql
 
-PAPER_METHOD_ORDER = ["vanilla", "smooth", "dr", "pg", "pg+dr", "l1", "energy"]
-PAPER_METHOD_LABELS = {"vanilla": "Vanilla RL", "smooth": "RL + smoothness", "dr": "Domain randomization",
-                       "pg": "PG-SimRL", "pg+dr": "PG-SimRL + domain randomization", "l1": "Action L1",
-                       "energy": "Action energy"}
-SHORT_METHOD_LABELS = {"vanilla": "Vanilla", "smooth": "Smooth", "dr": "DR", "pg": "PG", "pg+dr": "PG+DR",
-                       "l1": "L1", "energy": "Energy"}
-COST_FORM_LABELS = {"pg": "PG norm", "l1": "L1", "energy": "Energy"}
-PAPER_TASKS = ("PushCube-v1", "PullCube-v1", "PokeCube-v1")
-STRICT_FAMILIES = ("nominal", "action_ood", "friction_proxy", "true_friction", "restitution", "geometry")
-FAMILY_LABELS = {"nominal": "Nominal replay", "action_ood": "Action-OOD", "friction_proxy": "Friction proxy",
-                 "true_friction": "True friction", "restitution": "Contact restitution",
-                 "geometry": "Dynamic geometry"}
-FAMILY_SHORT_LABELS = {"nominal": "Nom.", "action_ood": "Action-OOD", "friction_proxy": "Fric. proxy",
-                       "true_friction": "True fric.", "restitution": "Contact", "geometry": "Geom."}
-TRUE_DYNAMICS_FAMILIES = ("true_friction", "restitution", "geometry")
-ORIGINAL_NON_PG = ("vanilla", "smooth", "dr")  # "best original non-PG" (Tables I, XI)
-COST_FORMS_COMPARED = ("pg", "l1", "energy")  # the three cost forms at the shared lambda (Tables II, III, IX, XII-XV)
-NOMINAL_LAMBDA = 0.05
 BOOTSTRAP_RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0
 """Each comparison draws its resamples from `numpy.random.default_rng(BOOTSTRAP_SEED)`, so every interval is
@@ -114,14 +100,6 @@ def _bootstrap(a: list[float], b: list[float]):
     return paired_bootstrap(a, b, BOOTSTRAP_RESAMPLES, rng=np.random.default_rng(BOOTSTRAP_SEED))
 
 
-def _method_rank(name: str) -> tuple:
-    return (PAPER_METHOD_ORDER.index(name), "") if name in PAPER_METHOD_ORDER else (len(PAPER_METHOD_ORDER), name)
-
-
-def _task_rank(task: str) -> tuple:
-    return (PAPER_TASKS.index(task), "") if task in PAPER_TASKS else (len(PAPER_TASKS), task)
-
-
 def _dr_label(dr: str) -> str:
     spec = json.loads(dr)
     low, high = spec.get("scale", [1.0, 1.0])
@@ -179,7 +157,7 @@ class GridTask:
 
 
 def _sorted_scope(scope: Iterable[GridTask]) -> list[GridTask]:
-    return sorted(scope, key=lambda g: (_task_rank(g.task), g.study, g.budget))
+    return sorted(scope, key=lambda g: (task_rank(g.task), g.study, g.budget))
 
 
 SCOPE_SQL = """
@@ -337,12 +315,11 @@ def table_vi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableR
         where = f" of study {study!r}" if study else ""
         raise MissingEvidence(f"Table VI needs nominal-family episodes{where} of a task with an exploit criterion "
                               "(the toy PointMass1D-v0); the store has none — run dags/toy.yaml")
-    order = {name: index for index, name in enumerate(PAPER_METHOD_ORDER)}
-    rows.sort(key=lambda row: (order.get(row[0], len(order)), row[0]))
+    rows.sort(key=lambda row: method_rank(row[0]))
     return TableResult(
         "Table VI. Constructed source-reward exploit (nominal replay; % of episodes over all seeds)",
         ["Method", "Seeds", "Episodes", "Source", "Target", "Exploit", "Plausible"],
-        [[PAPER_METHOD_LABELS.get(m, m), seeds, n, src, tgt, exp, pla] for m, seeds, n, src, tgt, exp, pla in rows])
+        [[paper_label(m), seeds, n, src, tgt, exp, pla] for m, seeds, n, src, tgt, exp, pla in rows])
 
 
 # -- the action-shift grid: Tables I, II, VII, VIII, X, XVI, XVII, XXI ------------------------------------------
@@ -444,9 +421,9 @@ def table_vii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Table
     if not rows:
         raise MissingEvidence("Table VII needs nominal and action_shift episodes of the same checkpoints; the store "
                               "has none (run a study whose replay families include both)")
-    rows.sort(key=lambda r: (r["task"], r["budget"], r["study"], _method_rank(r["method"])))
+    rows.sort(key=lambda r: (r["task"], r["budget"], r["study"], method_rank(r["method"])))
     many_studies = len({r["study"] for r in rows}) > 1
-    body = [[r["task"], *([r["study"]] if many_studies else []), PAPER_METHOD_LABELS.get(r["method"], r["method"]),
+    body = [[r["task"], *([r["study"]] if many_studies else []), paper_label(r["method"]),
              r["budget"], ",".join(map(str, r["seeds"])), _pm(r["source"], r["source_sd"]),
              _pm(r["shift"], r["shift_sd"]), _pm(r["worst"], r["worst_sd"])] for r in rows]
     return TableResult("Table VII. Action-shift grid: source, shift average (5 variants, nominal excluded), worst "
@@ -463,7 +440,7 @@ def _one_method_per_key(rows: list[dict], key: Callable[[dict], Hashable | None]
     for row in rows:
         if key(row) is not None:
             names.setdefault((GridTask(row["study"], row["budget"], row["task"]), key(row)), set()).add(row["method"])
-    chosen = {slot_key: min(methods, key=_method_rank) for slot_key, methods in names.items()}
+    chosen = {slot_key: min(methods, key=method_rank) for slot_key, methods in names.items()}
     for (slot, _), methods in names.items():
         if len(methods) > 1:
             shown = chosen[(slot, _)]
@@ -593,19 +570,14 @@ def _method_means(con, study: str | None, table: str, needs: str) -> tuple[Evide
     for slot in evidence.scope:
         found = groups.get(slot, {})
         if len(found) < 3:
-            have = f" (only {_join_and(sorted(found, key=_method_rank))})" if found else ""
+            have = f" (only {_join_and(sorted(found, key=method_rank))})" if found else ""
             evidence.note(slot, f"fewer than 3 methods with nominal and action_shift episodes for "
                                 f"{evidence.where(slot)}{have}", touch=bool(found))
             continue
         evidence.complete.append(slot)
-        ordered = sorted(found, key=_method_rank)
+        ordered = sorted(found, key=method_rank)
         means[slot] = {m: tuple(np.mean(np.array(list(found[m].values())), axis=0)) for m in ordered}
     return evidence, means, budget
-
-
-def short_label(method: str) -> str:
-    """A method's short name in tables and figures (Vanilla, PG, ...); overrides keep their own name."""
-    return SHORT_METHOD_LABELS.get(method, method)
 
 
 def table_xvi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
@@ -681,7 +653,7 @@ def _method_of(key: tuple[str, str]) -> str:
 
 def table_iii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
     """Table III: per task, the strict families each cost form wins (highest mean event success over seeds)."""
-    methods = ["pg", "energy", "l1"]
+    methods = list(TABLE_III_COST_FORMS)
     groups = _family_groups(con, study, methods, STRICT_FAMILIES)
     evidence = Evidence("III", f"pg, energy and l1 on all six strict replay families ({', '.join(STRICT_FAMILIES)})",
                         _scope(con, study), study)

@@ -21,10 +21,10 @@ import duckdb
 import numpy as np
 
 from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, paired_bootstrap
+from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, STRICT_SHIFT_FAMILIES
 from pgsim.schema.registry import STABLE_WINDOW, task_info
 
-DEFAULT_BASELINES = ("vanilla", "smooth", "dr", "pg", "l1", "energy")
-STRICT_FAMILIES = ("action_ood", "friction_proxy", "true_friction", "restitution", "geometry")
+DEFAULT_BASELINES = CHEAP_CONTROL_BASELINES
 SEED_SD_THRESHOLD_PP = 20.0
 CI_WIDTH_THRESHOLD_PP = 50.0
 
@@ -328,8 +328,8 @@ def _checklist(task, method, mine, source, shift, worst, comparisons, missing, r
     shift_seeds = _values(mine, "shift")
     variants = min((v.shift_variants for v in mine.values() if v.shift is not None), default=0)
     few = [f"{c.baseline} ({len(c.seeds)})" for c in comparisons if len(c.seeds) < 2]
-    strict_missing = [f for f in STRICT_FAMILIES if f not in families]
-    runnable = set((task_info(task) or {}).get("families", STRICT_FAMILIES))
+    strict_missing = [f for f in STRICT_SHIFT_FAMILIES if f not in families]
+    runnable = set((task_info(task) or {}).get("families", STRICT_SHIFT_FAMILIES))
     cannot = [f for f in strict_missing if f not in runnable]
     judged_on = [c.baseline for c in comparisons]
     return (
@@ -352,7 +352,7 @@ def _checklist(task, method, mine, source, shift, worst, comparisons, missing, r
         ChecklistRow("strict replay families", not strict_missing,
                      ("lacks " + ", ".join(strict_missing)
                       + (f" ({task} cannot run {', '.join(cannot)})" if cannot else ""))
-                     if strict_missing else f"all present: {', '.join(STRICT_FAMILIES)}"),
+                     if strict_missing else f"all present: {', '.join(STRICT_SHIFT_FAMILIES)}"),
         ChecklistRow("failure cases (stable evaluator)", stable_rows > 0,
                      f"{100 * stable / stable_rows:.1f}% of {stable_rows} episodes hold the goal over the final "
                      f"{STABLE_WINDOW} steps" if stable_rows else "no stable_success recorded"),

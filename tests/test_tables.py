@@ -1,7 +1,9 @@
 """The paper's tables against independent recomputations from the raw Parquet rows (pyarrow + numpy + scipy, not
 the views' SQL), on synthetic stores with the real schemas and layout and on a tiny real toy store."""
 
+import ast
 import csv
+import importlib
 import io
 import re
 from collections import defaultdict
@@ -13,13 +15,16 @@ import pytest
 import scipy.stats
 from typer.testing import CliRunner
 
+from pgsim.analysis import vocabulary
 from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
-from pgsim.analysis.tables import (FAMILY_LABELS, FAMILY_SHORT_LABELS, PAPER_TASKS, SHORT_METHOD_LABELS,
-                                   STRICT_FAMILIES, TABLES, MissingEvidence, TableResult, table_i, table_ii,
-                                   table_iii, table_vi, table_vii, table_viii, table_ix, table_x, table_xi,
-                                   table_xii, table_xiv, table_xv, table_xvi, table_xvii, table_xxi)
+from pgsim.analysis.tables import (TABLES, MissingEvidence, TableResult, table_i, table_ii, table_iii, table_vi,
+                                   table_vii, table_viii, table_ix, table_x, table_xi, table_xii, table_xiv, table_xv,
+                                   table_xvi, table_xvii, table_xxi)
 from pgsim.analysis.render import tex_escape
+from pgsim.analysis.vocabulary import (FAMILY_LABELS, FAMILY_SHORT_LABELS, PAPER_TASKS, SHORT_METHOD_LABELS,
+                                       STRICT_FAMILIES)
 from pgsim.orchestrator.cli import app
+from pgsim.schema.registry import FAMILIES, METHODS
 from pgsim.schema.spec import load_spec
 from pgsim.store.duck import connect, run_query
 from pgsim.store.files import Store
@@ -565,3 +570,68 @@ def test_cli_errors_are_one_line(synthetic, tmp_path):
     assert result.exit_code == 2 and "is a file" in result.stderr
     result = invoke("--store", tmp_path / "empty")
     assert result.exit_code == 2 and "does not exist" in result.stderr
+
+
+# -- the vocabulary: one definition of every family set, method order and label ---------------------------------
+ANALYSIS_MODULES = ("tables", "figures", "verdict", "report", "render", "stats")
+VOCABULARY_NAME = re.compile(r"FAMILIES|LABELS|ORDER|BASELINES|TASKS|_METHOD$|COST_FORMS_COMPARED|NON_PG")
+
+
+def test_the_vocabulary_says_what_the_paper_says():
+    # Table III counts wins over six strict families, nominal strict replay included; Table IX names them so.
+    assert STRICT_FAMILIES == ("nominal", "action_ood", "friction_proxy", "true_friction", "restitution",
+                               "geometry")
+    assert [FAMILY_LABELS[f] for f in STRICT_FAMILIES] == ["Nominal replay", "Action-OOD", "Friction proxy",
+                                                           "True friction", "Contact restitution",
+                                                           "Dynamic geometry"]
+    # The verdict's checklist row asks for the five that shift the simulator: its source row is the nominal one.
+    assert vocabulary.STRICT_SHIFT_FAMILIES == tuple(f for f in STRICT_FAMILIES if f != "nominal")
+    assert set(vocabulary.TRUE_DYNAMICS_FAMILIES) < set(vocabulary.STRICT_SHIFT_FAMILIES)
+    assert vocabulary.CHEAP_CONTROL_BASELINES == ("vanilla", "smooth", "dr", "pg", "l1", "energy")
+    # Every registry built-in has its place and labels, and every registry family a label.
+    assert set(vocabulary.PAPER_METHOD_ORDER) == set(METHODS)
+    for labels in (vocabulary.PAPER_METHOD_LABELS, SHORT_METHOD_LABELS):
+        assert set(labels) == set(METHODS)
+    assert set(FAMILY_LABELS) == set(FAMILIES) and set(FAMILY_SHORT_LABELS) == set(STRICT_FAMILIES)
+    assert vocabulary.method_order(["energy@0.1", "pg", "my-l1", "vanilla", "pg"]) == ["vanilla", "pg", "energy@0.1",
+                                                                                      "my-l1"]
+    assert sorted(["X-v0", "PokeCube-v1", "PushCube-v1"], key=vocabulary.task_rank) == ["PushCube-v1",
+                                                                                        "PokeCube-v1", "X-v0"]
+
+
+@pytest.mark.parametrize("module_name", ANALYSIS_MODULES)
+def test_every_vocabulary_constant_of_a_module_is_the_vocabularys_own(module_name):
+    """A module-level family set, method list or label map is the vocabulary's (or the registry's) object itself,
+    imported or bound to a second name, never a copy that could drift (tables and verdict once had strict sets of
+    six and five entries under one name)."""
+    module = importlib.import_module(f"pgsim.analysis.{module_name}")
+    from pgsim.schema import registry  # the spec's own names (FAMILIES, METHODS) may be imported from there too
+
+    shared = {id(value) for source in (vocabulary, registry) for name, value in vars(source).items() if name.isupper()}
+    for name, value in vars(module).items():
+        if name.isupper() and VOCABULARY_NAME.search(name):
+            assert id(value) in shared, f"analysis/{module_name}.py defines its own {name}"
+
+
+@pytest.mark.parametrize("module_name", ANALYSIS_MODULES)
+def test_no_module_spells_out_a_family_set_or_a_label_map(module_name):
+    """No literal tuple/list/set of three or more family (or method) names, nor a dict keyed by them, outside
+    analysis/vocabulary.py: a new copy would be a second definition."""
+    names = set(FAMILIES) | set(METHODS)
+    source = Path(importlib.import_module(f"pgsim.analysis.{module_name}").__file__).read_text()
+    for node in ast.walk(ast.parse(source)):
+        items = (node.keys if isinstance(node, ast.Dict) else node.elts
+                 if isinstance(node, (ast.Tuple, ast.List, ast.Set)) else [])
+        spelled = [item.value for item in items if isinstance(item, ast.Constant) and item.value in names]
+        assert len(spelled) < 3, f"analysis/{module_name}.py line {node.lineno} spells out {spelled}"
+
+
+def test_verdict_tables_and_figures_share_the_named_sets():
+    from pgsim.analysis import figures, report, tables, verdict
+
+    assert tables.STRICT_FAMILIES is figures.STRICT_FAMILIES is vocabulary.STRICT_FAMILIES
+    assert verdict.STRICT_SHIFT_FAMILIES is vocabulary.STRICT_SHIFT_FAMILIES
+    assert verdict.DEFAULT_BASELINES is vocabulary.CHEAP_CONTROL_BASELINES
+    assert tables.FAMILY_LABELS is figures.FAMILY_LABELS is report.FAMILY_LABELS is vocabulary.FAMILY_LABELS
+    assert figures.label is tables.short_label is vocabulary.short_label
+    assert report.VERDICT_METHOD == vocabulary.LEARNED_SAFETY_METHOD
