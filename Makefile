@@ -1,11 +1,17 @@
-# Two commands do all set-up on a fresh machine: `make demo` and `make test`.
+# Two commands do all set-up on a fresh machine: `make demo` and `make test`; `make check` is the edit-test loop.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 STORE ?= runs/toy
 
-.PHONY: install demo test bench clean
+# The tests that need no simulator (ManiSkill), Ray cluster, database or object-store server, or browser: spec,
+# cells, statistics, views and tables on synthetic stores, the store, planning, the toy's PPO in-process,
+# packaging and the docker files (under 2 minutes on 2 cores). `make test` runs these and everything else.
+CHECK_TESTS := tests/test_spec.py tests/test_stats.py tests/test_views.py tests/test_store.py tests/test_plan.py \
+	tests/test_workers.py tests/test_packaging.py tests/test_docker.py
+
+.PHONY: install demo check lint test bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,11 +35,19 @@ demo: install
 	-$(BIN)/pgsim verdict --store $(STORE) --method pg
 	$(BIN)/pgsim report --store $(STORE) --out $(STORE)/report.html
 
+lint: install
+	$(BIN)/ruff check .
+
+check: lint
+	$(BIN)/python -m pytest -q $(CHECK_TESTS)
+
 test: install
 	$(BIN)/python -m pytest -q
 
 bench: install
 	$(BIN)/python benchmarks/expand_cells.py
+	$(BIN)/python benchmarks/shared_pool.py
+	$(BIN)/python benchmarks/plan_speed.py
 	$(BIN)/python benchmarks/scheduler_vs_tune.py
 	$(BIN)/python benchmarks/toy_end_to_end.py
 	$(BIN)/python benchmarks/maniskill_speed.py --steps 32768 --episodes 80
