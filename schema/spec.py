@@ -287,6 +287,16 @@ class EnvConfig(_Strict):
         return {key: getattr(self, key) if getattr(self, key) is not None else task_defaults[key] for key in keys}
 
 
+class ResolvedEnv(_Strict):
+    """A task's env settings as a cell identity holds them (EnvConfig.resolve()), typed for the workers; the toy and
+    gym tasks know only the episode length."""
+
+    max_episode_steps: PositiveInt
+    control_mode: str | None = None
+    reward_mode: str | None = None
+    sim_backend: Literal["cpu"] | None = None
+
+
 class KindResources(_Strict):
     """What one kind of cell (train or replay) asks the scheduler for; unset fields take the study-wide value."""
 

@@ -54,6 +54,12 @@ def main() -> None:
     info = task_info(args.task)
     if info is None:
         parser.error(f"task {args.task!r}: unknown; expected one of {', '.join(TASKS)} or a gym:/maniskill: id")
+    try:
+        ppo_settings = json.loads(args.ppo)
+    except json.JSONDecodeError:
+        ppo_settings = None  # settings() below says what is wrong with it
+    if isinstance(ppo_settings, dict) and "checkpoint_every" not in ppo_settings:  # checkpoints at steps/2 and steps
+        args.ppo = json.dumps({**ppo_settings, "checkpoint_every": args.steps // 2})
     ppo = settings(parser, "--ppo", args.ppo, PPOConfig).model_dump()
     env_settings = settings(parser, "--env", args.env, EnvConfig).resolve(info)
     method = {"name": args.method, **METHODS[args.method]}

@@ -2,12 +2,13 @@
 
 import numpy as np
 import pytest
-import torch
+import torch  # noqa: F401 - loaded before SAPIEN, as the workers do
+from pydantic import ValidationError
 
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.registry import DEFAULT_VARIANTS, MANISKILL_ENV_DEFAULTS, PHYSICS_FAMILIES
 from pgsim.schema.spec import parse_spec
-from pgsim.workers.envs.maniskill import ManiSkillBatchEnv, resolve_sim_backend
+from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 from pgsim.workers.replay import replay_checkpoint
 from pgsim.workers.train import Agent
 
@@ -64,13 +65,15 @@ def test_material_change_leaves_the_table_alone():
     assert cube == [1.5] and others and 1.5 not in others
 
 
-def test_sim_backend_auto_picks_cpu_without_cuda():
-    assert resolve_sim_backend("auto") == ("physx_cuda" if torch.cuda.is_available() else "cpu")
+def test_worker_refuses_a_gpu_backend_the_spec_would_refuse_too():
+    with pytest.raises(ValidationError):
+        ManiSkillBatchEnv("PushCube-v1", 1, {**SETTINGS, "sim_backend": "physx_cuda"})
 
 
 def replay_cell(family: str, episodes: int = 2) -> dict:
     spec = parse_spec({"study": "ms", "tasks": ["PushCube-v1"], "methods": ["energy"], "seeds": [0],
-                       "budgets": [256], "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2},
+                       "budgets": [256], "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2,
+                                                 "checkpoint_every": 256},
                        "replay": {"families": [family], "episodes": episodes}})
     return next(c for c in expand_cells(spec) if c.kind == "replay").payload()
 
@@ -91,7 +94,7 @@ def test_one_episode_seed_gives_bit_identical_rows_twice(family):
 
 def test_train_and_replay_a_maniskill_cell(tmp_path):
     spec = parse_spec({"study": "ms", "tasks": ["PullCube-v1"], "methods": ["l1"], "seeds": [1], "budgets": [256],
-                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1},
+                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1, "checkpoint_every": 256},
                        "replay": {"families": ["nominal", "restitution"], "episodes": 2}})
     run_in_process(spec, tmp_path)
     rows = [dict(row) for row in result_rows(tmp_path, "episodes")]
@@ -132,7 +135,7 @@ def test_replay_saves_small_frames_when_asked(tmp_path):
     from PIL import Image
 
     spec = parse_spec({"study": "ms", "tasks": ["PokeCube-v1"], "methods": ["pg"], "seeds": [0], "budgets": [256],
-                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1},
+                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1, "checkpoint_every": 256},
                        "replay": {"families": ["nominal"], "episodes": 2, "frames": {"every": 25, "size": 64}}})
     without = parse_spec({**spec.model_dump(by_alias=True), "replay": {"families": ["nominal"], "episodes": 2}})
     replay_ids = {c.cell_id for c in expand_cells(spec) if c.kind == "replay"}
@@ -148,7 +151,7 @@ def test_replay_saves_small_frames_when_asked(tmp_path):
 def test_any_other_maniskill_task_by_prefix(tmp_path):
     spec = parse_spec({"study": "ms", "tasks": ["maniskill:PickCube-v1"], "methods": ["vanilla"], "seeds": [0],
                        "budgets": [256], "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2,
-                                                 "update_epochs": 1},
+                                                 "update_epochs": 1, "checkpoint_every": 256},
                        "replay": {"families": ["nominal"], "episodes": 1}})
     run_in_process(spec, tmp_path)
     (row,) = [dict(r) for r in result_rows(tmp_path, "episodes")]

@@ -5,24 +5,27 @@ from __future__ import annotations
 from typing import Any
 
 from pgsim.schema.registry import GYM_PREFIX, MANISKILL_PREFIX, TASKS, task_info
+from pgsim.schema.spec import ResolvedEnv
 
 
-def make_env(task: str, env_settings: dict[str, Any], *, num_envs: int, base_seed: int = 0, autoreset: bool = True,
-             physics: dict[str, float] | None = None, render_size: int | None = None):
+def make_env(task: str, env_settings: ResolvedEnv | dict[str, Any], *, num_envs: int, base_seed: int = 0,
+             autoreset: bool = True, physics: dict[str, float] | None = None, render_size: int | None = None):
+    """`env_settings`: the cell identity's resolved env (validated here, so a worker never reads a raw dict)."""
+    settings = env_settings if isinstance(env_settings, ResolvedEnv) else ResolvedEnv.model_validate(env_settings)
     info = task_info(task)
     kind = info["kind"] if info else None
     if kind == "toy":
         from pgsim.workers.envs.point_mass import PointMass1D
 
-        return PointMass1D(num_envs, env_settings["max_episode_steps"], base_seed=base_seed, autoreset=autoreset)
+        return PointMass1D(num_envs, settings.max_episode_steps, base_seed=base_seed, autoreset=autoreset)
     if kind == "maniskill":
         from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
-        return ManiSkillBatchEnv(task.removeprefix(MANISKILL_PREFIX), num_envs, env_settings, base_seed=base_seed,
+        return ManiSkillBatchEnv(task.removeprefix(MANISKILL_PREFIX), num_envs, settings, base_seed=base_seed,
                                  autoreset=autoreset, physics=physics, render_size=render_size)
     if kind == "gym":
         from pgsim.workers.envs.gym_adapter import GymBatchEnv
 
-        return GymBatchEnv(task.removeprefix(GYM_PREFIX), num_envs, env_settings["max_episode_steps"], base_seed=base_seed,
+        return GymBatchEnv(task.removeprefix(GYM_PREFIX), num_envs, settings.max_episode_steps, base_seed=base_seed,
                            autoreset=autoreset)
     raise ValueError(f"no worker builds task {task!r}; known tasks: {', '.join(TASKS)}")

@@ -23,21 +23,11 @@ from typing import Any
 import numpy as np
 
 from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS
+from pgsim.schema.spec import ResolvedEnv
 from pgsim.workers.envs.base import SlotLoop
 
 # The object whose contact physics a family perturbs: the cube in all three tasks (PokeCube's peg is the tool).
 OBJECT_ATTRIBUTE = {"PushCube-v1": "obj", "PullCube-v1": "obj", "PokeCube-v1": "cube"}
-
-def resolve_sim_backend(requested: str) -> str:
-    if requested != "auto":
-        return requested
-    try:
-        import torch
-
-        return "physx_cuda" if torch.cuda.is_available() else "cpu"
-    except ImportError:
-        return "cpu"
-
 
 def _to_numpy(value) -> np.ndarray:
     if hasattr(value, "detach"):
@@ -48,24 +38,22 @@ def _to_numpy(value) -> np.ndarray:
 class ManiSkillBatchEnv(SlotLoop):
     plausible_speed = None
 
-    def __init__(self, task: str, num_envs: int, settings: dict[str, Any], base_seed: int = 0,
+    def __init__(self, task: str, num_envs: int, settings: ResolvedEnv | dict[str, Any], base_seed: int = 0,
                  autoreset: bool = True, physics: dict[str, float] | None = None, render_size: int | None = None,
                  record_effort: bool | None = None):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401 - registers the tasks
 
+        settings = settings if isinstance(settings, ResolvedEnv) else ResolvedEnv.model_validate(settings)
         self.task = task
         self.num_envs = num_envs
-        self.max_episode_steps = settings["max_episode_steps"]
+        self.max_episode_steps = settings.max_episode_steps
         self.base_seed = base_seed
         self.autoreset = autoreset
         # Effort proxies cost four extra simulator reads per step; replay needs them, training does not.
         self.record_effort = (not autoreset) if record_effort is None else record_effort
         self.physics = {key: value for key, value in (physics or {}).items() if key in PHYSICS_KEYS}
-        backend = resolve_sim_backend(settings.get("sim_backend", "cpu"))
-        if backend != "cpu":
-            raise ValueError(f"sim_backend {backend!r}: this worker drives ManiSkill's CPU simulation; "
-                             "set env.sim_backend: cpu")
+        # settings.sim_backend is "cpu" or unset: the spec refuses the GPU backends this worker cannot drive
         sim_config: dict[str, Any] = {}
         if "bounce_threshold" in self.physics:
             sim_config = {"scene_config": {"bounce_threshold": float(self.physics["bounce_threshold"])}}
@@ -73,8 +61,8 @@ class ManiSkillBatchEnv(SlotLoop):
             "render_mode": "rgb_array", "human_render_camera_configs": {"width": render_size, "height": render_size}}
         self.envs = []
         for _ in range(num_envs):
-            env = gym.make(task, num_envs=1, obs_mode="state", control_mode=settings["control_mode"],
-                           reward_mode=settings["reward_mode"], sim_backend="cpu", render_backend="cpu",
+            env = gym.make(task, num_envs=1, obs_mode="state", control_mode=settings.control_mode,
+                           reward_mode=settings.reward_mode, sim_backend="cpu", render_backend="cpu",
                            max_episode_steps=self.max_episode_steps, reconfiguration_freq=0,
                            sim_config=sim_config, **render_options)
             if "size_scale" in self.physics:
