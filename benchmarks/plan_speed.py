@@ -31,7 +31,7 @@ def plan_in_process(store: str | None) -> float:
     """Load the specs, read the store, plan: what the command does after its imports."""
     started = time.perf_counter()
     specs = [load_spec(path) for path in SPECS]
-    state = read_store(store) if store else None
+    state = read_store(store, [spec.study for spec in specs]) if store else None
     plan_studies(specs, state.committed if state else set(), state.train_rates if state else None,
                  state.replay_rates if state else None)
     return time.perf_counter() - started

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import sys
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
@@ -18,13 +19,15 @@ from rich.console import Console
 from rich.table import Table
 
 from pgsim.orchestrator.cli_common import app, console, fail, load
-from pgsim.orchestrator.plan import Cost, Measured, Plan, StudyPlan, median, plan_studies
+from pgsim.orchestrator.plan import Cost, Measured, Plan, StudyPlan, cpus_by_kind, median, plan_cells
+from pgsim.schema.cells import expand_cells
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
 
-# Parts read per task for a measured rate: enough for a stable median, few enough that planning against a store of
-# thousands of cells stays well under a second (they are spread evenly over the listing, which is in cell-id order).
-MAX_PARTS_PER_TASK = 48
+# Parts read per task for a measured rate: enough for a stable median (a part holds a cell's PPO iterations or
+# episodes), few enough that planning against a store of thousands of cells stays well under a second. They are
+# spread evenly over the listing, which is in cell-id order, so they are an unbiased sample of the task's cells.
+MAX_PARTS_PER_TASK = 24
 TABLE_WIDTH = 120
 
 
@@ -37,14 +40,19 @@ def plan(specs: list[Path] = typer.Argument(..., help="Study specs (YAML), plann
     if output_format not in {"text", "json"}:
         fail(f"--format {output_format!r}: expected text or json")
     studies = [load(path) for path in specs]
-    refuse_repeated_names(specs, [study.study for study in studies])
-    store_state = read_store(store) if store else StoreState(None, False, set(), {}, {})
-    result = plan_studies(studies, store_state.committed, store_state.train_rates, store_state.replay_rates)
+    names = [study.study for study in studies]
+    refuse_repeated_names(specs, names)
+    expanded = [expand_cells(study) for study in studies]
+    store_state = read_store(store, names) if store else StoreState()
+    result = plan_cells(names, expanded, [cpus_by_kind(study) for study in studies], store_state.committed,
+                        store_state.train_rates, store_state.replay_rates)
+    conflicts = name_conflicts(specs, names, expanded, store_state)
     if output_format == "json":
-        document = {"specs": [str(path) for path in specs], "store": store_state.as_dict(), **result.as_dict()}
+        document = {"specs": [str(path) for path in specs], "store": store_state.as_dict(), **result.as_dict(),
+                    "refused_by_run": conflicts}
         sys.stdout.write(json.dumps(document, indent=2) + "\n")
         return
-    print_plan(result, store_state)
+    print_plan(result, store_state, conflicts)
 
 
 def refuse_repeated_names(paths: list[Path], names: list[str]) -> None:
@@ -58,36 +66,56 @@ def refuse_repeated_names(paths: list[Path], names: list[str]) -> None:
 
 
 # -- reading the store ---------------------------------------------------------------------------------------------
+@dataclass
 class StoreState:
-    """What the plan needs of a store: whether it exists, its committed cell ids and its measured rates."""
+    """What the plan needs of a store: whether it exists, its committed cell ids, its measured rates, and the
+    cells it records for each given study name it already holds."""
 
-    def __init__(self, root: str | None, exists: bool, committed: set[str], train_rates: dict[str, Measured],
-                 replay_rates: dict[str, Measured]):
-        self.root, self.exists, self.committed = root, exists, committed
-        self.train_rates, self.replay_rates = train_rates, replay_rates
+    root: str | None = None
+    exists: bool = False
+    committed: set[str] = field(default_factory=set)
+    train_rates: dict[str, Measured] = field(default_factory=dict)
+    replay_rates: dict[str, Measured] = field(default_factory=dict)
+    recorded: dict[str, tuple[set[str], str | None]] = field(default_factory=dict)  # name -> (cell ids, source)
 
     def as_dict(self) -> dict:
         return {"root": self.root, "exists": self.exists, "committed_cells": len(self.committed)}
 
 
-def read_store(store_dir: str) -> StoreState:
-    """The store's committed ids and rates; a store that does not exist (or holds nothing) reads as empty. One
-    line and exit 2 for a store that cannot be read or that predates the shared cell pool."""
+def read_store(store_dir: str, names: list[str]) -> StoreState:
+    """The store's committed ids, rates and recorded studies of `names`; a store that does not exist (or holds
+    nothing) reads as empty. One line and exit 2 for a store that cannot be read or predates the shared pool."""
     try:
         the_store = Store(store_dir)
         root = the_store.paths.root
         if the_store.paths.is_local and not Path(root).exists():
-            return StoreState(root, False, set(), {}, {})
+            return StoreState(root)
         the_store.check_access(write=False)
         if the_store.is_empty():
-            return StoreState(root, False, set(), {}, {})
+            return StoreState(root)
         the_store.check_format()
-        committed = committed_cell_ids(the_store)
-        train = measured_medians(the_store, "train_log", "steps_per_s")
-        replay = measured_medians(the_store, "episodes", "wall_s")
+        held = set(the_store.studies())
+        recorded = {name: (the_store.study_cell_ids(name), the_store.study_source(name))
+                    for name in names if name in held}
+        return StoreState(root, True, committed_cell_ids(the_store), measured_medians(the_store, "train_log",
+                          "steps_per_s"), measured_medians(the_store, "episodes", "wall_s"), recorded)
     except (StoreError, OSError) as exc:
         fail(str(exc).splitlines()[0] if str(exc) else f"store {store_dir}: {type(exc).__name__}")
-    return StoreState(root, True, committed, train, replay)
+
+
+def name_conflicts(paths: list[Path], names: list[str], expanded: list[list], store_state: StoreState) -> list[dict]:
+    """Given studies whose name the store already holds with other cells: `pgsim run` would refuse them."""
+    conflicts = []
+    for path, name, cells in zip(paths, names, expanded):
+        if name not in store_state.recorded:
+            continue
+        recorded, source = store_state.recorded[name]
+        given = {cell.cell_id for cell in cells}
+        if recorded != given:
+            conflicts.append({"study": name, "spec": str(path), "recorded_from": source,
+                              "recorded_cells": len(recorded), "given_cells": len(given),
+                              "shared_cells": len(recorded & given)})
+    return conflicts
 
 
 def committed_cell_ids(store: Store) -> set[str]:
@@ -116,7 +144,8 @@ def measured_medians(store: Store, table: str, column: str) -> dict[str, Measure
     for task, parts in parts_by_task.items():
         sample = evenly_spaced(parts, MAX_PARTS_PER_TASK)
         dataset = ds.dataset(sample, filesystem=store.fs, format="parquet", partitioning=None)
-        values = [value for value in dataset.to_table(columns=[column]).column(column).to_pylist()
+        # on the calling thread: no pyarrow I/O pool (see tests/conftest.py read_part on pool threads)
+        values = [value for value in dataset.to_table(columns=[column], use_threads=False).column(column).to_pylist()
                   if value is not None and value > 0]
         if values:
             measured[task] = Measured(median(values), len(values), len(sample), len(parts))
@@ -131,7 +160,7 @@ def evenly_spaced(items: list[str], count: int) -> list[str]:
 
 
 # -- printing ------------------------------------------------------------------------------------------------------
-def print_plan(result: Plan, store_state: StoreState) -> None:
+def print_plan(result: Plan, store_state: StoreState, conflicts: list[dict]) -> None:
     table = Table(title="pgsim plan", title_justify="left")
     for header in ("study", "train", "replay", "cells", "shared", "new", "in store", "env steps to train",
                    "core-hours"):
@@ -158,6 +187,10 @@ def print_plan(result: Plan, store_state: StoreState) -> None:
         if study.shared_with:
             say(f"{study.study} shares {study.shared:,} of its {study.cost.total:,} cells: " + shared_list(study))
     say(store_line(result, store_state))
+    for conflict in conflicts:
+        say(f"pgsim run would refuse {conflict['spec']}: study {conflict['study']!r} is in the store with other "
+            f"cells (recorded from {conflict['recorded_from'] or 'an unrecorded spec'}: {conflict['recorded_cells']:,}"
+            f" cells, {conflict['shared_cells']:,} of them in this spec's {conflict['given_cells']:,}); rename it")
     for rate in result.rates:
         say(f"{rate.task}: train {number(rate.train_steps_per_s)} steps/s, {rate.train_source}; replay "
             f"{number(rate.replay_s_per_episode)} s/episode, {rate.replay_source}")

@@ -163,6 +163,17 @@ def test_a_store_with_committed_cells_and_its_measured_rates(tmp_path):
     assert text.exit_code == 0, text.output
     assert f"{len(committed)} committed cells, {len(committed)} of them in these studies" in text.stdout
     assert "PointMass1D-v0: train" in text.stdout and "measured in the store" in text.stdout
+    assert "would refuse" not in text.stdout and document["refused_by_run"] == []
+
+    # another spec under a name the store holds with other cells: planned, and said to be refused by `pgsim run`
+    renamed = tmp_path / "other" / "tiny-512.yaml"
+    renamed.parent.mkdir()
+    renamed.write_text(longer.read_text().replace("study: tiny-1536", "study: tiny-512"))
+    text = invoke(renamed, "--store", store)
+    assert text.exit_code == 0, text.output
+    assert (f"pgsim run would refuse {renamed}: study 'tiny-512' is in the store with other cells (recorded from "
+            f"{short}: {len(short_cells)} cells, {len(short_cells)} of them in this spec's {len(longer_cells)})"
+            in text.stdout)
 
 
 def test_a_missing_store_plans_as_empty(tmp_path):
