@@ -136,6 +136,23 @@ def test_cli_refuses_another_spec_under_a_recorded_study_name_with_exit_2(postgr
     assert not (tmp_path / "store" / "attempts").exists()  # refused before any cell ran
 
 
+# -- cells of a study -------------------------------------------------------------------------------------------
+def test_rows_and_counts_select_a_studys_cells_by_id(ledger_url):
+    """A cell belongs to every study that expands to it, so the ledger selects a study's rows by its cell ids
+    (chunked: more ids than one IN clause holds), not by a study column."""
+    ledger = Ledger(ledger_url)
+    cells = [noop_cell(i, study="pool") for i in range(1203)]
+    ledger.ensure_cells(cells)
+    ledger.mark_finished([CellResult(cell.cell_id, "done", 1, manifest={}) for cell in cells[:700]])
+    wanted = [cell.cell_id for cell in cells[600:1201]]  # 100 done, 501 pending
+    rows = ledger.rows(wanted)
+    assert [row["cell_id"] for row in rows] == sorted(wanted) and {row["study"] for row in rows} == {"pool"}
+    assert ledger.counts(wanted) == {"done": 100, "pending": 501}
+    assert ledger.counts() == {"done": 700, "pending": 503} and len(ledger.rows()) == 1203
+    assert ledger.rows([]) == [] and ledger.counts(["not-a-cell"]) == {}
+    assert [row["cell_id"] for row in ledger.rows(wanted, status="done")] == sorted(wanted[:100])
+
+
 # -- claims ----------------------------------------------------------------------------------------------------
 def test_claims_are_exclusive_expire_and_skip_finished_cells(ledger_url):
     first, second = Ledger(ledger_url), Ledger(ledger_url)  # two drivers, each with its own connections

@@ -18,7 +18,7 @@ import pytest
 
 from conftest import result_rows, write_spec
 from s3_server import moto_server
-from test_store import REFUSED, episode_row
+from test_store import OLD_STORE, REFUSED, episode_row, in_study
 
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
@@ -111,7 +111,7 @@ def test_uri_with_credentials_is_one_line_from_the_cli(s3):
 
 def test_missing_bucket_denied_access_and_missing_ledger_fail_before_any_cell(s3, tmp_path):
     server, bucket = s3
-    spec = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[256]")
+    spec = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[512]")
     ledger = tmp_path / "ledger.sqlite"
     missing = cli(server, "run", spec, "--store", "s3://pgsim-no-such-bucket/s", "--ledger", f"sqlite:///{ledger}",
                   "--executor", "inprocess", "--no-progress")
@@ -138,29 +138,36 @@ def test_missing_bucket_denied_access_and_missing_ledger_fail_before_any_cell(s3
 # -- readers ----------------------------------------------------------------------------------------------------
 def test_s3_views_match_the_rows_and_ignore_temporaries(s3):
     server, bucket = s3
-    store = Store(f"s3://{bucket}/my store's \"x\"")
+    store = in_study(Store(f"s3://{bucket}/my store's \"x\""), "s", ["c1", "c2"])
     store.write_part("episodes", [episode_row(episode=i, seed=i % 2) for i in range(4)], "c1")
-    store.write_part("episodes", [episode_row(episode=i, family="action_shift") for i in range(3)], "c2")
+    store.write_part("episodes", [episode_row(episode=i, family="action_shift", cell_id="c2") for i in range(3)],
+                     "c2")
     store.write_part("episodes", [episode_row(episode=i, seed=5) for i in range(2)], "c1")  # a rerun replaces
     client = server.client()  # a finished upload that was never moved, and a stray file: neither is a part
-    folder = f"my store's \"x\"/episodes/study=s/task=PointMass1D-v0/family=nominal"
+    folder = f"my store's \"x\"/episodes/task=PointMass1D-v0/family=nominal"
     client.put_object(Bucket=bucket, Key=f"{folder}/part-c3.parquet.tmp-0123", Body=b"not parquet")
     client.put_object(Bucket=bucket, Key=f"{folder}/notes.txt", Body=b"hello")
-    con = connect(store)
+    in_study(store, "other", ["c2"])  # a second study with one of the cells
+    con = connect(store, study="s")
     rows = run_query(con, "SELECT family, count(*) AS n, min(seed) AS seed, min(study) AS study FROM episodes "
                           "GROUP BY ALL ORDER BY ALL").to_pylist()
     assert rows == [{"family": "action_shift", "n": 3, "seed": 0, "study": "s"},
                     {"family": "nominal", "n": 2, "seed": 5, "study": "s"}]
     assert run_query(con, "SELECT count(*) AS n FROM variant_success").to_pylist() == [{"n": 2}]
     assert run_query(con, "SELECT count(*) AS n FROM train_log").to_pylist() == [{"n": 0}]
+    assert run_query(con, "SELECT study, count(*) AS n FROM study_cells GROUP BY ALL ORDER BY ALL").to_pylist() == [
+        {"study": "other", "n": 1}, {"study": "s", "n": 2}]
+    other = connect(store, study="other")
+    assert run_query(other, "SELECT study, family, count(*) AS n FROM episodes GROUP BY ALL").to_pylist() == [
+        {"study": "other", "family": "action_shift", "n": 3}]
 
 
 @pytest.mark.parametrize("sql", REFUSED + ["SELECT * FROM read_parquet('s3://any-bucket/**/*.parquet')"])
 def test_query_gate_is_unchanged_on_s3(s3, sql):
     server, bucket = s3
-    store = Store(f"s3://{bucket}/gate")
+    store = in_study(Store(f"s3://{bucket}/gate"))
     store.write_part("episodes", [episode_row()], "c1")
-    con = connect(store)
+    con = connect(store, study="s")
     with pytest.raises(QueryRefused, match="refused|read-only"):
         run_query(con, sql)
     assert run_query(con, "SELECT count(*) AS n FROM episodes").to_pylist() == [{"n": 1}]
@@ -168,7 +175,7 @@ def test_query_gate_is_unchanged_on_s3(s3, sql):
 
 def test_query_cli_on_s3_refuses_file_reads(s3):
     server, bucket = s3
-    Store(f"s3://{bucket}/q").write_part("episodes", [episode_row(episode=i) for i in range(3)], "c1")
+    in_study(Store(f"s3://{bucket}/q")).write_part("episodes", [episode_row(episode=i) for i in range(3)], "c1")
     out = check(cli(server, "query", "SELECT count(*) AS n FROM episodes", "--store", f"s3://{bucket}/q",
                     "--format", "json"), 0)
     assert json.loads(out.stdout) == [{"n": 3}]
@@ -181,7 +188,7 @@ def test_query_cli_on_s3_refuses_file_reads(s3):
 WRITER = """
 import os, sys
 from pgsim.store.files import Store
-rows = [{"study": "s", "cell_id": "big", "task": "PointMass1D-v0", "method": "pg", "seed": 0, "budget": 1,
+rows = [{"cell_id": "big", "task": "PointMass1D-v0", "method": "pg", "seed": 0, "budget": 1,
          "family": "nominal", "variant": "nominal", "episode": i, "step": 1, "png": os.urandom(1 << 20)}
         for i in range(int(sys.argv[2]))]
 Store(sys.argv[1]).write_part("frames", rows, "big")
@@ -192,9 +199,9 @@ print("committed", flush=True)
 def test_part_upload_killed_midway_is_never_visible(s3):
     server, bucket = s3
     uri = f"s3://{bucket}/killed"
-    small = [{"study": "s", "cell_id": "small", "task": "PointMass1D-v0", "method": "pg", "seed": 0, "budget": 1,
+    small = [{"cell_id": "small", "task": "PointMass1D-v0", "method": "pg", "seed": 0, "budget": 1,
               "family": "nominal", "variant": "nominal", "episode": 0, "step": 1, "png": b"png"}]
-    Store(uri).write_part("frames", small, "small")
+    in_study(Store(uri), "s", ["small", "big"]).write_part("frames", small, "small")
     writer = subprocess.Popen([sys.executable, "-c", WRITER, uri, "64"], env={**os.environ, **server.env},
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     client, deadline, uploading = server.client(), time.monotonic() + 120, None
@@ -219,6 +226,20 @@ def test_part_upload_killed_midway_is_never_visible(s3):
     out = check(cli(server, "query", "SELECT cell_id, count(*) AS n FROM frames GROUP BY ALL", "--store", uri,
                     "--format", "json"), 0)
     assert json.loads(out.stdout) == [{"cell_id": "small", "n": 1}] and out.stderr == ""
+
+
+def test_a_store_from_before_the_shared_cell_pool_is_refused_on_s3(s3, tmp_path):
+    server, bucket = s3
+    client = server.client()  # the old layout: study in the path (and rows), no format marker
+    client.put_object(Bucket=bucket, Key="old/episodes/study=old/task=T/family=nominal/part-c1.parquet", Body=b"x")
+    client.put_object(Bucket=bucket, Key="old/manifests/c1.json", Body=b"{}")
+    spec = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[512]")
+    for args in (["query", "SELECT 1"], ["run", spec, "--ledger", f"sqlite:///{tmp_path / 'l.sqlite'}",
+                                         "--executor", "inprocess", "--no-progress"]):
+        assert one_line_error(cli(server, *args, "--store", f"s3://{bucket}/old")) == (
+            f"error: store s3://{bucket}/old {OLD_STORE}")
+    written = sorted(key for key, data in server.objects(bucket).items() if not (key.endswith("/") and not data))
+    assert written == ["old/episodes/study=old/task=T/family=nominal/part-c1.parquet", "old/manifests/c1.json"]
 
 
 # -- whole studies ----------------------------------------------------------------------------------------------
@@ -272,7 +293,9 @@ def test_resume_adopts_cells_committed_to_s3(s3, tmp_path):
     spec = load_spec(spec_path)
     from conftest import run_in_process
 
-    run_in_process(spec, uri)  # a driver that died after its cells committed: the store has them, no ledger does
+    # A driver that recorded the study, then died after its cells committed: the store has them, no ledger does.
+    Store(uri).record_study(spec.study, spec_path.read_text(), str(spec_path), expand_cells(spec))
+    run_in_process(spec, uri)
     ledger = tmp_path / "fresh.sqlite"
     out = check(cli(server, "run", spec_path, "--store", uri, "--ledger", f"sqlite:///{ledger}", "--executor",
                     "inprocess", "--no-progress"), 0)
