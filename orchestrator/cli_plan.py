@@ -192,12 +192,13 @@ def print_plan(result: Plan, store_state: StoreState, conflicts: list[dict]) -> 
             f"cells (recorded from {conflict['recorded_from'] or 'an unrecorded spec'}: {conflict['recorded_cells']:,}"
             f" cells, {conflict['shared_cells']:,} of them in this spec's {conflict['given_cells']:,}); rename it")
     for rate in result.rates:
-        say(f"{rate.task}: train {number(rate.train_steps_per_s)} steps/s, {rate.train_source}; replay "
+        say(f"{rate.task}: train {number(rate.train_steps_per_s)} steps/s, {rate.train_source}, plus "
+            f"{rate.train_start_s:g} s start-up per train cell, {rate.train_start_source}; replay "
             f"{number(rate.replay_s_per_episode)} s/episode, {rate.replay_source}")
     if result.distinct.unestimated_cells:
         say(f"{result.distinct.unestimated_cells:,} cells to run have no rate and are not in the core-hours")
-    say("core-hours: rate x work x declared CPUs per cell; cell start-up (simulator build, writes) is not in the "
-        "rates, so they are a lower bound")
+    say("core-hours: per train cell its env steps over the rate plus start-up, per replay cell its episodes times "
+        "the time per episode, times the CPUs the study declares per cell; compute only, no waiting")
 
 
 def cost_cells(cost: Cost) -> tuple[str, str, str]:

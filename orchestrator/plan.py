@@ -5,12 +5,12 @@ Pure functions over expanded cells (schema.cells), the set of committed cell ids
 is cli_plan's job. Studies share cells by id (no study name is hashed), so the distinct cells of several studies are
 what running all of them costs, and a study given after another pays only for the cells it adds.
 
-The estimate is rate times work: a train cell costs its segment's env steps over the task's training steps/s, a
-replay cell its episodes (variants x episodes) times the task's seconds per replayed episode, each times the CPUs
-its study declares for that kind of cell. Rates come from the store's own `train_log.steps_per_s` and
-`episodes.wall_s` when it has rows for the task, else from the defaults below, and the plan says which. Cell
-start-up (building the simulator, writing parts) is not in the rates, so the estimate is a lower bound, closest for
-ManiSkill cells, whose start-up is a few seconds of a segment's minute.
+The estimate is rate times work: a train cell costs its segment's env steps over the task's training steps/s plus
+its start-up (building the simulator, resuming, writing the checkpoint), a replay cell its episodes (variants x
+episodes) times the task's seconds per replayed episode, each times the CPUs its study declares for that kind of
+cell. Rates come from the store's own `train_log.steps_per_s` and `episodes.wall_s` when it has rows for the task,
+else from the defaults below, and the plan says which. It counts compute only: not the time a cell waits for its
+dependency or for a free core.
 """
 
 from __future__ import annotations
@@ -29,6 +29,10 @@ DEFAULT_TRAIN_STEPS_PER_S = {"PushCube-v1": 433.0, "PullCube-v1": 439.0, "PokeCu
                              "PointMass1D-v0": 53000.0}
 DEFAULT_REPLAY_S_PER_EPISODE = {"PushCube-v1": 0.15, "PullCube-v1": 0.15, "PokeCube-v1": 0.15,
                                 "PointMass1D-v0": 0.0003}
+# What a train cell spends outside its PPO iterations (building the simulator, loading the resume state, writing
+# the checkpoint and parts): the cell's wall time in the ledger minus its iterations' time, same runs. No store
+# column measures it, so it is always this default. (A replay's `wall_s` already includes its scene builds.)
+DEFAULT_TRAIN_START_S = {"PushCube-v1": 8.0, "PullCube-v1": 8.0, "PokeCube-v1": 8.0, "PointMass1D-v0": 0.3}
 KIND_LABELS = {"maniskill": "ManiSkill CPU", "toy": "the toy", "gym": "gymnasium"}
 DEFAULTS_MEASURED_AT = "measured at main a667ade on a 2-core machine"
 
@@ -56,9 +60,12 @@ class TaskRate:
     train_source: str
     replay_s_per_episode: float | None
     replay_source: str
+    train_start_s: float = 0.0
+    train_start_source: str = "none"
 
     def as_dict(self) -> dict:
         return {"task": self.task, "train_steps_per_s": self.train_steps_per_s, "train_source": self.train_source,
+                "train_start_s": self.train_start_s, "train_start_source": self.train_start_source,
                 "replay_s_per_episode": self.replay_s_per_episode, "replay_source": self.replay_source}
 
 
@@ -163,7 +170,7 @@ def replay_episodes(cell: Cell) -> int:
 def cell_seconds(cell: Cell, rate: TaskRate) -> float | None:
     """Seconds one cell computes on the rates of its task; None when the task has no rate for its kind."""
     if cell.kind == "train":
-        return None if rate.train_steps_per_s is None else cell.steps / rate.train_steps_per_s
+        return None if rate.train_steps_per_s is None else rate.train_start_s + cell.steps / rate.train_steps_per_s
     if cell.kind == "replay":
         return None if rate.replay_s_per_episode is None else replay_episodes(cell) * rate.replay_s_per_episode
     return 0.0
@@ -188,7 +195,10 @@ def task_rate(task: str, train: Measured | None, replay: Measured | None) -> Tas
         replay_source = f"default: {seconds:g} s per episode for {label} {task} ({DEFAULTS_MEASURED_AT})"
     else:
         replay_source = f"no rate: the store has no episodes of {task}, and {label} tasks have no default"
-    return TaskRate(task, steps_per_s, train_source, seconds, replay_source)
+    start_s = DEFAULT_TRAIN_START_S.get(task, 0.0)
+    start_source = (f"default for {label} {task} ({DEFAULTS_MEASURED_AT})" if task in DEFAULT_TRAIN_START_S
+                    else f"none known for {label} tasks: not counted")
+    return TaskRate(task, steps_per_s, train_source, seconds, replay_source, start_s, start_source)
 
 
 # -- the plan ------------------------------------------------------------------------------------------------------

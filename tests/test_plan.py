@@ -14,7 +14,8 @@ from conftest import write_spec
 from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
-from pgsim.orchestrator.plan import DEFAULT_REPLAY_S_PER_EPISODE, DEFAULT_TRAIN_STEPS_PER_S, plan_studies
+from pgsim.orchestrator.plan import (DEFAULT_REPLAY_S_PER_EPISODE, DEFAULT_TRAIN_START_S, DEFAULT_TRAIN_STEPS_PER_S,
+                                    plan_studies)
 from pgsim.schema.cells import canonical_json, expand_cells
 from pgsim.schema.spec import load_spec
 
@@ -107,7 +108,8 @@ def distinct_cells_of(specs):
 
 def cell_cost(cell) -> float:
     if cell.kind == "train":
-        return cell.identity["ppo"]["checkpoint_every"] / DEFAULT_TRAIN_STEPS_PER_S[cell.identity["task"]]
+        task = cell.identity["task"]
+        return DEFAULT_TRAIN_START_S[task] + cell.identity["ppo"]["checkpoint_every"] / DEFAULT_TRAIN_STEPS_PER_S[task]
     episodes = len(cell.identity["variants"]) * cell.identity["episodes"]
     return episodes * DEFAULT_REPLAY_S_PER_EPISODE[cell.parent["task"]]
 
@@ -156,7 +158,8 @@ def test_a_store_with_committed_cells_and_its_measured_rates(tmp_path):
     assert rate["replay_source"].startswith(f"measured in the store (median of {wall_s[1]} episodes of 2 cells")
     episodes = sum(len(cell.identity["variants"]) * cell.identity["episodes"] for cell in to_train
                    if cell.kind == "replay")
-    expected = 1024 / steps_per_s[0] + episodes * wall_s[0]
+    trains = sum(cell.kind == "train" for cell in to_train)
+    expected = trains * DEFAULT_TRAIN_START_S["PointMass1D-v0"] + 1024 / steps_per_s[0] + episodes * wall_s[0]
     assert longer_plan["core_hours"] == pytest.approx(expected / 3600)
 
     text = invoke(short, longer, "--store", store)
