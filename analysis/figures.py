@@ -1,8 +1,8 @@
 """The paper's figures from the store: SQL over the DuckDB views -> arrays -> one matplotlib figure each.
 
-Every figure function takes a connection from `pgsim.store.duck.connect` (plus an optional study) and returns a
-`FigureResult`: the figure and the arrays it plots (`data`), so a test can recompute them independently. A figure
-whose inputs are not in the store raises `MissingEvidence` naming what is missing, never an empty plot.
+Every figure function takes a connection from `pgsim.store.duck.connect` (plus an optional study and budget) and
+returns a `FigureResult`: the figure and the arrays it plots (`data`), so a test can recompute them independently. A
+figure whose inputs are not in the store raises `MissingEvidence` naming what is missing, never an empty plot.
 
   2         toy rollout trajectories: position vs step per method, with the goal band      (trajectories)
   3         energy-coefficient sweep: shift average vs lambda, error bars = sd over seeds  (episodes)
@@ -11,7 +11,9 @@ whose inputs are not in the store raises `MissingEvidence` naming what is missin
   8         success vs effort: source success vs mean effort, Pareto frontier              (episodes)
   learning  learning curves: success rate and episode return vs step, mean ± sd            (train_log)
 
-Figures 4, 5 and 8 use one budget per task: the largest in the store unless `budget` is given.
+Each figure shows one study at one training budget, and says which in its title: `budget` if given, else the
+study's largest (`tables.largest_budget`, the budget the report draws every section at unless told otherwise),
+so a figure shows the checkpoints of the tables beside it. Learning curves run up to that budget.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from pgsim.analysis.tables import MissingEvidence, of_study, query_rows
+from pgsim.analysis.tables import MissingEvidence, at_budget, largest_budget, of_study, query_rows
 from pgsim.analysis.vocabulary import (FAMILY_LABELS, ORIGINAL_NON_PG, PAPER_METHOD_ORDER, STRICT_FAMILIES,
                                        STRICT_SHIFT_FAMILIES, TRUE_DYNAMICS_FAMILIES, method_order)
 from pgsim.analysis.vocabulary import short_label as label
@@ -51,6 +53,9 @@ class FigureResult:
     figure: Figure
     data: dict[str, Any] = field(default_factory=dict)
     """the plotted arrays, by panel"""
+    study: str | None = None
+    budget: int | None = None
+    """the study and training budget the figure shows (None: the store has none / every budget)"""
 
     def png(self, dpi: int = 100) -> bytes:
         buffer = io.BytesIO()
@@ -91,30 +96,66 @@ def view_names(con: duckdb.DuckDBPyConnection) -> set[str]:
     return {name for (name,) in con.execute("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()}
 
 
-# -- chosen budget and per-seed family success ---------------------------------------------------------------
+# -- which study and budget a figure shows ----------------------------------------------------------------------
+class SeveralStudies(ValueError):
+    """The connection shows several studies and no study was named: a figure pooling them would mix selections."""
+
+
+SHOWN_STUDIES_SQL = """
+SELECT study FROM episodes WHERE study IS NOT NULL UNION SELECT study FROM train_log WHERE study IS NOT NULL
+ORDER BY study"""
+
+
+def shown_study(con: duckdb.DuckDBPyConnection, study: str | None) -> str | None:
+    """The study a figure is of: `study`, else the only one the connection's views show (None: no rows at all)."""
+    if study is not None:
+        return study
+    studies = [name for (name,) in con.execute(SHOWN_STUDIES_SQL).fetchall()]
+    if len(studies) > 1:
+        raise SeveralStudies(f"the store's views show several studies ({', '.join(studies)}); a figure is of one: "
+                             "pass its study (pgsim figures --study NAME)")
+    return studies[0] if studies else None
+
+
+def figure_budget(con: duckdb.DuckDBPyConnection, study: str | None, budget: int | None) -> int | None:
+    """The budget a figure is drawn at: `budget`, else the study's largest (None when it has no episodes)."""
+    return budget if budget is not None else largest_budget(con, study)
+
+
+def selection_label(study: str | None, budget: int | None) -> str:
+    """'study paper-131k, 131,072 env steps': what every figure's title says it shows."""
+    parts = ([f"study {study}"] if study else []) + ([f"{budget:,} env steps"] if budget is not None else [])
+    return ", ".join(parts)
+
+
+def _labelled(result: FigureResult, study: str | None, budget: int | None) -> FigureResult:
+    """The figure with its study and budget in its title (the HTML caption) and above its panels (PNG/SVG)."""
+    text = selection_label(study, budget)
+    if text:
+        result.title = f"{result.title} ({text})"
+        result.figure.suptitle(text, fontsize=9)
+    result.study, result.budget = study, budget
+    return result
+
+
+# -- per-seed family success -----------------------------------------------------------------------------------
 # Float sums happen in numpy over rows in a fixed ORDER BY, never in DuckDB aggregates: a parallel aggregate adds
 # partial sums in whatever order its threads finish, and a last-bit difference changes a rendered figure.
-# One budget per task: the one asked for, else the task's largest (the completed run).
-CHOSEN_BUDGET_SQL = """
-chosen AS (SELECT task, coalesce(CAST($budget AS BIGINT), max(budget)) AS budget FROM episodes
-           WHERE ($study IS NULL OR study = $study) GROUP BY task)"""
-
-VARIANT_SQL = f"""
-WITH {CHOSEN_BUDGET_SQL.strip()}
-SELECT v.task, v.budget, v.method, v.study, v.train_cell_id, v.seed, v.family, v.variant, v.success
-FROM variant_success v JOIN chosen c ON v.task = c.task AND (NOT $chosen_only OR v.budget = c.budget)
-WHERE ($study IS NULL OR v.study = $study) AND list_contains($families, v.family)
-ORDER BY v.task, v.budget, v.method, v.study, v.seed, v.train_cell_id, v.family, v.variant
+VARIANT_SQL = """
+SELECT task, budget, method, study, train_cell_id, seed, family, variant, success
+FROM variant_success
+WHERE ($study IS NULL OR study = $study) AND ($budget IS NULL OR budget = $budget)
+      AND list_contains($families, family)
+ORDER BY task, budget, method, study, seed, train_cell_id, family, variant
 """
 
 
 def family_seed_success(con: duckdb.DuckDBPyConnection, families: list[str], study: str | None = None,
-                        budget: int | None = None, chosen_only: bool = True) -> list[dict[str, Any]]:
+                        budget: int | None = None) -> list[dict[str, Any]]:
     """One row per (task, budget, method, study, seed, family): success = mean over the family's variants of the
-    variant's success rate, worst = its worst variant (fractions). At the chosen budget per task, or at every
-    budget with chosen_only=False."""
+    variant's success rate, worst = its worst variant (fractions). At `budget`, or at every budget with None."""
     groups: dict[tuple, list[float]] = {}
-    params = {"study": study, "budget": budget, "families": list(families), "chosen_only": chosen_only}
+    params = {"study": study, "budget": budget, "families": list(families)}
     for row in query_rows(con, VARIANT_SQL, params):
         key = tuple(row[k] for k in ("task", "budget", "method", "study", "train_cell_id", "seed", "family"))
         groups.setdefault(key, []).append(row["success"])
@@ -134,14 +175,14 @@ TRAJECTORY_SQL = """
 SELECT task, method, seed, budget, variant, episode, list(step ORDER BY step) AS steps,
        list(position ORDER BY step) AS position, list(in_goal ORDER BY step) AS in_goal
 FROM trajectories
-WHERE ($study IS NULL OR study = $study) AND family = $family
+WHERE ($study IS NULL OR study = $study) AND ($budget IS NULL OR budget = $budget) AND family = $family
 GROUP BY task, method, study, cell_id, seed, budget, variant, episode
 ORDER BY task, method, seed, budget, variant, episode
 """
 
 
-def toy_trajectories(con: duckdb.DuckDBPyConnection, study: str | None = None, *, family: str = "nominal",
-                     episodes_per_method: int = 3) -> FigureResult:
+def toy_trajectories(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None, *,
+                     family: str = "nominal", episodes_per_method: int = 3) -> FigureResult:
     """Fig. 2: position vs step for the first replayed episodes of each method (the toy task when present).
 
     data[task][method] = list of {"seed", "budget", "variant", "episode", "steps", "position", "in_goal"}.
@@ -149,10 +190,13 @@ def toy_trajectories(con: duckdb.DuckDBPyConnection, study: str | None = None, *
     if "trajectories" not in view_names(con):
         raise MissingEvidence("Fig. 2 needs the trajectories table; the store has none — enable "
                               "`replay.trajectories` in the study spec and rerun its replay cells")
-    rows = query_rows(con, TRAJECTORY_SQL, {"study": study, "family": family})
+    study = shown_study(con, study)
+    budget = figure_budget(con, study, budget)
+    rows = query_rows(con, TRAJECTORY_SQL, {"study": study, "budget": budget, "family": family})
     if not rows:
-        raise MissingEvidence(f"Fig. 2 needs {family}-family trajectory rows{of_study(study)}; the store has "
-                              "none — enable `replay.trajectories` in the study spec and rerun its replay cells")
+        raise MissingEvidence(f"Fig. 2 needs {family}-family trajectory rows{of_study(study)}{at_budget(budget)}; "
+                              "the store has none — enable `replay.trajectories` in the study spec and rerun its "
+                              "replay cells")
     tasks = sorted({row["task"] for row in rows})
     if TOY_TASK in tasks:
         tasks = [TOY_TASK]  # the figure is the toy's exploit; ManiSkill trajectories only when there is no toy
@@ -180,8 +224,8 @@ def toy_trajectories(con: duckdb.DuckDBPyConnection, study: str | None = None, *
         axis.set(title=f"{task} ({family} replay)", xlabel="step",
                  ylabel="position" if band else "object-to-goal distance (dots: in goal)")
         axis.legend(fontsize=7, loc="best")
-    return FigureResult("fig2_trajectories", "Fig. 2. Rollout trajectories: a high-impulse shortcut crosses the "
-                        "success line but does not hold the goal", figure, data)
+    return _labelled(FigureResult("fig2_trajectories", "Fig. 2. Rollout trajectories: a high-impulse shortcut "
+                                  "crosses the success line but does not hold the goal", figure, data), study, budget)
 
 
 # -- Fig. 3 ------------------------------------------------------------------------------------------------------
@@ -191,16 +235,19 @@ WHERE cost = 'energy' AND dr IS NULL AND ($study IS NULL OR study = $study)
 """
 
 
-def energy_sweep(con: duckdb.DuckDBPyConnection, study: str | None = None) -> FigureResult:
-    """Fig. 3: shift average (the action_shift variants) vs lambda for the energy cost without DR, per task and
-    budget; error bars are the sample sd over seeds.
+def energy_sweep(con: duckdb.DuckDBPyConnection, study: str | None = None,
+                 budget: int | None = None) -> FigureResult:
+    """Fig. 3: shift average (the action_shift variants) vs lambda for the energy cost without DR, per task at the
+    figure's budget; error bars are the sample sd over seeds.
 
     data[task][budget] = {"lambda", "shift", "sd", "seeds"}: arrays sorted by lambda, percentages.
     """
+    study = shown_study(con, study)
+    budget = figure_budget(con, study, budget)
     lambdas = {(row["study"], row["train_cell_id"]): row["lambda"]
                for row in query_rows(con, ENERGY_METHODS_SQL, {"study": study})}
     per_lambda: dict[tuple[str, int, float], list[float]] = {}
-    for row in family_seed_success(con, ["action_shift"], study, chosen_only=False):
+    for row in family_seed_success(con, ["action_shift"], study, budget):
         lam = lambdas.get((row["study"], row["train_cell_id"]))
         if lam is not None:
             per_lambda.setdefault((row["task"], row["budget"], lam), []).append(100 * row["success"])
@@ -215,7 +262,8 @@ def energy_sweep(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Fi
                                              "seeds": np.array([n for _, _, n in stats])}
     if not data:
         raise MissingEvidence(f"Fig. 3 needs nominal and action_shift episodes of energy-cost methods at two or "
-                              f"more lambdas{of_study(study)}; the store has fewer — run dags/energy-sweep.yaml")
+                              f"more lambdas{of_study(study)}{at_budget(budget)}; the store has fewer — run "
+                              "dags/energy-sweep.yaml")
     tasks = sorted(data)
     figure, axes = _panels(len(tasks))
     for axis, task in zip(axes[0], tasks):
@@ -229,19 +277,21 @@ def energy_sweep(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Fi
         axis.set_xticks(lambdas, [f"{x:g}" for x in lambdas], minor=False)
         axis.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
         axis.legend(fontsize=8)
-    return FigureResult("fig3_energy_sweep", "Fig. 3. Energy coefficient sweep: action-shift average vs λ",
-                        figure, data)
+    return _labelled(FigureResult("fig3_energy_sweep", "Fig. 3. Energy coefficient sweep: action-shift average vs λ",
+                                  figure, data), study, budget)
 
 
 # -- Fig. 4 ------------------------------------------------------------------------------------------------------
 def strict_replay_heatmap(con: duckdb.DuckDBPyConnection, study: str | None = None,
                           budget: int | None = None) -> FigureResult:
     """Fig. 4: source (event) success % per method x strict replay family, mean over seeds of the per-seed
-    family success (variants weighted equally), per task at the chosen budget.
+    family success (variants weighted equally), per task at the figure's budget.
 
     data[task] = {"budget", "methods": [...], "families": [...], "success": (methods, families) array, nan where
     a method lacks the family}.
     """
+    study = shown_study(con, study)
+    budget = figure_budget(con, study, budget)
     rows = family_seed_success(con, STRICT_FAMILIES, study, budget)
     by_task: dict[str, dict] = {}
     for row in rows:
@@ -259,8 +309,8 @@ def strict_replay_heatmap(con: duckdb.DuckDBPyConnection, study: str | None = No
         data[task] = {"budget": info["budget"], "methods": methods, "families": families, "success": success}
     if not data:
         raise MissingEvidence(f"Fig. 4 needs strict-replay episodes ({', '.join(STRICT_SHIFT_FAMILIES[:-1])} or "
-                              f"{STRICT_SHIFT_FAMILIES[-1]} besides nominal){of_study(study)}; the store has none "
-                              "— add them to `replay.families`")
+                              f"{STRICT_SHIFT_FAMILIES[-1]} besides nominal){of_study(study)}{at_budget(budget)}; the "
+                              "store has none — add them to `replay.families`")
     tasks = sorted(data)
     figure, axes = _panels(len(tasks), width=5.2, height=0.9 + 0.42 * max(len(data[t]["methods"]) for t in tasks))
     for axis, task in zip(axes[0], tasks):
@@ -273,10 +323,10 @@ def strict_replay_heatmap(con: duckdb.DuckDBPyConnection, study: str | None = No
             if not np.isnan(value):
                 axis.text(j, i, f"{value:.0f}", ha="center", va="center", fontsize=7,
                           color="white" if value < 60 else "black")
-        axis.set_title(f"{task} (budget {panel['budget']:,})", fontsize=10)
+        axis.set_title(task, fontsize=10)
     figure.colorbar(image, ax=axes[0].tolist(), label="event success %", shrink=0.9)
-    return FigureResult("fig4_strict_replay_heatmap", "Fig. 4. Strict-replay success across methods and replay "
-                        "families (mean over seeds)", figure, data)
+    return _labelled(FigureResult("fig4_strict_replay_heatmap", "Fig. 4. Strict-replay success across methods and "
+                                  "replay families (mean over seeds)", figure, data), study, budget)
 
 
 # -- Fig. 5 ------------------------------------------------------------------------------------------------------
@@ -287,6 +337,8 @@ def true_dynamics_baselines(con: duckdb.DuckDBPyConnection, study: str | None = 
 
     data[task][family] = {"pg": (mean, sd, seeds), "baseline": method, "baseline_value": (mean, sd, seeds)}, %.
     """
+    study = shown_study(con, study)
+    budget = figure_budget(con, study, budget)
     rows = family_seed_success(con, TRUE_DYNAMICS_FAMILIES, study, budget)
     cells: dict[tuple[str, str, str], list[float]] = {}
     for row in rows:
@@ -304,7 +356,7 @@ def true_dynamics_baselines(con: duckdb.DuckDBPyConnection, study: str | None = 
                                                  "baseline_value": value}
     if not data:
         raise MissingEvidence(f"Fig. 5 needs true_friction, restitution or geometry episodes of pg and of at least "
-                              f"one of vanilla, smooth, dr{of_study(study)}; the store has none")
+                              f"one of vanilla, smooth, dr{of_study(study)}{at_budget(budget)}; the store has none")
     tasks = sorted(data)
     figure, axes = _panels(len(tasks))
     width = 0.38
@@ -324,18 +376,16 @@ def true_dynamics_baselines(con: duckdb.DuckDBPyConnection, study: str | None = 
         axis.set_xticks(x, [FAMILY_LABELS[f] for f in families], fontsize=8)
         axis.set(title=task, ylabel="event success % (± sd)", ylim=(0, 105))
         axis.legend(fontsize=7, loc="upper right")
-    return FigureResult("fig5_true_dynamics_baselines", "Fig. 5. PG vs the best non-PG baseline under true-dynamics "
-                        "stress tests", figure, data)
+    return _labelled(FigureResult("fig5_true_dynamics_baselines", "Fig. 5. PG vs the best non-PG baseline under "
+                                  "true-dynamics stress tests", figure, data), study, budget)
 
 
 # -- Fig. 8 ------------------------------------------------------------------------------------------------------
-EFFORT_SQL = f"""
-WITH {CHOSEN_BUDGET_SQL.strip()}
-SELECT e.task, e.budget, e.method, e.study, e.train_cell_id, e.seed, e.success_once, e.action_energy,
-       e.torque_power
-FROM episodes e JOIN chosen c ON e.task = c.task AND e.budget = c.budget
-WHERE e.family = 'nominal' AND ($study IS NULL OR e.study = $study)
-ORDER BY e.task, e.method, e.study, e.seed, e.train_cell_id, e.variant, e.episode
+EFFORT_SQL = """
+SELECT task, budget, method, study, train_cell_id, seed, success_once, action_energy, torque_power
+FROM episodes
+WHERE family = 'nominal' AND ($study IS NULL OR study = $study) AND ($budget IS NULL OR budget = $budget)
+ORDER BY task, method, study, seed, train_cell_id, variant, episode
 """
 
 
@@ -355,6 +405,8 @@ def effort_pareto(con: duckdb.DuckDBPyConnection, study: str | None = None,
 
     data[(task, metric)] = {"budget", "methods", "effort", "success" (%), "frontier" (bool mask)}.
     """
+    study = shown_study(con, study)
+    budget = figure_budget(con, study, budget)
     seeds: dict[tuple, list[dict]] = {}
     for row in query_rows(con, EFFORT_SQL, {"study": study, "budget": budget}):
         key = tuple(row[k] for k in ("task", "budget", "method", "study", "train_cell_id", "seed"))
@@ -384,7 +436,7 @@ def effort_pareto(con: duckdb.DuckDBPyConnection, study: str | None = None,
                                   "success": success, "frontier": pareto_frontier(effort, success)}
     if not data:
         raise MissingEvidence(f"Fig. 8 needs nominal episodes of two or more methods with effort diagnostics "
-                              f"(action_energy, torque_power){of_study(study)}; the store has none")
+                              f"(action_energy, torque_power){of_study(study)}{at_budget(budget)}; the store has none")
     tasks = sorted({task for task, _ in data})
     metrics = [m for m in EFFORT_METRICS if any(key[1] == m for key in data)]
     figure, axes = _panels(len(tasks), rows=len(metrics), height=3.3)
@@ -403,30 +455,36 @@ def effort_pareto(con: duckdb.DuckDBPyConnection, study: str | None = None,
             order = np.argsort(front_effort)
             axis.step(front_effort[order], front_success[order], where="post", color="#444444", linewidth=1,
                       linestyle="--", marker="o", markersize=10, markerfacecolor="none", label="Pareto frontier")
-            axis.set(title=f"{task} (budget {panel['budget']:,})", xlabel=EFFORT_METRICS[metric],
+            axis.set(title=task, xlabel=EFFORT_METRICS[metric],
                      ylabel="source success %", ylim=(-5, 105))
             axis.legend(fontsize=7, loc="lower right")
-    return FigureResult("fig8_effort_pareto", "Fig. 8. Success vs effort: Pareto frontier over methods", figure, data)
+    return _labelled(FigureResult("fig8_effort_pareto", "Fig. 8. Success vs effort: Pareto frontier over methods",
+                                  figure, data), study, budget)
 
 
 # -- learning curves ---------------------------------------------------------------------------------------------
 LEARNING_SQL = """
 SELECT task, method, step, study, cell_id, seed, success_rate, episode_return
 FROM train_log
-WHERE ($study IS NULL OR study = $study)
+WHERE ($study IS NULL OR study = $study) AND ($budget IS NULL OR step <= $budget)
 ORDER BY task, method, step, study, seed, cell_id, iteration
 """
 
 
-def learning_curves(con: duckdb.DuckDBPyConnection, study: str | None = None) -> FigureResult:
-    """Training curves from `train_log`: success rate and episode return vs env step, mean ± sd over seeds.
+def learning_curves(con: duckdb.DuckDBPyConnection, study: str | None = None,
+                    budget: int | None = None) -> FigureResult:
+    """Training curves from `train_log`: success rate and episode return vs env step up to the figure's budget,
+    mean ± sd over seeds.
 
     data[task][method] = {"step", "seeds", "success", "success_sd", "episode_return", "episode_return_sd"} arrays.
     """
-    rows = query_rows(con, LEARNING_SQL, {"study": study})
+    study = shown_study(con, study)
+    budget = figure_budget(con, study, budget)
+    rows = query_rows(con, LEARNING_SQL, {"study": study, "budget": budget})
     if not rows:
-        raise MissingEvidence(f"learning curves need train_log rows{of_study(study)}; the store has none — run "
-                              "the study's train cells")
+        up_to = f" up to {budget:,} steps" if budget is not None else ""
+        raise MissingEvidence(f"learning curves need train_log rows{of_study(study)}{up_to}; the store has none — "
+                              "run the study's train cells")
     per_step: dict[tuple[str, str, int], list[dict]] = {}
     for row in rows:
         per_step.setdefault((row["task"], row["method"], row["step"]), []).append(row)
@@ -458,7 +516,8 @@ def learning_curves(con: duckdb.DuckDBPyConnection, study: str | None = None) ->
             axis.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda steps, _: f"{steps / 1000:g}"))
             if row_index == 0:
                 axis.legend(fontsize=7, ncols=2)
-    return FigureResult("learning_curves", "Learning curves (mean ± sd over seeds)", figure, data)
+    return _labelled(FigureResult("learning_curves", "Learning curves (mean ± sd over seeds)", figure, data), study,
+                     budget)
 
 
 FIGURES: dict[str, Callable[..., FigureResult]] = {

@@ -5,6 +5,11 @@ audits. Each holds the bundle's own summaries, every table of `pgsim.analysis.ta
 (whatever the registry holds when the report runs) and its figures. Whatever a store cannot show is listed under
 "Missing evidence" with the reason, never left out silently or drawn as an empty plot.
 
+A bundle shows one study (the store's selection rule: the one asked for, else its only one) at one training
+budget: the one asked for, else the study's largest. Every summary, table, figure and the verdict is given that
+same budget, so a figure never shows other checkpoints than the table beside it; the header names the budget and
+any others the study has.
+
 The file needs nothing else: figures are base64 PNG, CSS is inline, there is no script, and a Content-Security-
 Policy forbids loading anything (a browser reports any attempt as a console error).
 """
@@ -26,13 +31,15 @@ import numpy as np
 from pgsim.analysis import figures as figure_module
 from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success
 from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
-from pgsim.analysis.tables import TABLES, MissingEvidence, TableResult, of_study, query_rows
+from pgsim.analysis.tables import (TABLES, MissingEvidence, TableResult, at_budget, check_budget, largest_budget,
+                                   of_study, query_rows, study_budgets)
 from pgsim.analysis.verdict import VerdictError, judge
 from pgsim.analysis.vocabulary import FAMILY_LABELS, LEARNED_SAFETY_METHOD, method_order
 from pgsim.analysis.vocabulary import short_label as label
 from pgsim.schema.registry import COST_FORMS, FAMILIES
-from pgsim.store.duck import connect
+from pgsim.store.duck import connect, resolve_study
 from pgsim.store.files import Store
+from pgsim.store.paths import StoreError
 
 # (key, heading, minimum report, why it matters): Table IV of the paper.
 SECTIONS = [
@@ -63,7 +70,7 @@ VERDICT_METHOD = LEARNED_SAFETY_METHOD  # the method whose credit the checklist 
 
 
 class UnknownStudy(LookupError):
-    """--study names a study the store has no rows of."""
+    """--study names a study the store does not hold (or it holds several and none was named)."""
 
 
 @dataclass
@@ -71,6 +78,9 @@ class Report:
     """What went into a bundle: the HTML, and what each section showed or lacked."""
 
     html: str
+    study: str | None = None
+    budget: int | None = None
+    """the study and the training budget every section shows"""
     tables: list[str] = field(default_factory=list)
     figures: list[str] = field(default_factory=list)
     missing: list[tuple[str, str]] = field(default_factory=list)
@@ -89,18 +99,19 @@ WITH methods AS (SELECT DISTINCT study, train_cell_id, cost, "lambda", dr FROM e
                  WHERE family = 'nominal' AND ($study IS NULL OR study = $study))
 SELECT s.task, s.method, s.budget, m.cost, m."lambda" AS "lambda", m.dr, s.seed, s.source
 FROM seed_summary s JOIN methods m ON s.study = m.study AND s.train_cell_id = m.train_cell_id
-WHERE s.source IS NOT NULL
+WHERE s.source IS NOT NULL AND ($budget IS NULL OR s.budget = $budget)
 ORDER BY s.task, s.budget, s.seed
 """
 
 
-def source_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
-    """Per task x method x budget: the reward's cost term, lambda, train-time DR, seeds and nominal (source)
-    success, % mean ± sd over seeds."""
-    rows = query_rows(con, SOURCE_SQL, {"study": study})
+def source_summary(con: duckdb.DuckDBPyConnection, study: str | None = None,
+                   budget: int | None = None) -> TableResult:
+    """Per task x method x budget (`budget` only, when given): the reward's cost term, lambda, train-time DR,
+    seeds and nominal (source) success, % mean ± sd over seeds."""
+    rows = query_rows(con, SOURCE_SQL, {"study": study, "budget": budget})
     if not rows:
-        raise MissingEvidence(f"source summary needs nominal-family episodes{of_study(study)}; the store has none "
-                              "— add `nominal` to `replay.families`")
+        raise MissingEvidence(f"source summary needs nominal-family episodes{of_study(study)}{at_budget(budget)}; "
+                              "the store has none — add `nominal` to `replay.families`")
     groups: dict[tuple, list] = {}
     for row in rows:
         key = (row["task"], row["method"], row["budget"], row["cost"], row["lambda"], row["dr"])
@@ -126,13 +137,16 @@ def _dr_text(dr: str | None) -> str:
     return f"scale {scale[0]:g}–{scale[1]:g}, noise {spec.get('noise', 0):g}"
 
 
-def replay_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
-    """Per task x method at the task's largest budget, per replay family: mean over seeds of the family success
-    (variants weighted equally) and, in brackets, of the worst variant."""
-    rows = family_seed_success(con, list(FAMILIES), study)
+def replay_summary(con: duckdb.DuckDBPyConnection, study: str | None = None,
+                   budget: int | None = None) -> TableResult:
+    """Per task x method at `budget` (default: the study's largest), per replay family: mean over seeds of the
+    family success (variants weighted equally) and, in brackets, of the worst variant."""
+    budget = budget if budget is not None else largest_budget(con, study)
+    rows = family_seed_success(con, list(FAMILIES), study, budget)
     if not any(row["family"] != "nominal" for row in rows):
-        raise MissingEvidence(f"held-out replay summary needs episodes of a shifted family{of_study(study)}; the "
-                              "store has only nominal replay (or none) — add shift families to `replay.families`")
+        raise MissingEvidence(f"held-out replay summary needs episodes of a shifted family{of_study(study)}"
+                              f"{at_budget(budget)}; the store has only nominal replay (or none) — add shift "
+                              "families to `replay.families`")
     families = [f for f in FAMILIES if any(row["family"] == f for row in rows)]
     cells: dict[tuple, dict[str, list]] = {}
     budgets: dict[str, int] = {}
@@ -155,16 +169,17 @@ def replay_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> 
                                f"({100 * np.mean([v[1] for v in values]):.1f})")
             body.append(row)
     return TableResult("Held-out replay: event success per family, % mean over seeds (worst variant in brackets), "
-                       "at each task's largest budget", ["Task", "Method", "Budget",
+                       f"at {budget:,} steps", ["Task", "Method", "Budget",
                                                          *(FAMILY_LABELS.get(f, f) for f in families)],
                        body)
 
 
-def bootstrap_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
-    """Per task x budget: every method against PG-SimRL (vanilla when there is no pg) on the action-shift
-    average, paired by seed: mean delta (pp), 95% paired-seed bootstrap interval, P(delta > 0)."""
+def bootstrap_summary(con: duckdb.DuckDBPyConnection, study: str | None = None,
+                      budget: int | None = None) -> TableResult:
+    """Per task x budget (`budget` only, when given): every method against PG-SimRL (vanilla when there is no pg)
+    on the action-shift average, paired by seed: mean delta (pp), 95% paired-seed bootstrap interval, P(delta > 0)."""
     per: dict[tuple, dict[tuple, float]] = {}
-    for row in family_seed_success(con, ["action_shift"], study, chosen_only=False):
+    for row in family_seed_success(con, ["action_shift"], study, budget):
         per.setdefault((row["task"], row["budget"], row["method"]), {})[row["study"], row["seed"]] = row["success"]
     body = []
     for task, budget in sorted({(t, b) for t, b, _ in per}):
@@ -186,7 +201,8 @@ def bootstrap_summary(con: duckdb.DuckDBPyConnection, study: str | None = None) 
                          f"{100 * result.prob_positive:.1f}"])
     if not body:
         raise MissingEvidence(f"paired-seed bootstrap needs action_shift episodes of pg (or vanilla) and another "
-                              f"method on two or more shared seeds{of_study(study)}; the store has none")
+                              f"method on two or more shared seeds{of_study(study)}{at_budget(budget)}; the store has "
+                              "none")
     return TableResult(f"Paired-seed bootstrap on the action-shift average ({BOOTSTRAP_RESAMPLES:,} resamples of "
                        "the seeds; pp)", ["Task", "Budget", "Method", "Baseline", "Seeds", "Method shift",
                                           "Base shift", "Δ [95% CI]", "P(Δ > 0) %"], body)
@@ -196,17 +212,20 @@ STABLE_SQL = """
 SELECT task, method, count(*) AS episodes, count(DISTINCT family) AS families,
        100 * avg(success_once::DOUBLE) AS event, 100 * avg(stable_success::DOUBLE) AS stable,
        100 * avg((success_once AND NOT stable_success)::DOUBLE) AS transient
-FROM episodes WHERE ($study IS NULL OR study = $study)
+FROM episodes WHERE ($study IS NULL OR study = $study) AND ($budget IS NULL OR budget = $budget)
 GROUP BY task, method
 """
 
 
-def stable_audit(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
-    """Per task x method over every replayed episode: event (source-style) success, stable-final-state success
-    (goal held over the final 5 steps) and transient success (event success that did not hold), %."""
-    rows = query_rows(con, STABLE_SQL, {"study": study})
+def stable_audit(con: duckdb.DuckDBPyConnection, study: str | None = None,
+                 budget: int | None = None) -> TableResult:
+    """Per task x method over every replayed episode (at `budget`, when given): event (source-style) success,
+    stable-final-state success (goal held over the final 5 steps) and transient success (event success that did
+    not hold), %."""
+    rows = query_rows(con, STABLE_SQL, {"study": study, "budget": budget})
     if not rows:
-        raise MissingEvidence(f"stable-state audit needs episodes{of_study(study)}; the store has none")
+        raise MissingEvidence(f"stable-state audit needs episodes{of_study(study)}{at_budget(budget)}; the store "
+                              "has none")
     rank = {name: index for index, name in enumerate(method_order(row["method"] for row in rows))}
     rows.sort(key=lambda row: (row["task"], rank[row["method"]]))
     return TableResult("Stable-final-state audit over all replay families (% of episodes)",
@@ -219,18 +238,19 @@ def stable_audit(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Ta
 VISUAL_SQL = """
 SELECT task, method, family, count(visual_cost) AS scored, avg(visual_cost) AS cost,
        100 * avg(success_once::DOUBLE) FILTER (WHERE visual_cost IS NOT NULL) AS event
-FROM episodes WHERE ($study IS NULL OR study = $study)
+FROM episodes WHERE ($study IS NULL OR study = $study) AND ($budget IS NULL OR budget = $budget)
 GROUP BY task, method, family HAVING count(visual_cost) > 0
 """
 
 
-def visual_audit(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
-    """Per task x method x family: mean visual cost (kNN distance to the successful-nominal manifold) of the
-    scored episodes, beside their event success."""
-    rows = query_rows(con, VISUAL_SQL, {"study": study})
+def visual_audit(con: duckdb.DuckDBPyConnection, study: str | None = None,
+                 budget: int | None = None) -> TableResult:
+    """Per task x method x family (at `budget`, when given): mean visual cost (kNN distance to the
+    successful-nominal manifold) of the scored episodes, beside their event success."""
+    rows = query_rows(con, VISUAL_SQL, {"study": study, "budget": budget})
     if not rows:
-        raise MissingEvidence(f"visual audit needs episodes with a visual_cost{of_study(study)}; none has one — "
-                              "the frozen-CLIP manifold audit has not been run on this store")
+        raise MissingEvidence(f"visual audit needs episodes with a visual_cost{of_study(study)}{at_budget(budget)}; "
+                              "none has one — the frozen-CLIP manifold audit has not been run on this store")
     rank = {name: index for index, name in enumerate(method_order(row["method"] for row in rows))}
     order = {name: index for index, name in enumerate(FAMILIES)}
     rows.sort(key=lambda r: (r["task"], rank[r["method"]], order.get(r["family"], len(order))))
@@ -240,13 +260,14 @@ def visual_audit(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Ta
                         for r in rows])
 
 
-def verdict_tables(con: duckdb.DuckDBPyConnection, study: str | None = None,
+def verdict_tables(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None,
                    method: str = VERDICT_METHOD) -> list[TableResult]:
-    """`pgsim verdict` for `method` against its default cheap-control baselines: one row per task with the
-    VERDICT line and flags, and the Table IV checklist each task was judged on."""
+    """`pgsim verdict` for `method` against its default cheap-control baselines (at `budget`, else each task's
+    largest): one row per task with the VERDICT line and flags, and the Table IV checklist each task was judged
+    on."""
 
     try:
-        verdict = judge(con, method, study=study)
+        verdict = judge(con, method, study=study, budget=budget)
     except VerdictError as exc:
         raise MissingEvidence(f"verdict for {method}: {exc}") from None
     lines = TableResult(f"Verdict: {method} against {', '.join(verdict.baselines)} (paired-seed bootstrap, "
@@ -333,6 +354,15 @@ def cache_views(con: duckdb.DuckDBPyConnection, study: str | None) -> None:
             con.execute(f"CREATE OR REPLACE VIEW {view} AS SELECT * FROM {view}_rows")
 
 
+def _budget_text(shown: int | None, budgets: list[int]) -> str:
+    """The header's budget line: the one every section shows, and the study's others."""
+    if shown is None:
+        return "none (no replay episodes)"
+    others = ", ".join(f"{b:,}" for b in budgets if b != shown)
+    also = f"; the study also has {others} (pgsim report --budget B)" if others else ""
+    return f"{shown:,} env steps, every table and figure{also}"
+
+
 def _version() -> str:
     try:
         return metadata.version("pgsim")
@@ -341,17 +371,19 @@ def _version() -> str:
 
 
 def build_report(store: Store, study: str | None = None, ledger_rows: list[dict] | None = None,
-                 generated_at: datetime.datetime | None = None) -> Report:
-    """The bundle of the store (optionally one study): every summary, registry table and figure that has its
-    inputs, and the list of those that do not."""
-    con = connect(store, ledger_rows)
+                 generated_at: datetime.datetime | None = None, budget: int | None = None) -> Report:
+    """The bundle of one study of the store (`study`, else its only one) at one budget (`budget`, else the
+    study's largest): every summary, registry table and figure that has its inputs, and the list of those that do
+    not. UnknownStudy / tables.UnknownBudget (one line each) when the store cannot show what was asked for."""
+    try:
+        study = resolve_study(store, study)
+    except StoreError as exc:
+        raise UnknownStudy(str(exc)) from None
+    con = connect(store, ledger_rows, study=study)
     cache_views(con, study)
     studies, counts = store_overview(con, study)
-    if study and not counts.get("episodes") and not counts.get("train_log"):
-        known = store_overview(connect(store), None)[0]
-        raise UnknownStudy(f"study {study!r} has no rows in store {store.paths.root}; it has "
-                           f"{', '.join(known) if known else 'no studies'} (leave out --study for all of them)")
-    report = Report(html="")
+    shown = check_budget(con, study, budget) if budget is not None else largest_budget(con, study)
+    report = Report(html="", study=study, budget=shown)
     blocks: dict[str, list[str]] = {key: [] for key, *_ in SECTIONS}
 
     def attempt(kind: str, name: str, section: str, make: Callable[[], Any]) -> None:
@@ -374,22 +406,25 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
                                    for index, table in enumerate(results))
             report.tables.append(name if kind == "table" else item)
 
-    attempt("verdict", VERDICT_METHOD, "verdict", lambda: verdict_tables(con, study))
+    # One budget for every item: the tables beside a figure show the checkpoints it shows.
+    attempt("verdict", VERDICT_METHOD, "verdict", lambda: verdict_tables(con, study, shown))
     for name, (section, summary) in SUMMARIES.items():
-        attempt("summary", name, section, lambda summary=summary: summary(con, study))
+        attempt("summary", name, section, lambda summary=summary: summary(con, study, shown))
     for name, table in TABLES.items():
-        attempt("table", name, TABLE_SECTIONS.get(name, "other"), lambda table=table: table(con, study))
+        attempt("table", name, TABLE_SECTIONS.get(name, "other"), lambda table=table: table(con, study, shown))
     for name, make_figure in FIGURES.items():
         attempt("figure", name, FIGURE_SECTIONS.get(name, "other"),
-                lambda make_figure=make_figure: make_figure(con, study))
+                lambda make_figure=make_figure: make_figure(con, study, shown))
 
     generated = (generated_at or datetime.datetime.now(datetime.timezone.utc)).isoformat(timespec="seconds")
     meta = [("Store", store.paths.root), ("Studies", ", ".join(studies) or "none"),
+            ("Budget", _budget_text(shown, study_budgets(con, study))),
             ("Rows", ", ".join(f"{view} {count:,}" for view, count in counts.items())),
             ("pgsim version", _version()), ("Generated", generated),
             ("Contents", f"{len(report.tables)} tables, {len(report.figures)} figures, "
                          f"{len(report.missing)} missing-evidence items, {len(report.errors)} errors")]
-    parts = [f"<h1>Evidence bundle{html.escape(of_study(study))}</h1>", '<table class="meta"><tbody>',
+    parts = [f"<h1>Evidence bundle{html.escape(of_study(study) + at_budget(shown))}</h1>",
+             '<table class="meta"><tbody>',
              *(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in meta), "</tbody></table>"]
     for key, heading, minimum, why in SECTIONS:
         if key == "other" and not blocks[key]:
@@ -411,7 +446,7 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
         parts.append('<section id="errors"><h2 class="error">Errors</h2><ul class="error">'
                      + "".join(f"<li><b>{html.escape(item)}</b>: {html.escape(error)}</li>"
                                for item, error in report.errors) + "</ul></section>")
-    title = f"pgsim evidence bundle{of_study(study)}"
+    title = f"pgsim evidence bundle{of_study(study)}{at_budget(shown)}"
     report.html = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
                    f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
                    f"<title>{html.escape(title)}</title><style>{CSS}</style></head>\n<body>\n"
@@ -419,10 +454,10 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
     return report
 
 
-def write_report(store: Store, out: str | Path, study: str | None = None,
-                 ledger_rows: list[dict] | None = None) -> tuple[Path, Report]:
+def write_report(store: Store, out: str | Path, study: str | None = None, ledger_rows: list[dict] | None = None,
+                 budget: int | None = None) -> tuple[Path, Report]:
     """Build the bundle and write it to `out` (parent folders created); returns the path and the report."""
-    report = build_report(store, study, ledger_rows)
+    report = build_report(store, study, ledger_rows, budget=budget)
     path = Path(out).expanduser()
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.tmp")

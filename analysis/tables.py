@@ -13,6 +13,7 @@ Methods are the paper's names (vanilla, smooth, dr, pg, pg+dr, l1, energy), exce
 DR (Tables VIII, XXI): there the cost, lambda and dr columns identify them.
 
 Every table is computed per study and training budget (a "grid"); when a store holds several, the rows say which.
+A table given a `budget` shows that budget only (the report passes the one its figures are drawn at).
 A task whose inputs are incomplete is named in a note under the table; a table with no complete task raises
 MissingEvidence naming what is missing, never a row of zeros.
 
@@ -142,6 +143,11 @@ def of_study(study: str | None) -> str:
     return f" of study {study!r}" if study else ""
 
 
+def at_budget(budget: int | None) -> str:
+    """' at 131,072 steps' for a message, or nothing when every budget is in scope."""
+    return f" at {budget:,} steps" if budget is not None else ""
+
+
 def _fetch(con: duckdb.DuckDBPyConnection, sql: str, params: dict[str, Any]) -> list[dict[str, Any]]:
     materialize_aggregates(con)
     return query_rows(con, sql.format(**{name: _relation(name) for name in AGGREGATE_SELECTS}), params)
@@ -162,13 +168,12 @@ def _sorted_scope(scope: Iterable[GridTask]) -> list[GridTask]:
 
 SCOPE_SQL = """
 SELECT DISTINCT study, budget, task FROM {variant_success}
-WHERE ($study IS NULL OR study = $study)"""
+WHERE ($study IS NULL OR study = $study) AND ($budget IS NULL OR budget = $budget)"""
 
 
-def _scope(con, study: str | None, budget: int | None = None) -> list[GridTask]:
-    rows = _fetch(con, SCOPE_SQL, {"study": study})
-    return _sorted_scope(GridTask(r["study"], r["budget"], r["task"]) for r in rows
-                         if budget is None or r["budget"] == budget)
+def _scope(con, study: str | None, budget: int | None) -> list[GridTask]:
+    rows = _fetch(con, SCOPE_SQL, {"study": study, "budget": budget})
+    return _sorted_scope(GridTask(r["study"], r["budget"], r["task"]) for r in rows)
 
 
 def _group(rows: list[dict], key: Callable[[dict], Hashable | None], value: Callable[[dict], Any],
@@ -194,8 +199,9 @@ class Evidence:
     names them all.
     """
 
-    def __init__(self, table: str, needs: str, scope: list[GridTask], study: str | None):
-        self.table, self.needs, self.scope, self.study = table, needs, scope, study
+    def __init__(self, table: str, needs: str, scope: list[GridTask], study: str | None,
+                 budget: int | None = None):
+        self.table, self.needs, self.scope, self.study, self.budget = table, needs, scope, study, budget
         self.many_grids = len({(g.study, g.budget) for g in scope}) > 1
         self.complete: list[GridTask] = []
         self.missing: list[tuple[GridTask, str]] = []
@@ -257,7 +263,7 @@ class Evidence:
             return
         if not self.scope:
             raise MissingEvidence(f"Table {self.table} needs {self.needs}; the store has no episodes"
-                                  f"{of_study(self.study)}"
+                                  f"{of_study(self.study)}{at_budget(self.budget)}"
                                   + (f" ({hint})" if hint else ""))
         tasks = list(dict.fromkeys(self.where(slot) for slot, _ in self.missing))
         raise MissingEvidence(f"Table {self.table} needs {self.needs} on {_join_and(tasks)}: the store has "
@@ -304,15 +310,15 @@ SELECT method,
        100 * sum(exploit * episodes) / sum(episodes) AS exploit,
        100 * sum(plausible * episodes) / sum(episodes) AS plausible
 FROM {seed_effort}
-WHERE exploit IS NOT NULL AND ($study IS NULL OR study = $study)
+WHERE exploit IS NOT NULL AND ($study IS NULL OR study = $study) AND ($budget IS NULL OR budget = $budget)
 GROUP BY method
 """
 
 
-def table_vi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
-    rows = [tuple(row.values()) for row in _fetch(con, TABLE_VI_SQL, {"study": study})]
+def table_vi(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
+    rows = [tuple(row.values()) for row in _fetch(con, TABLE_VI_SQL, {"study": study, "budget": budget})]
     if not rows:
-        where = f" of study {study!r}" if study else ""
+        where = of_study(study) + at_budget(budget)
         raise MissingEvidence(f"Table VI needs nominal-family episodes{where} of a task with an exploit criterion "
                               "(the toy PointMass1D-v0); the store has none — run dags/toy.yaml")
     rows.sort(key=lambda row: method_rank(row[0]))
@@ -327,12 +333,13 @@ SHIFT_SQL = """
 SELECT study, budget, task, method, cost, "lambda", dr, seed, source, shift_avg, worst_shift
 FROM {seed_summary}
 WHERE source IS NOT NULL AND shift_avg IS NOT NULL AND ($study IS NULL OR study = $study)
+      AND ($budget IS NULL OR budget = $budget)
 ORDER BY study, budget, task, method, seed"""
 SHIFT_NEEDS = "(nominal and action_shift replays)"
 
 
-def _shift_rows(con, study: str | None) -> list[dict]:
-    return _fetch(con, SHIFT_SQL, {"study": study})
+def _shift_rows(con, study: str | None, budget: int | None) -> list[dict]:
+    return _fetch(con, SHIFT_SQL, {"study": study, "budget": budget})
 
 
 def _shift_values(row: dict) -> tuple[float, float, float]:
@@ -344,11 +351,11 @@ def _by_name(methods: Iterable[str]) -> Callable[[dict], str | None]:
     return lambda row: row["method"] if row["method"] in wanted else None
 
 
-def table_i(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_i(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table I: best of vanilla / smooth / dr, pg and energy shifted success; energy − pg by paired bootstrap."""
     methods = [*ORIGINAL_NON_PG, "pg", "energy"]
-    groups = _group(_shift_rows(con, study), _by_name(methods), lambda r: r["shift_avg"])
-    evidence = Evidence("I", f"{_join_and(methods)} {SHIFT_NEEDS}", _scope(con, study), study)
+    groups = _group(_shift_rows(con, study, budget), _by_name(methods), lambda r: r["shift_avg"])
+    evidence = Evidence("I", f"{_join_and(methods)} {SHIFT_NEEDS}", _scope(con, study, budget), study, budget)
     body_rows = []
     for slot in evidence.scope:
         found = groups.get(slot, {})
@@ -372,11 +379,11 @@ def table_i(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableRe
         ["Task", "Best original non-PG", "PG action norm", "Action energy", "Energy − PG"], body_rows)
 
 
-def table_ii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_ii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table II: shifted success of the three cost forms at the shared lambda, mean ± sd over seeds."""
     methods = list(COST_FORMS_COMPARED)
-    groups = _group(_shift_rows(con, study), _by_name(methods), lambda r: r["shift_avg"])
-    evidence = Evidence("II", f"{_join_and(methods)} {SHIFT_NEEDS}", _scope(con, study), study)
+    groups = _group(_shift_rows(con, study, budget), _by_name(methods), lambda r: r["shift_avg"])
+    evidence = Evidence("II", f"{_join_and(methods)} {SHIFT_NEEDS}", _scope(con, study, budget), study, budget)
     body_rows = []
     for slot in evidence.scope:
         found = groups.get(slot, {})
@@ -411,16 +418,17 @@ SELECT task, method, budget, study,
        100 * avg(worst_shift) AS worst, 100 * stddev_samp(worst_shift) AS worst_sd
 FROM {seed_summary}
 WHERE source IS NOT NULL AND shift_avg IS NOT NULL AND ($study IS NULL OR study = $study)
+      AND ($budget IS NULL OR budget = $budget)
 GROUP BY task, method, budget, study
 """
 
 
-def table_vii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_vii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table VII: source, shift average (the five action_shift variants) and worst shift, mean ± sd over seeds."""
-    rows = _fetch(con, TABLE_VII_SQL, {"study": study})
+    rows = _fetch(con, TABLE_VII_SQL, {"study": study, "budget": budget})
     if not rows:
         raise MissingEvidence("Table VII needs nominal and action_shift episodes of the same checkpoints; the store "
-                              "has none (run a study whose replay families include both)")
+                              f"has none{at_budget(budget)} (run a study whose replay families include both)")
     rows.sort(key=lambda r: (r["task"], r["budget"], r["study"], method_rank(r["method"])))
     many_studies = len({r["study"] for r in rows}) > 1
     body = [[r["task"], *([r["study"]] if many_studies else []), paper_label(r["method"]),
@@ -457,7 +465,7 @@ def _cost_key(row: dict) -> tuple[str, float] | None:
     return row["cost"], round(float(row["lambda"]), 6)
 
 
-def table_viii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_viii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table VIII: shifted success of norm and L1 at the shared lambda and of energy at every lambda in the store;
     methods are told apart by their cost form and lambda (no train-time DR), not by name."""
     required = [("norm", NOMINAL_LAMBDA), ("l1", NOMINAL_LAMBDA), ("energy", NOMINAL_LAMBDA)]
@@ -467,8 +475,8 @@ def table_viii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Tabl
         return f"{labels[key[0]]} (λ={key[1]:g})"
 
     evidence = Evidence("VIII", "action norm, L1 and energy at λ = 0.05 without DR " + SHIFT_NEEDS,
-                        _scope(con, study), study)
-    rows = _one_method_per_key(_shift_rows(con, study), _cost_key, evidence, "the same cost form and λ")
+                        _scope(con, study, budget), study, budget)
+    rows = _one_method_per_key(_shift_rows(con, study, budget), _cost_key, evidence, "the same cost form and λ")
     groups = _group(rows, _cost_key, lambda r: r["shift_avg"])
     complete = [slot for slot in evidence.scope if evidence.check(slot, groups.get(slot, {}), required, label)]
     evidence.raise_if_empty("run dags/energy-sweep.yaml")
@@ -494,10 +502,10 @@ def table_viii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Tabl
         notes)
 
 
-def table_x(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_x(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table X: paired-seed bootstrap of energy vs PG (action norm) on the shift average."""
-    groups = _group(_shift_rows(con, study), _by_name(["energy", "pg"]), lambda r: r["shift_avg"])
-    evidence = Evidence("X", f"energy and pg {SHIFT_NEEDS}", _scope(con, study), study)
+    groups = _group(_shift_rows(con, study, budget), _by_name(["energy", "pg"]), lambda r: r["shift_avg"])
+    evidence = Evidence("X", f"energy and pg {SHIFT_NEEDS}", _scope(con, study, budget), study, budget)
     body_rows = []
     for slot in evidence.scope:
         found = groups.get(slot, {})
@@ -524,15 +532,15 @@ def table_x(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableRe
         ["Task", "Baseline", "Seeds", "Action energy shift", "Base shift", "Δ [95% CI]", "P(Δ > 0)"], body_rows)
 
 
-def table_xxi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_xxi(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table XXI: every action-channel DR setting without an action cost (told apart by its dr column): source,
     shift average and worst shift, mean ± sd over seeds."""
     def dr_key(row):
         return row["dr"] if row["cost"] == "none" and row["dr"] is not None else None
 
-    evidence = Evidence("XXI", f"action-noise DR methods without an action cost {SHIFT_NEEDS}", _scope(con, study),
-                        study)
-    groups = _group(_one_method_per_key(_shift_rows(con, study), dr_key, evidence, "the same train-time DR"),
+    evidence = Evidence("XXI", f"action-noise DR methods without an action cost {SHIFT_NEEDS}",
+                        _scope(con, study, budget), study, budget)
+    groups = _group(_one_method_per_key(_shift_rows(con, study, budget), dr_key, evidence, "the same train-time DR"),
                     dr_key, _shift_values)
     for slot in evidence.scope:
         if not groups.get(slot):
@@ -555,17 +563,40 @@ def table_xxi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Table
         evidence.notes())
 
 
-def _largest_budget(con, study: str | None) -> int | None:
-    budgets = [slot.budget for slot in _scope(con, study)]
-    return max(budgets) if budgets else None
+def study_budgets(con: duckdb.DuckDBPyConnection, study: str | None = None) -> list[int]:
+    """The training budgets the study (every study with None) has replay episodes at, ascending."""
+    return sorted({slot.budget for slot in _scope(con, study, None)})
 
 
-def _method_means(con, study: str | None, table: str, needs: str) -> tuple[Evidence, dict, int | None]:
-    """Per (study, task) at the store's largest budget: {method: (source, shift, worst) means over seeds}, with
-    at least three methods (a rank correlation over fewer says nothing)."""
-    budget = _largest_budget(con, study)
-    groups = _group(_shift_rows(con, study), lambda r: r["method"], _shift_values)
-    evidence = Evidence(table, needs, _scope(con, study, budget), study)
+class UnknownBudget(ValueError):
+    """A budget the study has no replay episodes at; the message (one line) lists those it has."""
+
+
+def check_budget(con: duckdb.DuckDBPyConnection, study: str | None, budget: int) -> int:
+    """`budget`, if the study has replay episodes at it; else UnknownBudget naming the budgets it has."""
+    budgets = study_budgets(con, study)
+    if budget not in budgets:
+        held = (f"it has {_join_and([f'{b:,}' for b in budgets])} steps" if budgets
+                else "it has no replay episodes at all")
+        raise UnknownBudget(f"budget {budget:,} steps: study{f' {study!r}' if study else ''} has no replay episodes "
+                            f"there; {held} (pass one of them to --budget)")
+    return budget
+
+
+def largest_budget(con: duckdb.DuckDBPyConnection, study: str | None = None) -> int | None:
+    """The budget a single-budget view of the study shows unless told otherwise: its largest (the completed run).
+    Tables XVI and XVII, the figures and the report all default to it; None when there are no episodes."""
+    budgets = study_budgets(con, study)
+    return budgets[-1] if budgets else None
+
+
+def _method_means(con, study: str | None, budget: int | None, table: str,
+                  needs: str) -> tuple[Evidence, dict, int | None]:
+    """Per (study, task) at `budget` (default: the largest): {method: (source, shift, worst) means over seeds},
+    with at least three methods (a rank correlation over fewer says nothing)."""
+    budget = budget if budget is not None else largest_budget(con, study)
+    groups = _group(_shift_rows(con, study, budget), lambda r: r["method"], _shift_values)
+    evidence = Evidence(table, needs, _scope(con, study, budget), study, budget)
     means = {}
     for slot in evidence.scope:
         found = groups.get(slot, {})
@@ -580,10 +611,16 @@ def _method_means(con, study: str | None, table: str, needs: str) -> tuple[Evide
     return evidence, means, budget
 
 
-def table_xvi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
-    """Table XVI: Spearman rank agreement across methods among source, shift average and worst shift at the
-    largest budget, and each metric's top method."""
-    evidence, means, budget = _method_means(con, study, "XVI", f"at least 3 methods {SHIFT_NEEDS}")
+def _which_budget(con, study: str | None, budget: int) -> str:
+    """'the largest budget, 262,144 steps', or 'budget 131,072 steps' when another was asked for."""
+    largest = "the largest budget, " if budget == largest_budget(con, study) else "budget "
+    return f"{largest}{budget:,} steps"
+
+
+def table_xvi(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
+    """Table XVI: Spearman rank agreement across methods among source, shift average and worst shift at one
+    budget (the largest unless given), and each metric's top method."""
+    evidence, means, budget = _method_means(con, study, budget, "XVI", f"at least 3 methods {SHIFT_NEEDS}")
     evidence.raise_if_empty("run dags/budget-262k.yaml")
     columns, cells = evidence.grid_columns(evidence.complete)
     body, undefined = [], False
@@ -603,15 +640,15 @@ def table_xvi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Table
                                 if undefined else [])
     return TableResult(
         f"Table XVI. Rank agreement (Spearman ρ across methods) among source, shifted average and worst-shift "
-        f"success at the largest budget, {budget:,} steps",
+        f"success at {_which_budget(con, study, budget)}",
         ["Task", *columns, "Source-shift ρ", "Source-worst ρ", "Shift-worst ρ", "Source top", "Shift top",
          "Worst top"], body, notes)
 
 
-def table_xvii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_xvii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table XVII: pick the method with the best source success; its shift average and worst shift against the
-    oracle's, and the regret, at the largest budget."""
-    evidence, means, budget = _method_means(con, study, "XVII", f"at least 3 methods {SHIFT_NEEDS}")
+    oracle's, and the regret, at one budget (the largest unless given)."""
+    evidence, means, budget = _method_means(con, study, budget, "XVII", f"at least 3 methods {SHIFT_NEEDS}")
     evidence.raise_if_empty("run dags/budget-262k.yaml")
     columns, cells = evidence.grid_columns(evidence.complete)
     body, tied = [], False
@@ -628,7 +665,7 @@ def table_xvii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Tabl
     notes = evidence.notes() + (["(tie): several methods share the top source success; the pick is the tied one "
                                  "with the lowest target (no credit for a lucky order)"] if tied else [])
     return TableResult(
-        f"Table XVII. Source-selector alignment at the largest budget, {budget:,} steps: the source pick, the "
+        f"Table XVII. Source-selector alignment at {_which_budget(con, study, budget)}: the source pick, the "
         "oracle, and the regret (oracle − selected, pp)",
         ["Task", *columns, "Metric", "Source pick", "Oracle", "Source %", "Selected %", "Regret pp"], body, notes)
 
@@ -638,12 +675,15 @@ FAMILY_SQL = """
 SELECT study, budget, task, method, family, seed, success
 FROM {family_success}
 WHERE list_contains($families, family) AND list_contains($methods, method) AND ($study IS NULL OR study = $study)
+      AND ($budget IS NULL OR budget = $budget)
 ORDER BY study, budget, task, method, family, seed"""
 
 
-def _family_groups(con, study: str | None, methods: Iterable[str], families: Iterable[str]) -> dict:
+def _family_groups(con, study: str | None, budget: int | None, methods: Iterable[str],
+                   families: Iterable[str]) -> dict:
     """{GridTask: {(method, family): {seed: success}}}, success = the mean over the family's variants."""
-    rows = _fetch(con, FAMILY_SQL, {"study": study, "methods": list(methods), "families": list(families)})
+    rows = _fetch(con, FAMILY_SQL, {"study": study, "budget": budget, "methods": list(methods),
+                                    "families": list(families)})
     return _group(rows, lambda r: r["method"], lambda r: r["success"], extra=lambda r: r["family"])
 
 
@@ -651,12 +691,12 @@ def _method_of(key: tuple[str, str]) -> str:
     return key[0]
 
 
-def table_iii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_iii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table III: per task, the strict families each cost form wins (highest mean event success over seeds)."""
     methods = list(TABLE_III_COST_FORMS)
-    groups = _family_groups(con, study, methods, STRICT_FAMILIES)
+    groups = _family_groups(con, study, budget, methods, STRICT_FAMILIES)
     evidence = Evidence("III", f"pg, energy and l1 on all six strict replay families ({', '.join(STRICT_FAMILIES)})",
-                        _scope(con, study), study)
+                        _scope(con, study, budget), study, budget)
     required = [(m, f) for m in methods for f in STRICT_FAMILIES]
     body_rows = []
     for slot in evidence.scope:
@@ -682,11 +722,12 @@ def table_iii(con: duckdb.DuckDBPyConnection, study: str | None = None) -> Table
         ["Task", "PG norm wins", "Energy wins", "L1 wins", "Ties", "Main strict-replay takeaway"], body_rows)
 
 
-def table_ix(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_ix(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table IX: per task and strict family, the mean event success over seeds of pg, l1 and energy."""
     methods = list(COST_FORMS_COMPARED)
-    groups = _family_groups(con, study, methods, STRICT_FAMILIES)
-    evidence = Evidence("IX", "pg, l1 and energy on the strict replay families", _scope(con, study), study)
+    groups = _family_groups(con, study, budget, methods, STRICT_FAMILIES)
+    evidence = Evidence("IX", "pg, l1 and energy on the strict replay families", _scope(con, study, budget), study,
+                        budget)
     body_rows = []
     for slot in evidence.scope:
         found = groups.get(slot, {})
@@ -711,12 +752,12 @@ def table_ix(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableR
         ["Task", "Target", "PG norm", "Action L1", "Energy"], body_rows)
 
 
-def table_xi(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_xi(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table XI: PG vs the best of vanilla / smooth / dr on the true-dynamics families (paired-seed bootstrap)."""
     methods = ["pg", *ORIGINAL_NON_PG]
-    groups = _family_groups(con, study, methods, TRUE_DYNAMICS_FAMILIES)
+    groups = _family_groups(con, study, budget, methods, TRUE_DYNAMICS_FAMILIES)
     evidence = Evidence("XI", f"{_join_and(methods)} on {_join_and(list(TRUE_DYNAMICS_FAMILIES))}",
-                        _scope(con, study), study)
+                        _scope(con, study, budget), study, budget)
     body_rows = []
     for family in TRUE_DYNAMICS_FAMILIES:
         for slot in evidence.scope:
@@ -749,20 +790,20 @@ SELECT study, budget, task, method, seed, episodes, source, stable_successes,
        action_l1, action_energy, action_delta, torque_abs, torque_power
 FROM {seed_effort}
 WHERE list_contains($methods, method) AND ($study IS NULL OR study = $study)
+      AND ($budget IS NULL OR budget = $budget)
 ORDER BY study, budget, task, method, seed"""
 
 
 def _effort_table(number: str, task: str) -> Callable[..., TableResult]:
-    def table(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+    def table(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
         methods = list(COST_FORMS_COMPARED)
-        rows = _fetch(con, EFFORT_SQL, {"study": study, "methods": methods})
+        rows = _fetch(con, EFFORT_SQL, {"study": study, "budget": budget, "methods": methods})
         groups = _group([r for r in rows if r["task"] == task], lambda r: r["method"], lambda r: r)
-        scope = [slot for slot in _scope(con, study) if slot.task == task]
-        evidence = Evidence(number, f"pg, l1 and energy nominal episodes of {task}", scope, study)
+        scope = [slot for slot in _scope(con, study, budget) if slot.task == task]
+        evidence = Evidence(number, f"pg, l1 and energy nominal episodes of {task}", scope, study, budget)
         if not scope:
-            of_study = f" of study {study!r}" if study else ""
             raise MissingEvidence(f"Table {number} needs pg, l1 and energy nominal episodes of {task}; the store has "
-                                  f"no {task} episodes{of_study}")
+                                  f"no {task} episodes{of_study(study)}{at_budget(budget)}")
         body_rows, unmeasured = [], set()
         for slot in scope:
             found = groups.get(slot, {})
@@ -804,14 +845,14 @@ table_xiii = _effort_table("XIII", "PullCube-v1")
 table_xiv = _effort_table("XIV", "PokeCube-v1")
 
 
-def table_xv(con: duckdb.DuckDBPyConnection, study: str | None = None) -> TableResult:
+def table_xv(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table XV: the stable-final-state audit of pg, l1 and energy (goal held over the final five steps, nominal
     replay), beside the best strict event-success row (method / family / seed) of the same checkpoints."""
     methods = list(COST_FORMS_COMPARED)
-    effort = _group(_fetch(con, EFFORT_SQL, {"study": study, "methods": methods}), lambda r: r["method"],
-                    lambda r: (r["episodes"], r["stable_successes"]))
-    strict = _family_groups(con, study, methods, STRICT_FAMILIES)
-    evidence = Evidence("XV", "pg, l1 and energy nominal episodes", _scope(con, study), study)
+    effort = _group(_fetch(con, EFFORT_SQL, {"study": study, "budget": budget, "methods": methods}),
+                    lambda r: r["method"], lambda r: (r["episodes"], r["stable_successes"]))
+    strict = _family_groups(con, study, budget, methods, STRICT_FAMILIES)
+    evidence = Evidence("XV", "pg, l1 and energy nominal episodes", _scope(con, study, budget), study, budget)
     body_rows = []
     for slot in evidence.scope:
         found = effort.get(slot, {})
@@ -846,7 +887,9 @@ TABLES: dict[str, Callable[..., TableResult]] = {
     "IX": table_ix, "X": table_x, "XI": table_xi, "XII": table_xii, "XIII": table_xiii, "XIV": table_xiv,
     "XV": table_xv, "XVI": table_xvi, "XVII": table_xvii, "XXI": table_xxi,
 }
-"""Every table by its paper number, in paper order; each takes (connection, study=None)."""
+"""Every table by its paper number, in paper order; each takes (connection, study=None, budget=None): budget None
+shows every budget the study has (Study / Budget columns when there are several), except Tables XVI and XVII,
+which are at one budget, the largest unless given."""
 
 TABLE_SOURCES = {
     "I": "seed_summary", "II": "seed_summary", "III": "family_success", "VI": "episodes", "VII": "seed_summary",
