@@ -33,9 +33,9 @@ def test_sigkill_driver_mid_grid_then_resume_gives_exactly_the_clean_rows(tmp_pa
     os.kill(driver.pid, signal.SIGKILL)
     driver.wait()
     committed_at_kill = len(list((store / "manifests").glob("*.json")))
-    assert committed_at_kill < 20  # killed mid-grid: 4 train + 16 replay cells in all
+    assert committed_at_kill < 32  # killed mid-grid: 4 runs x 4 train segments + 16 replay cells in all
     status = pgsim("status", "--store", store, check_rc=0)
-    assert "study tiny (20 cells)" in status.stdout
+    assert "study tiny (32 cells)" in status.stdout
     resumed = pgsim("resume", "--store", store, "--no-progress", check_rc=0)
     assert "0 failed" in resumed.stdout
     clean = tmp_path / "clean"
@@ -47,14 +47,14 @@ def test_sigkill_driver_mid_grid_then_resume_gives_exactly_the_clean_rows(tmp_pa
     assert len(result_rows(store, "episodes")) == 4 * 2 * (1 + 5) * 4  # trains x budgets x variants x episodes
     # a third run finds everything done and runs nothing
     again = pgsim("run", spec, "--store", store, "--no-progress", check_rc=0)
-    assert "20 already done" in again.stdout and "0 ran" in again.stdout
+    assert "32 already done" in again.stdout and "0 ran" in again.stdout
     counts = json.loads(pgsim("query", "SELECT status, count(*) AS n FROM cells GROUP BY status", "--store", store,
                               "--format", "json", check_rc=0).stdout)
-    assert counts == [{"status": "done", "n": 20}]
+    assert counts == [{"status": "done", "n": 32}]
 
 
 def test_failing_cells_are_reported_by_run_status_and_retried_by_resume(tmp_path, awkward_dir):
-    spec = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[256]")
+    spec = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[512]")
     text = spec.read_text().replace("tasks: [PointMass1D-v0]", "tasks: [PointMass1D-v0, 'gym:NoSuchEnv-v0']")
     spec.write_text(text)
     store = awkward_dir
@@ -81,4 +81,38 @@ def test_cli_errors_are_one_line(tmp_path):
 
 def test_packaged_toy_spec_is_the_default(tmp_path):
     out = pgsim("validate", check_rc=0)
-    assert "study 'toy' is valid: 75 cells (25 train, 50 replay)" in out.stdout
+    assert "study 'toy' is valid: 125 cells (75 train, 50 replay)" in out.stdout
+
+
+def test_studies_share_a_store_and_its_cells_and_readers_pick_one(tmp_path):
+    """A second study asking for a larger budget runs only the cells no study ran yet; every reader shows one
+    study (the only one, else --study), and a study name cannot change its cells."""
+    store = tmp_path / "store"
+    small = write_spec(tmp_path, study="small", methods="[pg]", seeds="[0]", budgets="[512]")
+    wider = write_spec(tmp_path, study="wider", methods="[pg]", seeds="[0]", budgets="[512, 1024]")
+    first = pgsim("run", small, "--store", store, "--executor", "inprocess", "--no-progress", check_rc=0)
+    assert "small: 3 cells — 0 already done" in first.stdout
+    query = ["SELECT study, budget, count(*) AS n FROM episodes GROUP BY ALL ORDER BY ALL", "--format", "json"]
+    assert json.loads(pgsim("query", *query, "--store", store, check_rc=0).stdout) == [
+        {"study": "small", "budget": 512, "n": 24}]  # the only study: no --study needed
+    second = pgsim("run", wider, "--store", store, "--executor", "inprocess", "--no-progress", check_rc=0)
+    assert "wider: 6 cells — 3 already done, 0 recovered from the store, 3 ran" in second.stdout
+    for command in (["query", "SELECT 1"], ["tables"], ["status"], ["verdict", "--method", "pg"], ["resume"]):
+        out = pgsim(*command, "--store", store, check_rc=2)
+        assert out.stderr.strip() == f"error: store {store} holds several studies (small, wider): pass --study NAME"
+    assert json.loads(pgsim("query", *query, "--store", store, "--study", "wider", check_rc=0).stdout) == [
+        {"study": "wider", "budget": 512, "n": 24}, {"study": "wider", "budget": 1024, "n": 24}]
+    assert "study small (3 cells)" in pgsim("status", "--store", store, "--study", "small", check_rc=0).stdout
+    unknown = pgsim("tables", "--store", store, "--study", "nope", check_rc=2)
+    assert unknown.stderr.strip() == (f"error: --study 'nope': store {store} has no study of that name; it holds "
+                                      "small, wider")
+    shared = json.loads(pgsim("query", "SELECT cell_id, count(*) AS n FROM study_cells GROUP BY ALL HAVING n > 1",
+                              "--store", store, "--study", "small", "--format", "json", check_rc=0).stdout)
+    assert len(shared) == 3  # the 512 segment and its two replays belong to both studies
+    changed = write_spec(tmp_path / "..", study="small", methods="[pg]", seeds="[0, 1]", budgets="[512]")
+    refused = pgsim("run", changed, "--store", store, "--executor", "inprocess", "--no-progress", check_rc=2)
+    line = refused.stderr.strip()
+    assert len(line.splitlines()) == 1 and str(small) in line and str(changed) in line and "rename the study" in line
+    resumed = pgsim("resume", "--store", store, "--study", "small", "--executor", "inprocess", "--no-progress",
+                    check_rc=0)
+    assert "small: 3 cells — 3 already done" in resumed.stdout
