@@ -34,9 +34,10 @@ from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
 
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
-# 6 train cells (~2 s each: long enough to be killed mid-run, and to outlast a worker whose raylet died) and 24
-# replay cells.
-GRID = {"methods": "[vanilla, pg]", "seeds": "[0, 1, 2]", "budgets": "[4096, 16384]"}
+# 6 runs of two 16384-step segments: 12 train cells (~2 s each: long enough to be killed mid-run, and to outlast
+# a worker whose raylet died; each segment resumes from the one before it) and 24 replay cells.
+GRID = {"methods": "[vanilla, pg]", "seeds": "[0, 1, 2]", "budgets": "[16384, 32768]"}
+CHECKPOINT_EVERY = 16384
 TABLES = ("episodes", "train_log")
 LOOPBACK_IPS = {"127.0.0.1", "::ffff:127.0.0.1", "::1"}
 LEASE_TTL_S = "3"  # a killed driver's claims lapse in 3 s instead of 30, so each restart takes over at once
@@ -67,6 +68,9 @@ def grid(tmp_path_factory):
     """The spec, its cells and the rows of a clean in-process run of it."""
     folder = tmp_path_factory.mktemp("grid")
     spec_path = write_spec(folder, study="faults", **GRID)
+    text = spec_path.read_text()
+    assert "checkpoint_every: 512" in text
+    spec_path.write_text(text.replace("checkpoint_every: 512", f"checkpoint_every: {CHECKPOINT_EVERY}"))
     spec = load_spec(spec_path)
     run_in_process(spec, folder / "clean")
     return {"spec": spec_path, "cells": expand_cells(spec),
@@ -154,7 +158,7 @@ def report(test: str, cells: int, kills: int, lost: int, duplicated: int, **more
 
 
 def assert_all_done(ledger: Ledger, cells: list) -> None:
-    assert ledger.counts("faults") == {"done": len(cells)}
+    assert ledger.counts([cell.cell_id for cell in cells]) == {"done": len(cells)}
 
 
 # -- the tests ----------------------------------------------------------------------------------------------

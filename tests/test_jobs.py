@@ -18,7 +18,7 @@ from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
 
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
-GRID = {"methods": "[vanilla, pg]", "seeds": "[0]", "budgets": "[512, 1024]"}  # 2 train + 8 replay cells
+GRID = {"methods": "[vanilla, pg]", "seeds": "[0]", "budgets": "[512, 1024]"}  # 2 runs x 2 segments + 8 replays
 
 
 def with_this_python_on_path(env: dict[str, str]) -> dict[str, str]:
@@ -61,14 +61,14 @@ def test_submit_runs_the_driver_as_a_ray_job_and_resubmitting_skips_what_is_done
     first = submitted_job_id(pgsim("submit", spec_path, "--address", cluster.dashboard_url, "--store", store))
     followed = pgsim("logs", first, "--address", cluster.dashboard_url, "--follow")
     assert followed.returncode == 0, (followed.stdout, followed.stderr)
-    assert "jobs: 10 cells — 0 already done, 0 recovered from the store, 10 ran, 0 failed" in followed.stdout
+    assert "jobs: 12 cells — 0 already done, 0 recovered from the store, 12 ran, 0 failed" in followed.stdout
     for table in ("episodes", "train_log"):
         assert result_rows(store, table) == result_rows(clean, table)
 
     second = submitted_job_id(pgsim("submit", spec_path, "--address", cluster.dashboard_url, "--store", store))
     assert second != first
     again = pgsim("logs", second, "--address", cluster.dashboard_url, "--follow")
-    assert "jobs: 10 cells — 10 already done" in again.stdout and "0 ran" in again.stdout, again.stdout
+    assert "jobs: 12 cells — 12 already done" in again.stdout and "0 ran" in again.stdout, again.stdout
     listed = json.loads(pgsim("jobs", "--address", cluster.dashboard_url, "--format", "json").stdout)
     ours = {row["job_id"]: row for row in listed if row["job_id"] in (first, second)}
     assert {row["status"] for row in ours.values()} == {"SUCCEEDED"} and len(ours) == 2
@@ -76,7 +76,7 @@ def test_submit_runs_the_driver_as_a_ray_job_and_resubmitting_skips_what_is_done
     table = pgsim("jobs", "--address", cluster.dashboard_url)
     assert first in table.stdout.replace("\n", "").replace("│", "").replace(" ", "")  # folded, not cut short
     plain = pgsim("logs", first, "--address", cluster.dashboard_url)
-    assert plain.returncode == 0 and "10 ran" in plain.stdout
+    assert plain.returncode == 0 and "12 ran" in plain.stdout
 
 
 @pytest.mark.parametrize("args, expected", [
@@ -115,7 +115,7 @@ def test_run_joins_the_cluster_by_gcs_or_client_address_and_otherwise_starts_its
                "private": []}[how]
     out = pgsim("run", spec_path, "--store", store, *address, "--no-progress")
     assert out.returncode == 0, (out.stdout, out.stderr)
-    assert "10 ran, 0 failed" in out.stdout
+    assert "12 ran, 0 failed" in out.stdout
     for table in ("episodes", "train_log"):
         assert result_rows(store, table) == result_rows(clean, table)
     # Cells ran in the cluster's worker processes when joined, and never there with no --address, although a
