@@ -5,7 +5,7 @@ A study asking for a larger budget continues the longest committed prefix of eac
 run the same `pgsim run` (in-process executor, one core) one after the other on this machine; the ratio is of the
 train cells' summed wall time (from their manifests), with the commands' wall times printed beside it.
 
-    .venv/bin/python benchmarks/extend_run.py                       # 16384 -> 32768 steps (~6 min on this CPU)
+    .venv/bin/python benchmarks/extend_run.py                       # 32768 -> 65536 steps (~6 min on this CPU)
     .venv/bin/python benchmarks/extend_run.py --from 131072 --to 262144   # the issue's sizes (~45 min)
 """
 
@@ -52,8 +52,8 @@ def train_seconds(store: Path, since: float) -> tuple[float, int]:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--task", default="PushCube-v1")
-    parser.add_argument("--from", dest="start", type=int, default=16384)
-    parser.add_argument("--to", dest="end", type=int, default=32768)
+    parser.add_argument("--from", dest="start", type=int, default=32768)
+    parser.add_argument("--to", dest="end", type=int, default=65536)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)

@@ -235,10 +235,11 @@ class PPOConfig(_Strict):
     """Initial log standard deviation of the Gaussian policy."""
     torch_threads: PositiveInt = 1
     """torch threads per cell: cells run side by side, one per core."""
-    checkpoint_every: PositiveInt = 16384
+    checkpoint_every: PositiveInt = 32768
     """Env steps between checkpoint boundaries of a run: every budget is a multiple of it, each train cell trains
     one such segment, and a killed or extended run continues from its last boundary. At a boundary every env is
-    truncated and reseeded, so no simulator state crosses it (see README, "Runs are prefixes")."""
+    truncated and reseeded, so no simulator state crosses it (see README, "Runs are prefixes"). 32768 steps are a
+    few minutes of ManiSkill CPU training, against ~7 s to build a cell's 16 scenes."""
 
     @property
     def batch_size(self) -> int:
