@@ -30,7 +30,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from pgsim.analysis.tables import MissingEvidence, at_budget, largest_budget, of_study, query_rows
+from pgsim.analysis.tables import MissingEvidence, at_budget, check_budget, largest_budget, of_study, query_rows
 from pgsim.analysis.vocabulary import (FAMILY_LABELS, ORIGINAL_NON_PG, PAPER_METHOD_ORDER, STRICT_FAMILIES,
                                        STRICT_SHIFT_FAMILIES, TRUE_DYNAMICS_FAMILIES, method_order)
 from pgsim.analysis.vocabulary import short_label as label
@@ -118,8 +118,9 @@ def shown_study(con: duckdb.DuckDBPyConnection, study: str | None) -> str | None
 
 
 def figure_budget(con: duckdb.DuckDBPyConnection, study: str | None, budget: int | None) -> int | None:
-    """The budget a figure is drawn at: `budget`, else the study's largest (None when it has no episodes)."""
-    return budget if budget is not None else largest_budget(con, study)
+    """The budget a figure is drawn at: `budget`, which must be one the study has replay episodes at (else
+    tables.UnknownBudget, one line), or the study's largest (None when it has no episodes)."""
+    return check_budget(con, study, budget) if budget is not None else largest_budget(con, study)
 
 
 def selection_label(study: str | None, budget: int | None) -> str:

@@ -9,32 +9,31 @@ from collections import defaultdict
 import duckdb
 import matplotlib.image
 import numpy as np
-import pyarrow as pa
 import pyarrow.dataset as ds
-import pyarrow.parquet as pq
 import pytest
 
 from pgsim.analysis import figures
-from pgsim.analysis.figures import FIGURES, MissingEvidence, pareto_frontier
-from pgsim.schema.tables import TRAJECTORIES, TRAJECTORY_PARTITIONS
+from pgsim.analysis.figures import FIGURES, MissingEvidence, SeveralStudies, pareto_frontier
+from pgsim.analysis.tables import UnknownBudget
+from pgsim.schema.cells import Cell
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
 
 STUDY = "synthetic"
 TASKS = ("PushCube-v1", "PullCube-v1")
+BUDGET = 131072  # the synthetic store's default budget
 
 
 def write_trajectories(root, study, task, family, cell_id, rows):
-    """One trajectories part in the store layout, partition columns dropped from the file (as workers write it)."""
-    folder = root / "trajectories" / f"study={study}" / f"task={task}" / f"family={family}"
-    folder.mkdir(parents=True, exist_ok=True)
-    full = [{"study": study, "task": task, "family": family, "cell_id": cell_id, **row} for row in rows]
-    table = pa.Table.from_pylist(full, schema=TRAJECTORIES).drop_columns(list(TRAJECTORY_PARTITIONS))
-    pq.write_table(table, folder / f"part-{cell_id}.parquet")
+    """One replay cell's trajectories part as a worker writes it, recorded as a cell of `study`."""
+    store = Store(str(root))
+    store.write_part("trajectories", [{"task": task, "family": family, "cell_id": cell_id, **row} for row in rows],
+                     cell_id)
+    store.add_study_cells(study, [Cell(cell_id, "replay", {})])
 
 
-def episode_trace(method, seed, episode, positions, variant="nominal", budget=512, goal=(0.8, 1.4)):
+def episode_trace(method, seed, episode, positions, variant="nominal", budget=BUDGET, goal=(0.8, 1.4)):
     return [{"method": method, "seed": seed, "budget": budget, "variant": variant, "episode": episode, "step": step,
              "position": float(x), "velocity": 0.0, "in_goal": bool(goal[0] <= x <= goal[1])}
             for step, x in enumerate(positions, start=1)]
@@ -246,24 +245,83 @@ def test_a_store_without_the_inputs_names_what_is_missing(tmp_path):
         figures.toy_trajectories(duckdb.connect())  # a connection with no trajectories view at all
 
 
-def test_budget_choice_defaults_to_the_largest(tmp_path):
-    root = tmp_path / "store"
-    methods = [m for m in SYNTHETIC_METHODS if m["name"] in ("pg", "dr", "energy", "energy@0.1")]
-    write_synthetic_store(str(root), tasks=TASKS[:1], methods=methods, seeds=range(2), episodes=2,
+@pytest.fixture(scope="module")
+def two_budgets(tmp_path_factory):
+    """One study, one task, checkpoints at 65,536 and 131,072 steps (as dags/budget-262k.yaml has two budgets), and
+    a toy trajectory at each."""
+    root = tmp_path_factory.mktemp("budgets") / "store"
+    methods = [m for m in SYNTHETIC_METHODS if m["name"] in ("vanilla", "dr", "pg", "l1", "energy", "energy@0.1")]
+    write_synthetic_store(str(root), tasks=TASKS[:1], methods=methods, seeds=range(3), episodes=2,
                           budgets=(65536, 131072), families=("nominal", "action_shift", "geometry"),
-                          train_iterations=2)
-    con = connect(Store(str(root)))
-    rows = ds.dataset(root / "episodes", format="parquet", partitioning="hive").to_table().to_pylist()
-    assert sorted(figures.energy_sweep(con).data["PushCube-v1"]) == [65536, 131072]
-    for budget in (None, 65536):
-        panel = figures.strict_replay_heatmap(con, budget=budget).data["PushCube-v1"]
-        assert panel["budget"] == (budget or 131072) and panel["families"] == ["nominal", "geometry"]
-        expected = per_seed_family(rows, {"geometry"}, budget)
-        j = panel["families"].index("geometry")
-        for i, method in enumerate(panel["methods"]):
-            seeds = [v[0] for (_, m, _, _), v in expected.items() if m == method]
-            assert panel["success"][i, j] == pytest.approx(100 * np.mean(seeds))
-    assert figures.true_dynamics_baselines(con, budget=65536).data["PushCube-v1"]["geometry"]["baseline"] == "dr"
+                          train_iterations=4, rng=np.random.default_rng(5))
+    for budget, offset in ((65536, 0.0), (131072, 0.3)):
+        write_trajectories(root, STUDY, "PointMass1D-v0", "nominal", f"toy-pg-{budget}",
+                           episode_trace("pg", 0, 0, toy_positions("coast", offset), budget=budget))
+    return root
+
+
+@pytest.mark.parametrize("budget", [None, 65536])
+def test_every_figure_shows_one_budget_the_largest_unless_given(two_budgets, budget):
+    con = connect(Store(str(two_budgets)), study=STUDY)
+    shown = budget or 131072
+    rows = ds.dataset(two_budgets / "episodes", format="parquet", partitioning="hive").to_table().to_pylist()
+    for name, make_figure in FIGURES.items():
+        result = make_figure(con, None, budget)  # the study: the only one the views show
+        assert (result.study, result.budget) == (STUDY, shown), name
+        assert result.title.endswith(f"(study {STUDY}, {shown:,} env steps)")
+        assert result.figure.get_suptitle() == f"study {STUDY}, {shown:,} env steps"
+    # Each figure's arrays are those of that budget's rows, and of no other.
+    assert list(figures.energy_sweep(con, budget=budget).data["PushCube-v1"]) == [shown]
+    panel = figures.strict_replay_heatmap(con, budget=budget).data["PushCube-v1"]
+    expected = per_seed_family(rows, {"geometry"}, shown)
+    assert panel["budget"] == shown and panel["families"] == ["nominal", "geometry"]
+    for i, method in enumerate(panel["methods"]):
+        seeds = [v[0] for (_, m, _, _), v in expected.items() if m == method]
+        assert len(seeds) == 3 and panel["success"][i, 1] == pytest.approx(100 * np.mean(seeds))
+    geometry = figures.true_dynamics_baselines(con, budget=budget).data["PushCube-v1"]["geometry"]
+    pg = [100 * v[0] for (_, m, _, _), v in expected.items() if m == "pg"]
+    assert geometry["pg"] == pytest.approx((np.mean(pg), np.std(pg, ddof=1), 3))
+    effort = figures.effort_pareto(con, budget=budget).data
+    nominal = [r for r in rows if r["family"] == "nominal" and r["budget"] == shown and r["method"] == "pg"]
+    pg_index = effort["PushCube-v1", "action_energy"]["methods"].index("pg")
+    assert effort["PushCube-v1", "action_energy"]["budget"] == shown
+    assert effort["PushCube-v1", "action_energy"]["success"][pg_index] == pytest.approx(
+        100 * np.mean([np.mean([r["success_once"] for r in nominal if r["seed"] == s]) for s in range(3)]))
+    log = ds.dataset(two_budgets / "train_log", format="parquet", partitioning="hive").to_table().to_pylist()
+    steps = sorted({r["step"] for r in log if r["step"] <= shown})
+    assert figures.learning_curves(con, budget=budget).data["PushCube-v1"]["pg"]["step"].tolist() == steps
+    assert len(steps) < len({r["step"] for r in log}) or shown == 131072  # the 65k curve stops at 65k
+    (trace,) = figures.toy_trajectories(con, budget=budget).data["PointMass1D-v0"]["pg"]
+    assert trace["budget"] == shown
+
+
+def test_a_budget_the_study_lacks_is_refused_in_one_line(two_budgets):
+    con = connect(Store(str(two_budgets)), study=STUDY)
+    for make_figure in FIGURES.values():
+        with pytest.raises(UnknownBudget) as caught:
+            make_figure(con, STUDY, 99999)
+        assert str(caught.value) == (f"budget 99,999 steps: study '{STUDY}' has no replay episodes there; it has "
+                                     "65,536 and 131,072 steps (pass one of them to --budget)")
+
+
+def test_figures_show_one_study_of_several(tmp_path):
+    root = tmp_path / "store"
+    pair = [m for m in SYNTHETIC_METHODS if m["name"] in ("pg", "vanilla")]
+    for study, seed in (("alpha", 1), ("beta", 2)):
+        write_synthetic_store(str(root), study=study, tasks=TASKS[:1], methods=pair, seeds=range(2), episodes=2,
+                              families=("nominal", "action_shift", "geometry"), train_iterations=2,
+                              rng=np.random.default_rng(seed))
+    every = connect(Store(str(root)))  # no study selected: the views show both
+    for name in ("4", "5", "8", "learning"):
+        with pytest.raises(SeveralStudies, match=r"several studies \(alpha, beta\).*--study"):
+            FIGURES[name](every)
+    for study in ("alpha", "beta"):
+        scoped = connect(Store(str(root)), study=study)
+        mine, named = figures.strict_replay_heatmap(scoped), figures.strict_replay_heatmap(every, study)
+        assert mine.study == named.study == study
+        assert np.array_equal(mine.data["PushCube-v1"]["success"], named.data["PushCube-v1"]["success"])
+    alpha, beta = (figures.strict_replay_heatmap(every, s).data["PushCube-v1"]["success"] for s in ("alpha", "beta"))
+    assert not np.array_equal(alpha, beta)  # two studies' draws: pooling them would have shown neither
 
 
 def test_pgsim_figures_writes_files_and_names_missing_ones(store_root, tmp_path):
