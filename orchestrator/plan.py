@@ -21,20 +21,24 @@ from pgsim.schema.cells import Cell, expand_cells
 from pgsim.schema.registry import task_info
 from pgsim.schema.spec import StudySpec
 
-# Defaults for the built-in tasks, measured on this project's 2-core machine at main a667ade: the median
-# per-iteration `steps_per_s` of one 16,384-step train segment (PPO defaults for ManiSkill, dags/toy.yaml's PPO for
-# the toy) and the median `wall_s` of its nominal + action_shift replays (120 episodes), as a store would give them.
-# Other tasks (gym:<id>, maniskill:<id>) have no default: only what a store measured.
+# Defaults for the built-in tasks, measured once at main a667ade on this project's 2-core machine while other work
+# ran on it (load ~3), so a store's own rates are better: the median per-iteration `steps_per_s` of one 16,384-step
+# train segment (PPO defaults for ManiSkill, dags/toy.yaml's PPO for the toy) and the median `wall_s` of its
+# nominal + action_shift replays (120 episodes), as a store gives them. PokeCube's peg makes it ~2.6x slower to
+# step (checked again side by side with PushCube in one run: 0.38x both times). Other tasks (gym:<id>,
+# maniskill:<id>) have no default: only what a store measured.
 DEFAULT_TRAIN_STEPS_PER_S = {"PushCube-v1": 433.0, "PullCube-v1": 439.0, "PokeCube-v1": 166.0,
                              "PointMass1D-v0": 53000.0}
-DEFAULT_REPLAY_S_PER_EPISODE = {"PushCube-v1": 0.15, "PullCube-v1": 0.15, "PokeCube-v1": 0.15,
+DEFAULT_REPLAY_S_PER_EPISODE = {"PushCube-v1": 0.117, "PullCube-v1": 0.139, "PokeCube-v1": 0.345,
                                 "PointMass1D-v0": 0.0003}
 # What a train cell spends outside its PPO iterations (building the simulator, loading the resume state, writing
-# the checkpoint and parts): the cell's wall time in the ledger minus its iterations' time, same runs. No store
+# the checkpoint and parts): the cell's wall time in the ledger minus its iterations' time, same runs (the toy's
+# from a second segment in the same worker: the first cell of a worker process also pays its imports). No store
 # column measures it, so it is always this default. (A replay's `wall_s` already includes its scene builds.)
-DEFAULT_TRAIN_START_S = {"PushCube-v1": 8.0, "PullCube-v1": 8.0, "PokeCube-v1": 8.0, "PointMass1D-v0": 0.3}
+DEFAULT_TRAIN_START_S = {"PushCube-v1": 8.0, "PullCube-v1": 12.0, "PokeCube-v1": 7.0, "PointMass1D-v0": 0.1}
 KIND_LABELS = {"maniskill": "ManiSkill CPU", "toy": "the toy", "gym": "gymnasium"}
-DEFAULTS_MEASURED_AT = "measured at main a667ade on a 2-core machine"
+DEFAULTS_MEASURED_AT = ("measured once at main a667ade on a 2-core machine with other work running "
+                        "(orchestrator/plan.py)")
 
 
 @dataclass(frozen=True)
@@ -48,7 +52,8 @@ class Measured:
 
     def describe(self, what: str) -> str:
         sample = f", a sample of the {self.of_cells:,}" if self.of_cells > self.cells else ""
-        return f"measured in the store (median of {self.rows:,} {what} of {self.cells:,} cells{sample})"
+        cells = f"{self.cells:,} cell" + ("" if self.cells == 1 else "s")
+        return f"measured in the store (median of {self.rows:,} {what} of {cells}{sample})"
 
 
 @dataclass(frozen=True)
@@ -150,7 +155,8 @@ class Plan:
     def as_dict(self) -> dict:
         return {"studies": [study.as_dict() for study in self.studies], "distinct": self.distinct.as_dict(),
                 "separately": self.separately.as_dict(), "steps_ratio": self.steps_ratio,
-                "cells_ratio": self.cells_ratio, "rates": [rate.as_dict() for rate in self.rates]}
+                "cells_ratio": self.cells_ratio, "rates": [rate.as_dict() for rate in self.rates],
+                "defaults": DEFAULTS_MEASURED_AT}
 
 
 # -- the work of one cell ------------------------------------------------------------------------------------------
@@ -179,26 +185,28 @@ def cell_seconds(cell: Cell, rate: TaskRate) -> float | None:
 # -- rates ---------------------------------------------------------------------------------------------------------
 def task_rate(task: str, train: Measured | None, replay: Measured | None) -> TaskRate:
     """A task's rates: measured in the store where it has rows, else the task's default (or none)."""
-    kind = (task_info(task) or {}).get("kind", "unknown")
-    label = KIND_LABELS.get(kind, kind)
+    label = task_label(task)
     steps_per_s = train.value if train else DEFAULT_TRAIN_STEPS_PER_S.get(task)
     if train:
         train_source = train.describe("PPO iterations")
-    elif steps_per_s is not None:
-        train_source = f"default: {steps_per_s:,.0f} steps/s for {label} {task} ({DEFAULTS_MEASURED_AT})"
     else:
-        train_source = f"no rate: the store has no train_log rows of {task}, and {label} tasks have no default"
+        train_source = "default" if steps_per_s is not None else f"no rate: no train_log rows in the store, and " \
+                                                                 f"{label} tasks have no default"
     seconds = replay.value if replay else DEFAULT_REPLAY_S_PER_EPISODE.get(task)
     if replay:
         replay_source = replay.describe("episodes")
-    elif seconds is not None:
-        replay_source = f"default: {seconds:g} s per episode for {label} {task} ({DEFAULTS_MEASURED_AT})"
     else:
-        replay_source = f"no rate: the store has no episodes of {task}, and {label} tasks have no default"
+        replay_source = "default" if seconds is not None else f"no rate: no episodes in the store, and {label} " \
+                                                              "tasks have no default"
     start_s = DEFAULT_TRAIN_START_S.get(task, 0.0)
-    start_source = (f"default for {label} {task} ({DEFAULTS_MEASURED_AT})" if task in DEFAULT_TRAIN_START_S
-                    else f"none known for {label} tasks: not counted")
+    start_source = "default" if task in DEFAULT_TRAIN_START_S else "none known, not counted"
     return TaskRate(task, steps_per_s, train_source, seconds, replay_source, start_s, start_source)
+
+
+def task_label(task: str) -> str:
+    """What kind of task it is, for people: ManiSkill CPU, the toy, gymnasium."""
+    kind = (task_info(task) or {}).get("kind", "unknown")
+    return KIND_LABELS.get(kind, kind)
 
 
 # -- the plan ------------------------------------------------------------------------------------------------------

@@ -54,7 +54,7 @@ def test_the_paper_studies_train_each_run_once():
     assert result.distinct.train_steps == distinct == 35_389_440  # 105 runs to 262k, 60 (sweep, DR) to 131k
     assert result.steps_ratio == pytest.approx(distinct / summed) and result.steps_ratio <= 0.65  # 0.571
     assert result.distinct.total == len({c.cell_id for s in specs for c in expand_cells(s)})
-    assert result.cells_ratio <= 0.65  # 4,065 / 6,510 = 0.624
+    assert result.cells_ratio <= 0.65  # 2,985 / 4,620 = 0.646 at 32,768-step checkpoints
     # with nothing committed everything is still to train, and the new cells in order add up to the distinct ones
     assert result.distinct.steps_to_train == distinct and result.distinct.committed == 0
     assert sum(study.new for study in result.studies) == result.distinct.total
@@ -72,14 +72,17 @@ def test_energy_sweep_after_paper_131k_trains_only_the_new_lambdas():
     new_cells = [cell for cell in expand_cells(sweep) if cell.cell_id not in paper_ids]
     new_methods = {(cell.parent or cell.identity)["method"]["name"] for cell in new_cells}
     assert new_methods == {"energy@0.02", "energy@0.1"}
-    assert sweep_plan.new == len(new_cells) == 300 and sweep_plan.shared_with == {"paper-131k": 450}
+    # per run: its segments up to 131k and its nominal + action_shift replays at 131k; 3 tasks x 5 seeds of each
+    per_run = max(sweep.budgets) // sweep.ppo.checkpoint_every + len(sweep.replay.families)
+    assert sweep_plan.new == len(new_cells) == 2 * 15 * per_run
+    assert sweep_plan.shared_with == {"paper-131k": 3 * 15 * per_run}
     # the shared cells are pg, l1 and energy at 0.05: every train segment, and the nominal/action_shift replays
     shared = [cell for cell in expand_cells(sweep) if cell.cell_id in paper_ids]
     assert {(cell.parent or cell.identity)["method"]["name"] for cell in shared} == {"pg", "l1", "energy"}
     # once paper-131k is in a store, the sweep's steps to train are the two new lambdas' runs only
     after_paper = plan_studies([sweep], committed=paper_ids)
     assert after_paper.distinct.steps_to_train == 2 * 3 * 5 * 131072
-    assert after_paper.distinct.committed == 450
+    assert after_paper.distinct.committed == len(shared) == 3 * 15 * per_run
 
 
 def test_plan_cli_on_the_paper_studies_text_and_json():
@@ -87,18 +90,24 @@ def test_plan_cli_on_the_paper_studies_text_and_json():
     text = invoke(*paths)
     assert text.exit_code == 0, text.output
     assert "35,389,440" in text.stdout and "61,931,520" in text.stdout and "= 0.571" in text.stdout
-    assert "energy-sweep shares 450 of its 750 cells: 450 with paper-131k, 450 with budget-262k" in text.stdout
+    sweep = next(study for study in plan_studies(paper_specs(), set()).studies if study.study == "energy-sweep")
+    assert (f"energy-sweep shares {sweep.shared:,} of its {sweep.cost.total:,} cells: "
+            f"{sweep.shared_with['paper-131k']:,} with paper-131k, ") in text.stdout
     assert "no --store: planned as if nothing were committed" in text.stdout
-    push_default = DEFAULT_TRAIN_STEPS_PER_S["PushCube-v1"]
-    assert f"default: {push_default:,.0f} steps/s for ManiSkill CPU PushCube-v1" in text.stdout
+    push = DEFAULT_TRAIN_STEPS_PER_S["PushCube-v1"], DEFAULT_TRAIN_START_S["PushCube-v1"]
+    assert (f"PushCube-v1 (ManiSkill CPU): train {push[0]:,.0f} steps/s (default) + {push[1]:g} s start-up per cell "
+            f"(default); replay {DEFAULT_REPLAY_S_PER_EPISODE['PushCube-v1']:g} s per episode (default)") in text.stdout
+    assert "defaults: measured once at main " in text.stdout
     document = json.loads(invoke(*paths, "--format", "json").stdout)
     assert [study["study"] for study in document["studies"]] == PAPER_STUDIES
-    assert document["distinct"]["train_steps"] == 35_389_440 and document["distinct"]["cells"] == {
-        "train": 2160, "replay": 1905}
-    push = next(rate for rate in document["rates"] if rate["task"] == "PushCube-v1")
-    assert push["train_source"].startswith("default:")
+    distinct = distinct_cells_of(paper_specs())
+    assert document["distinct"]["train_steps"] == 35_389_440
+    assert document["distinct"]["cells"] == {kind: sum(cell.kind == kind for cell in distinct)
+                                             for kind in ("train", "replay")}
+    push_rate = next(rate for rate in document["rates"] if rate["task"] == "PushCube-v1")
+    assert push_rate["train_source"] == push_rate["replay_source"] == push_rate["train_start_source"] == "default"
     # core-hours are the defaults' arithmetic: every train step over the task's rate, every replay episode at its cost
-    expected = sum(cell_cost(cell) for cell in distinct_cells_of(paper_specs()))
+    expected = sum(cell_cost(cell) for cell in distinct)
     assert document["distinct"]["core_hours"] == pytest.approx(expected / 3600)
 
 
@@ -153,7 +162,7 @@ def test_a_store_with_committed_cells_and_its_measured_rates(tmp_path):
     (rate,) = document["rates"]
     assert rate["task"] == "PointMass1D-v0"
     assert rate["train_steps_per_s"] == pytest.approx(steps_per_s[0])
-    assert rate["train_source"] == f"measured in the store (median of {steps_per_s[1]} PPO iterations of 1 cells)"
+    assert rate["train_source"] == f"measured in the store (median of {steps_per_s[1]} PPO iterations of 1 cell)"
     assert rate["replay_s_per_episode"] == pytest.approx(wall_s[0])
     assert rate["replay_source"].startswith(f"measured in the store (median of {wall_s[1]} episodes of 2 cells")
     episodes = sum(len(cell.identity["variants"]) * cell.identity["episodes"] for cell in to_train
@@ -165,7 +174,7 @@ def test_a_store_with_committed_cells_and_its_measured_rates(tmp_path):
     text = invoke(short, longer, "--store", store)
     assert text.exit_code == 0, text.output
     assert f"{len(committed)} committed cells, {len(committed)} of them in these studies" in text.stdout
-    assert "PointMass1D-v0: train" in text.stdout and "measured in the store" in text.stdout
+    assert f"PointMass1D-v0 (the toy): train {steps_per_s[0]:,.0f} steps/s (measured in the store" in text.stdout
     assert "would refuse" not in text.stdout and document["refused_by_run"] == []
 
     # another spec under a name the store holds with other cells: planned, and said to be refused by `pgsim run`
@@ -186,7 +195,8 @@ def test_a_missing_store_plans_as_empty(tmp_path):
     assert result.exit_code == 0, result.output
     assert f"store {missing} does not exist or holds nothing yet: planned as if empty" in result.stdout
     assert not missing.exists()  # planning writes nothing
-    assert f"default: {DEFAULT_TRAIN_STEPS_PER_S['PointMass1D-v0']:,.0f} steps/s for the toy" in result.stdout
+    toy = DEFAULT_TRAIN_STEPS_PER_S["PointMass1D-v0"]
+    assert f"PointMass1D-v0 (the toy): train {toy:,.0f} steps/s (default)" in result.stdout
 
 
 # -- bad input -----------------------------------------------------------------------------------------------------
