@@ -17,9 +17,10 @@ from typer.testing import CliRunner
 
 from pgsim.analysis import vocabulary
 from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
-from pgsim.analysis.tables import (TABLES, MissingEvidence, TableResult, table_i, table_ii, table_iii, table_vi,
-                                   table_vii, table_viii, table_ix, table_x, table_xi, table_xii, table_xiv, table_xv,
-                                   table_xvi, table_xvii, table_xxi)
+from pgsim.analysis.tables import (TABLES, MissingEvidence, TableResult, UnknownBudget, check_budget,
+                                   largest_budget, study_budgets, table_i, table_ii, table_iii, table_vi, table_vii,
+                                   table_viii, table_ix, table_x, table_xi, table_xii, table_xiv, table_xv, table_xvi,
+                                   table_xvii, table_xxi)
 from pgsim.analysis.render import tex_escape
 from pgsim.analysis.vocabulary import (FAMILY_LABELS, FAMILY_SHORT_LABELS, PAPER_TASKS, SHORT_METHOD_LABELS,
                                        STRICT_FAMILIES)
@@ -93,17 +94,22 @@ class Reference:
     """Per-seed values recomputed from every episode row of the store's Parquet parts."""
 
     def __init__(self, root: Path):
-        columns = ["method", "cost", "lambda", "dr", "seed", "budget", "variant", "success_once", "stable_success",
-                   "action_l1", "action_energy", "action_delta", "torque_abs", "torque_power"]
+        columns = ["cell_id", "method", "cost", "lambda", "dr", "seed", "budget", "variant", "success_once",
+                   "stable_success", "action_l1", "action_energy", "action_delta", "torque_abs", "torque_power"]
+        studies = defaultdict(set)  # cell_id -> the studies that record it (study_cells parts, read directly)
+        for path in Path(root, "study_cells").rglob("*.parquet"):
+            for cell_id in pq.read_table(path, columns=["cell_id"], partitioning=None).column("cell_id").to_pylist():
+                studies[cell_id].add(path.parent.name.split("=", 1)[1])
         self.variants = defaultdict(list)  # (study, budget, task, method, seed, family, variant) -> [episode rows]
         for path in Path(root, "episodes").rglob("*.parquet"):
             partition = dict(part.split("=", 1) for part in path.relative_to(Path(root, "episodes")).parts[:-1])
             data = pq.read_table(path, columns=columns, partitioning=None).to_pydict()
             for index in range(len(data["seed"])):
                 row = {name: data[name][index] for name in columns}
-                key = (partition["study"], row["budget"], partition["task"], row["method"], row["seed"],
-                       partition["family"], row["variant"])
-                self.variants[key].append(row)
+                for study in studies[row["cell_id"]]:
+                    key = (study, row["budget"], partition["task"], row["method"], row["seed"], partition["family"],
+                           row["variant"])
+                    self.variants[key].append(row)
 
     def variant_success(self, key) -> float:
         return float(np.mean([r["success_once"] for r in self.variants[key]]))
@@ -193,7 +199,7 @@ def test_table_vii_equals_a_numpy_recomputation(tiny_store):
 
 
 def test_table_vi_equals_an_episode_recomputation(tiny_store):
-    rows = [row for path in (tiny_store / "episodes" / "study=tiny").rglob("family=nominal/*.parquet")
+    rows = [row for path in (tiny_store / "episodes").rglob("family=nominal/*.parquet")
             for row in pq.read_table(path).to_pylist()]
     table = table_vi(connect(Store(str(tiny_store))))
     assert [row[0] for row in table.rows] == ["Vanilla RL", "PG-SimRL"]
@@ -502,6 +508,44 @@ def test_several_studies_and_budgets_get_their_own_rows(grid_store):
     assert {row[1] for row in vii.rows} == {"alpha", "beta"}
 
 
+def test_a_budget_shows_that_budget_only(grid_store):
+    """What the report relies on: a table given a budget has exactly the rows of that budget that it shows when it
+    shows every budget; Tables XVI and XVII are at the budget given."""
+    root, _ = grid_store
+    con = con_of(root)
+    assert study_budgets(con, "alpha") == [65536, 262144] and study_budgets(con, "beta") == [131072]
+    assert largest_budget(con, "alpha") == 262144 and largest_budget(con) == 262144
+    shown_tables = 0
+    for number, table in TABLES.items():
+        if number in ("XVI", "XVII"):
+            continue
+        try:
+            every = by_column(table(con, "alpha"))
+        except MissingEvidence:
+            continue
+        shown_tables += 1
+        for budget in (65536, 262144):
+            one = table(con, "alpha", budget=budget)
+            kept = [row for row in every if row["Budget"] == budget]
+            if "Budget" not in one.columns:  # one budget: the title says it instead of a column
+                assert one.title.endswith(f"(alpha, {budget:,} steps)"), number
+                kept = [{k: v for k, v in row.items() if k != "Budget"} for row in kept]
+            assert kept and by_column(one) == kept, number
+    assert shown_tables >= 8
+    for number, table in (("XVI", table_xvi), ("XVII", table_xvii)):
+        assert "at budget 65,536 steps" in table(con, "alpha", budget=65536).title
+        assert "at the largest budget, 262,144 steps" in table(con, "alpha", budget=262144).title
+        assert by_column(table(con, "alpha", budget=262144)) == by_column(table(con, "alpha"))
+        assert by_column(table(con, "alpha", budget=65536)) != by_column(table(con, "alpha")), number
+    with pytest.raises(MissingEvidence, match="the store has no episodes of study 'beta' at 65,536 steps"):
+        table_x(con, "beta", budget=65536)
+    with pytest.raises(UnknownBudget) as caught:
+        check_budget(con, "alpha", 131072)
+    assert str(caught.value) == ("budget 131,072 steps: study 'alpha' has no replay episodes there; it has 65,536 "
+                                 "and 262,144 steps (pass one of them to --budget)")
+    assert check_budget(con, "beta", 131072) == 131072
+
+
 # -- rendering ------------------------------------------------------------------------------------------------
 def test_render_md_csv_tex():
     table = TableResult("Table Z. a & b_1 50% {x}", ["Task", "|τ|", "Seeds"],
@@ -564,7 +608,8 @@ def test_cli_errors_are_one_line(synthetic, tmp_path):
     assert result.exit_code == 2 and "expected md, csv or tex" in result.stderr
     result = invoke("--store", root, "--study", "nope")
     assert result.exit_code == 2
-    assert "--study 'nope': the store has no episodes of it; it has synthetic" in result.stderr
+    assert result.stderr.strip() == (f"error: --study 'nope': store {root} has no study of that name; it holds "
+                                     "synthetic")
     (tmp_path / "file").write_text("")
     result = invoke("--store", root, "--out", tmp_path / "file")
     assert result.exit_code == 2 and "is a file" in result.stderr
