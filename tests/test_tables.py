@@ -25,6 +25,7 @@ from pgsim.analysis.render import tex_escape
 from pgsim.analysis.vocabulary import (FAMILY_LABELS, FAMILY_SHORT_LABELS, PAPER_TASKS, SHORT_METHOD_LABELS,
                                        STRICT_FAMILIES)
 from pgsim.orchestrator.cli import app
+from pgsim.schema.cells import expand_cells
 from pgsim.schema.registry import FAMILIES, METHODS
 from pgsim.schema.spec import load_spec
 from pgsim.store.duck import connect, run_query
@@ -39,11 +40,18 @@ TWO_DECIMALS = 0.005 + 1e-6
 
 
 # -- stores -------------------------------------------------------------------------------------------------------
+def run_recorded(spec_path: Path, store_root: Path) -> None:
+    """Run a spec's cells in this process into a store that records the study first, as `pgsim run` does (the
+    views show a study's cells only, and a store with cells but no record is refused as predating the cell pool)."""
+    spec = load_spec(spec_path)
+    Store(str(store_root)).record_study(spec.study, spec_path.read_text(), str(spec_path), expand_cells(spec))
+    run_in_process(spec, store_root)
+
+
 @pytest.fixture(scope="module")
 def tiny_store(tmp_path_factory):
     folder = tmp_path_factory.mktemp("tables")
-    spec = load_spec(write_spec(folder, methods="[vanilla, pg]", seeds="[0, 1, 2]", budgets="[512]"))
-    run_in_process(spec, folder / "store")
+    run_recorded(write_spec(folder, methods="[vanilla, pg]", seeds="[0, 1, 2]", budgets="[512]"), folder / "store")
     return folder / "store"
 
 

@@ -18,14 +18,15 @@ from typer.testing import CliRunner
 from pgsim.analysis.verdict import (CI_WIDTH_THRESHOLD_PP, SEED_SD_THRESHOLD_PP, VerdictError, judge,
                                     render_text)
 from pgsim.orchestrator.cli import app
+from pgsim.schema.cells import Cell
 from pgsim.schema.registry import DEFAULT_VARIANTS, METHODS
-from pgsim.schema.spec import load_spec
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
 
-from conftest import run_in_process, write_spec
+from conftest import write_spec
 from test_stats import resample_seeds
+from test_tables import run_recorded
 
 TASK = "PushCube-v1"
 EPISODES = 20
@@ -49,7 +50,8 @@ def write_method(root, method, seed, shift_counts, *, nominal=10, task=TASK, bud
         families[family] = [(variant["name"], nominal) for variant in DEFAULT_VARIANTS[family]]
     for family, variants in families.items():
         cell_id = hashlib.sha256(repr((train_cell, budget, family)).encode()).hexdigest()
-        rows = [{"study": study, "cell_id": cell_id, "train_cell_id": train_cell, "task": task, "method": method,
+        rows = [{"cell_id": cell_id, "train_cell_id": train_cell, "run_id": train_cell[:20], "task": task,
+                 "method": method,
                  "cost": spec["cost"], "lambda": spec["lambda"], "dr": None if spec["dr"] is None else "{}",
                  "seed": seed, "budget": budget, "family": family, "variant": variant, "shift_scale": 1.0,
                  "shift_noise": 0.0, "shift_bias": 0.0, "shift_params": None, "episode": episode,
@@ -60,6 +62,7 @@ def write_method(root, method, seed, shift_counts, *, nominal=10, task=TASK, bud
                  "plausible": None, "visual_cost": 0.5 if visual else None, "wall_s": 0.0}
                 for variant, successes in variants for episode in range(EPISODES)]
         store.write_part("episodes", rows, cell_id)
+        store.add_study_cells(study, [Cell(cell_id, "replay", {})])
 
 
 def level_counts(level):
@@ -374,15 +377,15 @@ def test_cli_exit_codes_lines_and_json(tmp_path):
     out = invoke("--store", winner.paths.root, "--method", "energy", "--format", "json", "--seed", "3")
     assert out.exit_code == 0
     data = json.loads(out.stdout)
-    expected = judge(connect(winner), "energy", seed=3).to_dict()
+    expected = judge(connect(winner, study="built"), "energy", study="built", seed=3).to_dict()
     assert data == json.loads(json.dumps(expected))
     assert data["credited"] is True and data["tasks"][0]["verdict_line"] == f"VERDICT {TASK}: credited"
     assert data["thresholds"] == {"seed_sd_pp": 20.0, "ci_width_pp": 50.0}
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--method", "nope"], "error: the store has no episodes of method 'nope'; it has: dr, energy, l1, pg, smooth, "
-                           "vanilla (pass one of them to --method)"),
+    (["--method", "nope"], "error: the store has no episodes of method 'nope' in study 'built'; it has: dr, energy, "
+                           "l1, pg, smooth, vanilla (pass one of them to --method)"),
     (["--method", "energy", "--baselines", "vanilla,energie"], "error: baseline(s) energie unknown to the store"),
     (["--method", "energy", "--format", "yaml"], "error: --format 'yaml': expected text or json"),
 ])
@@ -409,8 +412,7 @@ def test_cli_missing_store_and_empty_store(tmp_path):
 def toy_store(tmp_path_factory):
     folder = tmp_path_factory.mktemp("verdict toy")
     # 2,048 steps: enough that the toy's success rates are neither all 0 nor all 100 (about 5 s on one core).
-    spec = load_spec(write_spec(folder, methods="[vanilla, pg]", seeds="[0, 1, 2]", budgets="[2048]"))
-    run_in_process(spec, folder / "store")
+    run_recorded(write_spec(folder, methods="[vanilla, pg]", seeds="[0, 1, 2]", budgets="[2048]"), folder / "store")
     return folder / "store"
 
 
