@@ -17,14 +17,14 @@ import pyarrow.dataset as ds
 import pytest
 
 from pgsim.analysis import report as report_module
-from pgsim.analysis.report import build_report, write_report
-from pgsim.analysis.tables import TABLES, MissingEvidence
-from pgsim.schema.spec import load_spec
+from pgsim.analysis.report import UnknownStudy, build_report, write_report
+from pgsim.analysis.tables import TABLES, MissingEvidence, UnknownBudget
+from pgsim.analysis.vocabulary import FAMILY_LABELS
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
 
-from conftest import run_in_process
 from test_figures import episode_trace, toy_positions, write_trajectories
+from test_tables import run_recorded
 
 CHROMIUM = "/usr/bin/chromium"
 INSTALL_HINT = ("run scripts/ensure_chromium.sh as root (it runs `apt-get update && apt-get install -y "
@@ -48,7 +48,7 @@ replay:
   families: [nominal, action_shift]
   episodes: 4
   trajectories: 2
-ppo: {num_envs: 8, num_steps: 32, update_epochs: 2}
+ppo: {num_envs: 8, num_steps: 32, update_epochs: 2, checkpoint_every: 512}
 """
 
 
@@ -129,7 +129,7 @@ def toy_store(tmp_path_factory):
     folder = tmp_path_factory.mktemp("toy")
     spec_path = folder / "toy.yaml"
     spec_path.write_text(TOY_SPEC)
-    run_in_process(load_spec(spec_path), folder / "store")
+    run_recorded(spec_path, folder / "store")
     return folder / "store"
 
 
@@ -220,6 +220,7 @@ def test_header_names_store_studies_counts_version_and_time(synthetic_store, syn
     escaped = str(synthetic_store.resolve()).replace("'", "&#x27;")
     assert f"<td>Store</td><td>{escaped}</td>" in text
     assert "<td>Studies</td><td>synthetic</td>" in text
+    assert "<td>Budget</td><td>131,072 env steps, every table and figure</td>" in text  # the store's only budget
     assert (f"episodes {episodes:,}, train_log {train_log:,}, frames 0, trajectories {trajectories:,}, cells 0"
             in text)
     assert f"<td>pgsim version</td><td>{metadata.version('pgsim')}</td>" in text
@@ -296,10 +297,10 @@ def test_toy_store_report_embeds_table_vi_and_real_trajectories(toy_store, tmp_p
 
 
 def test_a_failing_table_is_shown_as_an_error_and_the_rest_still_renders(synthetic_store, monkeypatch):
-    def broken(con, study=None):
+    def broken(con, study=None, budget=None):
         raise RuntimeError("deliberate bug\nsecond line")
 
-    def absent(con, study=None):
+    def absent(con, study=None, budget=None):
         raise MissingEvidence("Table Z needs nothing the store has")
 
     monkeypatch.setattr(report_module, "TABLES", {"ZZ": broken, "VII": TABLES["VII"], "ZY": absent})
@@ -328,8 +329,8 @@ def test_pgsim_report_cli(toy_store, tmp_path):
     bad = subprocess.run([*command, "--out", str(out), "--study", "nope"], capture_output=True, text=True,
                          timeout=300)
     assert bad.returncode == 2
-    assert bad.stderr.strip() == (f"error: study 'nope' has no rows in store {toy_store.resolve()}; it has "
-                                  "toy-report (leave out --study for all of them)")
+    assert bad.stderr.strip() == (f"error: --study 'nope': store {toy_store.resolve()} has no study of that name; it "
+                                  "holds toy-report")
     nowhere = subprocess.run([*command[:-1], str(tmp_path / "absent")], capture_output=True, text=True, timeout=300)
     assert nowhere.returncode == 2 and len(nowhere.stderr.strip().splitlines()) == 1
 
@@ -355,3 +356,73 @@ def test_the_verdict_for_pg_is_embedded_or_named_missing(synthetic_store, synthe
                           families=("nominal", "action_shift"), train_iterations=2)
     missing = dict(build_report(Store(str(root))).missing)
     assert "method 'pg'" in missing["verdict pg"]
+
+
+# -- one budget for the whole bundle ----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def two_budget_store(tmp_path_factory):
+    """One study whose runs have checkpoints at 65,536 and 131,072 steps (as dags/budget-262k.yaml has two)."""
+    root = tmp_path_factory.mktemp("two budgets") / "store"
+    write_synthetic_store(str(root), tasks=("PushCube-v1",), seeds=range(3), episodes=3, budgets=(65536, 131072),
+                          rng=np.random.default_rng(4))
+    return root
+
+
+def recording(registry: dict, calls: dict, kind: str) -> dict:
+    """The registry with each entry wrapped to remember the budget the report passes it, and its result."""
+    def wrap(name, make):
+        def made(con, study=None, budget=None):
+            result = make(con, study, budget)
+            calls[kind, name] = (budget, result)
+            return result
+        return made
+    return {name: wrap(name, make) for name, make in registry.items()}
+
+
+@pytest.mark.parametrize("budget", [None, 65536])
+def test_every_section_shows_the_same_budget_fig_4_beside_table_ix(two_budget_store, monkeypatch, budget):
+    calls: dict = {}
+    monkeypatch.setattr(report_module, "TABLES", recording(TABLES, calls, "table"))
+    monkeypatch.setattr(report_module, "FIGURES", recording(report_module.FIGURES, calls, "figure"))
+    report = build_report(Store(str(two_budget_store)), budget=budget)
+    shown = budget or 131072  # the largest unless asked
+    assert (report.study, report.budget) == ("synthetic", shown) and not report.errors
+    assert {budget for budget, _ in calls.values()} == {shown}
+    assert {("figure", "4"), ("table", "IX"), ("figure", "5"), ("table", "XI"), ("figure", "8"),
+            ("table", "XII")} <= set(calls)
+    # Fig. 4 and Table IX show the same checkpoints: each Table IX cell is the heatmap's cell of that method and
+    # family (both: the mean over seeds of the per-seed family success).
+    heatmap = calls["figure", "4"][1]
+    assert heatmap.budget == shown and heatmap.data["PushCube-v1"]["budget"] == shown
+    panel = heatmap.data["PushCube-v1"]
+    table = calls["table", "IX"][1]
+    assert table.title.endswith(f"(synthetic, {shown:,} steps)") and "Budget" not in table.columns
+    label_to_family = {label: family for family, label in FAMILY_LABELS.items()}
+    for row in table.rows:
+        family = label_to_family[row[1]]
+        for method, value in zip(("pg", "l1", "energy"), row[2:]):
+            expected = panel["success"][panel["methods"].index(method), panel["families"].index(family)]
+            assert float(value) == pytest.approx(expected, abs=0.05 + 1e-9)
+    # The page says it: the header, the title, every figure's caption.
+    other = 65536 if shown == 131072 else 131072
+    assert (f"<td>Budget</td><td>{shown:,} env steps, every table and figure; the study also has {other:,} "
+            "(pgsim report --budget B)</td>") in report.html
+    assert f"<h1>Evidence bundle of study &#x27;synthetic&#x27; at {shown:,} steps</h1>" in report.html
+    captions = re.findall(r"<figcaption>([^<]*)</figcaption>", report.html)
+    assert len(captions) == len(report.figures) >= 5
+    assert all(caption.endswith(f"(study synthetic, {shown:,} env steps)") for caption in captions)
+
+
+def test_a_budget_or_study_the_store_lacks_is_one_line(two_budget_store, tmp_path):
+    with pytest.raises(UnknownBudget) as caught:
+        build_report(Store(str(two_budget_store)), budget=4096)
+    assert str(caught.value) == ("budget 4,096 steps: study 'synthetic' has no replay episodes there; it has "
+                                 "65,536 and 131,072 steps (pass one of them to --budget)")
+    root = tmp_path / "two studies"
+    pair = [m for m in SYNTHETIC_METHODS if m["name"] in ("vanilla", "pg")]
+    for study in ("alpha", "beta"):
+        write_synthetic_store(str(root), study=study, tasks=("PushCube-v1",), methods=pair, seeds=range(2),
+                              episodes=2, families=("nominal", "action_shift"), train_iterations=2)
+    with pytest.raises(UnknownStudy, match=r"several studies \(alpha, beta\): pass --study NAME$"):
+        build_report(Store(str(root)))
+    assert build_report(Store(str(root)), "beta").study == "beta"
