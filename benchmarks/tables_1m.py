@@ -24,7 +24,8 @@ import numpy as np
 from pgsim.store.synthetic import write_synthetic_store
 
 GOAL_S = 10.0
-PARAMETERS = {"seeds": 10, "budgets": [131072, 262144], "episodes": 84, "draw_seed": 0, "generator": 1}
+# generator 2: rows without study, with run_id; the study's study_cells and the format marker (a new cached store)
+PARAMETERS = {"seeds": 10, "budgets": [131072, 262144], "episodes": 84, "draw_seed": 0, "generator": 2}
 
 
 def synthetic_store() -> Path:

@@ -40,11 +40,13 @@ def stored_view_name(table: str) -> str:
     return f"_{table}_stored"
 
 
-def study_selection_sql(view: str, relation: str, columns: list[str], study: str | None) -> str:
+def study_selection_sql(view: str, relation: str, columns: list[str], study: str | None, *,
+                        filtered: bool = True) -> str:
     """A view with `columns` of `relation` (keyed by cell_id), its `study` column filled from study_cells.
 
-    With a study: only that study's cells, `study` a constant. With none: one row per (study, row) over every
-    study's cells; rows of a cell no study records keep `study` NULL.
+    With a study: only that study's cells, `study` a constant (`filtered=False`: the caller knows every row of
+    `relation` is the study's, so no semi-join). With none: one row per (study, row) over every study's cells;
+    rows of a cell no study records keep `study` NULL.
     """
     if study is None:
         select = ", ".join('c."study"' if name == "study" else f's."{name}"' for name in columns)
@@ -52,6 +54,8 @@ def study_selection_sql(view: str, relation: str, columns: list[str], study: str
                 '(SELECT DISTINCT "study", "cell_id" FROM study_cells) AS c ON s."cell_id" = c."cell_id"')
     literal = sql_string_literal(study)
     select = ", ".join(f'{literal} AS "study"' if name == "study" else f'"{name}"' for name in columns)
+    if not filtered:
+        return f"CREATE OR REPLACE VIEW {view} AS SELECT {select} FROM {relation}"
     return (f'CREATE OR REPLACE VIEW {view} AS SELECT {select} FROM {relation} WHERE "cell_id" IN '
             f'(SELECT "cell_id" FROM study_cells WHERE "study" = {literal})')
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import duckdb
 import pyarrow as pa
 import pyarrow.dataset as ds
+from pyarrow import fs as pafs
 
 from pgsim.schema.tables import LEDGER_COLUMNS, STORED_TABLES, TABLES, view_schema
 from pgsim.schema.views import (AGGREGATE_VIEWS, empty_view_sql, parquet_view_sql, relation_view_sql,
@@ -71,10 +72,16 @@ def connect(store: Store, ledger_rows: list[dict] | None = None, *, study: str |
     # Every statement over a view binds the Parquet dataset anew, and union_by_name reads each part's footer to do
     # it; the cache keeps the footers (checked against each file's modification time) for the connection.
     con.execute("SET parquet_metadata_cache = true")
-    con.execute(stored_view_sql(con, store, "study_cells", "study_cells"))
+    con.execute(stored_view_sql(con, store, "study_cells", "study_cells", store.table_parts("study_cells")))
+    selected = None if study is None else set(store.study_cells(study))
     for name in TABLES:
-        con.execute(stored_view_sql(con, store, name, stored_view_name(name)))
-        con.execute(study_selection_sql(name, stored_view_name(name), view_schema(name).names, study))
+        parts = store.table_parts(name)
+        con.execute(stored_view_sql(con, store, name, stored_view_name(name), parts))
+        # Each part is named by its cell's id (the commit protocol), so when every part is a cell of the study (a
+        # store of one study, or a study that covers the others) the rows need no join: a 1M-row scan is ~30% faster.
+        whole = selected is not None and all(part_cell_id(part.path) in selected for part in parts)
+        con.execute(study_selection_sql(name, stored_view_name(name), view_schema(name).names, study,
+                                        filtered=not whole))
     for sql in AGGREGATE_VIEWS.values() if aggregate_views else ():
         con.execute(sql)
     rows = [{key: row.get(key) for key in LEDGER_COLUMNS} for row in (ledger_rows or [])]
@@ -88,22 +95,29 @@ def connect(store: Store, ledger_rows: list[dict] | None = None, *, study: str |
     return con
 
 
-def stored_view_sql(con: duckdb.DuckDBPyConnection, store: Store, table: str, view: str) -> str:
-    """The view `view` over a stored table's parts as written: DuckDB's read_parquet over a local glob, or the
-    S3 parts' Arrow dataset registered as `_<table>_parts`; typed and empty when the table has no part yet."""
+def part_cell_id(path: str) -> str | None:
+    """`.../part-<cell_id>.parquet` -> cell_id (None for any other name)."""
+    name = path.rsplit("/", 1)[-1]
+    return name[len("part-"):-len(".parquet")] if name.startswith("part-") and name.endswith(".parquet") else None
+
+
+def stored_view_sql(con: duckdb.DuckDBPyConnection, store: Store, table: str, view: str,
+                    parts: list[pafs.FileInfo]) -> str:
+    """The view `view` over a stored table's parts as written (`parts`: Store.table_parts): DuckDB's read_parquet
+    over a local glob, or the S3 parts' Arrow dataset registered as `_<table>_parts`; typed and empty when the
+    table has no part yet."""
     schema = STORED_TABLES[table][0]
     if store.paths.is_local:
-        has_parts = bool(store.list_files(store.paths.join(table)))
-        return parquet_view_sql(view, store.paths.table_glob(table), schema) if has_parts else empty_view_sql(
+        return parquet_view_sql(view, store.paths.table_glob(table), schema) if parts else empty_view_sql(
             view, schema)
-    dataset = parts_dataset(store, table)
+    dataset = parts_dataset(store, table, parts)
     if dataset is None:
         return empty_view_sql(view, schema)
     con.register(f"_{table}_parts", dataset)
     return relation_view_sql(view, f"_{table}_parts", schema)
 
 
-def parts_dataset(store: Store, table: str) -> ds.Dataset | None:
+def parts_dataset(store: Store, table: str, parts: list[pafs.FileInfo] | None = None) -> ds.Dataset | None:
     """The committed parts of `table` as one Arrow dataset over the store's filesystem; None when it has none.
 
     Each part's partition values come from its hive folders (`task=T/family=F/...`, raw as the writer names them)
@@ -114,7 +128,7 @@ def parts_dataset(store: Store, table: str) -> ds.Dataset | None:
     folder = store.table_folder(table)
     file_format = ds.ParquetFileFormat()
     fragments = []
-    for part in store.table_parts(table):
+    for part in store.table_parts(table) if parts is None else parts:
         expression = partition_expression(part.path[len(folder) + 1:], schema, partition_keys)
         if expression is not None:
             fragments.append(file_format.make_fragment(part.path, store.fs, expression, file_size=part.size))

@@ -1,8 +1,10 @@
-"""Atomic writes through pyarrow.fs: Parquet parts, content-addressed artifacts, manifests, attempt records.
+"""Atomic writes through pyarrow.fs: Parquet parts, content-addressed artifacts, manifests, attempt records, and
+the studies: which cells each study has (study_cells parts) and the store's format marker.
 
 Every write goes to a temporary name beside its target and is then renamed, so a reader (DuckDB, a resuming
 driver) sees either the whole file or none of it. Part and manifest names derive from the cell id, so a retried
-cell replaces its own output instead of adding a second copy.
+cell replaces its own output instead of adding a second copy. No part names a study: a cell is shared by every
+study that expands to it, and `record_study` writes the selection the readers go by.
 """
 
 from __future__ import annotations

@@ -44,6 +44,8 @@ def test_study_selection_sql_exactly():
     assert study_selection_sql("v", "_v_stored", ["study", "cell_id", "x"], "it's") == (
         "CREATE OR REPLACE VIEW v AS SELECT 'it''s' AS \"study\", \"cell_id\", \"x\" FROM _v_stored WHERE \"cell_id\" IN "
         "(SELECT \"cell_id\" FROM study_cells WHERE \"study\" = 'it''s')")
+    assert study_selection_sql("v", "_v_stored", ["study", "x"], "s", filtered=False) == (
+        "CREATE OR REPLACE VIEW v AS SELECT 's' AS \"study\", \"x\" FROM _v_stored")
     assert study_selection_sql("v", "_v_stored", ["cell_id", "study", "x"], None) == (
         "CREATE OR REPLACE VIEW v AS SELECT s.\"cell_id\", c.\"study\", s.\"x\" FROM _v_stored AS s LEFT JOIN "
         "(SELECT DISTINCT \"study\", \"cell_id\" FROM study_cells) AS c ON s.\"cell_id\" = c.\"cell_id\"")

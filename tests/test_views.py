@@ -180,3 +180,23 @@ def test_views_show_the_selected_study_and_share_cells_between_studies(tmp_path)
     assert rows(every, "SELECT study, cell_id FROM cells ORDER BY ALL") == [
         {"study": "a", "cell_id": "a-only"}, {"study": "a", "cell_id": "shared"}, {"study": "b", "cell_id": "b-only"},
         {"study": "b", "cell_id": "shared"}, {"study": None, "cell_id": "stray"}]  # in no study: study NULL
+
+
+def view_sql(con, name: str) -> str:
+    ((sql,),) = con.execute("SELECT sql FROM duckdb_views() WHERE view_name = ?", [name]).fetchall()
+    return sql
+
+
+def test_a_study_that_holds_every_part_needs_no_join(tmp_path):
+    """Parts are named by their cell's id, so when every part's cell is the study's, the view reads the parts
+    with no semi-join; one stray part (a cell the study does not have) brings the join back, and its rows stay out."""
+    store = Store(str(tmp_path))
+    store.write_part("episodes", [episode(0, "nominal", "nominal", True)], "c-0-nominal")
+    store.add_study_cells("s", [Cell("c-0-nominal", "replay", {})])
+    con = connect(store, study="s")
+    assert "study_cells" not in view_sql(con, "episodes") and "study_cells" in view_sql(con, "cells")
+    assert rows(con, "SELECT study, cell_id FROM episodes") == [{"study": "s", "cell_id": "c-0-nominal"}]
+    store.write_part("episodes", [episode(1, "nominal", "nominal", False)], "c-1-nominal")
+    con = connect(store, study="s")
+    assert "study_cells" in view_sql(con, "episodes")
+    assert rows(con, "SELECT study, cell_id FROM episodes") == [{"study": "s", "cell_id": "c-0-nominal"}]
