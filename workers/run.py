@@ -14,6 +14,8 @@ import time
 import traceback
 from typing import Any
 
+from pgsim.arithmetic import in_effect as kernel_pins
+from pgsim.arithmetic import kernel_problem
 from pgsim.schema.cells import cell_id_of, previous_budgets, run_id_of, segment_identity
 from pgsim.schema.registry import task_info
 from pgsim.store.files import ArtifactError, Store
@@ -37,6 +39,10 @@ def worker_name() -> str:
 
 def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] | None = None) -> dict[str, Any]:
     """Run one cell. `inputs` maps each dependency's cell id to its manifest (a replay's checkpoint digests)."""
+    problem = kernel_problem()
+    if problem is not None and payload["kind"] != "noop":
+        raise CellError(f"cell {payload['cell_id']} not run on {worker_name()}: {problem}; its results would "
+                        "not be the bits its id stands for (see README, Determinism)")
     store = Store(store_root)
     started_at = time.time()
     store.record_attempt(payload["cell_id"], {"worker": worker_name(), "pid": os.getpid(), "started_at": started_at})
@@ -51,7 +57,7 @@ def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] |
         raise ValueError(f"cell {payload['cell_id']}: unknown kind {kind!r}")
     finished_at = time.time()
     manifest = {"cell_id": payload["cell_id"], "kind": kind, "worker": worker_name(), "started_at": started_at,
-                "finished_at": finished_at, **outputs}
+                "finished_at": finished_at, "kernels": kernel_pins(), **outputs}
     if kind != "noop":
         store.write_manifest(payload["cell_id"], manifest)
     return manifest

@@ -1,0 +1,97 @@
+"""Pinned CPU kernels, so a cell id gives the same bits on every x86-64 machine with AVX2 and FMA.
+
+numpy's matrix product (OpenBLAS) and torch's (MKL, with its tanh/exp and the QR of the orthogonal init) pick a
+kernel by the CPU they find: an AVX-512 Intel, an AVX2-only Intel and an AMD machine round differently in the last
+bit, and PPO turns a last-bit difference into a different policy within a few iterations (the ManiSkill issue's
+PushCube numbers of one cell id on two machines: see README, "Determinism"). These variables choose one kernel for
+all of them. They must be set before numpy and torch load their libraries: `import pgsim` (which every entry point
+does first) sets them, and every Ray worker gets them through the job's runtime_env. A variable the user has set
+already is left as it is.
+
+Measured on this machine: ~1-3% slower cells. Not pinned: PhysX's own arithmetic, and machines without AVX2/FMA
+(where Haswell kernels would not run) or other architectures, whose bits differ from these.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+
+PINS = {
+    "OPENBLAS_CORETYPE": "Haswell",  # numpy's OpenBLAS: the AVX2+FMA sgemm kernel, whatever the core
+    "MKL_CBWR": "COMPATIBLE",  # torch's MKL: conditional numerical reproducibility across CPU vendors and levels
+    "ATEN_CPU_CAPABILITY": "avx2",  # torch's vectorised elementwise kernels
+}
+
+
+def _cpu_has_avx2_fma() -> bool:
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return {"avx2", "fma"} <= flags
+    except OSError:
+        pass
+    return False
+
+
+def applicable_pins() -> dict[str, str]:
+    """The pins this machine can take (none off x86-64, or without AVX2 and FMA)."""
+    if platform.machine().lower() not in ("x86_64", "amd64") or not _cpu_has_avx2_fma():
+        return {}
+    return dict(PINS)
+
+
+def pin_kernels() -> dict[str, str]:
+    """Set the pins in this process's environment (a value already set wins); returns what is in effect."""
+    for key, value in applicable_pins().items():
+        os.environ.setdefault(key, value)
+    return in_effect()
+
+
+def in_effect() -> dict[str, str | None]:
+    """The pin variables as this process sees them (recorded in every manifest)."""
+    return {key: os.environ.get(key) for key in PINS}
+
+
+def openblas_core() -> str | None:
+    """The core type numpy's OpenBLAS runs kernels for (None when it cannot be asked)."""
+    import ctypes
+    import glob
+
+    import numpy
+
+    for library in glob.glob(os.path.join(os.path.dirname(numpy.__file__), os.pardir, "numpy.libs", "*openblas*")):
+        try:
+            handle = ctypes.CDLL(library)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename64_",
+                     "openblas_get_corename"):
+            if hasattr(handle, name):
+                function = getattr(handle, name)
+                function.restype = ctypes.c_char_p
+                return function().decode()
+    return None
+
+
+def kernel_problem() -> str | None:
+    """Why this process does not compute with the pinned kernels, or None when it does (or cannot be pinned)."""
+    pins = applicable_pins()
+    if not pins:
+        return None
+    changed = [f"{key}={os.environ.get(key)}" for key, value in pins.items() if os.environ.get(key) != value]
+    if changed:
+        return f"the environment sets {', '.join(changed)} over pgsim's kernel pins"
+    core = openblas_core()
+    if core is not None and core.lower() != pins["OPENBLAS_CORETYPE"].lower():
+        return (f"numpy's OpenBLAS runs {core} kernels: numpy was loaded before pgsim set OPENBLAS_CORETYPE "
+                "(import pgsim before numpy, or set the variables in the environment)")
+    import torch
+
+    capability = torch.backends.cpu.get_cpu_capability()
+    if capability.lower() != pins["ATEN_CPU_CAPABILITY"]:
+        return (f"torch runs {capability} kernels: torch was loaded before pgsim set ATEN_CPU_CAPABILITY "
+                "(import pgsim before torch, or set the variables in the environment)")
+    return None
