@@ -6,11 +6,12 @@ STAMP := $(VENV)/.installed
 STORE ?= runs/toy
 
 # The tests that need no simulator (ManiSkill), Ray cluster, database or object-store server, or browser: spec,
-# cells, statistics, views and tables on synthetic stores, the store, planning, the toy's PPO in-process,
-# packaging and the docker files (~75 s on 2 idle cores). test_verdict and test_figures need none either but
-# would take it past 2 minutes (~20 s and ~26 s more); `make test` runs them with everything else.
+# cells, statistics, views on synthetic stores, the store, planning, the toy's PPO in-process,
+# packaging and the docker files: ~45 s on 2 idle cores, ~90 s while other work loads them. test_tables,
+# test_verdict and test_figures need none of those either but add ~30 s, ~20 s and ~26 s (idle), which on a loaded
+# machine takes it past 2 minutes; `make test` runs them with everything else.
 CHECK_TESTS := tests/test_spec.py tests/test_stats.py tests/test_views.py tests/test_store.py tests/test_plan.py \
-	tests/test_workers.py tests/test_packaging.py tests/test_docker.py tests/test_tables.py
+	tests/test_workers.py tests/test_packaging.py tests/test_docker.py
 
 .PHONY: install demo check lint test bench clean
 
