@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-import pyarrow.dataset as ds
+import pyarrow.parquet as pq
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -144,13 +144,19 @@ def measured_medians(store: Store, table: str, column: str) -> dict[str, Measure
     measured = {}
     for task, parts in parts_by_task.items():
         sample = evenly_spaced(parts, MAX_PARTS_PER_TASK)
-        dataset = ds.dataset(sample, filesystem=store.fs, format="parquet", partitioning=None)
-        # on the calling thread: no pyarrow I/O pool (see tests/conftest.py read_part on pool threads)
-        values = [value for value in dataset.to_table(columns=[column], use_threads=False).column(column).to_pylist()
+        values = [value for path in sample for value in read_column(store, path, column)
                   if value is not None and value > 0]
         if values:
             measured[task] = Measured(median(values), len(values), len(sample), len(parts))
     return measured
+
+
+def read_column(store: Store, path: str, column: str) -> list:
+    """One column of one part (a path as the filesystem wants it), read on the calling thread with no I/O pool
+    (see tests/conftest.py read_part) and without pyarrow.dataset, whose import pulls in pandas (~0.5 s on every
+    `pgsim` command, since cli.py imports this module to register `plan`)."""
+    with store.fs.open_input_file(path) as source:
+        return pq.ParquetFile(source).read(columns=[column], use_threads=False).column(column).to_pylist()
 
 
 def evenly_spaced(items: list[str], count: int) -> list[str]:
