@@ -144,7 +144,7 @@ def test_s3_views_match_the_rows_and_ignore_temporaries(s3):
                      "c2")
     store.write_part("episodes", [episode_row(episode=i, seed=5) for i in range(2)], "c1")  # a rerun replaces
     client = server.client()  # a finished upload that was never moved, and a stray file: neither is a part
-    folder = f"my store's \"x\"/episodes/task=PointMass1D-v0/family=nominal"
+    folder = "my store's \"x\"/episodes/task=PointMass1D-v0/family=nominal"
     client.put_object(Bucket=bucket, Key=f"{folder}/part-c3.parquet.tmp-0123", Body=b"not parquet")
     client.put_object(Bucket=bucket, Key=f"{folder}/notes.txt", Body=b"hello")
     in_study(store, "other", ["c2"])  # a second study with one of the cells

@@ -42,8 +42,8 @@ def test_view_sql_builders_quote_paths_exactly():
 
 def test_study_selection_sql_exactly():
     assert study_selection_sql("v", "_v_stored", ["study", "cell_id", "x"], "it's") == (
-        "CREATE OR REPLACE VIEW v AS SELECT 'it''s' AS \"study\", \"cell_id\", \"x\" FROM _v_stored WHERE \"cell_id\" IN "
-        "(SELECT \"cell_id\" FROM study_cells WHERE \"study\" = 'it''s')")
+        "CREATE OR REPLACE VIEW v AS SELECT 'it''s' AS \"study\", \"cell_id\", \"x\" FROM _v_stored "
+        "WHERE \"cell_id\" IN (SELECT \"cell_id\" FROM study_cells WHERE \"study\" = 'it''s')")
     assert study_selection_sql("v", "_v_stored", ["study", "x"], "s", filtered=False) == (
         "CREATE OR REPLACE VIEW v AS SELECT 's' AS \"study\", \"x\" FROM _v_stored")
     assert study_selection_sql("v", "_v_stored", ["cell_id", "study", "x"], None) == (
