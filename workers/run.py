@@ -67,7 +67,7 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
     """One segment of a run: resume from the last good state before it, train to `budget`, commit the checkpoint
     and the resume state there."""
     from pgsim.schema.spec import PPOConfig, ResolvedMethod
-    from pgsim.workers.train import ResumeState, train_segment
+    from pgsim.workers.train import ResumeState
 
     identity, cell_id = payload["identity"], payload["cell_id"]
     ppo = PPOConfig.model_validate(identity["ppo"])
