@@ -54,7 +54,8 @@ def test_the_paper_studies_train_each_run_once():
     assert result.distinct.train_steps == distinct == 35_389_440  # 105 runs to 262k, 60 (sweep, DR) to 131k
     assert result.steps_ratio == pytest.approx(distinct / summed) and result.steps_ratio <= 0.65  # 0.571
     assert result.distinct.total == len({c.cell_id for s in specs for c in expand_cells(s)})
-    assert result.cells_ratio <= 0.65  # 2,985 / 4,620 = 0.646 at 32,768-step checkpoints
+    # cells are shared too, but the goal is on env steps: the cell ratio moves with checkpoint_every and the families
+    assert result.cells_ratio < 1  # 2,985 / 4,620 = 0.646 at 32,768-step checkpoints
     # with nothing committed everything is still to train, and the new cells in order add up to the distinct ones
     assert result.distinct.steps_to_train == distinct and result.distinct.committed == 0
     assert sum(study.new for study in result.studies) == result.distinct.total
