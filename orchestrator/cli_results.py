@@ -59,17 +59,33 @@ def print_arrow(result, output_format: str) -> None:
         console.print(table)
 
 
-def build_each(registry: dict, wanted: list[str], con, study: str | None) -> tuple[list[tuple[str, Any]], list[str]]:
+def build_each(registry: dict, wanted: list[str], con, study: str | None,
+               budget: int | None = None) -> tuple[list[tuple[str, Any]], list[str]]:
     """Each wanted table or figure that the store has the inputs for, and the missing-evidence messages of the rest."""
     from pgsim.analysis.tables import MissingEvidence
 
     built, missing = [], []
     for name in wanted:
         try:
-            built.append((name, registry[name](con, study)))
+            built.append((name, registry[name](con, study, budget)))
         except MissingEvidence as exc:
             missing.append(str(exc))
     return built, missing
+
+
+def checked_budget(con, study: str | None, budget: int | None) -> int | None:
+    """`--budget` as given, when the study has it; one line and exit 2 when it does not."""
+    from pgsim.analysis.tables import UnknownBudget, check_budget
+
+    if budget is None:
+        return None
+    try:
+        return check_budget(con, study, budget)
+    except UnknownBudget as exc:
+        fail(str(exc))
+
+
+BUDGET_HELP = "Training budget (env steps) to show; default: every budget for tables, the study's largest otherwise."
 
 
 def report_missing(missing: list[str], produced: int) -> None:
@@ -86,6 +102,7 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
            study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
            only: Optional[str] = typer.Option(None, "--only", help="Comma-separated table numbers, e.g. VII,X."),
            output_format: str = typer.Option("md", "--format", help="md, csv or tex (a booktabs tabular)."),
+           budget: Optional[int] = typer.Option(None, "--budget", help=BUDGET_HELP),
            out: Optional[Path] = typer.Option(None, "--out", help="Write one file per table here (table-VII.md, "
                                               "...) and print the paths, instead of printing the tables.")):
     """Print the paper's tables that the store has the rows for; a table whose inputs are missing says so."""
@@ -103,7 +120,7 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
     selected = select_study(the_store, study)
     # the tables materialize the aggregates once themselves
     con = store_views(the_store, study=selected, aggregate_views=False)
-    built, missing = build_each(TABLES, wanted, con, selected)
+    built, missing = build_each(TABLES, wanted, con, selected, checked_budget(con, selected, budget))
     for name, table in built:
         text = table.render(output_format)
         if out is None:
@@ -124,17 +141,19 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
 def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
            out: Path = typer.Option(Path("report.html"), "--out", help="HTML file to write."),
            study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
+           budget: Optional[int] = typer.Option(None, "--budget", help=BUDGET_HELP),
            ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP)):
     """Write the evidence bundle (paper Table IV) as one self-contained HTML file: tables, figures, missing evidence."""
     from pgsim.analysis.report import UnknownStudy, write_report
+    from pgsim.analysis.tables import UnknownBudget
 
     if out.exists() and out.is_dir():
         fail(f"--out {str(out)!r} is a directory; give the HTML file to write, e.g. --out {out / 'report.html'}")
     the_store = open_store(store, must_exist=True)
     selected = select_study(the_store, study)
     try:
-        path, bundle = write_report(the_store, out, selected, existing_ledger_rows(the_store, ledger))
-    except UnknownStudy as exc:
+        path, bundle = write_report(the_store, out, selected, existing_ledger_rows(the_store, ledger), budget=budget)
+    except (UnknownStudy, UnknownBudget) as exc:
         fail(str(exc))
     except (StoreError, OSError) as exc:  # the store went away mid-read (S3 errors carry no secrets)
         fail(f"store {the_store.paths.root}: {str(exc).splitlines()[0]}")
@@ -151,7 +170,8 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
 def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
             out: Path = typer.Option(..., "--out", help="Folder for the PNG and SVG files (created if missing)."),
             study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
-            only: Optional[str] = typer.Option(None, "--only", help="Comma-separated figures, e.g. 3,4,learning.")):
+            only: Optional[str] = typer.Option(None, "--only", help="Comma-separated figures, e.g. 3,4,learning."),
+            budget: Optional[int] = typer.Option(None, "--budget", help=BUDGET_HELP)):
     """Write the paper's figures that the store has the rows for, as PNG and SVG; a figure whose inputs are
     missing says so."""
     from pgsim.analysis.figures import FIGURES
@@ -164,7 +184,8 @@ def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
         fail(f"--out {str(out)!r} is a file; give a folder for the figures")
     the_store = open_store(store, must_exist=True)
     selected = select_study(the_store, study)
-    built, missing = build_each(FIGURES, wanted, store_views(the_store, study=selected), selected)
+    con = store_views(the_store, study=selected)
+    built, missing = build_each(FIGURES, wanted, con, selected, checked_budget(con, selected, budget))
     for _, result in built:
         for path in result.save(out):
             console.print(str(path), highlight=False, markup=False)

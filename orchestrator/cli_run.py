@@ -190,6 +190,16 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
             console.print(f"[red]failed[/red] {row['kind']} {row['cell_id']} (attempts {row['attempts']}, "
                           f"worker {row['worker']}):", highlight=False)
             console.print("    " + (row["error"] or "").strip().replace("\n", "\n    "), highlight=False, markup=False)
+    done = [row["cell_id"] for row in rows if row["status"] == "done" and row["kind"] == "train"]
+    try:
+        noted = {cell_id: manifest["notes"] for cell_id, manifest in the_ledger.manifests(done).items()
+                 if manifest.get("notes")}
+    except LedgerError as exc:
+        fail(str(exc))
+    for cell_id, notes in sorted(noted.items()):  # e.g. a resume state that was corrupt and what was retrained
+        console.print(f"[yellow]note[/yellow] train {cell_id}:", highlight=False)
+        for note in notes:
+            console.print(f"    {note}", highlight=False, markup=False)
 
 
 @app.command()

@@ -115,3 +115,15 @@ def test_studies_share_a_store_and_its_cells_and_readers_pick_one(tmp_path):
     resumed = pgsim("resume", "--store", store, "--study", "small", "--executor", "inprocess", "--no-progress",
                     check_rc=0)
     assert "small: 3 cells — 3 already done" in resumed.stdout
+    # one budget of a study with several: tables, figures and report show that one; another is one line, exit 2
+    at_512 = pgsim("tables", "--store", store, "--study", "wider", "--only", "VII", "--format", "csv", "--budget",
+                   512, check_rc=0).stdout
+    budgets = {line.split(",")[2] for line in at_512.strip().splitlines()[1:]}
+    assert budgets == {"512"}, at_512
+    for command in (["tables"], ["figures", "--out", tmp_path / "figs"], ["report", "--out", tmp_path / "r.html"]):
+        out = pgsim(*command, "--store", store, "--study", "wider", "--budget", 700, check_rc=2)
+        assert out.stderr.strip() == ("error: budget 700 steps: study 'wider' has no replay episodes there; it has "
+                                      "512 and 1,024 steps (pass one of them to --budget)")
+    figures = pgsim("figures", "--out", tmp_path / "figs", "--only", "learning", "--store", store, "--study",
+                    "wider", "--budget", 512, check_rc=0)
+    assert "learning_curves.png" in figures.stdout

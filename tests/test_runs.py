@@ -125,3 +125,6 @@ def test_corrupt_or_missing_resume_state_retrains_from_the_last_good_one(tmp_pat
     assert f"train cell {train[1].cell_id} (step 1024) not used" in text and "missing" in text
     assert f"recomputed step 1536 and restored the resume state of train cell {train[2].cell_id}" in text
     assert hashlib.sha256(third_path.read_bytes()).hexdigest() == third
+    status = pgsim("status", "--store", str(store), "--study", "longer")
+    assert status.returncode == 0 and f"note train {train[3].cell_id}:" in status.stdout, status.stdout
+    assert f"recomputed step 1536 and restored the resume state of train cell {train[2].cell_id}" in status.stdout

@@ -41,7 +41,7 @@ def test_a_cell_that_raises_is_failed_with_traceback_and_the_rest_finish(ray_clu
 
 
 def test_failed_train_cell_blocks_only_its_replays(tmp_path):
-    spec = load_spec(write_spec(tmp_path, seeds="[0]", budgets="[256]"))
+    spec = load_spec(write_spec(tmp_path, seeds="[0]", budgets="[512]"))
     cells = expand_cells(spec)
     plan = Plan.build(cells, done=set())
     trains = [c for c in cells if c.kind == "train"]
@@ -54,7 +54,8 @@ def test_failed_train_cell_blocks_only_its_replays(tmp_path):
 
 def test_killed_worker_is_retried_and_the_cell_finishes_once(ray_cluster, tmp_path):
     spec_path = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[16384]")
-    train = [c for c in expand_cells(load_spec(spec_path)) if c.kind == "train"]
+    spec_path.write_text(spec_path.read_text().replace("checkpoint_every: 512", "checkpoint_every: 16384"))
+    train = [c for c in expand_cells(load_spec(spec_path)) if c.kind == "train"]  # one segment of 16384 steps
     store_root = tmp_path / "store"
     store, ledger = Store(str(store_root)), ledger_for(store_root)
     thread = threading.Thread(target=run_cells, args=(train, store, ledger, RayExecutor(store.paths.root),
@@ -81,7 +82,7 @@ def test_killed_worker_is_retried_and_the_cell_finishes_once(ray_cluster, tmp_pa
 
 
 def test_other_ledger_url_and_inprocess_executor_agree_with_ray(ray_cluster, tmp_path):
-    spec = load_spec(write_spec(tmp_path, methods="[dr]", seeds="[1]", budgets="[256]"))
+    spec = load_spec(write_spec(tmp_path, methods="[dr]", seeds="[1]", budgets="[512]"))
     cells = expand_cells(spec)
     elsewhere = Ledger(f"sqlite:///{tmp_path}/elsewhere.sqlite")
     ray_root, local_root = tmp_path / "ray", tmp_path / "local"
