@@ -15,8 +15,6 @@ ONEDNN_MAX_CPU_ISA, and thread counts (it runs torch with 1 thread, as pgsim's t
 """
 from __future__ import annotations
 
-import ctypes
-import glob
 import hashlib
 import os
 import sys
@@ -27,21 +25,6 @@ def _h(*arrays) -> str:
     for array in arrays:
         digest.update(array.tobytes())
     return digest.hexdigest()[:12]
-
-
-def _openblas_core(np) -> str:
-    for lib in glob.glob(os.path.join(os.path.dirname(np.__file__), "..", "numpy.libs", "*openblas*")):
-        try:
-            handle = ctypes.CDLL(lib)
-        except OSError:
-            continue
-        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename64_",
-                     "openblas_get_corename"):
-            if hasattr(handle, name):
-                function = getattr(handle, name)
-                function.restype = ctypes.c_char_p
-                return function().decode()
-    return "?"
 
 
 def measure() -> dict[str, str]:
@@ -119,18 +102,24 @@ def main() -> None:
         simd = ",".join(k for k in ("X86_V2", "X86_V3", "X86_V4", "AVX512_ICL", "AVX512_SPR") if features.get(k))
     except ImportError:
         pass
-    print(f"numpy {np.__version__} simd[{simd}] openblas-core {_openblas_core(np)} | torch {torch.__version__} "
+    from pgsim.arithmetic import openblas_core  # after numpy loaded: in --raw mode its pins change nothing
+
+    print(f"numpy {np.__version__} simd[{simd}] openblas-core {openblas_core()} | torch {torch.__version__} "
           f"capability {torch.backends.cpu.get_cpu_capability()} mkl {torch.backends.mkl.is_available()}")
-    for key in ("NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE", "ATEN_CPU_CAPABILITY", "MKL_CBWR",
-                "MKL_ENABLE_INSTRUCTIONS", "ONEDNN_MAX_CPU_ISA"):
-        if os.environ.get(key):
-            print(f"  {key}={os.environ[key]}")
+    for key, value in KERNEL_ENV.items():
+        if value:
+            print(f"  {key}={value}")
     for key, value in lines.items():
         print(f"{key:20s} {value}")
     print(f"{'TOTAL':20s} {total}")
 
 
+KERNEL_ENV = {key: os.environ.get(key) for key in ("NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE",
+                                                  "ATEN_CPU_CAPABILITY", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS",
+                                                  "ONEDNN_MAX_CPU_ISA")}
+
 if __name__ == "__main__":
     if "--raw" not in sys.argv:
         import pgsim  # noqa: F401 - sets the kernel pins before numpy and torch load
+        KERNEL_ENV.update({key: os.environ.get(key) for key in KERNEL_ENV})
     main()
