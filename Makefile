@@ -59,6 +59,8 @@ bench: install
 	$(BIN)/python benchmarks/noop_cells_cluster.py
 	$(BIN)/python benchmarks/toy_s3_postgres.py
 	$(BIN)/python benchmarks/tables_s3.py
+	$(BIN)/python benchmarks/extend_run.py
+	$(BIN)/python benchmarks/kernel_pins.py
 
 clean:
 	rm -rf $(VENV) runs build dist *.egg-info
