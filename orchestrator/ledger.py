@@ -150,16 +150,21 @@ class Ledger:
 
     def _create_tables(self) -> None:
         """Create missing tables; drivers starting at once on a new database must not race to create them."""
-        for attempt in range(3):
+        attempts = 10
+        for attempt in range(attempts):
             try:
                 with self.engine.begin() as connection:
                     if self.engine.dialect.name == "postgresql":  # held until commit; other drivers wait here
                         connection.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": SCHEMA_LOCK_KEY})
                     Base.metadata.create_all(connection)
                 return
-            except DBAPIError as exc:  # SQLite has no such lock: the loser of the race finds the tables made
-                if "already exists" not in str(exc.orig) or attempt == 2:
+            except DBAPIError as exc:
+                # SQLite has no such lock: the loser of the race finds the tables made, or (its read of the schema
+                # upgrading to a write while the winner writes) is told "locked" at once, without the busy timeout
+                message = str(exc.orig)
+                if not ("already exists" in message or "database is locked" in message) or attempt == attempts - 1:
                     raise
+                time.sleep(0.05 * (attempt + 1))
 
     # -- plumbing --------------------------------------------------------------------------------------------
     def _scrub(self, message: Any) -> str:

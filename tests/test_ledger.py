@@ -334,3 +334,25 @@ def test_a_driver_that_stops_early_releases_its_claims_at_once(ledger_url, tmp_p
     started = time.monotonic()  # another driver need not wait out the 600 s lease
     assert run_cells(cells, Store(str(tmp_path)), ledger, InProcessExecutor(str(tmp_path)), RESOURCES).done == 3
     assert time.monotonic() - started < 30
+
+
+def test_drivers_opening_a_new_sqlite_ledger_at_once_all_open_it(tmp_path):
+    """Three drivers creating one new ledger file at the same instant: none is told 'database is locked' (SQLite
+    refuses a schema read upgrading to a write at once, without the busy timeout; 2 races in 40 failed before)."""
+    for trial in range(20):
+        url = sqlite_url(tmp_path / f"race-{trial}" / "ledger.sqlite")
+        barrier, failures = threading.Barrier(3), []
+
+        def open_it() -> None:
+            barrier.wait()
+            try:
+                Ledger(url)
+            except LedgerError as exc:
+                failures.append(str(exc))
+
+        threads = [threading.Thread(target=open_it) for _ in range(3)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=60)
+        assert not failures, failures[0]
