@@ -24,7 +24,6 @@ import socket
 from dataclasses import dataclass
 from typing import Any, Hashable, Protocol
 
-from pgsim.arithmetic import in_effect
 from pgsim.workers.run import describe_failure, run_cell
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -156,9 +155,10 @@ def connect_ray(address: str) -> None:
     if address != "auto":
         check_reachable(address)
     try:
-        # The cluster's nodes were started without pgsim: its workers get the kernel pins from this job's runtime_env.
-        ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False,
-                 runtime_env={"env_vars": {key: value for key, value in in_effect().items() if value is not None}})
+        # No runtime_env for the kernel pins (pgsim/arithmetic.py): a fresh Ray worker has not loaded numpy or torch
+        # when it unpickles its first cell, which imports pgsim and so sets them first; a worker that cannot be
+        # pinned refuses the cell in one line (run_cell). A runtime_env would cost Ray Client a per-job server.
+        ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         first = _ANSI.sub("", str(exc)).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ExecutorError(f"--address {address}: cannot join the Ray cluster ({first})") from None
