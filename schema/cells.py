@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -146,15 +145,6 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
                             "variants": variants, "episodes": spec.replay.episodes,
                             "version": WORKER_SEMANTICS_VERSION, **replay_extras}, (train_id,), identity))
     return train_cells + replay_cells
-
-
-def distinct_cells(cell_lists: Iterable[list[Cell]]) -> list[Cell]:
-    """The union of several studies' cells, each id once, in first-seen order (train segments stay in order)."""
-    seen: dict[str, Cell] = {}
-    for cells in cell_lists:
-        for cell in cells:
-            seen.setdefault(cell.cell_id, cell)
-    return list(seen.values())
 
 
 def noop_cell(index: int, *, sleep_s: float = 0.0, fail: bool = False, study: str = "noop") -> Cell:

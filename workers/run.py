@@ -77,7 +77,7 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
     resume, notes = _resume_point(store, identity, cell_id, inputs)
     step = 0 if resume is None else resume.step
     while step < start:  # a lost or corrupt resume state: recompute the segments since the last good one
-        output = _train_once(identity, ppo, method, segment_identity(identity, step + ppo.checkpoint_every), resume,
+        output = _train_once(segment_identity(identity, step + ppo.checkpoint_every), ppo, method, resume,
                              lambda row: None)
         resume = ResumeState.from_bytes(output.resume)
         step = resume.step
@@ -89,7 +89,7 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
         log_rows.append({"cell_id": cell_id, "run_id": run_id, "task": identity["task"],
                          "method": method.name, "seed": identity["seed"], **row})
 
-    output = _train_once(identity, ppo, method, identity, resume, on_iteration)
+    output = _train_once(identity, ppo, method, resume, on_iteration)
     part = store.write_part("train_log", log_rows, cell_id)
     checkpoint, resume_digest = store.put_artifact(output.checkpoint), store.put_artifact(output.resume)
     manifest = {"checkpoints": {str(identity["budget"]): checkpoint}, "resume": resume_digest, "run_id": run_id,
@@ -99,15 +99,15 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
     return manifest
 
 
-def _train_once(run_identity: dict[str, Any], ppo, method, identity: dict[str, Any], resume, on_iteration):
-    """Train the segment of `run_identity`'s run that ends at identity["budget"], in a fresh env."""
+def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration):
+    """Train the segment whose train identity is `segment` (ending at its budget), in a fresh env."""
     from pgsim.workers.envs import make_env
-    from pgsim.workers.train import segment_index, segment_seed, train_segment
+    from pgsim.workers.train import env_base_seed, train_segment
 
-    start = identity["budget"] - ppo.checkpoint_every
-    base_seed = segment_seed(run_identity["seed"], segment_index(start, ppo), "env")
-    env = make_env(run_identity["task"], run_identity["env"], num_envs=ppo.num_envs, base_seed=base_seed)
-    return train_segment(env, ppo, method, run_identity["seed"], start, resume, on_iteration)
+    start = segment["budget"] - ppo.checkpoint_every
+    env = make_env(segment["task"], segment["env"], num_envs=ppo.num_envs,
+                   base_seed=env_base_seed(segment["seed"], start, ppo))
+    return train_segment(env, ppo, method, segment["seed"], start, resume, on_iteration)
 
 
 def _resume_point(store: Store, identity: dict[str, Any], cell_id: str, inputs: dict[str, dict]):

@@ -178,6 +178,11 @@ def segment_seed(seed: int, segment: int, stream: str) -> int:
     return seed if segment == 0 else episode_seed(seed, stream, segment)
 
 
+def env_base_seed(seed: int, start_step: int, ppo: PPOConfig) -> int:
+    """The base seed of the fresh envs of the segment that starts at `start_step`."""
+    return segment_seed(seed, segment_index(start_step, ppo), "env")
+
+
 @dataclass
 class SegmentOutput:
     checkpoint: bytes  # the policy weights, for replay (load_checkpoint)
@@ -187,7 +192,8 @@ class SegmentOutput:
 def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_step: int,
                   resume: ResumeState | None, on_iteration: Callable[[dict[str, Any]], None]) -> SegmentOutput:
     """Train one segment of a run: from `start_step` (where `resume` left it; None at step 0) for
-    `ppo.checkpoint_every` env steps. `env` must be fresh, built with base seed `segment_seed(seed, k, "env")`."""
+    `ppo.checkpoint_every` env steps. `env` must be fresh, built with base seed
+    `env_base_seed(seed, start_step, ppo)`."""
     # -- setup ----------------------------------------------------------------------------------------------
     segment = segment_index(start_step, ppo)
     if (resume is None) != (start_step == 0) or (resume is not None and resume.step != start_step):
@@ -333,7 +339,7 @@ def train_run(build_env: Callable[[int], Any], ppo: PPOConfig | dict[str, Any], 
     method = method if isinstance(method, ResolvedMethod) else ResolvedMethod.model_validate(method)
     resume = None
     for start in range(0, max(budgets), ppo.checkpoint_every):
-        env = build_env(segment_seed(seed, segment_index(start, ppo), "env"))
+        env = build_env(env_base_seed(seed, start, ppo))
         try:
             output = train_segment(env, ppo, method, seed, start, resume, on_iteration)
         finally:
