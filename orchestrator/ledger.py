@@ -8,7 +8,6 @@ cells. Every database error reaches the user as one `LedgerError` line naming th
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import json
 import threading
@@ -29,6 +28,7 @@ from pgsim.schema.cells import Cell, expand_cells
 from pgsim.schema.ledger_models import Base, CellRecord, ClaimRecord, StudyRecord
 from pgsim.schema.spec import SpecError, parse_spec_text
 from pgsim.schema.tables import LEDGER_COLUMNS
+from pgsim.store.files import cell_ids_digest
 
 CHUNK = 500  # ids per IN (...) clause: well under SQLite's variable limit
 CONNECT_TIMEOUT_S = 5  # a server that is down or unreachable is reported in seconds, not after TCP's minutes
@@ -96,8 +96,7 @@ class Claimed:
 def study_digest(spec_text: str, source: str) -> str:
     """What makes two specs the same study: the ids of their cells (comments, key order and resources do not
     count; anything that changes results does)."""
-    ids = sorted(cell.cell_id for cell in expand_cells(parse_spec_text(spec_text, source)))
-    return hashlib.sha256("\n".join(ids).encode()).hexdigest()
+    return cell_ids_digest(cell.cell_id for cell in expand_cells(parse_spec_text(spec_text, source)))
 
 
 def _resolve_url(url: str | URL) -> URL:
