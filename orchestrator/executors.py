@@ -21,6 +21,7 @@ import logging
 import os
 import re
 import socket
+import time
 from dataclasses import dataclass
 from typing import Any, Hashable, Protocol
 
@@ -28,6 +29,8 @@ from pgsim.workers.run import describe_failure, run_cell
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 CONNECT_TIMEOUT_S = 5.0
+CLIENT_INIT_ATTEMPTS = 3  # Ray Client per-client server starts (connect_ray)
+CLIENT_RETRY_PAUSE_S = 2.0
 # Ray picks the node's IP from the route to the outside and binds its servers to it; with this set, the node IP of
 # a local cluster is 127.0.0.1 and gcs_server, raylet, the agents and every worker listen on loopback only.
 _LOOPBACK_ONLY = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
@@ -154,14 +157,31 @@ def connect_ray(address: str) -> None:
                             "takes the dashboard's")
     if address != "auto":
         check_reachable(address)
-    try:
-        # No runtime_env for the kernel pins (pgsim/arithmetic.py): a fresh Ray worker has not loaded numpy or torch
-        # when it unpickles its first cell, which imports pgsim and so sets them first; a worker that cannot be
-        # pinned refuses the cell in one line (run_cell). A runtime_env would cost Ray Client a per-job server.
-        ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
-    except (ConnectionError, RuntimeError, ValueError) as exc:
-        first = _ANSI.sub("", str(exc)).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ExecutorError(f"--address {address}: cannot join the Ray cluster ({first})") from None
+    attempts = CLIENT_INIT_ATTEMPTS if address.startswith("ray://") else 1
+    for attempt in range(1, attempts + 1):
+        try:
+            # No runtime_env for the kernel pins (pgsim/arithmetic.py): a fresh Ray worker has not loaded numpy or
+            # torch when it unpickles its first cell, which imports pgsim and so sets them first; a worker that
+            # cannot be pinned refuses the cell in one line (run_cell). A runtime_env would cost Ray Client a
+            # per-job server.
+            ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
+            return
+        except ConnectionAbortedError as exc:
+            # Ray Client's proxier starts one server process per client; on a loaded head that start can fail
+            # (an empty "Initialization failure from server"). The cluster itself answered, so a fresh client is
+            # worth a bounded number of tries; anything else is a real refusal.
+            ray.shutdown()
+            if attempt == attempts:
+                raise ExecutorError(f"--address {address}: cannot join the Ray cluster ({_first_line(exc)}; "
+                                    f"{attempts} tries)") from None
+            time.sleep(CLIENT_RETRY_PAUSE_S * attempt)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise ExecutorError(f"--address {address}: cannot join the Ray cluster ({_first_line(exc)})") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = _ANSI.sub("", str(exc)).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _describe_request(request: dict[str, Any]) -> str:
