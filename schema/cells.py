@@ -32,10 +32,13 @@ class Cell:
     evaluates (its id is in the replay's identity, so the parent's content is too; the worker checks the hash)."""
 
     cell_id: str
-    kind: str  # "train" | "replay" | "noop"
+    kind: str  # "train" | "replay" | "audit" | "noop"
     identity: dict[str, Any]
     deps: tuple[str, ...] = ()
     parent: dict[str, Any] | None = field(default=None, compare=False)
+    # Where this machine keeps inputs the identity names by digest (e.g. the CLIP weights file): not hashed, since
+    # the same bytes at another path give the same results; the worker checks the digest.
+    locations: dict[str, str] | None = field(default=None, compare=False)
 
     @property
     def steps(self) -> int:
@@ -52,7 +55,7 @@ class Cell:
     def payload(self) -> dict[str, Any]:
         """What a worker receives: plain JSON-able data."""
         return {"cell_id": self.cell_id, "kind": self.kind, "identity": self.identity, "parent": self.parent,
-                "deps": list(self.deps)}
+                "deps": list(self.deps), "locations": self.locations or {}}
 
 
 def canonical_json(value: Any) -> str:
@@ -114,6 +117,11 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
         extras["trajectories"] = json.dumps(traced)
         replay_extras["trajectories"] = traced
     train_kind, replay_kind = json.dumps("train"), json.dumps("replay")
+    audit = spec.audit
+    audited = set() if audit is None else set(audit.audited_families(list(spec.replay.families)))
+    audit_dict = None if audit is None else _replay_audit(audit)
+    locations = None if audit is None or audit.clip_path() is None or "clip" not in audit.encoders else {
+        "clip_checkpoint": audit.clip_path()}
 
     train_cells: list[Cell] = []
     replay_cells: list[Cell] = []
@@ -139,12 +147,52 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
                         replay_fragments = {"budget": budget_json, "episodes": episodes, "family": json.dumps(family),
                                             "kind": replay_kind, "train_cell_id": json.dumps(train_id),
                                             "variants": variants_json, "version": version, **extras}
+                        audit_extra = {"audit": audit_dict} if family in audited else {}
+                        if audit_extra:
+                            replay_fragments["audit"] = canonical_json(audit_dict)
                         replay_id = hash_canonical(_object_from_fragments(replay_fragments))
                         replay_cells.append(Cell(replay_id, "replay", {
                             "kind": "replay", "train_cell_id": train_id, "budget": budget, "family": family,
                             "variants": variants, "episodes": spec.replay.episodes,
-                            "version": WORKER_SEMANTICS_VERSION, **replay_extras}, (train_id,), identity))
-    return train_cells + replay_cells
+                            "version": WORKER_SEMANTICS_VERSION, **replay_extras, **audit_extra}, (train_id,),
+                            identity, locations if audit_extra else None))
+    audit_cells = [] if audit is None else expand_audit_cells(spec, replay_cells)
+    return train_cells + replay_cells + audit_cells
+
+
+def _replay_audit(audit) -> dict[str, Any]:
+    """What an audited replay adds to its identity: how it renders, and which encoders (with weights) embed."""
+    return {"encoders": audit.encoders, "weights": audit.weights(), "size": audit.size, "every": audit.every,
+            "saved_episodes": audit.saved_episodes, "batch": audit.batch}
+
+
+def expand_audit_cells(spec: StudySpec, replay_cells: list[Cell]) -> list[Cell]:
+    """One audit cell per (task, budget, encoder): it depends on every audited replay of that task and budget,
+    fits the manifold from the successful nominal episodes of the `fit` replays (the fit methods' nominal
+    replays), and scores every episode of the `scored` ones. Both lists are in the identity, so the fit set a
+    cost was measured against is part of what its id means."""
+    audit = spec.audit
+    fit_methods = None if audit.fit_methods is None else set(audit.fit_methods)
+    groups: dict[tuple[str, int], dict[str, list[str]]] = {}
+    for cell in replay_cells:
+        if "audit" not in cell.identity:
+            continue
+        key = (cell.parent["task"], cell.identity["budget"])
+        group = groups.setdefault(key, {"scored": [], "fit": []})
+        group["scored"].append(cell.cell_id)
+        if cell.identity["family"] == "nominal" and (fit_methods is None
+                                                    or cell.parent["method"]["name"] in fit_methods):
+            group["fit"].append(cell.cell_id)
+    weights = audit.weights()
+    cells = []
+    for (task, budget), group in groups.items():
+        for encoder in audit.encoders:
+            identity = {"kind": "audit", "task": task, "budget": budget, "encoder": encoder,
+                        "weights": weights[encoder], "k": audit.k, "fit_success": audit.fit_success,
+                        "fit": sorted(group["fit"]), "scored": sorted(group["scored"]),
+                        "version": WORKER_SEMANTICS_VERSION}
+            cells.append(Cell(cell_id_of(identity), "audit", identity, tuple(sorted(group["scored"]))))
+    return cells
 
 
 def noop_cell(index: int, *, sleep_s: float = 0.0, fail: bool = False, study: str = "noop") -> Cell:

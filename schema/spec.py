@@ -23,6 +23,10 @@ from pgsim.schema.registry import (
     TASKS,
     task_info,
 )
+from pgsim.schema.audit_spec import AuditConfig
+from pgsim.schema.base import FieldError as _FieldError
+from pgsim.schema.base import NonNegativeInt, PositiveInt
+from pgsim.schema.base import Strict as _Strict
 
 
 class SpecError(ValueError):
@@ -33,13 +37,6 @@ class SpecError(ValueError):
         super().__init__("\n".join(lines))
 
 
-class _Strict(BaseModel):
-    # strict: "3" is not an int and "0.05" not a float; ints are accepted where floats are expected.
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, populate_by_name=True)
-
-
-PositiveInt = Annotated[int, Field(gt=0)]
-NonNegativeInt = Annotated[int, Field(ge=0)]
 
 
 class DomainRandomization(_Strict):
@@ -309,7 +306,7 @@ class KindResources(_Strict):
     """Memory reserved per cell of this kind, in GiB (Ray's `memory` resource); unset reserves nothing."""
 
 
-CELL_KINDS = ("train", "replay", "noop")
+CELL_KINDS = ("train", "replay", "audit", "noop")
 
 
 class Resources(_Strict):
@@ -362,6 +359,9 @@ class StudySpec(_Strict):
     ppo: PPOConfig = Field(default_factory=PPOConfig)
     env: EnvConfig = Field(default_factory=EnvConfig)
     resources: Resources = Field(default_factory=Resources)
+    audit: AuditConfig | None = None
+    """Frozen visual audit of the replays (off unless given): frames embedded, scored against the manifold of
+    successful nominal frames, checkpoints selected (Tables XVIII-XX)."""
 
     @field_validator("study")
     @classmethod
@@ -421,25 +421,37 @@ class StudySpec(_Strict):
             if self.replay.trajectories > self.replay.episodes:
                 raise _FieldError("replay.trajectories", f"{self.replay.trajectories} traced episodes but only "
                                   f"{self.replay.episodes} episodes per variant; at most replay.episodes")
-            if self.replay.frames is not None and task_info(task)["kind"] != "maniskill":
-                raise _FieldError("replay.frames", f"frames are rendered by ManiSkill tasks only; {task!r} is not one")
+            rendered = ("replay.frames" if self.replay.frames is not None else
+                        "audit" if self.audit is not None else None)
+            if rendered and task_info(task)["kind"] == "gym":
+                raise _FieldError(rendered, f"frames are rendered by the toy and ManiSkill tasks only; {task!r} is a "
+                                  "gym task")
             supported = task_info(task)["families"]
             for family in self.replay.families:
                 if family not in supported:
                     raise _FieldError("replay.families", f"family {family!r} does not apply to task {task!r}; "
                                       f"it supports {', '.join(supported)}")
+        self._check_audit()
         return self
+
+    def _check_audit(self) -> None:
+        if self.audit is None:
+            return
+        if self.replay.frames is not None and self.replay.frames.size != self.audit.size:
+            raise _FieldError("audit.size", f"{self.audit.size} differs from replay.frames.size "
+                              f"{self.replay.frames.size}: a replay renders at one size; make them equal")
+        if "nominal" not in self.replay.families:
+            raise _FieldError("replay.families", "the audit's fit set is made of successful nominal rollouts: "
+                              "add nominal to replay.families")
+        names = [m["name"] for m in self.resolved_methods()]
+        for field, listed in (("audit.fit_methods", self.audit.fit_methods),
+                              ("audit.selection.pool", self.audit.selection.pool)):
+            unknown = [name for name in listed or () if name not in names]
+            if unknown:
+                raise _FieldError(field, f"{', '.join(unknown)} not among the study's methods ({', '.join(names)})")
 
     def resolved_methods(self) -> list[dict[str, Any]]:
         return [(MethodEntry(method=m) if isinstance(m, str) else m).resolve() for m in self.methods]
-
-
-class _FieldError(ValueError):
-    """A cross-field problem, reported against `field` rather than the whole spec."""
-
-    def __init__(self, field: str, message: str):
-        self.field = field
-        super().__init__(message)
 
 
 def _non_empty_unique(value: list, what: str) -> list:

@@ -91,8 +91,49 @@ TRAJECTORIES = pa.schema([
     ("in_goal", pa.bool_()),
 ])
 
+# The visual audit. A replay cell that renders embeds every `audit.every`-th frame with each encoder: one row per
+# (episode, step, encoder). An audit cell fits the task's manifold and scores every audited episode.
+EMBEDDING_PARTITIONS = ("task", "family")
+EMBEDDINGS = pa.schema([*_REPLAY_STEP_KEY, ("encoder", pa.string()), ("vector", pa.list_(pa.float32()))])
+
+VISUAL_COST_PARTITIONS = ("task",)
+VISUAL_COSTS = pa.schema([
+    ("cell_id", pa.string()),  # the audit cell (one task, budget, encoder and fit set)
+    ("replay_cell_id", pa.string()),
+    ("train_cell_id", pa.string()),
+    ("task", pa.string()),
+    ("method", pa.string()),
+    ("seed", pa.int64()),
+    ("budget", pa.int64()),
+    ("family", pa.string()),
+    ("variant", pa.string()),
+    ("episode", pa.int64()),
+    ("encoder", pa.string()),
+    ("frames", pa.int64()),  # embedded frames averaged into the cost
+    ("in_fit", pa.bool_()),  # the episode's frames are fit points (scored leave-one-episode-out)
+    ("visual_cost", pa.float64()),  # mean over frames of kNN distance / the fit set's mean LOO kNN distance
+])
+
+MANIFOLD_PARTITIONS = ("task",)
+MANIFOLDS = pa.schema([  # one row per checkpoint whose successful nominal episodes are in the fit set
+    ("cell_id", pa.string()),  # the audit cell
+    ("task", pa.string()),
+    ("budget", pa.int64()),
+    ("encoder", pa.string()),
+    ("k", pa.int64()),
+    ("fit_success", pa.string()),
+    ("train_cell_id", pa.string()),
+    ("method", pa.string()),
+    ("seed", pa.int64()),
+    ("fit_episodes", pa.int64()),
+    ("fit_frames", pa.int64()),
+    ("distance_mean", pa.float64()),  # the whole fit set's mean leave-one-episode-out kNN distance (the normalizer)
+    ("distance_sd", pa.float64()),
+])
+
 # Columns that measure the machine, not the policy: everything else is bit-identical on a rerun of a cell.
-TIMING_COLUMNS = {"episodes": ("wall_s",), "train_log": ("steps_per_s",), "frames": (), "trajectories": ()}
+TIMING_COLUMNS = {"episodes": ("wall_s",), "train_log": ("steps_per_s",), "frames": (), "trajectories": (),
+                  "embeddings": (), "visual_costs": (), "manifolds": ()}
 
 # Which cells each study has: written by the driver from the expanded spec (one part per study), read by every view.
 STUDY_CELL_PARTITIONS = ("study",)
@@ -104,7 +145,9 @@ STUDY_CELLS = pa.schema([
 
 # Tables the workers write, one part per cell.
 TABLES = {"episodes": (EPISODES, EPISODE_PARTITIONS), "train_log": (TRAIN_LOG, TRAIN_LOG_PARTITIONS),
-          "frames": (FRAMES, FRAME_PARTITIONS), "trajectories": (TRAJECTORIES, TRAJECTORY_PARTITIONS)}
+          "frames": (FRAMES, FRAME_PARTITIONS), "trajectories": (TRAJECTORIES, TRAJECTORY_PARTITIONS),
+          "embeddings": (EMBEDDINGS, EMBEDDING_PARTITIONS), "visual_costs": (VISUAL_COSTS, VISUAL_COST_PARTITIONS),
+          "manifolds": (MANIFOLDS, MANIFOLD_PARTITIONS)}
 # Everything written as Parquet parts: the worker tables and the driver's study_cells.
 STORED_TABLES = {**TABLES, "study_cells": (STUDY_CELLS, STUDY_CELL_PARTITIONS)}
 
