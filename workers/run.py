@@ -51,6 +51,9 @@ def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] |
         outputs = _train(payload, store, inputs or {})
     elif kind == "replay":
         outputs = _replay(payload, store, inputs or {})
+    elif kind == "audit":
+        from pgsim.workers.audit.cell import run_audit
+        outputs = run_audit(payload, store, inputs or {})
     elif kind == "noop":
         outputs = _noop(payload)
     else:
