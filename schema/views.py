@@ -11,7 +11,7 @@ from __future__ import annotations
 import pyarrow as pa
 
 _DUCKDB_TYPES = {pa.string(): "VARCHAR", pa.float64(): "DOUBLE", pa.int64(): "BIGINT", pa.bool_(): "BOOLEAN",
-                 pa.binary(): "BLOB"}
+                 pa.binary(): "BLOB", pa.list_(pa.float32()): "FLOAT[]"}
 
 
 def sql_string_literal(text: str) -> str:
@@ -58,6 +58,23 @@ def study_selection_sql(view: str, relation: str, columns: list[str], study: str
         return f"CREATE OR REPLACE VIEW {view} AS SELECT {select} FROM {relation}"
     return (f'CREATE OR REPLACE VIEW {view} AS SELECT {select} FROM {relation} WHERE "cell_id" IN '
             f'(SELECT "cell_id" FROM study_cells WHERE "study" = {literal})')
+
+
+def visual_cost_view_sql(view: str, relation: str, columns: list[str], primary: dict[str, str]) -> str:
+    """A view with `columns` of `relation` (an episodes view that has `study`), its visual_cost taken from the
+    `visual_costs` view: the cost the row's study's primary encoder (`primary`: study -> encoder, from each stored
+    spec's audit.encoder) gave the episode (replay cell_id, variant, episode); NULL where it has none. The
+    visual_costs view holds the selected study's audit cells only, one per (task, budget, encoder), so at most one
+    row matches."""
+    select = ", ".join('a."visual_cost" AS "visual_cost"' if name == "visual_cost" else f'e."{name}"'
+                       for name in columns)
+    pairs = ", ".join(f"({sql_string_literal(study)}, {sql_string_literal(encoder)})"
+                      for study, encoder in sorted(primary.items()))
+    return (f"CREATE OR REPLACE VIEW {view} AS SELECT {select} FROM {relation} AS e LEFT JOIN "
+            '(SELECT c."study", c."replay_cell_id", c."variant", c."episode", c."visual_cost" FROM visual_costs AS c '
+            f'JOIN (VALUES {pairs}) AS p("study", "encoder") ON c."study" = p."study" AND c."encoder" = p."encoder") '
+            'AS a ON e."study" = a."study" AND e."cell_id" = a."replay_cell_id" AND e."variant" = a."variant" AND '
+            'e."episode" = a."episode"')
 
 
 def empty_view_sql(view: str, schema: pa.Schema) -> str:

@@ -1,8 +1,9 @@
-"""DuckDB over the store: views `episodes`, `train_log`, `frames`, `trajectories`, `study_cells`, `cells`, the
-per-seed aggregates, and a read-only query gate.
+"""DuckDB over the store: views `episodes`, `train_log`, `frames`, `trajectories`, `embeddings`, `visual_costs`,
+`manifolds`, `study_cells`, `cells`, the per-seed aggregates, and a read-only query gate.
 
 Stored rows name no study; every public view puts `study` first and shows the selected study's cells only
 (schema/views.py, `study_selection_sql`). `resolve_study` is the one rule every reader uses to pick the study.
+A study with an audit section sees `episodes.visual_cost` from its primary encoder's `visual_costs` rows.
 
 Workers never write DuckDB; it only reads the Parquet parts they committed. The `cells` view comes from the
 ledger (any SQLAlchemy URL), loaded into an in-memory Arrow table, so no DuckDB extension is needed.
@@ -22,15 +23,18 @@ from __future__ import annotations
 import duckdb
 import pyarrow as pa
 import pyarrow.dataset as ds
+import yaml
 from pyarrow import fs as pafs
 
+from pgsim.schema.audit_spec import AuditConfig
 from pgsim.schema.tables import LEDGER_COLUMNS, STORED_TABLES, TABLES, view_schema
 from pgsim.schema.views import (AGGREGATE_VIEWS, empty_view_sql, parquet_view_sql, relation_view_sql,
-                                sql_string_literal, stored_view_name, study_selection_sql)
+                                sql_string_literal, stored_view_name, study_selection_sql, visual_cost_view_sql)
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
 
 ALLOWED_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
+AUDITED_EPISODES = "_episodes_selected"  # the study's episodes before the audit's visual_cost is joined in
 
 LEDGER_SCHEMA = pa.schema([
     ("cell_id", pa.string()), ("study", pa.string()), ("kind", pa.string()), ("status", pa.string()),
@@ -74,14 +78,18 @@ def connect(store: Store, ledger_rows: list[dict] | None = None, *, study: str |
     con.execute("SET parquet_metadata_cache = true")
     con.execute(stored_view_sql(con, store, "study_cells", "study_cells", store.table_parts("study_cells")))
     selected = None if study is None else set(store.study_cells(study))
+    primary = primary_encoders(store, study)
     for name in TABLES:
         parts = store.table_parts(name)
         con.execute(stored_view_sql(con, store, name, stored_view_name(name), parts))
         # Each part is named by its cell's id (the commit protocol), so when every part is a cell of the study (a
         # store of one study, or a study that covers the others) the rows need no join: a 1M-row scan is ~30% faster.
         whole = selected is not None and all(part_cell_id(part.path) in selected for part in parts)
-        con.execute(study_selection_sql(name, stored_view_name(name), view_schema(name).names, study,
+        public = AUDITED_EPISODES if name == "episodes" and primary else name
+        con.execute(study_selection_sql(public, stored_view_name(name), view_schema(name).names, study,
                                         filtered=not whole))
+    if primary:  # episodes.visual_cost is the audit's: a join on the visual_costs view, defined in the loop above
+        con.execute(visual_cost_view_sql("episodes", AUDITED_EPISODES, view_schema("episodes").names, primary))
     for sql in AGGREGATE_VIEWS.values() if aggregate_views else ():
         con.execute(sql)
     rows = [{key: row.get(key) for key in LEDGER_COLUMNS} for row in (ledger_rows or [])]
@@ -93,6 +101,25 @@ def connect(store: Store, ledger_rows: list[dict] | None = None, *, study: str |
     con.execute("SET enable_external_access = false")
     con.execute("SET lock_configuration = true")
     return con
+
+
+def primary_encoders(store: Store, study: str | None) -> dict[str, str]:
+    """Study -> the encoder whose cost fills its episodes.visual_cost (its stored spec's audit.encoder), for the
+    selected study (None: every study) when its spec has an audit section. The spec is read as plain YAML, not
+    validated again: a reader need not have the files a spec names (the CLIP weights) to read the costs."""
+    names = store.studies() if study is None else [study]
+    default = AuditConfig.model_fields["encoder"].default
+    encoders = {}
+    for name in names:
+        recorded = store.study_spec(name)
+        try:
+            data = yaml.safe_load(recorded[0]) if recorded else None
+        except yaml.YAMLError:  # record_study stores only specs that parsed; nothing to read from another
+            data = None
+        audit = data.get("audit") if isinstance(data, dict) else None
+        if isinstance(audit, dict):
+            encoders[name] = str(audit.get("encoder", default))
+    return encoders
 
 
 def part_cell_id(path: str) -> str | None:
