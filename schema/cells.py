@@ -97,6 +97,11 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     """All cells of a study, train cells first (each run's segments in order); a replay cell depends on the train
     cell of its checkpoint, a train cell on the segment before it.
 
+    A method with a visual cost (clip_reward) trains against a manifold fit from other checkpoints of the study, so
+    its cells come after those: the other methods' train and replay cells, then the audit cells that fit the
+    visual methods' manifolds, then the visual methods' train and replay cells (each of their train cells also
+    depends on its manifold's audit cell), then the study's audit cells. The list is always in dependency order.
+
     Shared fragments (method, PPO and env settings, variants) are serialized once, so a 100,000-cell grid
     expands in about a second.
     """
@@ -106,7 +111,8 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     every = spec.ppo.checkpoint_every
     boundaries = list(range(every, max(spec.budgets) + 1, every))
     replayed = set(spec.budgets)
-    methods = [(m, canonical_json(m)) for m in spec.resolved_methods()]
+    methods = [(m, canonical_json(m)) for m in spec.resolved_methods() if "visual" not in m]
+    visual_methods = [m for m in spec.resolved_methods() if "visual" in m]
     families = [(name, variants, canonical_json(variants)) for name, variants in spec.replay.resolved_families().items()]
     episodes = json.dumps(spec.replay.episodes)
     frames_dict = None if spec.replay.frames is None else spec.replay.frames.model_dump()
@@ -123,6 +129,38 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     locations = None if audit is None or audit.clip_path() is None or "clip" not in audit.encoders else {
         "clip_checkpoint": audit.clip_path()}
 
+    def expand_run(task: str, env_dict: dict[str, Any], run_fragments: dict[str, str], method: dict[str, Any],
+                   seed: int, train_cells: list[Cell], replay_cells: list[Cell], extra_deps: tuple[str, ...] = (),
+                   train_locations: dict[str, str] | None = None) -> None:
+        """The train cells of one run (segment by segment) and the replay cells of its replayed checkpoints."""
+        previous: tuple[str, ...] = ()
+        for budget in boundaries:
+            budget_json = json.dumps(budget)
+            train_id = hash_canonical(_object_from_fragments({**run_fragments, "budget": budget_json}))
+            identity = {"kind": "train", "task": task, "method": method, "seed": seed, "budget": budget,
+                        "ppo": ppo_dict, "env": env_dict, "version": WORKER_SEMANTICS_VERSION}
+            train_cells.append(Cell(train_id, "train", identity, previous + extra_deps, locations=train_locations))
+            previous = (train_id,)
+            if budget not in replayed:
+                continue
+            for family, variants, variants_json in families:
+                replay_fragments = {"budget": budget_json, "episodes": episodes, "family": json.dumps(family),
+                                    "kind": replay_kind, "train_cell_id": json.dumps(train_id),
+                                    "variants": variants_json, "version": version, **extras}
+                audit_extra = {"audit": audit_dict} if family in audited else {}
+                if audit_extra:
+                    replay_fragments["audit"] = canonical_json(audit_dict)
+                replay_id = hash_canonical(_object_from_fragments(replay_fragments))
+                replay_cells.append(Cell(replay_id, "replay", {
+                    "kind": "replay", "train_cell_id": train_id, "budget": budget, "family": family,
+                    "variants": variants, "episodes": spec.replay.episodes,
+                    "version": WORKER_SEMANTICS_VERSION, **replay_extras, **audit_extra}, (train_id,),
+                    identity, locations if audit_extra else None))
+
+    def run_fragments(env: str, method_json: str, seed: int, task_json: str) -> dict[str, str]:
+        return {"env": env, "kind": train_kind, "method": method_json, "ppo": ppo, "seed": json.dumps(seed),
+                "task": task_json, "version": version}
+
     train_cells: list[Cell] = []
     replay_cells: list[Cell] = []
     for task in spec.tasks:
@@ -131,33 +169,43 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
         task_json = json.dumps(task)
         for method, method_json in methods:
             for seed in spec.seeds:
-                run_fragments = {"env": env, "kind": train_kind, "method": method_json, "ppo": ppo,
-                                 "seed": json.dumps(seed), "task": task_json, "version": version}
-                previous: tuple[str, ...] = ()
-                for budget in boundaries:
-                    budget_json = json.dumps(budget)
-                    train_id = hash_canonical(_object_from_fragments({**run_fragments, "budget": budget_json}))
-                    identity = {"kind": "train", "task": task, "method": method, "seed": seed, "budget": budget,
-                                "ppo": ppo_dict, "env": env_dict, "version": WORKER_SEMANTICS_VERSION}
-                    train_cells.append(Cell(train_id, "train", identity, previous))
-                    previous = (train_id,)
-                    if budget not in replayed:
-                        continue
-                    for family, variants, variants_json in families:
-                        replay_fragments = {"budget": budget_json, "episodes": episodes, "family": json.dumps(family),
-                                            "kind": replay_kind, "train_cell_id": json.dumps(train_id),
-                                            "variants": variants_json, "version": version, **extras}
-                        audit_extra = {"audit": audit_dict} if family in audited else {}
-                        if audit_extra:
-                            replay_fragments["audit"] = canonical_json(audit_dict)
-                        replay_id = hash_canonical(_object_from_fragments(replay_fragments))
-                        replay_cells.append(Cell(replay_id, "replay", {
-                            "kind": "replay", "train_cell_id": train_id, "budget": budget, "family": family,
-                            "variants": variants, "episodes": spec.replay.episodes,
-                            "version": WORKER_SEMANTICS_VERSION, **replay_extras, **audit_extra}, (train_id,),
-                            identity, locations if audit_extra else None))
-    audit_cells = [] if audit is None else expand_audit_cells(spec, replay_cells)
-    return train_cells + replay_cells + audit_cells
+                expand_run(task, env_dict, run_fragments(env, method_json, seed, task_json), method, seed,
+                           train_cells, replay_cells)
+    manifold_cells: dict[str, Cell] = {}
+    visual_train: list[Cell] = []
+    visual_replay: list[Cell] = []
+    for task in spec.tasks:
+        env_dict = spec.env.resolve(task_info(task))
+        env = canonical_json(env_dict)
+        task_json = json.dumps(task)
+        for method in visual_methods:
+            manifold = _manifold_cell(audit, task, method["visual"]["manifold"], replay_cells)
+            manifold_cells.setdefault(manifold.cell_id, manifold)
+            cell_method = {**method, "visual": _visual_term(audit, method["visual"]["stride"], manifold.cell_id)}
+            method_json = canonical_json(cell_method)
+            train_locations = locations if audit.encoder == "clip" else None
+            for seed in spec.seeds:
+                expand_run(task, env_dict, run_fragments(env, method_json, seed, task_json), cell_method, seed,
+                           visual_train, visual_replay, (manifold.cell_id,), train_locations)
+    audit_cells = [] if audit is None else expand_audit_cells(spec, replay_cells + visual_replay)
+    audit_cells = [cell for cell in audit_cells if cell.cell_id not in manifold_cells]
+    return train_cells + replay_cells + list(manifold_cells.values()) + visual_train + visual_replay + audit_cells
+
+
+def _visual_term(audit, stride: int, manifold_cell_id: str) -> dict[str, Any]:
+    """A visual method's term as its train cells hold it (schema.spec.VisualTerm): the study's primary audit
+    encoder at the audit's frame size and batch, against the manifold of one audit cell (its id: content)."""
+    return {"stride": stride, "encoder": audit.encoder, "weights": audit.weights()[audit.encoder],
+            "size": audit.size, "batch": audit.batch, "manifold_cell_id": manifold_cell_id}
+
+
+def _manifold_cell(audit, task: str, source: dict[str, Any], replay_cells: list[Cell]) -> Cell:
+    """The audit cell a visual method's manifold comes from: fit from (and scoring) the nominal replays of the
+    `source` method's checkpoints of `task` at the source budget, with the primary encoder."""
+    nominal = sorted(cell.cell_id for cell in replay_cells
+                     if cell.identity["family"] == "nominal" and cell.identity["budget"] == source["budget"]
+                     and cell.parent["task"] == task and cell.parent["method"]["name"] == source["method"])
+    return audit_cell(audit, task, source["budget"], audit.encoder, nominal, nominal)
 
 
 def _replay_audit(audit) -> dict[str, Any]:
@@ -183,16 +231,17 @@ def expand_audit_cells(spec: StudySpec, replay_cells: list[Cell]) -> list[Cell]:
         if cell.identity["family"] == "nominal" and (fit_methods is None
                                                     or cell.parent["method"]["name"] in fit_methods):
             group["fit"].append(cell.cell_id)
-    weights = audit.weights()
-    cells = []
-    for (task, budget), group in groups.items():
-        for encoder in audit.encoders:
-            identity = {"kind": "audit", "task": task, "budget": budget, "encoder": encoder,
-                        "weights": weights[encoder], "k": audit.k, "fit_success": audit.fit_success,
-                        "fit": sorted(group["fit"]), "scored": sorted(group["scored"]),
-                        "version": WORKER_SEMANTICS_VERSION}
-            cells.append(Cell(cell_id_of(identity), "audit", identity, tuple(sorted(group["scored"]))))
-    return cells
+    return [audit_cell(audit, task, budget, encoder, group["fit"], group["scored"])
+            for (task, budget), group in groups.items() for encoder in audit.encoders]
+
+
+def audit_cell(audit, task: str, budget: int, encoder: str, fit: list[str], scored: list[str]) -> Cell:
+    """The audit cell that fits a manifold from the `fit` replays' successful nominal episodes and scores every
+    episode of the `scored` ones (its dependencies) with one encoder."""
+    identity = {"kind": "audit", "task": task, "budget": budget, "encoder": encoder,
+                "weights": audit.weights()[encoder], "k": audit.k, "fit_success": audit.fit_success,
+                "fit": sorted(fit), "scored": sorted(scored), "version": WORKER_SEMANTICS_VERSION}
+    return Cell(cell_id_of(identity), "audit", identity, tuple(sorted(scored)))
 
 
 def noop_cell(index: int, *, sleep_s: float = 0.0, fail: bool = False, study: str = "noop") -> Cell:

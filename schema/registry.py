@@ -19,6 +19,8 @@ COST_FORMS: dict[str, str] = {
     "l1": "||a_t||_1 (action L1 effort)",
     "energy": "||a_t||_2^2 (squared action energy)",
     "delta": "||a_t - a_{t-1}||_2 (action-delta smoothness)",
+    "visual": "the audit encoder's visual cost of the rendered frame, held between renders (no action cost; "
+              "the CLIP-reward baseline, Table XXII)",
 }
 
 # Train-time action-noise domain randomization used by `dr` and `pg+dr` unless a spec says otherwise:
@@ -34,6 +36,13 @@ METHODS: dict[str, dict[str, Any]] = {
     "pg+dr": {"cost": "norm", "lambda": 0.05, "dr": DEFAULT_DR},
     "l1": {"cost": "l1", "lambda": 0.05, "dr": None},
     "energy": {"cost": "energy", "lambda": 0.05, "dr": None},
+}
+
+# Methods whose reward has a visual term: r_t - lambda * visual cost of the frame (Table XXII, the frozen prior moved
+# into the PPO reward). Apart from METHODS because each needs a manifold from the study's own checkpoints
+# (`manifold: {method, budget}`); `stride`: a training env's frame is rendered and scored every `stride` steps.
+VISUAL_METHODS: dict[str, dict[str, Any]] = {
+    "clip_reward": {"cost": "visual", "lambda": 0.05, "dr": None, "stride": 10},
 }
 
 # Replay families and their default variants. Action variants perturb the executed action:

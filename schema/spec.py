@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer, model_validator
 
 from pgsim.schema.registry import (
     COST_FORMS,
@@ -21,6 +21,7 @@ from pgsim.schema.registry import (
     FAMILIES,
     METHODS,
     TASKS,
+    VISUAL_METHODS,
     task_info,
 )
 from pgsim.schema.audit_spec import AuditConfig
@@ -55,6 +56,16 @@ class DomainRandomization(_Strict):
         return [float(v) for v in value]
 
 
+class ManifoldSource(_Strict):
+    """Where a visual method's manifold comes from: an audit cell fit from the successful nominal episodes of one
+    method's checkpoints (every seed of the study) at one budget, with the study's audit encoder."""
+
+    method: str
+    """A method name of this study (one without a visual cost)."""
+    budget: PositiveInt
+    """A budget of this study."""
+
+
 class MethodEntry(_Strict):
     """One method: a built-in name with optional overrides, or a custom cost form with a name."""
 
@@ -68,12 +79,17 @@ class MethodEntry(_Strict):
     """Action-cost coefficient in R_train = sum_t r_t - lambda * c(a_t)."""
     dr: DomainRandomization | bool | None = None
     """Action-noise DR: true for the default ranges, a mapping to set them, false to turn it off."""
+    stride: PositiveInt | None = None
+    """Visual cost only: render and score each training env's frame every this many steps (default 10); the cost
+    is held for the steps in between."""
+    manifold: ManifoldSource | None = None
+    """Visual cost only (required there): which of the study's checkpoints the manifold is fit from."""
 
     @field_validator("method")
     @classmethod
     def _known_method(cls, value: str | None) -> str | None:
-        if value is not None and value not in METHODS:
-            raise ValueError(f"unknown method {value!r}; expected one of {', '.join(METHODS)}")
+        if value is not None and value not in METHODS and value not in VISUAL_METHODS:
+            raise ValueError(f"unknown method {value!r}; expected one of {', '.join([*METHODS, *VISUAL_METHODS])}")
         return value
 
     @field_validator("cost")
@@ -87,11 +103,24 @@ class MethodEntry(_Strict):
     def _method_or_cost(self) -> MethodEntry:
         if self.method is None and (self.cost is None or self.name is None):
             raise ValueError("a custom method needs both 'name' and 'cost' (or name a built-in with 'method')")
+        visual = (self.cost or self._base()["cost"]) == "visual"
+        if visual and self.manifold is None:
+            raise ValueError("a visual cost is measured against a manifold: add manifold: {method: M, budget: B} "
+                             "naming a method and budget of this study (e.g. {method: pg, budget: 131072})")
+        if not visual and (self.manifold is not None or self.stride is not None):
+            raise ValueError("stride and manifold belong to a visual cost (method clip_reward or cost: visual)")
         return self
 
+    def _base(self) -> dict[str, Any]:
+        if self.method is None:
+            return {"cost": "none", "lambda": 0.0, "dr": None}
+        return METHODS.get(self.method) or VISUAL_METHODS[self.method]
+
     def resolve(self) -> dict[str, Any]:
-        """The fully resolved method: name, cost, lambda, dr (None or {'scale': [lo, hi], 'noise': s})."""
-        base = METHODS[self.method] if self.method else {"cost": "none", "lambda": 0.0, "dr": None}
+        """The fully resolved method: name, cost, lambda, dr (None or {'scale': [lo, hi], 'noise': s}); a visual
+        cost adds 'visual': {stride, manifold: {method, budget}}, which expand_cells turns into the cell's own
+        (encoder, weights, manifold_cell_id...). The key is absent otherwise, so no other method's id changes."""
+        base = self._base()
         cost = self.cost or base["cost"]
         lam = float(self.lambda_) if self.lambda_ is not None else float(base["lambda"])
         if self.dr is None:
@@ -112,7 +141,25 @@ class MethodEntry(_Strict):
                 name += "" if dr is None else f"(dr={dr['scale'][0]:g}-{dr['scale'][1]:g},n={dr['noise']:g})"
         if cost == "none" and lam != 0.0:
             raise ValueError(f"method {name!r}: cost form 'none' takes no lambda (got {lam:g})")
-        return {"name": name, "cost": cost, "lambda": lam, "dr": dr}
+        resolved = {"name": name, "cost": cost, "lambda": lam, "dr": dr}
+        if cost == "visual":
+            stride = self.stride or base.get("stride") or VISUAL_METHODS["clip_reward"]["stride"]
+            if self.name is None and stride != base.get("stride"):
+                resolved["name"] = f"{name}(stride={stride})"
+            resolved["visual"] = {"stride": stride, "manifold": self.manifold.model_dump()}
+        return resolved
+
+
+class VisualTerm(_Strict):
+    """A visual cost as a train cell's identity holds it: frames rendered at the audit's size every `stride` steps,
+    embedded by `encoder` (with `weights`), scored against the manifold the audit cell `manifold_cell_id` fit."""
+
+    stride: PositiveInt
+    encoder: str
+    weights: str | None = None
+    size: PositiveInt
+    batch: PositiveInt
+    manifold_cell_id: str
 
 
 class ResolvedMethod(_Strict):
@@ -122,6 +169,16 @@ class ResolvedMethod(_Strict):
     cost: str
     lambda_: float = Field(alias="lambda", ge=0)
     dr: DomainRandomization | None = None
+    visual: VisualTerm | None = None
+    """Set for a visual cost only; absent from dumps otherwise (every other method's canonical form, and so its
+    cell ids, stay what they were)."""
+
+    @model_serializer(mode="wrap")
+    def _omit_absent_visual(self, handler):
+        data = handler(self)
+        if data.get("visual") is None:
+            data.pop("visual", None)
+        return data
 
 
 class Variant(_Strict):
@@ -386,6 +443,9 @@ class StudySpec(_Strict):
         if not value:
             raise ValueError("expected at least one method")
         for entry in value:
+            if isinstance(entry, str) and entry in VISUAL_METHODS:
+                raise ValueError(f"method {entry!r} needs a manifold: write {{method: {entry}, lambda: 0.05, "
+                                 "manifold: {method: pg, budget: 131072}} with a method and budget of this study")
             if isinstance(entry, str) and entry not in METHODS:
                 raise ValueError(f"unknown method {entry!r}; expected one of {', '.join(METHODS)}")
         return value
@@ -432,6 +492,7 @@ class StudySpec(_Strict):
                     raise _FieldError("replay.families", f"family {family!r} does not apply to task {task!r}; "
                                       f"it supports {', '.join(supported)}")
         self._check_audit()
+        self._check_visual_methods()
         return self
 
     def _check_audit(self) -> None:
@@ -449,6 +510,25 @@ class StudySpec(_Strict):
             unknown = [name for name in listed or () if name not in names]
             if unknown:
                 raise _FieldError(field, f"{', '.join(unknown)} not among the study's methods ({', '.join(names)})")
+
+    def _check_visual_methods(self) -> None:
+        """A visual method's manifold is fit by an audit cell of this study from one of its methods at one of its
+        budgets, so all three must be there."""
+        resolved = self.resolved_methods()
+        plain = [m["name"] for m in resolved if "visual" not in m]
+        for index, method in enumerate(resolved):
+            if "visual" not in method:
+                continue
+            field, source = f"methods[{index}].manifold", method["visual"]["manifold"]
+            if self.audit is None:
+                raise _FieldError(field, f"method {method['name']!r} scores frames against a manifold the audit "
+                                  "fits: add an audit: section (e.g. audit: {encoder: efficientnet_lite0})")
+            if source["method"] not in plain:
+                raise _FieldError(f"{field}.method", f"{source['method']!r} is not among the study's methods without "
+                                  f"a visual cost ({', '.join(plain)})")
+            if source["budget"] not in self.budgets:
+                raise _FieldError(f"{field}.budget", f"{source['budget']} is not among the study's budgets "
+                                  f"({', '.join(map(str, self.budgets))})")
 
     def resolved_methods(self) -> list[dict[str, Any]]:
         return [(MethodEntry(method=m) if isinstance(m, str) else m).resolve() for m in self.methods]
