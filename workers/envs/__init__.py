@@ -17,7 +17,8 @@ def make_env(task: str, env_settings: ResolvedEnv | dict[str, Any], *, num_envs:
     if kind == "toy":
         from pgsim.workers.envs.point_mass import PointMass1D
 
-        return PointMass1D(num_envs, settings.max_episode_steps, base_seed=base_seed, autoreset=autoreset)
+        return PointMass1D(num_envs, settings.max_episode_steps, base_seed=base_seed, autoreset=autoreset,
+                           render_size=render_size)
     if kind == "maniskill":
         from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
