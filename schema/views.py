@@ -62,19 +62,25 @@ def study_selection_sql(view: str, relation: str, columns: list[str], study: str
 
 def visual_cost_view_sql(view: str, relation: str, columns: list[str], primary: dict[str, str]) -> str:
     """A view with `columns` of `relation` (an episodes view that has `study`), its visual_cost taken from the
-    `visual_costs` view: the cost the row's study's primary encoder (`primary`: study -> encoder, from each stored
-    spec's audit.encoder) gave the episode (replay cell_id, variant, episode); NULL where it has none. The
-    visual_costs view holds the selected study's audit cells only, one per (task, budget, encoder), so at most one
-    row matches."""
+    `visual_costs` view (the selected study's audit cells): the cost the row's study's primary encoder (`primary`:
+    study -> encoder, from each stored spec's audit.encoder) gave the episode (replay cell_id, variant, episode);
+    NULL where it has none.
+
+    A study has one audit cell per (task, budget, encoder) that scores every audited replay there, and it may hold
+    one more of the same task, budget and encoder: the manifold a clip_reward method trains against, fit from its
+    source method alone and scoring only that method's nominal replays. So of the cells that scored an episode,
+    the one that scored the most episodes is the study's (then the smaller cell id, to be deterministic)."""
     select = ", ".join('a."visual_cost" AS "visual_cost"' if name == "visual_cost" else f'e."{name}"'
                        for name in columns)
     pairs = ", ".join(f"({sql_string_literal(study)}, {sql_string_literal(encoder)})"
                       for study, encoder in sorted(primary.items()))
+    key = 'c."study", c."replay_cell_id", c."variant", c."episode"'
+    scored = ('(SELECT c.*, count(*) OVER (PARTITION BY c."study", c."cell_id") AS "scored" FROM visual_costs AS c '
+              f'JOIN (VALUES {pairs}) AS p("study", "encoder") ON c."study" = p."study" AND c."encoder" = p."encoder")')
     return (f"CREATE OR REPLACE VIEW {view} AS SELECT {select} FROM {relation} AS e LEFT JOIN "
-            '(SELECT c."study", c."replay_cell_id", c."variant", c."episode", c."visual_cost" FROM visual_costs AS c '
-            f'JOIN (VALUES {pairs}) AS p("study", "encoder") ON c."study" = p."study" AND c."encoder" = p."encoder") '
-            'AS a ON e."study" = a."study" AND e."cell_id" = a."replay_cell_id" AND e."variant" = a."variant" AND '
-            'e."episode" = a."episode"')
+            f'(SELECT {key}, c."visual_cost" FROM {scored} AS c QUALIFY row_number() OVER (PARTITION BY {key} '
+            'ORDER BY c."scored" DESC, c."cell_id") = 1) AS a ON e."study" = a."study" AND '
+            'e."cell_id" = a."replay_cell_id" AND e."variant" = a."variant" AND e."episode" = a."episode"')
 
 
 def empty_view_sql(view: str, schema: pa.Schema) -> str:

@@ -8,6 +8,7 @@ import pytest
 
 from pgsim.schema.cells import Cell, cell_id_of
 from pgsim.schema.tables import EPISODES
+from pgsim.schema.views import visual_cost_view_sql
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.workers.audit.manifold import Manifold
@@ -149,3 +150,39 @@ def test_views_with_no_study_use_each_studys_primary_encoder(hand_store):
                        ).fetchall() == [("b", 5, 0), ("s", 5, 5), (None, 1, 0)]
     assert con.execute("SELECT typeof(vector) FROM embeddings LIMIT 1").fetchone() == ("FLOAT[]",)
     assert connect(hand_store, study="b").execute("SELECT count(visual_cost) FROM episodes").fetchone() == (0,)
+
+
+def test_visual_cost_view_sql_exactly():
+    assert visual_cost_view_sql("episodes", "_e", ["study", "cell_id", "visual_cost", "wall_s"],
+                                {"it's": "clip", "a": "frame_diff"}) == (
+        'CREATE OR REPLACE VIEW episodes AS SELECT e."study", e."cell_id", a."visual_cost" AS "visual_cost", '
+        'e."wall_s" FROM _e AS e LEFT JOIN (SELECT c."study", c."replay_cell_id", c."variant", c."episode", '
+        'c."visual_cost" FROM (SELECT c.*, count(*) OVER (PARTITION BY c."study", c."cell_id") AS "scored" FROM '
+        "visual_costs AS c JOIN (VALUES ('a', 'frame_diff'), ('it''s', 'clip')) AS p(\"study\", \"encoder\") ON "
+        'c."study" = p."study" AND c."encoder" = p."encoder") AS c QUALIFY row_number() OVER (PARTITION BY '
+        'c."study", c."replay_cell_id", c."variant", c."episode" ORDER BY c."scored" DESC, c."cell_id") = 1) AS a '
+        'ON e."study" = a."study" AND e."cell_id" = a."replay_cell_id" AND e."variant" = a."variant" AND '
+        'e."episode" = a."episode"')
+
+
+def test_a_second_audit_cell_of_the_same_encoder_does_not_fill_episodes(hand_store):
+    """A clip_reward manifold is an audit cell of the study's primary encoder too, scoring only its source
+    method's nominal replays: the episodes view takes the cost of the cell that scored the most episodes."""
+    study_cell = audit_cell(fit=["fit"], scored=["fit", "other", "shift"])
+    manifold_cell = audit_cell(fit=["fit"], scored=["fit"], k=1)
+    run_audit_cell(hand_store, manifold_cell)
+    run_audit_cell(hand_store, study_cell)
+    hand_store.add_study_cells("s", [study_cell, manifold_cell,
+                                     *(Cell(dep, "replay", {}) for dep in study_cell.deps)])
+    con = connect(hand_store, study="s")
+    assert con.execute("SELECT count(DISTINCT cell_id) FROM visual_costs").fetchone() == (2,)
+    assert con.execute("SELECT count(*) FROM episodes").fetchone() == (6,)  # no episode twice
+    mismatched = con.execute(
+        "SELECT count(*) FROM episodes e JOIN visual_costs v ON e.cell_id = v.replay_cell_id AND e.variant = v.variant "
+        f"AND e.episode = v.episode WHERE v.cell_id = '{study_cell.cell_id}' AND e.visual_cost IS DISTINCT FROM "
+        "v.visual_cost").fetchone()
+    assert mismatched == (0,)
+    (other,) = con.execute("SELECT visual_cost FROM visual_costs WHERE cell_id = ? AND episode = 2",
+                           [manifold_cell.cell_id]).fetchone()
+    (shown,) = con.execute("SELECT visual_cost FROM episodes WHERE cell_id = 'fit' AND episode = 2").fetchone()
+    assert other is not None and shown is not None and other != shown  # k = 1 and k = 2 differ off the manifold
