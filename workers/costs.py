@@ -10,7 +10,7 @@ import numpy as np
 
 
 def action_cost(form: str, actions: np.ndarray, previous: np.ndarray) -> np.ndarray:
-    if form == "none":
+    if form in ("none", "visual"):  # a visual method has no action cost: workers/visual_reward.py adds its term
         return np.zeros(actions.shape[0])
     if form == "norm":
         return np.linalg.norm(actions, axis=1)

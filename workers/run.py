@@ -78,39 +78,55 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
     run_id = run_id_of(identity)
     start = identity["budget"] - ppo.checkpoint_every
     resume, notes = _resume_point(store, identity, cell_id, inputs)
+    visual = None
+    if method.visual is not None:  # the CLIP-reward baseline: its encoder and its manifold's artifact
+        from pgsim.workers.visual_reward import load_visual_inputs
+        visual = load_visual_inputs(method, payload, store, inputs)
     step = 0 if resume is None else resume.step
     while step < start:  # a lost or corrupt resume state: recompute the segments since the last good one
         output = _train_once(segment_identity(identity, step + ppo.checkpoint_every), ppo, method, resume,
-                             lambda row: None)
+                             lambda row: None, visual)
         resume = ResumeState.from_bytes(output.resume)
         step = resume.step
         notes.extend(_repair(store, identity, step, output))
 
     log_rows: list[dict[str, Any]] = []
+    visual_log: list[dict[str, Any]] = []  # train_log has no visual columns: a visual method's go to the manifest
 
     def on_iteration(row: dict[str, Any]) -> None:
+        if "visual_frames" in row:
+            visual_log.append({"iteration": row["iteration"], "step": row["step"],
+                               **{key: row.pop(key) for key in ("visual_cost", "visual_frames", "visual_s")}})
         log_rows.append({"cell_id": cell_id, "run_id": run_id, "task": identity["task"],
                          "method": method.name, "seed": identity["seed"], **row})
 
-    output = _train_once(identity, ppo, method, resume, on_iteration)
+    output = _train_once(identity, ppo, method, resume, on_iteration, visual)
     part = store.write_part("train_log", log_rows, cell_id)
     checkpoint, resume_digest = store.put_artifact(output.checkpoint), store.put_artifact(output.resume)
     manifest = {"checkpoints": {str(identity["budget"]): checkpoint}, "resume": resume_digest, "run_id": run_id,
                 "parts": [part]}
     if notes:
         manifest["notes"] = notes
+    if visual_log:
+        manifest["visual"] = visual_log
     return manifest
 
 
-def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration):
-    """Train the segment whose train identity is `segment` (ending at its budget), in a fresh env."""
+def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration, visual=None):
+    """Train the segment whose train identity is `segment` (ending at its budget), in a fresh env; `visual`:
+    (encoder, manifold) of a visual method, whose env renders frames for its reward term."""
     from pgsim.workers.envs import make_env
     from pgsim.workers.train import env_base_seed, train_segment
 
     start = segment["budget"] - ppo.checkpoint_every
+    render = {} if visual is None else {"render_size": method.visual.size}
     env = make_env(segment["task"], segment["env"], num_envs=ppo.num_envs,
-                   base_seed=env_base_seed(segment["seed"], start, ppo))
-    return train_segment(env, ppo, method, segment["seed"], start, resume, on_iteration)
+                   base_seed=env_base_seed(segment["seed"], start, ppo), **render)
+    term = None
+    if visual is not None:
+        from pgsim.workers.visual_reward import VisualReward
+        term = VisualReward(env, *visual, stride=method.visual.stride)
+    return train_segment(env, ppo, method, segment["seed"], start, resume, on_iteration, term)
 
 
 def _resume_point(store: Store, identity: dict[str, Any], cell_id: str, inputs: dict[str, dict]):
@@ -158,6 +174,7 @@ def _repair(store: Store, identity: dict[str, Any], step: int, output) -> list[s
 
 
 def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> dict[str, Any]:
+    from pgsim.workers.audit.encoders import EncoderError
     from pgsim.workers.replay import replay_checkpoint
 
     identity, train_identity = payload["identity"], payload["parent"]
@@ -176,15 +193,23 @@ def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> d
     max_slots = 4 if task_info(train_identity["task"])["kind"] == "maniskill" else 64
     frame_rows: list[dict[str, Any]] = []
     trajectory_rows: list[dict[str, Any]] = []
-    rows = replay_checkpoint(agent, payload, max_slots=max_slots, frame_rows=frame_rows,
-                             trajectory_rows=trajectory_rows)
+    embedding_rows: list[dict[str, Any]] = []
+    try:
+        rows = replay_checkpoint(agent, payload, max_slots=max_slots, frame_rows=frame_rows,
+                                 trajectory_rows=trajectory_rows, embedding_rows=embedding_rows)
+    except EncoderError as exc:
+        raise CellError(f"replay cell {payload['cell_id']}: {exc}") from None
     parts = [store.write_part("episodes", rows, payload["cell_id"])]
     if frame_rows:
         parts.append(store.write_part("frames", frame_rows, payload["cell_id"]))
     if trajectory_rows:
         parts.append(store.write_part("trajectories", trajectory_rows, payload["cell_id"]))
-    return {"checkpoint": digest, "parts": parts, "rows": len(rows), "frames": len(frame_rows),
-            "trajectories": len(trajectory_rows)}
+    outputs = {"checkpoint": digest, "parts": parts, "rows": len(rows), "frames": len(frame_rows),
+               "trajectories": len(trajectory_rows)}
+    if embedding_rows:  # only audited replays: every other manifest stays as it was
+        parts.append(store.write_part("embeddings", embedding_rows, payload["cell_id"]))
+        outputs["embeddings"] = len(embedding_rows)
+    return outputs
 
 
 def _frozen_policy(store: Store, digest: str, cell_id: str, train_cell_id: str):

@@ -190,10 +190,12 @@ class SegmentOutput:
 
 
 def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_step: int,
-                  resume: ResumeState | None, on_iteration: Callable[[dict[str, Any]], None]) -> SegmentOutput:
+                  resume: ResumeState | None, on_iteration: Callable[[dict[str, Any]], None],
+                  reward_term=None) -> SegmentOutput:
     """Train one segment of a run: from `start_step` (where `resume` left it; None at step 0) for
     `ppo.checkpoint_every` env steps. `env` must be fresh, built with base seed
-    `env_base_seed(seed, start_step, ppo)`."""
+    `env_base_seed(seed, start_step, ppo)`. A visual method needs `reward_term` (workers/visual_reward.py
+    VisualReward over the same env): its per-step cost replaces the action cost, times lambda."""
     # -- setup ----------------------------------------------------------------------------------------------
     segment = segment_index(start_step, ppo)
     if (resume is None) != (start_step == 0) or (resume is not None and resume.step != start_step):
@@ -208,6 +210,9 @@ def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_
     if method.dr is not None:
         env = ActionChannel(env, scale=tuple(method.dr.scale), noise=method.dr.noise)
     cost_form, cost_lambda = method.cost, method.lambda_
+    if (cost_form == "visual") != (reward_term is not None):
+        raise ValueError(f"method {method.name!r} (cost {cost_form}) got reward_term={reward_term!r}: a visual "
+                         "cost needs one, and only a visual cost takes one")
     low, high = env.action_low, env.action_high
     gamma = ppo.gamma
 
@@ -234,6 +239,8 @@ def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_
     value_buf = np.zeros((num_steps, num_envs), dtype=np.float32)
 
     next_obs = env.reset()
+    if reward_term is not None:
+        reward_term.reset()
     next_done = np.zeros(num_envs, dtype=np.float32)
     previous_action = np.zeros((num_envs, env.act_dim))
     first_step = np.ones(num_envs, dtype=bool)
@@ -259,6 +266,8 @@ def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_
             previous_action[first_step] = commanded[first_step]
             cost = action_cost(cost_form, commanded, previous_action)
             next_obs, reward, terminated, truncated, info = env.step(commanded)
+            if reward_term is not None:
+                cost = reward_term.step(terminated | truncated)
             shaped = reward - cost_lambda * cost
             done = terminated | truncated
             episode_return += reward
@@ -323,6 +332,7 @@ def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_
             "entropy": float(entropy_loss.item()), "approx_kl": float(approx_kl.item()),
             "clip_fraction": float(clipped.item()) / (ppo.update_epochs * batch_size),
             "steps_per_s": batch_size / (time.perf_counter() - started),
+            **(reward_term.log() if reward_term is not None else {}),
         })
 
     # -- checkpoint -----------------------------------------------------------------------------------------------

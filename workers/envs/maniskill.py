@@ -200,5 +200,10 @@ class ManiSkillBatchEnv(SlotLoop):
 
     def render_frames(self) -> np.ndarray:
         """One RGB frame per slot, shape (num_envs, size, size, 3), uint8."""
-        frames = [_to_numpy(env.render()) for env in self.envs]
+        return self.render_slots(range(self.num_envs))
+
+    def render_slots(self, slots) -> np.ndarray:
+        """The frames of some slots, (len(slots), size, size, 3) uint8: each slot renders alone, so a training
+        reward that needs a few slots' frames (workers/visual_reward.py) pays for those only."""
+        frames = [_to_numpy(self.envs[int(index)].render()) for index in slots]
         return np.stack([frame.reshape(-1, *frame.shape[-3:])[0] for frame in frames])
