@@ -19,8 +19,8 @@ from rich.console import Console
 from rich.table import Table
 
 from pgsim.orchestrator.cli_common import app, console, fail, load
-from pgsim.orchestrator.plan import (DEFAULTS_MEASURED_AT, Cost, Measured, Plan, StudyPlan, cpus_by_kind, median,
-                                    plan_cells, task_label)
+from pgsim.orchestrator.plan import (DEFAULT_AUDIT_S_PER_REPLAY, DEFAULTS_MEASURED_AT, Cost, Measured, Plan,
+                                    StudyPlan, cpus_by_kind, median, plan_cells, task_label)
 from pgsim.schema.cells import expand_cells
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
@@ -169,7 +169,7 @@ def evenly_spaced(items: list[str], count: int) -> list[str]:
 # -- printing ------------------------------------------------------------------------------------------------------
 def print_plan(result: Plan, store_state: StoreState, conflicts: list[dict]) -> None:
     table = Table(title="pgsim plan", title_justify="left")
-    for header in ("study", "train", "replay", "cells", "shared", "new", "in store", "env steps to train",
+    for header in ("study", "train", "replay", "audit", "cells", "shared", "new", "in store", "env steps to train",
                    "core-hours"):
         table.add_column(header, justify="left" if header == "study" else "right")
     for study in result.studies:
@@ -207,11 +207,12 @@ def print_plan(result: Plan, store_state: StoreState, conflicts: list[dict]) -> 
     if result.distinct.unestimated_cells:
         say(f"{result.distinct.unestimated_cells:,} cells to run have no rate and are not in the core-hours")
     say("core-hours: per train cell its env steps over the rate plus start-up, per replay cell its episodes times "
-        "the time per episode, times the CPUs the study declares per cell; compute only, no waiting")
+        f"the time per episode, per audit cell {DEFAULT_AUDIT_S_PER_REPLAY:g} s per replay it scores (a default), "
+        "times the CPUs the study declares per cell; compute only, no waiting")
 
 
-def cost_cells(cost: Cost) -> tuple[str, str, str]:
-    return f"{cost.cells.get('train', 0):,}", f"{cost.cells.get('replay', 0):,}", f"{cost.total:,}"
+def cost_cells(cost: Cost) -> tuple[str, ...]:
+    return (*(f"{cost.cells.get(kind, 0):,}" for kind in ("train", "replay", "audit")), f"{cost.total:,}")
 
 
 def shared_list(study: StudyPlan) -> str:

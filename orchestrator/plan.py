@@ -7,8 +7,8 @@ what running all of them costs, and a study given after another pays only for th
 
 The estimate is rate times work: a train cell costs its segment's env steps over the task's training steps/s plus
 its start-up (building the simulator, resuming, writing the checkpoint), a replay cell its episodes (variants x
-episodes) times the task's seconds per replayed episode, each times the CPUs its study declares for that kind of
-cell. Rates come from the store's own `train_log.steps_per_s` and `episodes.wall_s` when it has rows for the task,
+episodes) times the task's seconds per replayed episode, an audit cell a small default per replay it scores, each
+times the CPUs its study declares for that kind of cell. Rates come from the store's own `train_log.steps_per_s` and `episodes.wall_s` when it has rows for the task,
 else from the defaults below, and the plan says which. It counts compute only: not the time a cell waits for its
 dependency or for a free core.
 """
@@ -36,6 +36,10 @@ DEFAULT_REPLAY_S_PER_EPISODE = {"PushCube-v1": 0.117, "PullCube-v1": 0.139, "Pok
 # from a second segment in the same worker: the first cell of a worker process also pays its imports). No store
 # column measures it, so it is always this default. (A replay's `wall_s` already includes its scene builds.)
 DEFAULT_TRAIN_START_S = {"PushCube-v1": 8.0, "PullCube-v1": 12.0, "PokeCube-v1": 7.0, "PointMass1D-v0": 0.1}
+# An audit cell reads two parts per replay it scores and runs one kNN pass over the embedded frames: cheap next to
+# the replays that render and embed them (whose `wall_s` includes that). A rough figure per scored replay, not a
+# measured rate: the toy's audit cells take ~0.1 s (tests/test_audit_study.py).
+DEFAULT_AUDIT_S_PER_REPLAY = 0.05
 KIND_LABELS = {"maniskill": "ManiSkill CPU", "toy": "the toy", "gym": "gymnasium"}
 DEFAULTS_MEASURED_AT = ("measured once at main a667ade on a 2-core machine with other work running "
                         "(orchestrator/plan.py)")
@@ -161,7 +165,7 @@ class Plan:
 
 # -- the work of one cell ------------------------------------------------------------------------------------------
 def cell_task(cell: Cell) -> str:
-    """The task a train or replay cell runs (a replay's is its parent run's)."""
+    """The task a train, replay or audit cell runs (a replay's is its parent run's)."""
     identity = cell.parent if cell.kind == "replay" else cell.identity
     return identity["task"]
 
@@ -179,6 +183,8 @@ def cell_seconds(cell: Cell, rate: TaskRate) -> float | None:
         return None if rate.train_steps_per_s is None else rate.train_start_s + cell.steps / rate.train_steps_per_s
     if cell.kind == "replay":
         return None if rate.replay_s_per_episode is None else replay_episodes(cell) * rate.replay_s_per_episode
+    if cell.kind == "audit":
+        return len(cell.identity["scored"]) * DEFAULT_AUDIT_S_PER_REPLAY
     return 0.0
 
 
@@ -223,6 +229,9 @@ def cpus_by_kind(spec: StudySpec) -> dict[str, float]:
     return {kind: request["num_cpus"] for kind, request in spec.resources.by_kind().items()}
 
 
+ESTIMATED_KINDS = ("train", "replay", "audit")
+
+
 def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str, float]], committed: set[str],
                measured_train: dict[str, Measured], measured_replay: dict[str, Measured]) -> Plan:
     tasks = sorted({cell_task(cell) for cells in expanded for cell in cells if cell.kind in ("train", "replay")})
@@ -233,7 +242,7 @@ def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str
         cost, shared_with, shared, new = Cost(), {}, 0, 0
         for cell in cells:
             is_committed = cell.cell_id in committed
-            seconds = cell_seconds(cell, rates[cell_task(cell)]) if cell.kind in ("train", "replay") else 0.0
+            seconds = cell_seconds(cell, rates[cell_task(cell)]) if cell.kind in ESTIMATED_KINDS else 0.0
             seconds = None if seconds is None else seconds * cpus[index].get(cell.kind, 1.0)
             cost.add(cell, is_committed, seconds)
             holders = owners[cell.cell_id]
