@@ -17,6 +17,7 @@ about CHUNK_ELEMENTS doubles whatever the number of queries.
 
 from __future__ import annotations
 
+import functools
 import io
 import zipfile
 from dataclasses import dataclass
@@ -48,6 +49,12 @@ class Manifold:
     k: int
     distance_mean: float
     distance_sd: float
+
+    @functools.cached_property
+    def point_norms(self) -> np.ndarray:
+        """(N,) squared norms of the standardized fit points: kept, since a training reward scores a few frames at
+        a time and would otherwise recompute them every call."""
+        return squared_norms(self.points)
 
     @classmethod
     def fit(cls, points: np.ndarray, groups: np.ndarray, k: int) -> Manifold:
@@ -81,7 +88,8 @@ class Manifold:
                              f"{self.points.shape[1]}")
         standardized = (query.astype(np.float64) - self.mean) / self.scale
         query_groups = None if groups is None else np.asarray(groups, dtype=np.int64)
-        distances = knn_mean_distances(standardized, self.points, self.k, query_groups, self.groups)
+        distances = knn_mean_distances(standardized, self.points, self.k, query_groups, self.groups,
+                                       self.point_norms)
         return distances / self.normalizer
 
     def to_bytes(self) -> bytes:
@@ -117,18 +125,22 @@ def standardization(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, scale
 
 
+def squared_norms(rows: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", rows, rows)
+
+
 def knn_mean_distances(query: np.ndarray, reference: np.ndarray, k: int, query_groups: np.ndarray | None,
-                       reference_groups: np.ndarray) -> np.ndarray:
+                       reference_groups: np.ndarray, reference_norms: np.ndarray | None = None) -> np.ndarray:
     """(M,) mean Euclidean distance from each query row to its k_eff nearest reference rows, where a row with a
     group skips the reference rows of the same group, and k_eff = min(k, the reference rows it may use)."""
     count = reference.shape[0]
     take = min(k, count)
-    reference_norms = np.einsum("ij,ij->i", reference, reference)
+    reference_norms = squared_norms(reference) if reference_norms is None else reference_norms
     chunk = max(1, CHUNK_ELEMENTS // max(count, 1))
     result = np.empty(query.shape[0], dtype=np.float64)
     for start in range(0, query.shape[0], chunk):
         rows = query[start:start + chunk]
-        squared = np.einsum("ij,ij->i", rows, rows)[:, None] + reference_norms[None, :] - 2.0 * (rows @ reference.T)
+        squared = squared_norms(rows)[:, None] + reference_norms[None, :] - 2.0 * (rows @ reference.T)
         distances = np.sqrt(np.maximum(squared, 0.0))
         available = np.full(rows.shape[0], count, dtype=np.int64)
         if query_groups is not None:
