@@ -12,7 +12,7 @@ figure whose inputs are not in the store raises `MissingEvidence` naming what is
   learning  learning curves: success rate and episode return vs step, mean ± sd            (train_log)
 
 Each figure shows one study at one training budget, and says which in its title: `budget` if given, else the
-study's largest (`tables.largest_budget`, the budget the report draws every section at unless told otherwise),
+study's largest (`aggregates.largest_budget`, the budget the report draws every section at unless told otherwise),
 so a figure shows the checkpoints of the tables beside it. Learning curves run up to that budget.
 """
 
@@ -30,7 +30,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from pgsim.analysis.tables import MissingEvidence, at_budget, check_budget, largest_budget, of_study, query_rows
+from pgsim.analysis.aggregates import check_budget, largest_budget, query_rows
+from pgsim.analysis.evidence import MissingEvidence
+from pgsim.analysis.formatting import at_budget, of_study
 from pgsim.analysis.vocabulary import (FAMILY_LABELS, ORIGINAL_NON_PG, PAPER_METHOD_ORDER, STRICT_FAMILIES,
                                        STRICT_SHIFT_FAMILIES, TRUE_DYNAMICS_FAMILIES, method_order)
 from pgsim.analysis.vocabulary import short_label as label
@@ -119,7 +121,7 @@ def shown_study(con: duckdb.DuckDBPyConnection, study: str | None) -> str | None
 
 def figure_budget(con: duckdb.DuckDBPyConnection, study: str | None, budget: int | None) -> int | None:
     """The budget a figure is drawn at: `budget`, which must be one the study has replay episodes at (else
-    tables.UnknownBudget, one line), or the study's largest (None when it has no episodes)."""
+    aggregates.UnknownBudget, one line), or the study's largest (None when it has no episodes)."""
     return check_budget(con, study, budget) if budget is not None else largest_budget(con, study)
 
 

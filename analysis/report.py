@@ -30,9 +30,9 @@ import numpy as np
 
 from pgsim.analysis import figures as figure_module
 from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success
-from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
-from pgsim.analysis.tables import (TABLES, MissingEvidence, TableResult, at_budget, check_budget, largest_budget,
-                                   of_study, query_rows, study_budgets)
+from pgsim.analysis.stats import mean_and_sd, pair_seeds, paired_bootstrap
+from pgsim.analysis.tables import (TABLE_SECTIONS, TABLES, MissingEvidence, TableResult, at_budget, check_budget,
+                                   largest_budget, of_study, query_rows, study_budgets)
 from pgsim.analysis.verdict import VerdictError, judge
 from pgsim.analysis.vocabulary import FAMILY_LABELS, LEARNED_SAFETY_METHOD, method_order
 from pgsim.analysis.vocabulary import short_label as label
@@ -57,12 +57,8 @@ SECTIONS = [
      "baselines", "Makes the non-deployment boundary explicit."),
     ("other", "Other tables", "Tables of the registry that no Table IV row names", ""),
 ]
-# Where each paper table goes; a registry entry not named here lands in "other".
-TABLE_SECTIONS = {"I": "baselines", "II": "baselines", "III": "baselines", "VI": "failures", "VII": "replay",
-                  "VIII": "baselines", "IX": "replay", "X": "uncertainty", "XI": "replay", "XII": "baselines",
-                  "XIII": "baselines", "XIV": "baselines", "XV": "failures", "XVI": "replay", "XVII": "failures",
-                  "XVIII": "failures", "XIX": "uncertainty", "XX": "failures", "XXI": "baselines",
-                  "XXII": "failures"}
+# Where each figure goes (each table's section is in its tables.REGISTRY entry: TABLE_SECTIONS); a figure or table
+# with no section lands in "other".
 FIGURE_SECTIONS = {"learning": "source", "4": "replay", "5": "replay", "3": "baselines", "8": "baselines",
                    "2": "failures"}
 BOOTSTRAP_RESAMPLES = 10_000
@@ -190,13 +186,13 @@ def bootstrap_summary(con: duckdb.DuckDBPyConnection, study: str | None = None,
         base = per[task, budget, baseline]
         for method in methods:
             mine = per[task, budget, method]
-            paired = sorted(set(mine) & set(base))
-            if method == baseline or len(paired) < 2:
+            paired = pair_seeds(mine, base)
+            if method == baseline or len(paired.seeds) < 2:
                 continue
-            a, b = np.array([mine[k] for k in paired]), np.array([base[k] for k in paired])
+            a, b = np.array(paired.a), np.array(paired.b)
             # A fresh generator per row: each interval is reproducible on its own, whatever else the store holds.
             result = paired_bootstrap(100 * a, 100 * b, BOOTSTRAP_RESAMPLES, rng=np.random.default_rng(0))
-            body.append([task, budget, label(method), label(baseline), len(paired), f"{100 * a.mean():.1f}",
+            body.append([task, budget, label(method), label(baseline), len(paired.seeds), f"{100 * a.mean():.1f}",
                          f"{100 * b.mean():.1f}", f"{result.mean_delta:+.1f} [{result.low:+.1f}, {result.high:+.1f}]",
                          f"{100 * result.prob_positive:.1f}"])
     if not body:

@@ -8,7 +8,7 @@ tables are (num_methods, num_targets); selector inputs are (num_candidates,).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Hashable, Mapping, Sequence
 
 import numpy as np
 
@@ -64,6 +64,26 @@ def _linear_quantiles(values: np.ndarray, quantiles: Sequence[float]) -> list[fl
         # numpy's _lerp: interpolate from the nearer end so that t = 1 gives `high` exactly.
         result.append(float(high - difference * (1 - t) if t >= 0.5 else low + difference * t))
     return result
+
+
+@dataclass(frozen=True)
+class SeedPairs:
+    """Two per-seed series aligned on the seeds both have: a[i] and b[i] are seed seeds[i]'s values."""
+
+    seeds: tuple
+    """the shared seeds, ascending"""
+    a: tuple[float, ...]
+    b: tuple[float, ...]
+    unpaired: tuple
+    """the seeds only one side has, ascending: left out of a paired comparison"""
+
+
+def pair_seeds(a: Mapping[Hashable, float], b: Mapping[Hashable, float]) -> SeedPairs:
+    """Align {seed: value} maps `a` and `b` on their shared seeds (any sortable keys: seeds, (study, seed)), the
+    input a paired-seed comparison needs; `seeds` is empty when they share none."""
+    shared = tuple(sorted(set(a) & set(b)))
+    return SeedPairs(shared, tuple(a[s] for s in shared), tuple(b[s] for s in shared),
+                     tuple(sorted(set(a) ^ set(b))))
 
 
 def paired_bootstrap(a, b, n_resamples: int = 10_000, confidence: float = 0.95, *,

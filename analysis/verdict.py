@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import duckdb
 import numpy as np
 
-from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, paired_bootstrap
+from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds, paired_bootstrap
 from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, STRICT_SHIFT_FAMILIES
 from pgsim.schema.registry import STABLE_WINDOW, task_info
 
@@ -242,15 +242,16 @@ def _stats(values: dict[int, float]) -> tuple[float, float] | None:
 
 def _compare(baseline: str, mine: dict[int, SeedValues], theirs: dict[int, SeedValues], seed: int,
              n_resamples: int, confidence: float) -> Comparison:
-    my_shift, their_shift = _values(mine, "shift"), _values(theirs, "shift")
-    shared = tuple(sorted(set(my_shift) & set(their_shift)))
+    shift = pair_seeds(_values(mine, "shift"), _values(theirs, "shift"))
+    shared = shift.seeds
     if not shared:
         return Comparison(baseline, (), None, None, None, False, "no shared seed with action_shift evidence")
-    my_worst, their_worst = _values(mine, "worst"), _values(theirs, "worst")
-    bootstraps = [paired_bootstrap([a[s] for s in shared], [b[s] for s in shared], n_resamples, confidence,
-                                   rng=np.random.default_rng(seed))
-                  for a, b in ((my_shift, their_shift), (my_worst, their_worst))]
-    baseline_shift = float(np.mean([their_shift[s] for s in shared]))
+    # The worst shift is the minimum over the same action_shift variants as the shift average, so its seeds are
+    # the same ones.
+    worst = pair_seeds(_values(mine, "worst"), _values(theirs, "worst"))
+    bootstraps = [paired_bootstrap(pairs.a, pairs.b, n_resamples, confidence, rng=np.random.default_rng(seed))
+                  for pairs in (shift, worst)]
+    baseline_shift = float(np.mean(shift.b))
     if len(shared) < 2:
         return Comparison(baseline, shared, baseline_shift, *bootstraps, False,
                           f"1 shared seed ({shared[0]}); a paired CI needs >= 2")

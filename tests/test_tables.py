@@ -626,7 +626,8 @@ def test_cli_errors_are_one_line(synthetic, tmp_path):
 
 
 # -- the vocabulary: one definition of every family set, method order and label ---------------------------------
-ANALYSIS_MODULES = ("tables", "figures", "verdict", "report", "render", "stats")
+ANALYSIS_MODULES = ("tables", "tables_shift", "tables_strict", "tables_effort", "tables_alignment", "tables_variants",
+                    "evidence", "aggregates", "formatting", "figures", "verdict", "report", "render", "stats")
 VOCABULARY_NAME = re.compile(r"FAMILIES|LABELS|ORDER|BASELINES|TASKS|_METHOD$|COST_FORMS_COMPARED|NON_PG")
 
 
