@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import json
 import time
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 
@@ -23,12 +24,14 @@ from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.train import Agent, NumpyPolicy
 
 
-def rollout_episodes(agent: Agent, env, seeds: np.ndarray, frame_every: int | None = None,
+def rollout_episodes(agent: Agent, env, seeds: np.ndarray, render_steps: tuple[int, ...] = (),
                      trace: bool = False) -> dict[str, np.ndarray]:
     """Run len(seeds) episodes, env.num_envs side by side, each for the full horizon.
 
-    Returns arrays of shape (episodes, steps, ...). The last batch is padded with extra seeds whose episodes are
-    dropped, so every episode's outcome depends only on its own seed.
+    Returns arrays of shape (episodes, steps, ...), and "frames" (episodes, len(render_steps), H, W, 3) when
+    frames are rendered: after the step-th action for each step in `render_steps` (0: right after the reset).
+    The last batch is padded with extra seeds whose episodes are dropped, so every episode's outcome depends only
+    on its own seed.
     """
     slots = env.num_envs
     policy = agent.numpy_policy()  # the weights are frozen: one snapshot serves every batch
@@ -37,19 +40,20 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray, frame_every: int | No
         chunk = list(seeds[start:start + slots])
         padding = slots - len(chunk)
         chunk += [int(chunk[-1]) + 1 + i for i in range(padding)]
-        batch = _rollout_batch(policy, env, np.array(chunk), frame_every, trace)
+        batch = _rollout_batch(policy, env, np.array(chunk), render_steps, trace)
         batches.append({key: value[:slots - padding] for key, value in batch.items()})
     return {key: np.concatenate([batch[key] for batch in batches]) for key in batches[0]}
 
 
-def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, frame_every: int | None,
+def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, render_steps: tuple[int, ...],
                    trace: bool = False) -> dict[str, np.ndarray]:
     observation = env.reset(seeds)
     horizon = env.max_episode_steps
     keys = ("action", "reward", "success", "torque", "joint_velocity", "speed") + (("position", "velocity") if trace else ())
     record: dict[str, list] = {key: [] for key in keys}
-    if frame_every:
-        record["frames"] = []
+    rendered = set(render_steps)
+    if rendered:
+        record["frames"] = [env.render_frames()] if 0 in rendered else []
     for step in range(horizon):
         action = np.clip(policy.mean(observation).astype(np.float64), env.action_low, env.action_high)
         observation, reward, _, _, info = env.step(action)
@@ -57,7 +61,7 @@ def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, frame_every: int
         record["reward"].append(reward)
         for key in keys[2:]:
             record[key].append(info[key])
-        if frame_every and (step + 1) % frame_every == 0:
+        if step + 1 in rendered:
             record["frames"].append(env.render_frames())
     return {key: np.stack(values, axis=1) for key, values in record.items()}
 
@@ -102,12 +106,21 @@ def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible
 
 def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
                       frame_rows: list[dict[str, Any]] | None = None,
-                      trajectory_rows: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+                      trajectory_rows: list[dict[str, Any]] | None = None,
+                      embedding_rows: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """All `episodes` rows of one replay cell (payload from the planner). When the cell asks for frames, their
     `frames` rows (PNG bytes) are appended to `frame_rows`; when it asks for trajectories, the per-step rows of
-    the first `trajectories` episodes of each variant are appended to `trajectory_rows`."""
+    the first `trajectories` episodes of each variant are appended to `trajectory_rows`. An audited replay
+    (identity["audit"]) also renders the reset frame and every `every`-th step of every episode, appends each
+    encoder's `embeddings` rows to `embedding_rows`, and saves the PNG frames of the first `saved_episodes`
+    episodes of each nominal variant. Raises EncoderError (one line) before any episode runs when an encoder
+    cannot be loaded here."""
+    from pgsim.workers.audit.encoders import audit_encoders
+
     identity, train = cell["identity"], cell["parent"]  # the replay, and the train cell whose checkpoint it replays
-    frames = identity.get("frames")
+    frames, audit = identity.get("frames"), identity.get("audit")
+    encoders = [] if audit is None else audit_encoders(audit, cell.get("locations") or {})
+    render_size = frames["size"] if frames else audit["size"] if audit else None
     traced = identity.get("trajectories", 0)
     method = ResolvedMethod.model_validate(train["method"])
     run_id = run_id_of(train)
@@ -125,19 +138,22 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
         if base is None or variant_scene != scene:
             scene = variant_scene
             base = make_env(train["task"], train["env"], num_envs=min(count, max_slots), autoreset=False,
-                            physics=physics, render_size=frames["size"] if frames else None)
+                            physics=physics, render_size=render_size)
         elif physics:
             base.set_physics(physics)
         env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),
                             bias=variant.get("bias", 0.0))
-        trajectory = rollout_episodes(agent, env, seeds, frames["every"] if frames else None, trace=bool(traced))
+        plan = RenderPlan.of(frames, audit, base.max_episode_steps)
+        trajectory = rollout_episodes(agent, env, seeds, plan.steps, trace=bool(traced))
         metrics = episode_metrics(trajectory, method.cost, base.plausible_speed)
-        if frames and frame_rows is not None:
-            frame_rows.extend(_frame_rows(trajectory["frames"], indices, frames["every"], cell["cell_id"],
-                                          identity, train, variant["name"]))
+        where = (cell["cell_id"], identity, train, variant["name"])
+        if plan.steps and frame_rows is not None:
+            saved = audit["saved_episodes"] if audit and identity["family"] == "nominal" else 0
+            frame_rows.extend(_frame_rows(trajectory["frames"], indices, plan.png_steps(saved), plan, *where))
+        if encoders and embedding_rows is not None:
+            embedding_rows.extend(_embedding_rows(trajectory["frames"], indices, plan, encoders, *where))
         if traced and trajectory_rows is not None:
-            trajectory_rows.extend(_trajectory_rows(trajectory, indices[:traced], cell["cell_id"], identity, train,
-                                                    variant["name"]))
+            trajectory_rows.extend(_trajectory_rows(trajectory, indices[:traced], *where))
         wall_s = (time.perf_counter() - started) / count
         for row_index, (episode, seed) in enumerate(zip(indices, seeds)):
             row = {
@@ -158,22 +174,74 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     return rows
 
 
-def _frame_rows(frames: np.ndarray, episodes: np.ndarray, every: int, cell_id: str, identity: dict, train: dict,
-                variant: str) -> list[dict[str, Any]]:
-    """`frames` rows from an (episodes, n_frames, H, W, 3) uint8 array, each frame PNG-encoded."""
+@dataclass(frozen=True)
+class RenderPlan:
+    """Which steps a replay renders (0: the reset frame), for whom: `frames` (replay.frames: PNGs of every
+    episode) and `audited` (the audit: the reset frame, then every `every`-th step, embedded). The reset frame is
+    only frame_diff's reference, so it is rendered only when frame_diff embeds: a ManiSkill frame costs as much
+    CPU as ~20 simulated steps (README, Visual audit), and the networks never look at it."""
+
+    steps: tuple[int, ...]
+    frames: tuple[int, ...]
+    audited: tuple[int, ...]
+
+    @classmethod
+    def of(cls, frames: dict | None, audit: dict | None, horizon: int) -> RenderPlan:
+        shown = tuple(range(frames["every"], horizon + 1, frames["every"])) if frames else ()
+        audited = (0, *range(audit["every"], horizon + 1, audit["every"])) if audit else ()
+        reference = {0} if audit and "frame_diff" in audit["encoders"] else set()
+        return cls(tuple(sorted(set(shown) | set(audited[1:]) | reference)), shown, audited)
+
+    def png_steps(self, saved_episodes: int) -> Callable[[int], tuple[int, ...]]:
+        """Steps saved as PNG for the episode at a position in its variant: replay.frames' steps, and the
+        audit's (after the reset) for the first `saved_episodes` (the figure of saved nominal frames)."""
+        with_audit = tuple(sorted(set(self.frames) | set(self.audited[1:])))
+        return lambda position: with_audit if position < saved_episodes else self.frames
+
+
+def _step_key(cell_id: str, identity: dict, train: dict, variant: str, episode, step: int) -> dict[str, Any]:
+    """The key every per-step replay row starts with (schema/tables.py _REPLAY_STEP_KEY)."""
+    return {"cell_id": cell_id, "task": train["task"], "method": train["method"]["name"], "seed": train["seed"],
+            "budget": identity["budget"], "family": identity["family"], "variant": variant, "episode": int(episode),
+            "step": int(step)}
+
+
+def _frame_rows(frames: np.ndarray, episodes: np.ndarray, steps_of: Callable[[int], tuple[int, ...]],
+                plan: RenderPlan, cell_id: str, identity: dict, train: dict, variant: str) -> list[dict[str, Any]]:
+    """`frames` rows (each frame PNG-encoded) from an (episodes, len(plan.steps), H, W, 3) uint8 array: for the
+    episode at position i, the steps `steps_of(i)`."""
     import io
 
     from PIL import Image
 
+    position_of = {step: index for index, step in enumerate(plan.steps)}
     rows = []
-    for episode, episode_frames in zip(episodes, frames):
-        for index, frame in enumerate(episode_frames):
+    for position, (episode, episode_frames) in enumerate(zip(episodes, frames)):
+        for step in steps_of(position):
             buffer = io.BytesIO()
-            Image.fromarray(frame).save(buffer, format="PNG")
-            rows.append({"cell_id": cell_id, "task": train["task"],
-                         "method": train["method"]["name"], "seed": train["seed"], "budget": identity["budget"],
-                         "family": identity["family"], "variant": variant, "episode": int(episode),
-                         "step": (index + 1) * every, "png": buffer.getvalue()})
+            Image.fromarray(episode_frames[position_of[step]]).save(buffer, format="PNG")
+            rows.append({**_step_key(cell_id, identity, train, variant, episode, step), "png": buffer.getvalue()})
+    return rows
+
+
+def _embedding_rows(frames: np.ndarray, episodes: np.ndarray, plan: RenderPlan, encoders: list, cell_id: str,
+                    identity: dict, train: dict, variant: str) -> list[dict[str, Any]]:
+    """`embeddings` rows, encoder by encoder, of the audited frames after the reset (steps every, 2 every, ...);
+    the reset frame goes in too, as frame_diff's first reference (a blank frame where frame_diff is not asked
+    for: the networks do not embed frame 0)."""
+    if len(plan.audited) < 2:
+        return []
+    position_of = {step: index for index, step in enumerate(plan.steps)}
+    audited = frames[:, [position_of[step] for step in plan.audited[1:]]]
+    reset = frames[:, position_of[0]] if 0 in position_of else np.zeros_like(audited[:, 0])  # unseen unless rendered
+    audited = np.concatenate([reset[:, None], audited], axis=1)  # (E, F+1, H, W, 3)
+    rows = []
+    for encoder in encoders:
+        vectors = encoder.embed_episodes(audited)  # (E, F, dim)
+        for episode, episode_vectors in zip(episodes, vectors):
+            for step, vector in zip(plan.audited[1:], episode_vectors):
+                rows.append({**_step_key(cell_id, identity, train, variant, episode, step), "encoder": encoder.name,
+                             "vector": vector.tolist()})
     return rows
 
 
@@ -185,9 +253,7 @@ def _trajectory_rows(trajectory: dict[str, np.ndarray], episodes: np.ndarray, ce
         position, velocity = trajectory["position"][row_index], trajectory["velocity"][row_index]
         in_goal = trajectory["success"][row_index]
         for step in range(position.shape[0]):
-            rows.append({"cell_id": cell_id, "task": train["task"],
-                         "method": train["method"]["name"], "seed": train["seed"], "budget": identity["budget"],
-                         "family": identity["family"], "variant": variant, "episode": int(episode), "step": step + 1,
+            rows.append({**_step_key(cell_id, identity, train, variant, episode, step + 1),
                          "position": None if np.isnan(position[step]) else float(position[step]),
                          "velocity": None if np.isnan(velocity[step]) else float(velocity[step]),
                          "in_goal": bool(in_goal[step])})
