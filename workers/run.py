@@ -94,9 +94,10 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
     visual_log: list[dict[str, Any]] = []  # train_log has no visual columns: a visual method's go to the manifest
 
     def on_iteration(row: dict[str, Any]) -> None:
-        if "visual_frames" in row:
+        visual_keys = [key for key in row if key.startswith("visual_")]
+        if visual_keys:
             visual_log.append({"iteration": row["iteration"], "step": row["step"],
-                               **{key: row.pop(key) for key in ("visual_cost", "visual_frames", "visual_s")}})
+                               **{key: row.pop(key) for key in visual_keys}})
         log_rows.append({"cell_id": cell_id, "run_id": run_id, "task": identity["task"],
                          "method": method.name, "seed": identity["seed"], **row})
 

@@ -38,6 +38,7 @@ class VisualReward:
         self._finished: list[float] = []  # mean per-step visual cost of the episodes finished since the last log
         self._scored = 0
         self._seconds = 0.0
+        self._render_seconds = 0.0
 
     def reset(self) -> None:
         """After env.reset(): every slot starts an episode; render its reset frame."""
@@ -45,6 +46,7 @@ class VisualReward:
         self.reference = self.env.render_frames().copy()
         self.elapsed[:], self.held[:], self.episode_cost[:] = 0, 0.0, 0.0
         self._seconds += time.perf_counter() - started
+        self._render_seconds += time.perf_counter() - started
 
     def step(self, done: np.ndarray) -> np.ndarray:
         """After env.step(): (num_envs,) the visual cost of this step per slot. `done` marks slots whose episode
@@ -53,7 +55,7 @@ class VisualReward:
         self.elapsed += 1
         due = np.flatnonzero(~done & (self.elapsed % self.stride == 0))
         if len(due):
-            frames = render_slots(self.env, due)
+            frames = self._render(due)
             pairs = np.stack([self.reference[due], frames], axis=1)  # (n, 2, H, W, 3): previous frame, this one
             vectors = self.encoder.embed_episodes(pairs)[:, 0]
             self.held[due] = self.manifold.frame_costs(vectors, None)
@@ -64,17 +66,23 @@ class VisualReward:
         ended = np.flatnonzero(done)
         if len(ended):
             self._finished.extend((self.episode_cost[ended] / self.elapsed[ended]).tolist())
-            self.reference[ended] = render_slots(self.env, ended)  # the next episode's reset frame
+            self.reference[ended] = self._render(ended)  # the next episode's reset frame
             self.elapsed[ended], self.held[ended], self.episode_cost[ended] = 0, 0.0, 0.0
         self._seconds += time.perf_counter() - started
         return cost
 
+    def _render(self, slots: np.ndarray) -> np.ndarray:
+        started = time.perf_counter()
+        frames = render_slots(self.env, slots)
+        self._render_seconds += time.perf_counter() - started
+        return frames
+
     def log(self) -> dict[str, Any]:
         """What the PPO iteration's log row adds (and clears): the mean per-step visual cost of the episodes that
-        finished, how many frames were scored, and the seconds rendering, embedding and scoring took."""
+        finished, how many frames were scored, and the seconds the term took (all of it, and rendering alone)."""
         row = {"visual_cost": float(np.mean(self._finished)) if self._finished else None,
-               "visual_frames": self._scored, "visual_s": self._seconds}
-        self._finished, self._scored, self._seconds = [], 0, 0.0
+               "visual_frames": self._scored, "visual_s": self._seconds, "visual_render_s": self._render_seconds}
+        self._finished, self._scored, self._seconds, self._render_seconds = [], 0, 0.0, 0.0
         return row
 
 
