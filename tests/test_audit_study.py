@@ -3,6 +3,10 @@ the manifold computed by hand from the same points), and end to end through `pgs
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -186,3 +190,98 @@ def test_a_second_audit_cell_of_the_same_encoder_does_not_fill_episodes(hand_sto
                            [manifold_cell.cell_id]).fetchone()
     (shown,) = con.execute("SELECT visual_cost FROM episodes WHERE cell_id = 'fit' AND episode = 2").fetchone()
     assert other is not None and shown is not None and other != shown  # k = 1 and k = 2 differ off the manifold
+
+
+# -- end to end: the toy through `pgsim run` ----------------------------------------------------------------------
+PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
+# At 512 steps with this PPO, pg seed 0 holds the goal in its 4 nominal episodes (a stable success) and vanilla in
+# none: deterministic on pinned kernels, so a fit set of pg's episodes exists and one of vanilla's is empty.
+AUDITED_TOY = """\
+study: {study}
+tasks: [PointMass1D-v0]
+methods: [vanilla, pg]
+seeds: [0, 1]
+budgets: [512]
+replay:
+  families: [nominal, action_shift]
+  episodes: 4
+ppo: {{num_envs: 8, num_steps: 32, learning_rate: 0.003, update_epochs: 2, checkpoint_every: 512}}
+audit:
+  encoder: frame_diff
+  size: 32
+  every: 10
+  fit_success: stable_success
+  families: [nominal, action_shift]
+{extra}"""
+
+
+def pgsim(*args, check_rc=0):
+    out = subprocess.run(PGSIM + [str(arg) for arg in args], capture_output=True, text=True, timeout=300)
+    assert out.returncode == check_rc, (out.stdout, out.stderr)
+    return out
+
+
+def rows(con, sql: str, *params) -> list[tuple]:
+    return con.execute(sql, list(params)).fetchall()
+
+
+def test_toy_audit_study_through_pgsim_run(tmp_path):
+    store_root = tmp_path / "audit store"
+    every_spec = tmp_path / "every.yaml"
+    every_spec.write_text(AUDITED_TOY.format(study="every", extra=""))
+    plan = json.loads(pgsim("plan", every_spec, "--format", "json").stdout)
+    assert plan["distinct"]["cells"] == {"train": 4, "replay": 8, "audit": 1}
+    first = pgsim("run", every_spec, "--store", store_root, "--executor", "inprocess", "--no-progress")
+    assert "every: 13 cells — 0 already done, 0 recovered from the store, 13 ran" in first.stdout, first.stdout
+    store = Store(str(store_root))
+    (audit_id,) = [cell for cell, kind in store.study_cells("every").items() if kind == "audit"]
+    manifest = store.read_manifest(audit_id)
+    con = connect(store, study="every")
+    ledger = pgsim("query", "SELECT kind, status, count(*) AS n FROM cells GROUP BY ALL ORDER BY ALL", "--store",
+                   store_root, "--format", "json").stdout
+    assert json.loads(ledger) == [{"kind": "audit", "status": "done", "n": 1},
+                                  {"kind": "replay", "status": "done", "n": 8},
+                                  {"kind": "train", "status": "done", "n": 4}]
+
+    # the fit set: every method's nominal episodes that held the goal
+    fit = set(rows(con, "SELECT cell_id, variant, episode FROM episodes WHERE family = 'nominal' AND stable_success"))
+    assert len(fit) >= 2, "the toy spec above no longer gives two stable nominal episodes at 512 steps"
+    assert set(rows(con, "SELECT replay_cell_id, variant, episode FROM visual_costs WHERE in_fit")) == fit
+    assert manifest["manifold"] is not None and "notes" not in manifest
+    assert manifest["fit_episodes"] == len(fit) and manifest["fit_frames"] == 5 * len(fit)  # steps 10, ..., 50
+    fit_checkpoints = rows(con, "SELECT DISTINCT train_cell_id, method, seed FROM episodes WHERE family = 'nominal' "
+                                "AND stable_success ORDER BY train_cell_id")
+    assert rows(con, "SELECT train_cell_id, method, seed FROM manifolds WHERE cell_id = ? ORDER BY train_cell_id",
+                audit_id) == fit_checkpoints
+    # every audited episode (both families) is scored from its 5 embedded frames, and episodes shows the cost
+    assert rows(con, "SELECT count(*), count(visual_cost), min(frames), max(frames) FROM visual_costs") == [
+        (4 * (4 + 5 * 4), 4 * (4 + 5 * 4), 5, 5)]
+    assert rows(con, "SELECT count(*), count(visual_cost) FROM episodes") == [(96, 96)]
+    assert rows(con, "SELECT count(*) FROM episodes e JOIN visual_costs v ON e.cell_id = v.replay_cell_id AND "
+                     "e.variant = v.variant AND e.episode = v.episode WHERE e.visual_cost = v.visual_cost") == [(96,)]
+    assert rows(con, "SELECT count(*) FROM embeddings WHERE encoder = 'frame_diff' AND len(vector) = 256") == [
+        (96 * 5,)]
+    manifold = Manifold.from_bytes(store.get_artifact(manifest["manifold"]))
+    assert manifold.raw_points.shape == (5 * len(fit), 256) and manifold.k == 5
+
+    # a rerun commits nothing new
+    before = sorted(path.name for path in (store_root / "manifests").iterdir())
+    again = pgsim("run", every_spec, "--store", store_root, "--executor", "inprocess", "--no-progress")
+    assert "every: 13 cells — 13 already done" in again.stdout, again.stdout
+    assert sorted(path.name for path in (store_root / "manifests").iterdir()) == before
+
+    # another fit set is another audit cell over the same replays: vanilla never held the goal, so no manifold
+    vanilla_spec = tmp_path / "vanilla.yaml"
+    vanilla_spec.write_text(AUDITED_TOY.format(study="vanilla-fit", extra="  fit_methods: [vanilla]\n"))
+    second = pgsim("run", vanilla_spec, "--store", store_root, "--executor", "inprocess", "--no-progress")
+    assert "vanilla-fit: 13 cells — 12 already done, 0 recovered from the store, 1 ran" in second.stdout
+    (other_id,) = [cell for cell, kind in store.study_cells("vanilla-fit").items() if kind == "audit"]
+    assert other_id != audit_id
+    other = store.read_manifest(other_id)
+    assert other["manifold"] is None and "the fit set is empty" in other["notes"][0]
+    vanilla = connect(store, study="vanilla-fit")
+    assert rows(vanilla, "SELECT count(*), count(visual_cost), count(*) FILTER (WHERE in_fit) FROM visual_costs"
+                ) == [(96, 0, 0)]
+    assert rows(vanilla, "SELECT count(*), count(visual_cost) FROM episodes") == [(96, 0)]
+    assert rows(vanilla, "SELECT count(*) FROM manifolds") == [(0,)]
+    assert rows(connect(store, study="every"), "SELECT count(visual_cost) FROM episodes") == [(96,)]
