@@ -38,7 +38,8 @@ DEFAULT_REPLAY_S_PER_EPISODE = {"PushCube-v1": 0.117, "PullCube-v1": 0.139, "Pok
 DEFAULT_TRAIN_START_S = {"PushCube-v1": 8.0, "PullCube-v1": 12.0, "PokeCube-v1": 7.0, "PointMass1D-v0": 0.1}
 # An audit cell reads two parts per replay it scores and runs one kNN pass over the embedded frames: cheap next to
 # the replays that render and embed them (whose `wall_s` includes that). A rough figure per scored replay, not a
-# measured rate: the toy's audit cells take ~0.1 s (tests/test_audit_study.py).
+# measured rate: the toy's audit cell over 8 replays (96 episodes, 480 frames) took 0.12 s here
+# (tests/test_audit_study.py); the kNN pass grows with frames squared, so a large ManiSkill fit set costs more.
 DEFAULT_AUDIT_S_PER_REPLAY = 0.05
 KIND_LABELS = {"maniskill": "ManiSkill CPU", "toy": "the toy", "gym": "gymnasium"}
 DEFAULTS_MEASURED_AT = ("measured once at main a667ade on a 2-core machine with other work running "
