@@ -86,11 +86,28 @@ def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) 
 
 def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudySpec:
     try:
-        return with_resource_overrides(load_spec(spec_path), resource_overrides or [])
+        spec = with_resource_overrides(load_spec(spec_path), resource_overrides or [])
     except SpecError as exc:
         for line in exc.lines:
             errors.print(line, highlight=False, markup=False, soft_wrap=True)
         raise typer.Exit(2)
+    check_audit_encoders(spec_path, spec)
+    return spec
+
+
+def check_audit_encoders(spec_path: Path, spec: StudySpec) -> None:
+    """Exit 2 with one line when an audit encoder cannot load here (e.g. a clip file of another architecture),
+    before any cell runs; the spec check only knows the names and that the clip file exists."""
+    if spec.audit is None:
+        return
+    from pgsim.workers.audit.encoders import check_encoder
+
+    for name in spec.audit.encoders:
+        problem = check_encoder(name, spec.audit.clip_path(), spec.audit.clip_model)
+        if problem:
+            field = "audit.clip_checkpoint" if name == "clip" else "audit.encoder"
+            errors.print(f"{spec_path}: {field}: {problem}", highlight=False, markup=False, soft_wrap=True)
+            raise typer.Exit(2)
 
 
 def existing_ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:

@@ -137,8 +137,8 @@ def check_encoder(name: str, clip_checkpoint: str | None = None, clip_model: str
     try:
         if name == "efficientnet_lite0":
             _efficientnet_weights_path()
-        elif name == "clip":
-            _clip_visual_state(clip_checkpoint, clip_model, _clip_architecture(clip_model, device="meta"))
+        elif name == "clip":  # the file first: a file that is no state dict needs no architecture built
+            _clip_visual_state(clip_checkpoint, clip_model, lambda: _clip_visual_shapes(clip_model))
     except EncoderError as exc:
         return str(exc)
     return None
@@ -222,7 +222,8 @@ def _clip(clip_checkpoint: str | None, clip_model: str, batch: int) -> Encoder:
 
     model = _clip_architecture(clip_model)
     visual = model.visual
-    visual.load_state_dict(_clip_visual_state(clip_checkpoint, clip_model, model), strict=True)
+    shapes = {key: tuple(value.shape) for key, value in visual.state_dict().items()}
+    visual.load_state_dict(_clip_visual_state(clip_checkpoint, clip_model, lambda: shapes), strict=True)
     visual = visual.float().eval()
     config = visual.preprocess_cfg  # open_clip's own constants: OpenAI's mean/std, 224, bicubic
 
@@ -232,22 +233,29 @@ def _clip(clip_checkpoint: str | None, clip_model: str, batch: int) -> Encoder:
     return NetworkEncoder("clip", int(visual.output_dim), embed, config["mean"], config["std"], batch)
 
 
-def _clip_visual_state(path: str | None, clip_model: str, model) -> dict:
-    """The checkpoint's image-tower tensors as float32, keyed like `model.visual`; EncoderError naming the first
-    key that is missing or has another shape, or an extra one (another architecture)."""
+@lru_cache(maxsize=2)
+def _clip_visual_shapes(clip_model: str) -> dict[str, tuple[int, ...]]:
+    """The image tower's tensor shapes by name, from the architecture built on the meta device (no memory)."""
+    return {key: tuple(value.shape)
+            for key, value in _clip_architecture(clip_model, device="meta").visual.state_dict().items()}
+
+
+def _clip_visual_state(path: str | None, clip_model: str, architecture_shapes) -> dict:
+    """The checkpoint's image-tower tensors as float32, keyed like the architecture's (`architecture_shapes()`:
+    name -> shape); EncoderError naming the first key that is missing or has another shape, or an extra one."""
     if not path:
         raise EncoderError(f"the clip encoder needs its weights: {CLIP_HOW}")
     state = _read_state_dict(path)
     visual = {key.removeprefix("visual."): value for key, value in state.items() if key.startswith("visual.")}
     if not visual:  # a file saved from model.visual alone
         visual = state
-    expected = model.visual.state_dict()
-    for key, tensor in expected.items():
+    expected = architecture_shapes()
+    for key, shape in expected.items():
         if key not in visual:
             raise EncoderError(f"{path} is not open_clip {clip_model} weights: it has no visual.{key}")
-        if tuple(visual[key].shape) != tuple(tensor.shape):
+        if tuple(visual[key].shape) != shape:
             raise EncoderError(f"{path} is not open_clip {clip_model} weights: visual.{key} has shape "
-                               f"{tuple(visual[key].shape)}, {clip_model} has {tuple(tensor.shape)}")
+                               f"{tuple(visual[key].shape)}, {clip_model} has {shape}")
     extra = [key for key in visual if key not in expected]
     if extra:
         raise EncoderError(f"{path} is not open_clip {clip_model} weights: it has visual.{extra[0]}, which "

@@ -112,6 +112,11 @@ class PointMass1D:
         """One RGB frame per slot of the scene now, shape (num_envs, size, size, 3), uint8 (like ManiSkill's)."""
         return render_scene(self.position, self.velocity, self.render_size)
 
+    def render_slots(self, slots) -> np.ndarray:
+        """The frames of some slots, (len(slots), size, size, 3) uint8 (ManiSkillBatchEnv.render_slots)."""
+        slots = np.asarray(slots, dtype=np.int64)
+        return render_scene(self.position[slots], self.velocity[slots], self.render_size)
+
 
 # -- rendering ---------------------------------------------------------------------------------------------------
 # A side view of the 1-D scene: a grey track, the goal band as a green panel above it, the mass as a red disk
