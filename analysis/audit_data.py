@@ -21,19 +21,13 @@ import yaml
 
 from pgsim.analysis.aggregates import fetch_aggregates, query_rows, study_budgets
 from pgsim.analysis.evidence import GridTask
-from pgsim.analysis.vocabulary import FAMILY_LABELS, STRICT_FAMILIES, method_order, short_label
+from pgsim.analysis.vocabulary import FAMILY_LABELS, STRICT_FAMILIES, encoder_label, method_order, short_label
 from pgsim.schema.audit_spec import AuditConfig, SelectionConfig
 from pgsim.store.files import Store
 
-ENCODER_LABELS = {"clip": "frozen CLIP ViT-B-32", "efficientnet_lite0": "EfficientNet-Lite0 (ImageNet)",
-                  "frame_diff": "frame-difference"}
 STABLE_TARGET = "stable"
-SELECTOR_LABELS = {"source": "Source", "combined": "Combined", "visual": "Visual-cost"}
+SELECTOR_HEADINGS = {"source": "Source", "combined": "Combined", "visual": "Visual-cost"}
 AUDIT_HINT = "run a study with an audit: section (e.g. dags/selection-65k.yaml)"
-
-
-def encoder_label(name: str) -> str:
-    return ENCODER_LABELS.get(name, name)
 
 
 def target_label(target: str) -> str:

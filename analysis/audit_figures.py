@@ -7,8 +7,9 @@ and `MissingEvidence` (never an empty plot) when the store lacks the inputs.
   11  audit gap: nominal visual cost vs the source − shift-average gap, one point per checkpoint     (episodes)
   13  saved nominal frames, a row per method: qualitative only                                      (frames)
 
-Figs. 9 and 11 are drawn at the study's largest budget unless given one (as every figure), Fig. 10 at the budget
-Tables XVIII-XIX select at (the smallest unless given), so it is the diagnostic of the table beside it.
+Each is drawn at the study's largest budget unless given one, as every figure (Tables XVIII-XIX select at the
+smallest unless given: `pgsim figures --budget B` draws Fig. 10 at the budget of `pgsim tables` XIX; the report
+passes one budget to all of them).
 """
 
 from __future__ import annotations
@@ -19,15 +20,14 @@ from typing import Callable
 import duckdb
 import numpy as np
 
-from pgsim.analysis.audit_data import (AUDIT_HINT, audit_settings, checkpoints, encoder_label, selection_budget,
-                                       target_label)
+from pgsim.analysis.audit_data import AUDIT_HINT, audit_settings, checkpoints, target_label
 from pgsim.analysis.audit_tables import bootstrap_cells, selection_cells
 from pgsim.analysis.evidence import MissingEvidence
 from pgsim.analysis.figures import (FigureResult, _labelled, _panels, figure_budget, method_color, shown_study)
 from pgsim.analysis.formatting import at_budget, join_and, of_study
 from pgsim.analysis.selection import combined_score
 from pgsim.analysis.stats import spearman
-from pgsim.analysis.vocabulary import method_order, method_rank, short_label, task_rank
+from pgsim.analysis.vocabulary import encoder_label, method_order, method_rank, short_label, task_rank
 
 FRAME_COLUMNS = 6
 """Fig. 13 shows at most this many frames of an episode, evenly spaced, the first and the last included."""
@@ -124,7 +124,7 @@ def bootstrap_diagnostic(con: duckdb.DuckDBPyConnection, study: str | None = Non
     data[task] = {"targets", "deltas" (one array per target), "mean", "low", "high"}.
     """
     study = shown_study(con, study)
-    budget = selection_budget(con, study, figure_budget(con, study, budget) if budget is not None else None)
+    budget = figure_budget(con, study, budget)
     _, cells = selection_cells(con, "XIX", study, budget)
     data: dict[str, dict] = {}
     for cell, target, result in bootstrap_cells(cells):

@@ -21,14 +21,14 @@ import duckdb
 import numpy as np
 
 from pgsim.analysis.aggregates import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, grid_scope, query_rows
-from pgsim.analysis.audit_data import (AUDIT_HINT, MAIN_COSTS_SQL, SELECTOR_LABELS, STABLE_TARGET, AuditSettings,
-                                       Checkpoint, attach_audit_settings, audit_settings, checkpoints, encoder_label,
-                                       selection_budget, target_label)
+from pgsim.analysis.audit_data import (AUDIT_HINT, MAIN_COSTS_SQL, SELECTOR_HEADINGS, STABLE_TARGET, AuditSettings,
+                                       Checkpoint, attach_audit_settings, audit_settings, checkpoints, selection_budget,
+                                       target_label)
 from pgsim.analysis.evidence import Evidence, GridTask, MissingEvidence
 from pgsim.analysis.formatting import at_budget, join_and, of_study, seed_ranges
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.selection import SELECTORS, bootstrap_selection, resample_means, scorer_ablation, select
-from pgsim.analysis.vocabulary import STRICT_FAMILIES, method_order, short_label, task_rank
+from pgsim.analysis.vocabulary import STRICT_FAMILIES, encoder_label, method_order, short_label, task_rank
 
 __all__ = ["AUDIT_TABLES", "MissingEvidence", "attach_audit_settings", "audit_settings", "bootstrap_cells",
            "selection_cells", "table_xix", "table_xviii", "table_xx"]
@@ -151,7 +151,7 @@ def table_xviii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget
     return evidence.result(
         "Table XVIII. Strict-target checkpoint selection: source-only vs combined (source − α × normalized visual "
         f"cost) vs visual-cost-only picks, regret = oracle − picked (pp); {_one_setting(cells)}",
-        ["Task", "Target", *[f"{SELECTOR_LABELS[n]} {what}" for n in SELECTORS for what in ("pick", "reg. pp")],
+        ["Task", "Target", *[f"{SELECTOR_HEADINGS[n]} {what}" for n in SELECTORS for what in ("pick", "reg. pp")],
          "Oracle %"], body, extra_notes=notes)
 
 
@@ -213,8 +213,8 @@ def table_xx(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: i
             clips.setdefault(key, []).append((row["visual_cost"], bool(row["exploit"])))
     slots = sorted({slot for slot, _ in clips}, key=lambda g: (g.study, g.budget, task_rank(g.task)))
     if not slots:
-        raise MissingEvidence(f"Table XX needs audited nominal episodes with a visual cost (visual_costs rows)"
-                              f"{of_study(study)}{at_budget(budget)}; the store has none ({AUDIT_HINT})")
+        raise MissingEvidence(f"Table XX needs audited nominal episodes with a visual cost{of_study(study)}"
+                              f"{at_budget(budget)}; the store has no visual_costs rows there ({AUDIT_HINT})")
     evidence = Evidence("XX", "audited nominal episodes", slots, study, budget)
     body, notes = [], []
     gaps: dict[str, list[str]] = {"no exploit clip": [], "no non-exploit clip": [], "fewer": []}
@@ -276,6 +276,11 @@ def audit_signal(con: duckdb.DuckDBPyConnection, study: str | None, budget: int,
     """What the audit says about `task` at `budget`, in one line for the verdict's and report's checklist row: the
     encoder, how the combined selector's regret compares with source-only's on the strict targets (Table XVIII)
     and how well the cost separates exploit clips (Table XX AUC); None when the task has no audit there."""
+    (scored,) = con.execute("SELECT count(visual_cost) FROM visual_costs WHERE task = $task AND budget = $budget "
+                            "AND ($study IS NULL OR study = $study)",
+                            {"task": task, "budget": budget, "study": study}).fetchone()
+    if not scored:  # no audit here: answer without reading the episodes
+        return None
     settings = audit_settings(con, study)
     parts = []
     try:

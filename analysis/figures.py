@@ -9,6 +9,8 @@ figure whose inputs are not in the store raises `MissingEvidence` naming what is
   4         strict-replay heatmap: method x replay family source-success %                 (episodes)
   5         best baseline under true dynamics: PG vs the best of vanilla/smooth/dr         (episodes)
   8         success vs effort: source success vs mean effort, Pareto frontier              (episodes)
+  9-13      the visual audit (analysis/audit_figures.py): selection score vs shift, bootstrap diagnostic,
+            audit gap scatter, saved nominal frames                            (episodes, visual_costs, frames)
   learning  learning curves: success rate and episode return vs step, mean ± sd            (train_log)
 
 Each figure shows one study at one training budget, and says which in its title: `budget` if given, else the
@@ -523,7 +525,19 @@ def learning_curves(con: duckdb.DuckDBPyConnection, study: str | None = None,
                      budget)
 
 
+def _audit_figure(number: str) -> Callable[..., FigureResult]:
+    """Fig. `number` of analysis/audit_figures, imported when it is drawn: that module builds on this one."""
+    def make(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> FigureResult:
+        from pgsim.analysis.audit_figures import AUDIT_FIGURES
+
+        return AUDIT_FIGURES[number](con, study, budget)
+
+    make.__name__ = f"audit_figure_{number}"
+    return make
+
+
 FIGURES: dict[str, Callable[..., FigureResult]] = {
     "2": toy_trajectories, "3": energy_sweep, "4": strict_replay_heatmap, "5": true_dynamics_baselines,
-    "8": effort_pareto, "learning": learning_curves,
+    "8": effort_pareto, "9": _audit_figure("9"), "10": _audit_figure("10"), "11": _audit_figure("11"),
+    "13": _audit_figure("13"), "learning": learning_curves,
 }

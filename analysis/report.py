@@ -29,12 +29,13 @@ import duckdb
 import numpy as np
 
 from pgsim.analysis import figures as figure_module
+from pgsim.analysis.audit_data import attach_audit_settings, audit_settings
 from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success
 from pgsim.analysis.stats import mean_and_sd, pair_seeds, paired_bootstrap
 from pgsim.analysis.tables import (TABLE_SECTIONS, TABLES, MissingEvidence, TableResult, at_budget, check_budget,
                                    largest_budget, of_study, query_rows, study_budgets)
 from pgsim.analysis.verdict import VerdictError, judge
-from pgsim.analysis.vocabulary import FAMILY_LABELS, LEARNED_SAFETY_METHOD, method_order
+from pgsim.analysis.vocabulary import FAMILY_LABELS, LEARNED_SAFETY_METHOD, encoder_label, method_order
 from pgsim.analysis.vocabulary import short_label as label
 from pgsim.schema.registry import COST_FORMS, FAMILIES
 from pgsim.store.duck import connect, resolve_study
@@ -60,7 +61,7 @@ SECTIONS = [
 # Where each figure goes (each table's section is in its tables.REGISTRY entry: TABLE_SECTIONS); a figure or table
 # with no section lands in "other".
 FIGURE_SECTIONS = {"learning": "source", "4": "replay", "5": "replay", "3": "baselines", "8": "baselines",
-                   "2": "failures"}
+                   "2": "failures", "9": "failures", "10": "uncertainty", "11": "failures", "13": "failures"}
 BOOTSTRAP_RESAMPLES = 10_000
 VERDICT_METHOD = LEARNED_SAFETY_METHOD  # the method whose credit the checklist questions
 
@@ -246,11 +247,13 @@ def visual_audit(con: duckdb.DuckDBPyConnection, study: str | None = None,
     rows = query_rows(con, VISUAL_SQL, {"study": study, "budget": budget})
     if not rows:
         raise MissingEvidence(f"visual audit needs episodes with a visual_cost{of_study(study)}{at_budget(budget)}; "
-                              "none has one — the frozen-CLIP manifold audit has not been run on this store")
+                              "none has one — no audit: section has scored this store's replays")
     rank = {name: index for index, name in enumerate(method_order(row["method"] for row in rows))}
     order = {name: index for index, name in enumerate(FAMILIES)}
     rows.sort(key=lambda r: (r["task"], rank[r["method"]], order.get(r["family"], len(order))))
-    return TableResult("Visual audit: mean visual cost (higher = less like successful nominal rollouts)",
+    encoders = sorted({encoder_label(s.encoder) for s in audit_settings(con, study).values()})
+    return TableResult(f"Visual audit ({', '.join(encoders) or 'encoder unknown'}): mean visual cost (higher = less "
+                       "like successful nominal rollouts)",
                        ["Task", "Method", "Family", "Scored episodes", "Mean visual cost", "Event success %"],
                        [[r["task"], label(r["method"]), r["family"], r["scored"], f"{r['cost']:.3f}", r["event"]]
                         for r in rows])
@@ -376,6 +379,7 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
     except StoreError as exc:
         raise UnknownStudy(str(exc)) from None
     con = connect(store, ledger_rows, study=study)
+    attach_audit_settings(con, store, study)  # the audit's encoder, pool and alpha, from the stored spec
     cache_views(con, study)
     studies, counts = store_overview(con, study)
     shown = check_budget(con, study, budget) if budget is not None else largest_budget(con, study)

@@ -25,6 +25,7 @@ This module is the tables' one registry and their public face; the tables live b
   tables_effort     VI, XII-XV        the nominal replay's exploit, effort and stable-final-state audits
   tables_alignment  XVI, XVII         source vs shift rank agreement and the source selector, at one budget
   tables_variants   VIII, XXI         methods told apart by cost form and lambda, or by train-time DR
+  audit_tables      XVIII-XX          the visual audit: checkpoint selection, its bootstrap, the scorer ablation
 and what they share in evidence.py (what is complete, what is missing), aggregates.py (the SQL, scope, per-seed
 groups, budgets, bootstrap settings) and formatting.py (numbers, seed sets, labels). A theme module never imports
 this one, so a table added here cannot make an import cycle.
@@ -40,6 +41,7 @@ from pgsim.analysis.aggregates import (BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, MATE
                                        query_rows, store_studies, study_budgets)
 from pgsim.analysis.evidence import Evidence, GridTask, MissingEvidence
 from pgsim.analysis.formatting import at_budget, of_study
+from pgsim.analysis.audit_tables import table_xix, table_xviii, table_xx
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.tables_alignment import table_xvi, table_xvii
 from pgsim.analysis.tables_effort import EFFORT_COLUMNS, table_vi, table_xii, table_xiii, table_xiv, table_xv
@@ -77,12 +79,15 @@ REGISTRY: dict[str, TableEntry] = {
     "XV": TableEntry(table_xv, "seed_effort, family_success", "failures"),
     "XVI": TableEntry(table_xvi, "seed_summary", "replay"),
     "XVII": TableEntry(table_xvii, "seed_summary", "failures"),
+    "XVIII": TableEntry(table_xviii, "family_success, episodes (visual_cost)", "failures"),
+    "XIX": TableEntry(table_xix, "family_success, episodes (visual_cost)", "uncertainty"),
+    "XX": TableEntry(table_xx, "visual_costs, episodes", "failures"),
     "XXI": TableEntry(table_xxi, "seed_summary", "baselines"),
 }
 """Every table by its paper number, in paper order: adding a table is one line here (and the import of its
 builder). Each takes (connection, study=None, budget=None): budget None shows every budget the study has (Study /
 Budget columns when there are several), except Tables XVI and XVII, which are at one budget, the largest unless
-given."""
+given, and Tables XVIII and XIX, at the smallest unless given (the paper's early-budget selection)."""
 
 TABLES: dict[str, Callable[..., TableResult]] = {number: table.build for number, table in REGISTRY.items()}
 """The builders of REGISTRY, by paper number (`pgsim tables --only`, the report)."""
@@ -98,5 +103,5 @@ __all__ = [
     "at_budget", "check_budget", "largest_budget", "materialize_aggregates", "of_study", "query_rows",
     "short_label", "store_studies", "study_budgets",
     "table_i", "table_ii", "table_iii", "table_vi", "table_vii", "table_viii", "table_ix", "table_x", "table_xi",
-    "table_xii", "table_xiii", "table_xiv", "table_xv", "table_xvi", "table_xvii", "table_xxi",
+    "table_xii", "table_xiii", "table_xiv", "table_xv", "table_xvi", "table_xvii", "table_xviii", "table_xix", "table_xx", "table_xxi",
 ]

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import duckdb
 import numpy as np
 
+from pgsim.analysis.audit_tables import audit_signal
 from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds, paired_bootstrap
 from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, STRICT_SHIFT_FAMILIES
 from pgsim.schema.registry import STABLE_WINDOW, task_info
@@ -225,11 +226,26 @@ def judge(con: duckdb.DuckDBPyConnection, method: str, baselines: list[str] | No
             chosen = max(with_shift or budgets)
         tasks.append(_judge_task(task, chosen, method, requested, evidence, per_seed, seed_studies, seed,
                                  n_resamples, confidence))
+    tasks = [_with_audit_signal(con, study, task) for task in tasks]
     if not tasks:
         all_budgets = sorted({b for _, name, b in evidence if name == method})
         raise VerdictError(f"method {method!r} has no episodes at budget {budget}{where}; its budgets: "
                            f"{', '.join(map(str, all_budgets))}")
     return Verdict(method, tuple(requested), study, seed, n_resamples, confidence, tuple(tasks), not_at_budget)
+
+
+AUDIT_ROW = "audit signals (visual_cost)"
+
+
+def _with_audit_signal(con: duckdb.DuckDBPyConnection, study: str | None, task: TaskVerdict) -> TaskVerdict:
+    """The checklist's audit row with what the visual audit says of the task at its budget: the encoder, the
+    combined selector against source-only (Table XVIII), the exploit AUC (Table XX)."""
+    signal = audit_signal(con, task.studies[0] if len(task.studies) == 1 else study, task.budget, task.task)
+    if signal is None:
+        return task
+    rows = tuple(dataclasses.replace(row, detail=f"{row.detail}; {signal}") if row.item == AUDIT_ROW else row
+                 for row in task.checklist)
+    return dataclasses.replace(task, checklist=rows)
 
 
 def _values(seeds: dict[int, SeedValues], field: str) -> dict[int, float]:
@@ -357,9 +373,9 @@ def _checklist(task, method, mine, source, shift, worst, comparisons, missing, r
         ChecklistRow("failure cases (stable evaluator)", stable_rows > 0,
                      f"{100 * stable / stable_rows:.1f}% of {stable_rows} episodes hold the goal over the final "
                      f"{STABLE_WINDOW} steps" if stable_rows else "no stable_success recorded"),
-        ChecklistRow("audit signals (visual_cost)", visual > 0,
+        ChecklistRow(AUDIT_ROW, visual > 0,
                      f"visual_cost on {visual} of {episodes} episodes" if visual
-                     else "no visual_cost recorded (the frozen-CLIP audit has not run on these checkpoints)"),
+                     else "no visual_cost recorded (no audit: section has scored these checkpoints)"),
     )
 
 

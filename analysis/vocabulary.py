@@ -72,6 +72,12 @@ FAMILY_SHORT_LABELS = {"nominal": "Nom.", "action_ood": "Action-OOD", "friction_
 a different set from FAMILY_LABELS on purpose: those cells are narrow."""
 
 
+# -- the visual audit's encoders --------------------------------------------------------------------------------
+ENCODER_LABELS = {"clip": "frozen CLIP ViT-B-32", "efficientnet_lite0": "EfficientNet-Lite0 (ImageNet)",
+                  "frame_diff": "frame-difference"}
+"""An audit encoder (schema.registry.ENCODERS) as the audit's tables, figures and report name it."""
+
+
 # -- ordering and labels ----------------------------------------------------------------------------------------
 def method_rank(name: str) -> tuple[int, str]:
     """Sort key of a method: paper order first, then every other name alphabetically."""
@@ -100,3 +106,8 @@ def short_label(method: str) -> str:
 def paper_label(method: str) -> str:
     """A method's long name (Vanilla RL, PG-SimRL, ...); overrides keep their own name."""
     return PAPER_METHOD_LABELS.get(method, method)
+
+
+def encoder_label(name: str) -> str:
+    """An audit encoder's name in titles and columns; an unknown name is shown as it is."""
+    return ENCODER_LABELS.get(name, name)

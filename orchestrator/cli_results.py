@@ -59,6 +59,19 @@ def print_arrow(result, output_format: str) -> None:
         console.print(table)
 
 
+def analysis_views(store, study: str | None, aggregate_views: bool = True):
+    """store_views for the tables, figures and verdict: with the study's audit settings (the encoder, candidate
+    pool and alpha of its stored spec) beside the views, where the audit's tables and figures read them."""
+    from pgsim.analysis.audit_data import attach_audit_settings
+
+    con = store_views(store, study=study, aggregate_views=aggregate_views)
+    try:
+        attach_audit_settings(con, store, study)
+    except (StoreError, OSError) as exc:
+        fail(f"store {store.paths.root}: cannot read its study specs ({str(exc).splitlines()[0]})")
+    return con
+
+
 def build_each(registry: dict, wanted: list[str], con, study: str | None,
                budget: int | None = None) -> tuple[list[tuple[str, Any]], list[str]]:
     """Each wanted table or figure that the store has the inputs for, and the missing-evidence messages of the rest."""
@@ -119,7 +132,7 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
     the_store = open_store(store, must_exist=True)
     selected = select_study(the_store, study)
     # the tables materialize the aggregates once themselves
-    con = store_views(the_store, study=selected, aggregate_views=False)
+    con = analysis_views(the_store, selected, aggregate_views=False)
     built, missing = build_each(TABLES, wanted, con, selected, checked_budget(con, selected, budget))
     for name, table in built:
         text = table.render(output_format)
@@ -184,7 +197,7 @@ def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
         fail(f"--out {str(out)!r} is a file; give a folder for the figures")
     the_store = open_store(store, must_exist=True)
     selected = select_study(the_store, study)
-    con = store_views(the_store, study=selected)
+    con = analysis_views(the_store, selected)
     built, missing = build_each(FIGURES, wanted, con, selected, checked_budget(con, selected, budget))
     for _, result in built:
         for path in result.save(out):
@@ -212,7 +225,7 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
         fail(f"--format {output_format!r}: expected text or json")
     the_store = open_store(store, must_exist=True)
     selected = select_study(the_store, study)
-    con = store_views(the_store, study=selected)
+    con = analysis_views(the_store, selected)
     names = baselines.split(",") if baselines is not None else None
     try:
         result = judge(con, method, names, study=selected, budget=budget, seed=seed)

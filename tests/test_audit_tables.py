@@ -226,7 +226,7 @@ def test_fig10_is_table_xix_resampled(tmp_path):
 
     write_known_store(str(tmp_path), grid_points(), study="known", audit=POOL_AUDIT)
     con = open_store(tmp_path)
-    figure = bootstrap_diagnostic(con)
+    figure = bootstrap_diagnostic(con)  # the store has one budget: the largest is the selection budget
     panel = figure.data[PUSH]
     assert panel["targets"] == ["nominal", "action_ood"]
     _, (cell,) = selection_cells(con, "XIX", None, None)
@@ -271,3 +271,39 @@ def test_audit_signal_sums_up_the_selection_and_the_ablation(tmp_path):
                            "combined regret below source-only's on 1, equal on 0, above on 1 of 2 strict targets")
     assert "frame-difference exploit AUC" in line
     assert audit_signal(con, "known", 65536, "PullCube-v1") is None
+
+
+# -- the registry, the CLI, the verdict and the report -------------------------------------------------------------
+def test_pgsim_tables_reads_the_specs_pool_and_alpha(tmp_path):
+    from typer.testing import CliRunner
+
+    from pgsim.orchestrator.cli import app
+
+    write_known_store(str(tmp_path), grid_points(), study="known", audit=POOL_AUDIT)
+    result = CliRunner().invoke(app, ["tables", "--store", str(tmp_path), "--only", "XVIII,XX", "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    assert "PushCube-v1,Action-OOD,Smooth,+20.0,PG,+10.0,Vanilla,+0.0,30.0" in result.stdout
+
+
+def test_verdict_and_report_fill_the_audit_row_and_show_the_audit(tmp_path):
+    from pgsim.analysis.report import build_report
+    from pgsim.analysis.verdict import judge
+
+    write_known_store(str(tmp_path), grid_points(), study="known", audit=POOL_AUDIT)
+    store = Store(str(tmp_path))
+    verdict = judge(open_store(tmp_path), "pg", study="known")
+    (row,) = [r for r in verdict.tasks[0].checklist if r.item == "audit signals (visual_cost)"]
+    assert row.present and row.detail.startswith("visual_cost on 20 of 220 episodes; ")  # pg: 2 seeds x 10 nominal
+    assert "encoder EfficientNet-Lite0 (ImageNet): selection over Vanilla, Smooth, PG (α = 0.2)" in row.detail
+    report = build_report(store, "known")
+    assert {"XVIII", "XIX", "XX"} <= set(report.tables) and {"9", "10", "11", "13"} <= set(report.figures)
+    assert not report.errors
+    assert "Visual audit (EfficientNet-Lite0 (ImageNet))" in report.html
+    assert "selection over Vanilla, Smooth, PG (α = 0.2)" in report.html
+
+
+def test_every_encoder_has_a_label():
+    from pgsim.analysis.vocabulary import ENCODER_LABELS
+    from pgsim.schema.registry import ENCODERS
+
+    assert set(ENCODER_LABELS) == set(ENCODERS)

@@ -18,7 +18,7 @@ from pgsim.analysis.tables import UnknownBudget
 from pgsim.schema.cells import Cell
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
-from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
+from pgsim.store.synthetic import SYNTHETIC_METHODS, SyntheticAudit, write_synthetic_store
 
 STUDY = "synthetic"
 TASKS = ("PushCube-v1", "PullCube-v1")
@@ -49,7 +49,9 @@ def toy_positions(kind: str, offset: float) -> np.ndarray:
 @pytest.fixture(scope="module")
 def store_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("figures") / "store"
-    write_synthetic_store(str(root), tasks=TASKS, seeds=range(3), episodes=4, rng=np.random.default_rng(1))
+    # with an audit (visual costs, frames and the spec's audit section): every registered figure has its inputs
+    write_synthetic_store(str(root), tasks=TASKS, seeds=range(3), episodes=4, rng=np.random.default_rng(1),
+                          audit=SyntheticAudit())
     # Toy trajectories: vanilla has 4 traced episodes (2 seeds x 2), one more than the figure shows per method.
     for seed in (1, 0):  # written out of order: the figure must sort
         rows = [r for e in (1, 0) for r in episode_trace("vanilla", seed, e, toy_positions("shortcut", 0.01 * e))]
@@ -253,7 +255,7 @@ def two_budgets(tmp_path_factory):
     methods = [m for m in SYNTHETIC_METHODS if m["name"] in ("vanilla", "dr", "pg", "l1", "energy", "energy@0.1")]
     write_synthetic_store(str(root), tasks=TASKS[:1], methods=methods, seeds=range(3), episodes=2,
                           budgets=(65536, 131072), families=("nominal", "action_shift", "geometry"),
-                          train_iterations=4, rng=np.random.default_rng(5))
+                          train_iterations=4, rng=np.random.default_rng(5), audit=SyntheticAudit())
     for budget, offset in ((65536, 0.0), (131072, 0.3)):
         write_trajectories(root, STUDY, "PointMass1D-v0", "nominal", f"toy-pg-{budget}",
                            episode_trace("pg", 0, 0, toy_positions("coast", offset), budget=budget))
@@ -334,6 +336,6 @@ def test_pgsim_figures_writes_files_and_names_missing_ones(store_root, tmp_path)
     assert done.stdout.split() == [str(out / name) for name in ("fig3_energy_sweep.png", "fig3_energy_sweep.svg",
                                                                 "learning_curves.png", "learning_curves.svg")]
     bad = subprocess.run([sys.executable, "-m", "pgsim.orchestrator", "figures", "--store", str(store_root),
-                          "--out", str(out), "--only", "9"], capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and bad.stderr.strip() == ("error: --only '9': no figure 9; available: 2, 3, 4, 5, 8, "
-                                                          "learning")
+                          "--out", str(out), "--only", "99"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and bad.stderr.strip() == ("error: --only '99': no figure 99; available: 2, 3, 4, 5, 8, "
+                                                          "9, 10, 11, 13, learning")
