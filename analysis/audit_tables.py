@@ -221,9 +221,7 @@ def table_xx(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: i
     for grid in sorted({(s.study, s.budget) for s in slots}):
         tasks = [s for s in slots if (s.study, s.budget) == grid]
         audit = settings.get(grid[0])
-        present = {encoder for (slot, encoder) in clips if slot in tasks}
-        encoders = [e for e in (audit.encoders if audit else ()) if e in present]
-        encoders += sorted(present - set(encoders))
+        encoders = ordered_encoders({encoder for (slot, encoder) in clips if slot in tasks}, audit)
         for slot in tasks + ([GridTask(grid[0], grid[1], POOLED)] if len(tasks) > 1 else []):
             evidence.accept(slot)
             for encoder in encoders:
@@ -243,6 +241,12 @@ def table_xx(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: i
         "as an exploit detector (tie-aware top-10 precision)",
         ["Task", "Encoder", "Clips", "Exploit clips", "Exploit cost", "Non-exploit cost", "AUC", "Top-10 precision"],
         body, extra_notes=notes)
+
+
+def ordered_encoders(present: set[str], audit: AuditSettings | None) -> list[str]:
+    """The encoders present, the study's primary first, then its compared ones, then any other by name."""
+    first = [e for e in (audit.encoders if audit else ()) if e in present]
+    return first + sorted(present - set(first))
 
 
 def _ablation_row(task: str, encoder: str, pairs: list[tuple[float, bool]], gaps: dict[str, list[str]]) -> list:
@@ -302,12 +306,12 @@ def audit_signal(con: duckdb.DuckDBPyConnection, study: str | None, budget: int,
     for row in query_rows(con, CLIPS_SQL, {"study": study, "budget": budget}):
         if row["task"] == task and row["visual_cost"] is not None:
             aucs.append((row["encoder"], row["visual_cost"], bool(row["exploit"])))
-    for encoder in dict.fromkeys(e for e, _, _ in aucs):
+    primary = [s for name, s in settings.items() if study is None or name == study]
+    for encoder in ordered_encoders({e for e, _, _ in aucs}, primary[0] if primary else None):
         mine = [(c, x) for e, c, x in aucs if e == encoder]
         result = scorer_ablation(np.array([c for c, _ in mine]), np.array([x for _, x in mine], dtype=bool))
         if 0 < result.exploit_clips < result.clips:
             parts.append(f"{encoder_label(encoder)} exploit AUC {result.auc:.2f} on {result.clips} clips (Table XX)")
-    primary = [s for name, s in settings.items() if study is None or name == study]
     if not parts:
         return None
     return f"encoder {encoder_label(primary[0].encoder)}: " + "; ".join(parts) if primary else "; ".join(parts)
