@@ -190,20 +190,27 @@ def saved_frames(con: duckdb.DuckDBPyConnection, study: str | None = None, budge
         rows.append({"method": method, "seed": first["seed"], "episode": first["episode"],
                      "steps": [frames[i][0] for i in chosen],
                      "images": [np.asarray(Image.open(io.BytesIO(frames[i][1])).convert("RGB")) for i in chosen]})
-    columns = max(len(row["images"]) for row in rows)
-    chart, axes = _panels(columns, width=1.6, height=1.7, rows=len(rows))
-    for r, row in enumerate(rows):
-        for c in range(columns):
-            axis = axes[r, c]
-            axis.set_axis_off()
-            if c < len(row["images"]):
-                axis.imshow(row["images"][c])
-                axis.set_title(f"{short_label(row['method'])} s{row['seed']} · step {row['steps'][c]}", fontsize=7)
+    # One strip per method (its frames side by side, a white gap between): one axis a row keeps it quick to draw.
+    width = max(len(row["images"]) for row in rows)
+    chart, axes = _panels(1, width=1.5 * width + 0.4, height=1.6, rows=len(rows))
+    for axis, row in zip(axes[:, 0], rows):
+        axis.set_axis_off()
+        axis.imshow(_strip(row["images"]))
+        axis.set_title(f"{short_label(row['method'])}, seed {row['seed']}, episode {row['episode']}: steps "
+                       f"{', '.join(map(str, row['steps']))}", fontsize=7)
     settings = audit_settings(con, study).get(study) if study else None
     rendered = f"; rendered for the {encoder_label(settings.encoder)} audit" if settings else ""
     return _labelled(FigureResult("fig13_saved_frames", f"Fig. 13. Saved {task} nominal rollout frames, one episode "
                                   f"per method: qualitative only, not quantitative evidence{rendered}", chart,
                                   {"task": task, "rows": rows}), study, budget)
+
+
+def _strip(images: list[np.ndarray], gap: int = 2) -> np.ndarray:
+    """Frames of one episode side by side (uint8 RGB, equal sizes), `gap` white pixels between them."""
+    height = images[0].shape[0]
+    spacer = np.full((height, gap, 3), 255, dtype=np.uint8)
+    parts = [part for image in images for part in (image, spacer)][:-1]
+    return np.concatenate(parts, axis=1)
 
 
 AUDIT_FIGURES: dict[str, Callable[..., FigureResult]] = {
