@@ -10,11 +10,18 @@ import numpy as np
 from pgsim.analysis.stats import mean_and_sd
 
 
+def settled(value: float) -> float:
+    """`value` without its last bits' noise. DuckDB sums an average's rows in whatever order its threads finish, so
+    a rate that is exactly 36.25 comes back as 36.25 +- 1 ulp from one query to the next, and printing it at one
+    decimal would then give 36.2 on one run and 36.3 on another; rounded to 9 decimals first, it prints the same."""
+    return round(value, 9) if np.isfinite(value) else value
+
+
 def pm(mean: float, sd: float | None, digits: int = 1) -> str:
     """'12.5 ± 3.0', or the mean alone when the sd is undefined (one seed)."""
     if sd is None or np.isnan(sd):
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {sd:.{digits}f}"
+        return f"{settled(mean):.{digits}f}"
+    return f"{settled(mean):.{digits}f} ± {settled(sd):.{digits}f}"
 
 
 def pct_pm(values: Iterable[float]) -> str:
@@ -25,7 +32,7 @@ def pct_pm(values: Iterable[float]) -> str:
 
 def signed(fraction: float) -> str:
     """A fraction as signed percentage points: '+3.1'."""
-    return f"{round(100 * fraction, 1) + 0.0:+.1f}"  # + 0.0 turns a rounded -0.0 into 0.0
+    return f"{round(settled(100 * fraction), 1) + 0.0:+.1f}"  # + 0.0 turns a rounded -0.0 into 0.0
 
 
 def delta_text(bootstrap) -> str:
@@ -74,3 +81,8 @@ def of_study(study: str | None) -> str:
 def at_budget(budget: int | None) -> str:
     """' at 131,072 steps' for a message, or nothing when every budget is in scope."""
     return f" at {budget:,} steps" if budget is not None else ""
+
+
+def pct(fraction: float) -> str:
+    """A fraction as a percentage with one decimal: '36.2' (settled first, see `settled`)."""
+    return f"{settled(100 * fraction):.1f}"

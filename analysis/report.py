@@ -41,6 +41,7 @@ from pgsim.schema.registry import COST_FORMS, FAMILIES
 from pgsim.store.duck import connect, resolve_study
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
+from pgsim.analysis.formatting import pct
 
 # (key, heading, minimum report, why it matters): Table IV of the paper.
 SECTIONS = [
@@ -88,7 +89,7 @@ class Report:
 
 # -- the bundle's own summaries --------------------------------------------------------------------------------
 def _pct(mean: float, sd: float) -> str:
-    return f"{100 * mean:.1f}" if np.isnan(sd) else f"{100 * mean:.1f} ± {100 * sd:.1f}"
+    return pct(mean) if np.isnan(sd) else f"{100 * mean:.1f} ± {100 * sd:.1f}"
 
 
 SOURCE_SQL = """
@@ -160,7 +161,7 @@ def replay_summary(con: duckdb.DuckDBPyConnection, study: str | None = None,
                 if not values:
                     row.append("—")
                 elif family == "nominal":
-                    row.append(f"{100 * np.mean([v[0] for v in values]):.1f}")
+                    row.append(pct(np.mean([v[0] for v in values])))
                 else:
                     row.append(f"{100 * np.mean([v[0] for v in values]):.1f} "
                                f"({100 * np.mean([v[1] for v in values]):.1f})")
@@ -193,9 +194,9 @@ def bootstrap_summary(con: duckdb.DuckDBPyConnection, study: str | None = None,
             a, b = np.array(paired.a), np.array(paired.b)
             # A fresh generator per row: each interval is reproducible on its own, whatever else the store holds.
             result = paired_bootstrap(100 * a, 100 * b, BOOTSTRAP_RESAMPLES, rng=np.random.default_rng(0))
-            body.append([task, budget, label(method), label(baseline), len(paired.seeds), f"{100 * a.mean():.1f}",
-                         f"{100 * b.mean():.1f}", f"{result.mean_delta:+.1f} [{result.low:+.1f}, {result.high:+.1f}]",
-                         f"{100 * result.prob_positive:.1f}"])
+            body.append([task, budget, label(method), label(baseline), len(paired.seeds), pct(a.mean()),
+                         pct(b.mean()), f"{result.mean_delta:+.1f} [{result.low:+.1f}, {result.high:+.1f}]",
+                         pct(result.prob_positive)])
     if not body:
         raise MissingEvidence(f"paired-seed bootstrap needs action_shift episodes of pg (or vanilla) and another "
                               f"method on two or more shared seeds{of_study(study)}{at_budget(budget)}; the store has "

@@ -10,7 +10,7 @@ import numpy as np
 from pgsim.analysis.aggregates import (SHIFT_NEEDS, TIE_TOLERANCE, grid_scope, largest_budget, per_seed_groups,
                                        shift_rows, shift_values, which_budget)
 from pgsim.analysis.evidence import Evidence
-from pgsim.analysis.formatting import join_and
+from pgsim.analysis.formatting import join_and, pct
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import selector_regret, spearman
 from pgsim.analysis.vocabulary import method_rank, short_label
@@ -80,8 +80,8 @@ def table_xvii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget:
             tied |= result.selector_tied
             body.append([slot.task, *cells(slot), name,
                          short_label(methods[result.pick]) + (" (tie)" if result.selector_tied else ""),
-                         short_label(methods[result.oracle]), f"{100 * metric[result.pick, 0]:.1f}",
-                         f"{100 * result.picked_value:.1f}", f"{100 * result.regret + 0.0:.1f}"])
+                         short_label(methods[result.oracle]), pct(metric[result.pick, 0]),
+                         pct(result.picked_value), pct(result.regret + 0.0)])
     notes = evidence.notes() + (["(tie): several methods share the top source success; the pick is the tied one "
                                  "with the lowest target (no credit for a lucky order)"] if tied else [])
     return TableResult(

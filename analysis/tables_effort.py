@@ -18,7 +18,7 @@ import duckdb
 from pgsim.analysis.aggregates import (TIE_TOLERANCE, family_groups, fetch_aggregates, grid_scope,
                                        per_seed_groups)
 from pgsim.analysis.evidence import Evidence, MissingEvidence
-from pgsim.analysis.formatting import at_budget, join_and, of_study, pct_pm, pm, seed_list
+from pgsim.analysis.formatting import at_budget, join_and, of_study, pct, pct_pm, pm, seed_list
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import mean_and_sd
 from pgsim.analysis.vocabulary import (COST_FORMS_COMPARED, FAMILY_SHORT_LABELS, PAPER_METHOD_LABELS,
@@ -151,7 +151,7 @@ def table_xv(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: i
         episodes = sum(found[m][seed][0] for m, seed in checkpoints)
         successes = sum(found[m][seed][1] for m, seed in checkpoints)
         body_rows.append((slot, [slot.task, len(checkpoints), episodes, successes,
-                                 f"{100 * successes / episodes:.1f}", _best_strict_row(strict.get(slot, {}))]))
+                                 pct(successes / episodes), _best_strict_row(strict.get(slot, {}))]))
     evidence.raise_if_empty("run dags/paper-131k.yaml")
     return evidence.result(
         "Table XV. Stable-final-state audit of pg, l1 and energy: success that requires holding the goal over the "

@@ -9,7 +9,7 @@ import numpy as np
 from pgsim.analysis.aggregates import (BOOTSTRAP_RESAMPLES, SHIFT_NEEDS, TIE_TOLERANCE, by_name, fetch_aggregates,
                                        grid_scope, mean_of, per_seed_groups, seed_bootstrap, shift_rows)
 from pgsim.analysis.evidence import Evidence, MissingEvidence
-from pgsim.analysis.formatting import at_budget, delta_text, join_and, pm, seed_ranges
+from pgsim.analysis.formatting import at_budget, delta_text, join_and, pct, pm, seed_ranges
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import mean_and_sd
 from pgsim.analysis.vocabulary import (COST_FORM_LABELS, COST_FORMS_COMPARED, NOMINAL_LAMBDA, ORIGINAL_NON_PG,
@@ -35,7 +35,7 @@ def table_i(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: in
         if pairs is None:
             continue
         body_rows.append((slot, [slot.task, f"{100 * means[best]:.1f} ({SHORT_METHOD_LABELS[best]})",
-                                 f"{100 * means['pg']:.1f}", f"{100 * means['energy']:.1f}",
+                                 pct(means['pg']), pct(means['energy']),
                                  delta_text(seed_bootstrap(pairs))]))
     evidence.raise_if_empty("run dags/paper-131k.yaml")
     return evidence.result(
@@ -121,9 +121,9 @@ def table_x(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: in
             evidence.note(slot, f"{evidence.where(slot)}: seeds {seed_ranges(pairs.unpaired)} have no pair and are "
                                 "left out")
         delta = seed_bootstrap(pairs)
-        body_rows.append((slot, [slot.task, "PG-SimRL", seed_ranges(pairs.seeds), f"{100 * mean_of(pairs.a):.1f}",
-                                 f"{100 * mean_of(pairs.b):.1f}", delta_text(delta),
-                                 f"{100 * delta.prob_positive:.1f}"]))
+        body_rows.append((slot, [slot.task, "PG-SimRL", seed_ranges(pairs.seeds), pct(mean_of(pairs.a)),
+                                 pct(mean_of(pairs.b)), delta_text(delta),
+                                 pct(delta.prob_positive)]))
     evidence.raise_if_empty("run dags/paper-131k.yaml")
     return evidence.result(
         f"Table X. Paired-seed bootstrap ({BOOTSTRAP_RESAMPLES:,} resamples) of squared action energy vs action "

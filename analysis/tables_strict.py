@@ -8,7 +8,7 @@ import numpy as np
 
 from pgsim.analysis.aggregates import TIE_TOLERANCE, family_groups, grid_scope, mean_of, method_of, seed_bootstrap
 from pgsim.analysis.evidence import Evidence
-from pgsim.analysis.formatting import delta_text, join_and
+from pgsim.analysis.formatting import delta_text, join_and, pct
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import win_counts
 from pgsim.analysis.vocabulary import (COST_FORM_LABELS, COST_FORMS_COMPARED, FAMILY_LABELS, FAMILY_SHORT_LABELS,
@@ -64,7 +64,7 @@ def table_ix(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: i
             subject = f"{evidence.where(slot)} / {family}"
             if evidence.check(slot, found, [(m, family) for m in methods], method_of, subject):
                 body_rows.append((slot, [slot.task, FAMILY_LABELS[family],
-                                         *[f"{100 * mean_of(found[(m, family)].values()):.1f}" for m in methods]]))
+                                         *[pct(mean_of(found[(m, family)].values())) for m in methods]]))
         absent = [f for f in STRICT_FAMILIES if f not in families]
         if absent:
             evidence.note(slot, f"no {join_and(absent, 'or')} episodes of pg, l1 or energy for "
@@ -96,7 +96,7 @@ def table_xi(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: i
             if pairs is None:
                 continue
             body_rows.append((slot, [FAMILY_SHORT_LABELS[family], slot.task, SHORT_METHOD_LABELS[best],
-                                     f"{100 * means['pg']:.1f}", f"{100 * means[best]:.1f}",
+                                     pct(means['pg']), pct(means[best]),
                                      delta_text(seed_bootstrap(pairs))]))
     evidence.complete_where_shown(body_rows)
     evidence.raise_if_empty("run dags/paper-131k.yaml")

@@ -1,6 +1,7 @@
 """The tables' bookkeeping without a store: seed pairing (stats.pair_seeds), Evidence's methods, and the one
 registry of tables. Hand-checked on tiny inputs."""
 
+import numpy as np
 import pytest
 
 from pgsim.analysis import tables
@@ -77,3 +78,12 @@ def test_the_registry_is_the_one_list_of_tables():
     for number, entry in tables.REGISTRY.items():
         assert entry.section in sections, f"Table {number}: section {entry.section!r} is not a report section"
         assert entry.build.__name__ == f"table_{number.lower()}"
+
+
+def test_a_rate_on_a_rounding_boundary_prints_the_same_whatever_its_last_bit():
+    from pgsim.analysis.formatting import pm, signed
+
+    exact = 36.25  # e.g. 29 successes in 80 episodes; DuckDB's threaded AVG returns it +- 1 ulp
+    noisy = [np.nextafter(exact, 0.0), exact, np.nextafter(exact, 100.0)]
+    assert {pm(value, 4.75) for value in noisy} == {"36.2 ± 4.8"}
+    assert {signed(value / 100) for value in noisy} == {"+36.2"}
