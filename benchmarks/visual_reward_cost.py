@@ -100,18 +100,21 @@ def main() -> None:
         plain = timed_training(args.task, ppo)
         print(f"{args.task}, {steps} env steps ({args.iterations} PPO iterations of {ppo.batch_size}), one torch "
               f"thread, frames {SIZE} px every {args.stride} steps + each reset frame; seconds per 1k env steps "
-              "over iterations 2.. (the first is shown apart: it also starts the renderer)")
+              "over iterations 2.. (the first is shown apart: it also starts the renderer). Each visual run sits "
+              "between two plain runs, and its ratio is to their mean, so load from other work hits both sides")
         print(f"  without the visual reward: {plain['per_1k']:.2f} s per 1k env steps (first iteration "
               f"{plain['first_s']:.1f} s, env build {plain['build_s']:.1f} s)")
         for name, encoder in encoders.items():
             manifold = fit_manifold(args.task, encoder, args.stride)
             result = timed_training(args.task, ppo, encoder, manifold, args.stride)
-            print(f"  with {name:>18}: {result['per_1k']:.2f} s per 1k env steps = "
-                  f"{result['per_1k'] / plain['per_1k']:.2f}x (the term itself {result['visual_per_1k']:.2f} s, "
-                  f"rendering {result['render_per_1k']:.2f} s of it: "
+            after = timed_training(args.task, ppo)
+            baseline = (plain["per_1k"] + after["per_1k"]) / 2
+            print(f"  with {name:>18}: {result['per_1k']:.2f} s per 1k env steps = {result['per_1k'] / baseline:.2f}x "
+                  f"the plain runs around it ({plain['per_1k']:.2f}, {after['per_1k']:.2f}); the term itself "
+                  f"{result['visual_per_1k']:.2f} s, rendering {result['render_per_1k']:.2f} s of it: "
                   f"{result['frames_per_1k']:.0f} scored frames per 1k steps; first iteration "
-                  f"{result['first_s']:.1f} s, env build {result['build_s']:.1f} s)", flush=True)
-
+                  f"{result['first_s']:.1f} s, env build {result['build_s']:.1f} s", flush=True)
+            plain = after
 
 if __name__ == "__main__":
     main()
