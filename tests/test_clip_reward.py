@@ -156,3 +156,15 @@ def test_the_packaged_clip_reward_study_holds_table_xxii():
     manifold_ids = {json.dumps(c.identity["method"]["visual"]["manifold_cell_id"]) for c in cells
                     if c.kind == "train" and "visual" in c.identity["method"]}
     assert len(manifold_ids) == 1  # one manifold (pg at 131k) for all three alphas and seeds
+
+
+def test_a_clip_visual_method_carries_the_weights_digest_and_where_the_file_is(tmp_path):
+    weights = tmp_path / "clip weights.pt"
+    weights.write_bytes(b"stand-in bytes: expansion hashes the file, it does not load it")
+    spec = load_spec(visual_spec(tmp_path, extra=f"\naudit: {{encoder: clip, clip_checkpoint: '{weights}'}}\n"))
+    train = [c for c in expand_cells(spec) if c.kind == "train" and "visual" in c.identity["method"]]
+    assert train and all(c.locations == {"clip_checkpoint": str(weights)} for c in train)
+    expected = f"ViT-B-32:{digest(weights.read_bytes())}"
+    assert all(c.identity["method"]["visual"]["weights"] == expected for c in train)
+    plain = [c for c in expand_cells(spec) if c.kind == "train" and "visual" not in c.identity["method"]]
+    assert plain and all(c.locations is None for c in plain)
