@@ -46,7 +46,7 @@ SYNTHETIC_FAMILIES = tuple(DEFAULT_VARIANTS)
 _SKILL = {"vanilla": -2.0, "smooth": -1.5, "dr": -2.2, "pg": -0.8, "pg+dr": -2.5, "l1": -0.2, "energy": 0.6,
           "energy@0.02": -2.4, "energy@0.1": 0.3}
 _COST_OF = {"none": None, "norm": "action_norm", "l1": "action_l1", "energy": "action_energy",
-            "delta": "action_delta"}
+            "delta": "action_delta", "visual": None}  # a visual cost is in the reward, not in cost_return
 
 
 def _digest(*parts: Any) -> str:
@@ -69,7 +69,7 @@ def write_synthetic_store(root: str, *, study: str = "synthetic", tasks: Sequenc
     `stable_rate` is the chance that a successful episode also holds the goal (0 reproduces the paper's all-zero
     stable-final-state evaluator). `audit`: also score every nominal episode with each of its encoders (costs
     drawn from their own generator, so the other rows are the same draws as without), and write the audit parts
-    and the study's spec (`write_audit`).
+    and the study's spec (`write_audit`). A method may carry `steps_per_s`, its train_log timing (default 800).
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     store = Store(root)
@@ -134,7 +134,8 @@ def write_synthetic_store(root: str, *, study: str = "synthetic", tasks: Sequenc
                         "success_rate": float(min(1.0, max(0.0, i / train_iterations / (1 + np.exp(-skill))))),
                         "policy_loss": float(rng.normal(0, 0.1)), "value_loss": float(rng.gamma(2.0, 0.1)),
                         "entropy": float(5 - i * 0.1), "approx_kl": float(rng.gamma(2.0, 0.005)),
-                        "clip_fraction": float(rng.uniform(0, 0.2)), "steps_per_s": 800.0}
+                        "clip_fraction": float(rng.uniform(0, 0.2)),
+                        "steps_per_s": float(method.get("steps_per_s", 800.0))}
                        for i in range(train_iterations)]
                 counts["train_log"] += _write_segments(store, log, segments, cells)
     if audit is not None:
