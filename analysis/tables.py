@@ -26,6 +26,7 @@ This module is the tables' one registry and their public face; the tables live b
   tables_alignment  XVI, XVII         source vs shift rank agreement and the source selector, at one budget
   tables_variants   VIII, XXI         methods told apart by cost form and lambda, or by train-time DR
   audit_tables      XVIII-XX          the visual audit: checkpoint selection, its bootstrap, the scorer ablation
+  tables_clip_reward XXII             the CLIP-reward stress baseline and its measured cost per training step
 and what they share in evidence.py (what is complete, what is missing), aggregates.py (the SQL, scope, per-seed
 groups, budgets, bootstrap settings) and formatting.py (numbers, seed sets, labels). A theme module never imports
 this one, so a table added here cannot make an import cycle.
@@ -44,6 +45,7 @@ from pgsim.analysis.formatting import at_budget, of_study
 from pgsim.analysis.audit_tables import table_xix, table_xviii, table_xx
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.tables_alignment import table_xvi, table_xvii
+from pgsim.analysis.tables_clip_reward import table_xxii
 from pgsim.analysis.tables_effort import EFFORT_COLUMNS, table_vi, table_xii, table_xiii, table_xiv, table_xv
 from pgsim.analysis.tables_shift import HIGH_VARIANCE_RATIO, table_i, table_ii, table_vii, table_x
 from pgsim.analysis.tables_strict import table_iii, table_ix, table_xi
@@ -83,6 +85,7 @@ REGISTRY: dict[str, TableEntry] = {
     "XIX": TableEntry(table_xix, "family_success, episodes (visual_cost)", "uncertainty"),
     "XX": TableEntry(table_xx, "visual_costs, episodes", "failures"),
     "XXI": TableEntry(table_xxi, "seed_summary", "baselines"),
+    "XXII": TableEntry(table_xxii, "seed_summary, train_log", "baselines"),
 }
 """Every table by its paper number, in paper order: adding a table is one line here (and the import of its
 builder). Each takes (connection, study=None, budget=None): budget None shows every budget the study has (Study /
@@ -104,4 +107,5 @@ __all__ = [
     "short_label", "store_studies", "study_budgets",
     "table_i", "table_ii", "table_iii", "table_vi", "table_vii", "table_viii", "table_ix", "table_x", "table_xi",
     "table_xii", "table_xiii", "table_xiv", "table_xv", "table_xvi", "table_xvii", "table_xviii", "table_xix", "table_xx", "table_xxi",
+    "table_xxii",
 ]

@@ -39,6 +39,12 @@ COST_FORMS_COMPARED = ("pg", "l1", "energy")
 TABLE_III_COST_FORMS = ("pg", "energy", "l1")
 """The same three forms in Table III's column order (the paper prints PG norm, Energy, L1 wins there)."""
 
+CLIP_REWARD_BASELINES = ("dr", "smooth", "vanilla")
+"""The rows Table XXII shows below its CLIP-reward methods, in the paper's order (PG-SimRL heads the table)."""
+
+CLIP_REWARD_TABLE_LABELS = {"pg": "PG-SimRL", "dr": "Domain rand.", "smooth": "Smoothness", "vanilla": "Vanilla PPO"}
+"""Table XXII's method names: the paper spells its baselines differently there than in its other tables."""
+
 CHEAP_CONTROL_BASELINES = ORIGINAL_NON_PG + COST_FORMS_COMPARED
 """What the verdict rules out before crediting a method (paper Sec. VI): every cheap control, minus the method."""
 

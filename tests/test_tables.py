@@ -611,7 +611,7 @@ def test_cli_errors_are_one_line(synthetic, tmp_path):
     assert result.exit_code == 2
     assert result.stderr.strip().splitlines() == [
         "error: --only 'VII,XCIX': no table XCIX; known tables: I, II, III, VI, VII, VIII, IX, X, XI, XII, XIII, XIV, "
-        "XV, XVI, XVII, XVIII, XIX, XX, XXI"]
+        "XV, XVI, XVII, XVIII, XIX, XX, XXI, XXII"]
     result = invoke("--store", root, "--format", "html")
     assert result.exit_code == 2 and "expected md, csv or tex" in result.stderr
     result = invoke("--store", root, "--study", "nope")
@@ -628,7 +628,7 @@ def test_cli_errors_are_one_line(synthetic, tmp_path):
 # -- the vocabulary: one definition of every family set, method order and label ---------------------------------
 ANALYSIS_MODULES = ("tables", "tables_shift", "tables_strict", "tables_effort", "tables_alignment", "tables_variants",
                     "evidence", "aggregates", "formatting", "figures", "verdict", "report", "render", "stats",
-                    "audit_data", "audit_tables", "audit_figures", "selection")
+                    "audit_data", "audit_tables", "audit_figures", "selection", "tables_clip_reward")
 VOCABULARY_NAME = re.compile(r"FAMILIES|LABELS|ORDER|BASELINES|TASKS|_METHOD$|COST_FORMS_COMPARED|NON_PG")
 
 
