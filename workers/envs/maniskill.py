@@ -29,6 +29,19 @@ from pgsim.workers.envs.base import SlotLoop
 # The object whose contact physics a family perturbs: the cube in all three tasks (PokeCube's peg is the tool).
 OBJECT_ATTRIBUTE = {"PushCube-v1": "obj", "PullCube-v1": "obj", "PokeCube-v1": "cube"}
 
+_RENDERER_KEPT: list = []
+
+
+def _keep_renderer() -> None:
+    """Hold one render system for the life of the process. SAPIEN frees its CPU renderer (lavapipe) with the
+    last scene that renders, and the next env's first frame then builds it again: ~8 s of CPU per replay cell
+    that renders, more than the cell's whole simulation (benchmarks/audit_speed.py)."""
+    if not _RENDERER_KEPT:
+        import sapien
+
+        _RENDERER_KEPT.append(sapien.render.RenderSystem(sapien.Device("cpu")))
+
+
 def _to_numpy(value) -> np.ndarray:
     if hasattr(value, "detach"):
         value = value.detach().cpu().numpy()
@@ -59,6 +72,8 @@ class ManiSkillBatchEnv(SlotLoop):
             sim_config = {"scene_config": {"bounce_threshold": float(self.physics["bounce_threshold"])}}
         render_options = {} if render_size is None else {
             "render_mode": "rgb_array", "human_render_camera_configs": {"width": render_size, "height": render_size}}
+        if render_size is not None:
+            _keep_renderer()
         self.envs = []
         for _ in range(num_envs):
             env = gym.make(task, num_envs=1, obs_mode="state", control_mode=settings.control_mode,
