@@ -203,7 +203,6 @@ def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_
                          f"{None if resume is None else resume.step}")
     torch.set_num_threads(ppo.torch_threads)
     torch.manual_seed(segment_seed(seed, segment, "torch"))  # minibatch order (randperm) and the initial weights
-    np.random.seed(segment_seed(seed, segment, "numpy"))
     num_envs, num_steps = ppo.num_envs, ppo.num_steps
     batch_size = ppo.batch_size
     minibatch_size = ppo.minibatch_size
