@@ -16,6 +16,8 @@ from pydantic import BaseModel, Field, ValidationError, field_validator, model_s
 
 from pgsim.schema.registry import (
     COST_FORMS,
+    COST_SCALES,
+    DEFAULT_COST_SCALE,
     DEFAULT_DR,
     DEFAULT_VARIANTS,
     FAMILIES,
@@ -77,6 +79,9 @@ class MethodEntry(_Strict):
     """Action-cost form: none, norm, l1, energy, delta."""
     lambda_: float | None = Field(default=None, alias="lambda", ge=0)
     """Action-cost coefficient in R_train = sum_t r_t - lambda * c(a_t)."""
+    cost_scale: str | None = None
+    """How lambda * c(a_t) reaches the per-step reward: step (default: lambda * c(a_t) every step) or episode_mean
+    (eq. (1): lambda * c(a_t) / T every step, T the episode horizon, so an episode pays lambda * mean_t c(a_t))."""
     dr: DomainRandomization | bool | None = None
     """Action-noise DR: true for the default ranges, a mapping to set them, false to turn it off."""
     stride: PositiveInt | None = None
@@ -99,10 +104,20 @@ class MethodEntry(_Strict):
             raise ValueError(f"unknown cost form {value!r}; expected one of {', '.join(COST_FORMS)}")
         return value
 
+    @field_validator("cost_scale")
+    @classmethod
+    def _known_cost_scale(cls, value: str | None) -> str | None:
+        if value is not None and value not in COST_SCALES:
+            raise ValueError(f"unknown cost_scale {value!r}; expected one of {', '.join(COST_SCALES)}")
+        return value
+
     @model_validator(mode="after")
     def _method_or_cost(self) -> MethodEntry:
         if self.method is None and (self.cost is None or self.name is None):
             raise ValueError("a custom method needs both 'name' and 'cost' (or name a built-in with 'method')")
+        if (self.cost or self._base()["cost"]) == "none" and self.cost_scale not in (None, DEFAULT_COST_SCALE):
+            raise ValueError(f"cost_scale {self.cost_scale} scales an action cost, and this method has none "
+                             "(cost form 'none'): leave cost_scale out")
         visual = (self.cost or self._base()["cost"]) == "visual"
         if visual and self.manifold is None:
             raise ValueError("a visual cost is measured against a manifold: add manifold: {method: M, budget: B} "
@@ -119,7 +134,8 @@ class MethodEntry(_Strict):
     def resolve(self) -> dict[str, Any]:
         """The fully resolved method: name, cost, lambda, dr (None or {'scale': [lo, hi], 'noise': s}); a visual
         cost adds 'visual': {stride, manifold: {method, budget}}, which expand_cells turns into the cell's own
-        (encoder, weights, manifold_cell_id...). The key is absent otherwise, so no other method's id changes."""
+        (encoder, weights, manifold_cell_id...); a cost_scale other than step adds 'cost_scale'. Each key is absent
+        otherwise, so no other method's id changes."""
         base = self._base()
         cost = self.cost or base["cost"]
         lam = float(self.lambda_) if self.lambda_ is not None else float(base["lambda"])
@@ -139,9 +155,14 @@ class MethodEntry(_Strict):
                 name = f"{self.method}@{lam:g}"
             if self.dr is not None and dr != base["dr"]:
                 name += "" if dr is None else f"(dr={dr['scale'][0]:g}-{dr['scale'][1]:g},n={dr['noise']:g})"
+        cost_scale = self.cost_scale or DEFAULT_COST_SCALE
+        if self.name is None and cost_scale != DEFAULT_COST_SCALE:
+            name += f"@{cost_scale}"  # energy@episode_mean: tables tell the two scales apart by name
         if cost == "none" and lam != 0.0:
             raise ValueError(f"method {name!r}: cost form 'none' takes no lambda (got {lam:g})")
         resolved = {"name": name, "cost": cost, "lambda": lam, "dr": dr}
+        if cost_scale != DEFAULT_COST_SCALE:
+            resolved["cost_scale"] = cost_scale
         if cost == "visual":
             stride = self.stride or base.get("stride") or VISUAL_METHODS["clip_reward"]["stride"]
             if self.name is None and stride != base.get("stride"):
@@ -169,6 +190,8 @@ class ResolvedMethod(_Strict):
     cost: str
     lambda_: float = Field(alias="lambda", ge=0)
     dr: DomainRandomization | None = None
+    cost_scale: Literal["step", "episode_mean"] = "step"
+    """Absent from dumps at the default, step."""
     visual: VisualTerm | None = None
     """Set for a visual cost only; absent from dumps otherwise (every other method's canonical form, and so its
     cell ids, stay what they were)."""
@@ -178,6 +201,8 @@ class ResolvedMethod(_Strict):
         data = handler(self)
         if data.get("visual") is None:
             data.pop("visual", None)
+        if data.get("cost_scale") == DEFAULT_COST_SCALE:
+            data.pop("cost_scale")
         return data
 
 

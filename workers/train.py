@@ -1,5 +1,6 @@
 """PPO for continuous actions (CleanRL `ppo_continuous_action`, with ManiSkill's truncation bootstrap) trained on
-the shaped return of the paper's eq. (1): per step r_t - lambda * c(a_t).
+the shaped return of the paper's eq. (1): per step r_t - lambda * c(a_t) (lambda * c(a_t) / T under the method's
+cost_scale episode_mean).
 
 `train_segment` reads top to bottom: setup (or resume) -> rollout -> GAE -> update -> log -> checkpoint. It trains
 one segment of a run, from one checkpoint boundary to the next (`ppo.checkpoint_every` env steps). Everything a
@@ -212,6 +213,8 @@ def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_
     if (cost_form == "visual") != (reward_term is not None):
         raise ValueError(f"method {method.name!r} (cost {cost_form}) got reward_term={reward_term!r}: a visual "
                          "cost needs one, and only a visual cost takes one")
+    # eq. (1) read literally: lambda * c(a_t) / T per step sums to lambda * mean_t c(a_t) over a full episode
+    horizon = env.max_episode_steps if method.cost_scale == "episode_mean" else None
     low, high = env.action_low, env.action_high
     gamma = ppo.gamma
 
@@ -267,6 +270,8 @@ def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_
             next_obs, reward, terminated, truncated, info = env.step(commanded)
             if reward_term is not None:
                 cost = reward_term.step(terminated | truncated)
+            if horizon is not None:
+                cost = cost / horizon
             shaped = reward - cost_lambda * cost
             done = terminated | truncated
             episode_return += reward
