@@ -130,6 +130,12 @@ def test_check_encoder_names_the_first_key_of_another_architecture(tmp_path, cli
     assert "it has no visual.class_embedding" in check_encoder("clip", shipped_weights_path())  # another network
     assert check_encoder("resnet50") == "unknown encoder 'resnet50'; expected one of clip, efficientnet_lite0, frame_diff"
     assert "needs its weights" in check_encoder("clip", None)
+    with pytest.warns(FutureWarning):  # torch.jit.script is deprecated, but TorchScript is what OpenAI released
+        torch.jit.script(torch.nn.Linear(2, 2)).save(str(tmp_path / "scripted.pt"))
+    assert check_encoder("clip", str(tmp_path / "scripted.pt")).endswith(
+        "scripted.pt is not a state dict that torch.load(weights_only=True) reads (a TorchScript archive, as OpenAI "
+        "released CLIP); save its state dict once, e.g. torch.save(torch.jit.load(FILE, map_location='cpu')"
+        ".state_dict(), OUT) for OpenAI's file (clip_model: ViT-B-32-quickgelu)")
 
 
 def write_audit_spec(folder, name: str, audit: str):
@@ -155,7 +161,7 @@ def test_bad_encoder_settings_stop_validate_in_one_line(tmp_path, awkward_dir, v
     cases = {
         "vit-b-16.pt": ["vit-b-16.pt", "not open_clip ViT-B-32 weights",
                         "visual.positional_embedding has shape (197, 768)", "(50, 768)"],
-        "notes.pt": ["notes.pt", "not a state dict", "torch.save(model.state_dict()"],
+        "notes.pt": ["notes.pt", "not a state dict", "torch.jit.load(FILE"],
         "nowhere.pt": ["no file at", "nowhere.pt", "PGSIM_CLIP_CHECKPOINT"],
     }
     for index, (file, expected) in enumerate(cases.items()):

@@ -17,6 +17,7 @@ none changes torch's thread setting: the worker that runs it decides that.
 
 from __future__ import annotations
 
+import warnings
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -28,9 +29,9 @@ from pgsim.schema.registry import ENCODERS
 
 FRAME_DIFF_GRID = 16
 NETWORK_INPUT = 224  # both networks were trained on 224 x 224 crops
-# OpenAI's released CLIP files are TorchScript archives, not state dicts; open_clip converts them.
-CONVERT_HOW = ("save a state dict: model = open_clip.create_model(NAME, pretrained=FILE); "
-               "torch.save(model.state_dict(), OUT)")
+# OpenAI's released CLIP files are TorchScript archives, not state dicts; their tensor names are open_clip's.
+CONVERT_HOW = ("save its state dict once, e.g. torch.save(torch.jit.load(FILE, map_location='cpu').state_dict(), OUT) "
+               "for OpenAI's file (clip_model: ViT-B-32-quickgelu)")
 
 
 class EncoderError(ValueError):
@@ -271,12 +272,14 @@ def _read_state_dict(path: str) -> dict:
     if not Path(path).is_file():
         raise EncoderError(f"no clip weights file at {path}; {CLIP_HOW}")
     try:
-        try:
-            data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        except RuntimeError as exc:
-            if "mmap" not in str(exc):
-                raise
-            data = torch.load(path, map_location="cpu", weights_only=True)  # an old (non-zip) torch file
+        with warnings.catch_warnings():  # torch warns before refusing a TorchScript archive: the refusal says it all
+            warnings.simplefilter("ignore")
+            try:
+                data = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            except RuntimeError as exc:
+                if "mmap" not in str(exc):
+                    raise
+                data = torch.load(path, map_location="cpu", weights_only=True)  # an old (non-zip) torch file
     except Exception as exc:  # noqa: BLE001 - whatever the bytes are, they are not weights torch can read safely
         raise EncoderError(f"{path} is not a state dict that torch.load(weights_only=True) reads "
                            f"({_load_refusal(exc)}); {CONVERT_HOW}") from None
@@ -294,6 +297,8 @@ def _load_refusal(exc: Exception) -> str:
     for line in lines:
         if "WeightsUnpickler error:" in line:
             return line.split("WeightsUnpickler error:", 1)[1].strip()[:160]
+    if "TorchScript" in str(exc):
+        return "a TorchScript archive, as OpenAI released CLIP"
     if isinstance(exc, KeyError) or not lines:  # the legacy reader's way of meeting bytes torch.save never wrote
         return "not a file torch.save wrote"
     return f"{type(exc).__name__}: {lines[0][:160]}"
