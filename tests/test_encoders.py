@@ -79,12 +79,20 @@ def test_clip_checkpoint_saved_from_a_random_model_embeds_as_open_clip_does(clip
 
 def test_shipped_encoder_tells_scenes_apart_more_than_two_views_of_one_scene():
     encoder = load_encoder("efficientnet_lite0", batch=3)
-    vectors = encoder.embed_episodes(scenes(64))[0]
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        vectors = encoder.embed_episodes(scenes(64))[0]
+        # the same bits whatever thread count the worker runs torch with (oneDNN's rounding depends on it), and
+        # the worker's setting is left as it was
+        torch.set_num_threads(2)
+        assert np.array_equal(vectors, encoder.embed_episodes(scenes(64))[0]) and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
     assert vectors.shape == (4, 1280) and vectors.dtype == np.float32 and encoder.dim == 1280
     distance = lambda a, b: float(np.linalg.norm(vectors[a] - vectors[b]))  # noqa: E731
     same = distance(0, 1)
     assert same < 0.5 * min(distance(0, 2), distance(0, 3), distance(2, 3)), (same, distance(0, 2), distance(2, 3))
-    assert np.array_equal(vectors, encoder.embed_episodes(scenes(64))[0])  # deterministic, batch of 3 + 1
 
 
 def test_efficientnet_lite0_with_the_shipped_weights_classifies_a_photo():

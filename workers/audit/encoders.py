@@ -4,8 +4,9 @@
     vectors = encoder.embed_episodes(frames)   # (E, F+1, H, W, 3) uint8 -> (E, F, encoder.dim) float32
 
 Frame 0 of each episode is the reset frame: frame_diff differences against it, the networks do not embed it.
-Every encoder is deterministic for a given batch size (eval mode, no dropout, fixed batches in frame order), and
-none changes torch's thread setting: the worker that runs it decides that.
+Every encoder is deterministic for a given batch size (eval mode, no dropout, fixed batches in frame order, one
+torch thread while it embeds: the thread count changes convolution rounding), and leaves torch's thread setting
+as the worker had it.
 
   clip                open_clip's ViT-B-32 image tower with weights from a local state-dict file (no model hub is
                       reachable), CLIP's own preprocessing; the L2-normalized image embedding (CLIP's similarity
@@ -29,6 +30,7 @@ from pgsim.schema.registry import ENCODERS
 
 FRAME_DIFF_GRID = 16
 NETWORK_INPUT = 224  # both networks were trained on 224 x 224 crops
+EMBEDDING_THREADS = 1  # a replay cell has one CPU by default; the count changes the bits, so it is fixed
 # OpenAI's released CLIP files are TorchScript archives, not state dicts; their tensor names are open_clip's.
 CONVERT_HOW = ("save its state dict once, e.g. torch.save(torch.jit.load(FILE, map_location='cpu').state_dict(), OUT) "
                "for OpenAI's file (clip_model: ViT-B-32-quickgelu)")
@@ -89,10 +91,18 @@ class NetworkEncoder(Encoder):
         episodes, count = frames.shape[:2]
         flat = np.ascontiguousarray(frames[:, 1:]).reshape(-1, *frames.shape[2:])
         vectors = np.empty((len(flat), self.dim), np.float32)
-        with torch.no_grad():
-            for start in range(0, len(flat), self.batch):
-                inputs = self._preprocess(torch.from_numpy(flat[start:start + self.batch]))
-                vectors[start:start + len(inputs)] = self.network(inputs).float().numpy()
+        threads = torch.get_num_threads()
+        # oneDNN's convolutions round differently on 1 and 2 threads (EfficientNet's vectors differ by ~4e-6), and
+        # the bits must be what the cell id says whatever the worker ran before: one thread while embedding, then
+        # the worker's own setting back
+        torch.set_num_threads(EMBEDDING_THREADS)
+        try:
+            with torch.no_grad():
+                for start in range(0, len(flat), self.batch):
+                    inputs = self._preprocess(torch.from_numpy(flat[start:start + self.batch]))
+                    vectors[start:start + len(inputs)] = self.network(inputs).float().numpy()
+        finally:
+            torch.set_num_threads(threads)
         return vectors.reshape(episodes, count - 1, self.dim)
 
     def _preprocess(self, pixels):
