@@ -21,6 +21,8 @@ COST_FORMS: dict[str, str] = {
     "delta": "||a_t - a_{t-1}||_2 (action-delta smoothness)",
     "visual": "the audit encoder's visual cost of the rendered frame, held between renders (no action cost; "
               "the CLIP-reward baseline, Table XXII)",
+    "custom": "the spec's term(a_t, a_{t-1}, o_t) (a Python callable named by import path: your own method, "
+              "schema/custom_term.py)",
 }
 
 # How lambda * c(a_t) reaches PPO's per-step reward. `step` is what reproduces the paper's PushCube numbers;
@@ -52,6 +54,13 @@ METHODS: dict[str, dict[str, Any]] = {
 # (`manifold: {method, budget}`); `stride`: a training env's frame is rendered and scored every `stride` steps.
 VISUAL_METHODS: dict[str, dict[str, Any]] = {
     "clip_reward": {"cost": "visual", "lambda": 0.05, "dr": None, "stride": 10},
+}
+
+# A user's own method: `{method: custom, name: N, term: "module:callable", lambda: L}` trains on
+# r_t - lambda * term(actions, previous_actions, observations) (schema/custom_term.py). Apart from METHODS: it has
+# no meaning without the spec's name and term.
+CUSTOM_METHODS: dict[str, dict[str, Any]] = {
+    "custom": {"cost": "custom", "lambda": 0.05, "dr": None},
 }
 
 # Replay families and their default variants. Action variants perturb the executed action:

@@ -17,6 +17,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator, model_s
 from pgsim.schema.registry import (
     COST_FORMS,
     COST_SCALES,
+    CUSTOM_METHODS,
     DEFAULT_COST_SCALE,
     DEFAULT_DR,
     DEFAULT_VARIANTS,
@@ -27,6 +28,7 @@ from pgsim.schema.registry import (
     task_info,
 )
 from pgsim.schema.audit_spec import AuditConfig
+from pgsim.schema.custom_term import TermError, check_path_syntax, term_identity
 from pgsim.schema.base import FieldError as _FieldError
 from pgsim.schema.base import NonNegativeInt, PositiveInt
 from pgsim.schema.base import Strict as _Strict
@@ -69,10 +71,11 @@ class ManifoldSource(_Strict):
 
 
 class MethodEntry(_Strict):
-    """One method: a built-in name with optional overrides, or a custom cost form with a name."""
+    """One method: a built-in name with optional overrides, a custom cost form with a name, or your own term."""
 
     method: str | None = None
-    """A built-in method: vanilla, smooth, dr, pg, pg+dr, l1, energy."""
+    """A built-in method: vanilla, smooth, dr, pg, pg+dr, l1, energy (clip_reward: a visual cost; custom: the
+    spec's own `term`)."""
     name: str | None = None
     """Label used in tables; defaults to the method name (with lambda when it is overridden)."""
     cost: str | None = None
@@ -82,6 +85,9 @@ class MethodEntry(_Strict):
     cost_scale: str | None = None
     """How lambda * c(a_t) reaches the per-step reward: step (default: lambda * c(a_t) every step) or episode_mean
     (eq. (1): lambda * c(a_t) / T every step, T the episode horizon, so an episode pays lambda * mean_t c(a_t))."""
+    term: str | None = None
+    """Custom method only (required there): 'module:callable', called as term(actions, previous_actions,
+    observations) -> (N,) costs (schema/custom_term.py); its module's source digest is in the cell id."""
     dr: DomainRandomization | bool | None = None
     """Action-noise DR: true for the default ranges, a mapping to set them, false to turn it off."""
     stride: PositiveInt | None = None
@@ -93,8 +99,9 @@ class MethodEntry(_Strict):
     @field_validator("method")
     @classmethod
     def _known_method(cls, value: str | None) -> str | None:
-        if value is not None and value not in METHODS and value not in VISUAL_METHODS:
-            raise ValueError(f"unknown method {value!r}; expected one of {', '.join([*METHODS, *VISUAL_METHODS])}")
+        known = [*METHODS, *VISUAL_METHODS, *CUSTOM_METHODS]
+        if value is not None and value not in known:
+            raise ValueError(f"unknown method {value!r}; expected one of {', '.join(known)}")
         return value
 
     @field_validator("cost")
@@ -111,10 +118,21 @@ class MethodEntry(_Strict):
             raise ValueError(f"unknown cost_scale {value!r}; expected one of {', '.join(COST_SCALES)}")
         return value
 
+    @field_validator("term")
+    @classmethod
+    def _term_syntax(cls, value: str | None) -> str | None:
+        return value if value is None else check_path_syntax(value)
+
     @model_validator(mode="after")
     def _method_or_cost(self) -> MethodEntry:
         if self.method is None and (self.cost is None or self.name is None):
             raise ValueError("a custom method needs both 'name' and 'cost' (or name a built-in with 'method')")
+        custom = (self.cost or self._base()["cost"]) == "custom"
+        if custom and (self.term is None or self.name is None):
+            raise ValueError("method custom needs a name (its label in tables) and a term: write {method: custom, "
+                             "name: my-term, term: 'module:callable', lambda: 0.05}")
+        if not custom and self.term is not None:
+            raise ValueError("term belongs to your own method: write method: custom (or cost: custom)")
         if (self.cost or self._base()["cost"]) == "none" and self.cost_scale not in (None, DEFAULT_COST_SCALE):
             raise ValueError(f"cost_scale {self.cost_scale} scales an action cost, and this method has none "
                              "(cost form 'none'): leave cost_scale out")
@@ -129,13 +147,14 @@ class MethodEntry(_Strict):
     def _base(self) -> dict[str, Any]:
         if self.method is None:
             return {"cost": "none", "lambda": 0.0, "dr": None}
-        return METHODS.get(self.method) or VISUAL_METHODS[self.method]
+        return METHODS.get(self.method) or VISUAL_METHODS.get(self.method) or CUSTOM_METHODS[self.method]
 
     def resolve(self) -> dict[str, Any]:
         """The fully resolved method: name, cost, lambda, dr (None or {'scale': [lo, hi], 'noise': s}); a visual
         cost adds 'visual': {stride, manifold: {method, budget}}, which expand_cells turns into the cell's own
-        (encoder, weights, manifold_cell_id...); a cost_scale other than step adds 'cost_scale'. Each key is absent
-        otherwise, so no other method's id changes."""
+        (encoder, weights, manifold_cell_id...); a custom cost adds 'term': {path, sha256} (custom_term.py); a
+        cost_scale other than step adds 'cost_scale'. Each key is absent otherwise, so no other method's id
+        changes. Raises TermError (a ValueError) when a custom term does not load."""
         base = self._base()
         cost = self.cost or base["cost"]
         lam = float(self.lambda_) if self.lambda_ is not None else float(base["lambda"])
@@ -163,6 +182,8 @@ class MethodEntry(_Strict):
         resolved = {"name": name, "cost": cost, "lambda": lam, "dr": dr}
         if cost_scale != DEFAULT_COST_SCALE:
             resolved["cost_scale"] = cost_scale
+        if cost == "custom":
+            resolved["term"] = term_identity(self.term)
         if cost == "visual":
             stride = self.stride or base.get("stride") or VISUAL_METHODS["clip_reward"]["stride"]
             if self.name is None and stride != base.get("stride"):
@@ -183,6 +204,20 @@ class VisualTerm(_Strict):
     manifold_cell_id: str
 
 
+class CustomTerm(_Strict):
+    """A custom method's term as a cell identity holds it (custom_term.term_identity): its import path and the
+    sha256 of its module's source file, or (no source file) its distribution and version."""
+
+    path: str
+    sha256: str | None = None
+    distribution: str | None = None
+    version: str | None = None
+
+    @model_serializer(mode="wrap")
+    def _omit_absent(self, handler):
+        return {key: value for key, value in handler(self).items() if value is not None}
+
+
 class ResolvedMethod(_Strict):
     """A method as a cell identity holds it (MethodEntry.resolve()), typed for the workers."""
 
@@ -195,12 +230,15 @@ class ResolvedMethod(_Strict):
     visual: VisualTerm | None = None
     """Set for a visual cost only; absent from dumps otherwise (every other method's canonical form, and so its
     cell ids, stay what they were)."""
+    term: CustomTerm | None = None
+    """Set for a custom cost only; absent from dumps otherwise."""
 
     @model_serializer(mode="wrap")
     def _omit_absent_visual(self, handler):
         data = handler(self)
-        if data.get("visual") is None:
-            data.pop("visual", None)
+        for key in ("visual", "term"):
+            if data.get(key) is None:
+                data.pop(key, None)
         if data.get("cost_scale") == DEFAULT_COST_SCALE:
             data.pop("cost_scale")
         return data
@@ -471,6 +509,9 @@ class StudySpec(_Strict):
             if isinstance(entry, str) and entry in VISUAL_METHODS:
                 raise ValueError(f"method {entry!r} needs a manifold: write {{method: {entry}, lambda: 0.05, "
                                  "manifold: {method: pg, budget: 131072}} with a method and budget of this study")
+            if isinstance(entry, str) and entry in CUSTOM_METHODS:
+                raise ValueError(f"method {entry!r} needs a name and a term: write {{method: {entry}, name: my-term, "
+                                 "term: 'module:callable', lambda: 0.05}")
             if isinstance(entry, str) and entry not in METHODS:
                 raise ValueError(f"unknown method {entry!r}; expected one of {', '.join(METHODS)}")
         return value
@@ -487,6 +528,7 @@ class StudySpec(_Strict):
 
     @model_validator(mode="after")
     def _cross_checks(self) -> StudySpec:
+        self._check_custom_terms()  # first: every later check resolves the methods, which imports the terms
         every = self.ppo.checkpoint_every
         for budget in self.budgets:
             if budget % every:
@@ -519,6 +561,15 @@ class StudySpec(_Strict):
         self._check_audit()
         self._check_visual_methods()
         return self
+
+    def _check_custom_terms(self) -> None:
+        """Each custom term imports here and can be called as a term: one line naming its field otherwise."""
+        for index, entry in enumerate(self.methods):
+            if isinstance(entry, MethodEntry) and entry.term is not None:
+                try:
+                    term_identity(entry.term)
+                except TermError as exc:
+                    raise _FieldError(f"methods[{index}].term", str(exc)) from None
 
     def _check_audit(self) -> None:
         if self.audit is None:

@@ -17,6 +17,7 @@ from typing import Any
 from pgsim.arithmetic import in_effect as kernel_pins
 from pgsim.arithmetic import kernel_problem
 from pgsim.schema.cells import cell_id_of, previous_budgets, run_id_of, segment_identity
+from pgsim.schema.custom_term import TermError
 from pgsim.schema.registry import task_info
 from pgsim.store.files import ArtifactError, Store
 
@@ -127,7 +128,10 @@ def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration, visu
     if visual is not None:
         from pgsim.workers.visual_reward import VisualReward
         term = VisualReward(env, *visual, stride=method.visual.stride)
-    return train_segment(env, ppo, method, segment["seed"], start, resume, on_iteration, term)
+    try:
+        return train_segment(env, ppo, method, segment["seed"], start, resume, on_iteration, term)
+    except TermError as exc:  # a custom method's term: not the code its id names, or a result that is no cost
+        raise CellError(f"train cell {cell_id_of(segment)}: {exc}") from None
 
 
 def _resume_point(store: Store, identity: dict[str, Any], cell_id: str, inputs: dict[str, dict]):

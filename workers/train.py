@@ -1,6 +1,6 @@
 """PPO for continuous actions (CleanRL `ppo_continuous_action`, with ManiSkill's truncation bootstrap) trained on
 the shaped return of the paper's eq. (1): per step r_t - lambda * c(a_t) (lambda * c(a_t) / T under the method's
-cost_scale episode_mean).
+cost_scale episode_mean; c a custom method's own term for method custom).
 
 `train_segment` reads top to bottom: setup (or resume) -> rollout -> GAE -> update -> log -> checkpoint. It trains
 one segment of a run, from one checkpoint boundary to the next (`ppo.checkpoint_every` env steps). Everything a
@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from pgsim.schema.spec import PPOConfig, ResolvedMethod
-from pgsim.workers.costs import action_cost
+from pgsim.workers.costs import step_cost
 from pgsim.workers.envs.action_channel import ActionChannel
 from pgsim.workers.envs.base import episode_seed
 
@@ -213,6 +213,7 @@ def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_
     if (cost_form == "visual") != (reward_term is not None):
         raise ValueError(f"method {method.name!r} (cost {cost_form}) got reward_term={reward_term!r}: a visual "
                          "cost needs one, and only a visual cost takes one")
+    cost_of = step_cost(method)  # c(a_t, a_{t-1}, o_t): the action cost, or a custom method's own term
     # eq. (1) read literally: lambda * c(a_t) / T per step sums to lambda * mean_t c(a_t) over a full episode
     horizon = env.max_episode_steps if method.cost_scale == "episode_mean" else None
     low, high = env.action_low, env.action_high
@@ -266,7 +267,7 @@ def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_
             value_buf[step] = value
             commanded = np.clip(action.astype(np.float64), low, high)
             previous_action[first_step] = commanded[first_step]
-            cost = action_cost(cost_form, commanded, previous_action)
+            cost = cost_of(commanded, previous_action, next_obs)
             next_obs, reward, terminated, truncated, info = env.step(commanded)
             if reward_term is not None:
                 cost = reward_term.step(terminated | truncated)
