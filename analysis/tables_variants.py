@@ -37,6 +37,8 @@ def cost_key(row: dict) -> tuple[str, float] | None:
     """(cost form, lambda) of a method without train-time DR: how Table VIII tells the coefficient sweep apart."""
     if row["dr"] is not None or row["cost"] not in ("norm", "l1", "energy"):
         return None
+    if row["method"].endswith("@episode_mean"):  # another cost scale: not the sweep's lambda (rows hold no scale)
+        return None
     return row["cost"], round(float(row["lambda"]), 6)
 
 
