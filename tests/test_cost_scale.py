@@ -76,3 +76,24 @@ def test_the_cost_scale_study_holds_both_scales_of_energy_and_l1_on_pushcube():
     assert {"energy", "l1", "energy@episode_mean", "l1@episode_mean"} <= set(methods)
     assert spec.tasks == ["PushCube-v1"] and spec.seeds == [0, 1, 2, 3, 4] and spec.budgets == [131072]
     assert {m.get("cost_scale", "step") for m in methods.values() if m["cost"] != "none"} == {"step", "episode_mean"}
+
+
+def test_the_tables_tell_the_two_scales_apart_by_name(tmp_path):
+    """Table VII lists energy@episode_mean beside energy; Table VIII's lambda sweep (step scale) leaves it out rather
+    than calling it the same training as energy."""
+    import numpy as np
+
+    from pgsim.store.synthetic import write_synthetic_store
+
+    methods = [{"name": name, "cost": cost, "lambda": lam, "dr": None} for name, cost, lam in (
+        ("vanilla", "none", 0.0), ("pg", "norm", 0.05), ("l1", "l1", 0.05), ("energy", "energy", 0.05),
+        ("energy@episode_mean", "energy", 0.05), ("l1@episode_mean", "l1", 0.05))]
+    write_synthetic_store(str(tmp_path), tasks=["PushCube-v1"], methods=methods, seeds=range(3), episodes=4,
+                          families=["nominal", "action_shift"], rng=np.random.default_rng(3))
+    result = CliRunner().invoke(app, ["tables", "--store", str(tmp_path), "--only", "VII,VIII", "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    vii, viii = result.stdout.strip().split("\n\n")[:2]
+    assert [line.split(",")[1] for line in vii.splitlines()[1:]] == [
+        "Vanilla RL", "PG-SimRL", "Action L1", "Action energy", "energy@episode_mean", "l1@episode_mean"]
+    assert viii.splitlines()[0] == "Task,PG norm,Action L1,Energy 0.05"
+    assert "episode_mean" not in viii and "train with the same cost form" not in result.output
