@@ -6,8 +6,8 @@
 #   pgsim run examples/custom-method.yaml --store runs/custom-method
 #   pgsim verdict --store runs/custom-method --method plausibility
 #
-# The vanilla, pg, l1 and energy cells are the very cells of dags/paper-131k-pushcube.yaml when the settings match
-# (ids hash content): a store that ran it trains only the 5 plausibility runs.
+# The vanilla, pg, l1 and energy runs are the train cells of dags/paper-131k-pushcube.yaml (ids hash content; a train
+# id holds no replay settings): a store that ran it trains only the 5 plausibility runs (the 32-episode replays are new).
 study: custom-method
 tasks: [PushCube-v1]
 methods:
