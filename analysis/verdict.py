@@ -7,8 +7,15 @@ cheap-control baseline present: a paired-seed bootstrap of M minus the baseline,
 have, whose CI lower end is > 0. A baseline with fewer than 2 shared seeds cannot be ruled out. Missing evidence
 (baselines, families, audits) is reported beside the verdict, which judges on what the store has.
 
+The metric is event success (`success_once`: the goal entered at any step, as the paper's tables count it) unless
+`metric="stable_success"` asks for the stable-final-state one (the goal held over the final 5 steps): the same gate,
+source, shift average and worst shift, each from the per-variant rates of that column (`variant_success`). On the toy
+the exploit is invisible to the first and plain under the second.
+
 All success values here are percentages (0-100), and deltas are percentage points. Every comparison's bootstrap
 draws from its own `numpy.random.default_rng(seed)`, so a result does not depend on which other baselines ran.
+Each task verdict also says how stable it is (`pgsim.analysis.verdict_stability`): the share of seed resamples
+that repeat its answer, and the seeds its spread needs for a stable credit.
 """
 
 from __future__ import annotations
@@ -22,12 +29,17 @@ import numpy as np
 
 from pgsim.analysis.audit_tables import audit_signal
 from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds, paired_bootstrap
+from pgsim.analysis.verdict_stability import STABILITY_RESAMPLES, STABLE_SHARE, PairedSeries, Stability, assess
 from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, STRICT_SHIFT_FAMILIES
 from pgsim.schema.registry import STABLE_WINDOW, task_info
 
 DEFAULT_BASELINES = CHEAP_CONTROL_BASELINES
 SEED_SD_THRESHOLD_PP = 20.0
 CI_WIDTH_THRESHOLD_PP = 50.0
+METRICS = {"success_once": ("success", "event success"),
+           "stable_success": ("stable_success", "stable success (goal held over the final 5 steps)")}
+"""--metric name -> (its per-variant rate in `variant_success`, how the verdict words it)"""
+DEFAULT_METRIC = "success_once"
 
 
 class VerdictError(ValueError):
@@ -47,10 +59,17 @@ WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
 GROUP BY task, method, budget, family
 """
 
+# seed_summary's SELECT (schema/views.py) over the metric's per-variant rate: one row per train cell, means summed
+# in variant order, so success_once gives seed_summary's numbers bit for bit.
 SEEDS_SQL = """
-SELECT task, method, budget, seed, study, 100 * source, 100 * shift_avg, 100 * worst_shift, shift_variants
-FROM seed_summary
+SELECT task, method, budget, seed, study,
+       100 * list_avg(list({rate} ORDER BY variant) FILTER (WHERE family = 'nominal')),
+       100 * list_avg(list({rate} ORDER BY variant) FILTER (WHERE family = 'action_shift')),
+       100 * min({rate}) FILTER (WHERE family = 'action_shift'),
+       count({rate}) FILTER (WHERE family = 'action_shift')
+FROM variant_success
 WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
+GROUP BY study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id
 ORDER BY task, method, budget, seed
 """
 
@@ -109,12 +128,16 @@ class TaskVerdict:
     reason: str
     checklist: tuple[ChecklistRow, ...]
     flags: tuple[str, ...]
+    stability: Stability | None = None
+    metric: str = DEFAULT_METRIC
 
     @property
     def line(self) -> str:
+        """`VERDICT <task>: ...`; another metric than event success is named after the task."""
+        where = self.task if self.metric == DEFAULT_METRIC else f"{self.task} [{self.metric}]"
         if self.credited:
-            return f"VERDICT {self.task}: credited"
-        return f"VERDICT {self.task}: NOT credited — {self.reason}"
+            return f"VERDICT {where}: credited"
+        return f"VERDICT {where}: NOT credited — {self.reason}"
 
 
 @dataclass(frozen=True)
@@ -128,6 +151,7 @@ class Verdict:
     tasks: tuple[TaskVerdict, ...]
     not_at_budget: dict[str, tuple[int, ...]] = dataclasses.field(default_factory=dict)
     """tasks the method has only at other budgets than an explicit --budget (task -> its budgets there)"""
+    metric: str = DEFAULT_METRIC
 
     @property
     def credited(self) -> bool:
@@ -138,7 +162,7 @@ class Verdict:
         return 0 if self.credited else 1
 
     def to_dict(self) -> dict:
-        result = _json_ready(dataclasses.asdict(self))
+        result = json_ready(dataclasses.asdict(self))
         for task, data in zip(self.tasks, result["tasks"]):
             data["verdict_line"] = task.line
         result.update(credited=self.credited, exit_code=self.exit_code,
@@ -146,12 +170,12 @@ class Verdict:
         return result
 
 
-def _json_ready(value):
+def json_ready(value):
     """NaN becomes None (JSON has no NaN); tuples become lists."""
     if isinstance(value, dict):
-        return {key: _json_ready(item) for key, item in value.items()}
+        return {key: json_ready(item) for key, item in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_ready(item) for item in value]
+        return [json_ready(item) for item in value]
     if isinstance(value, float) and math.isnan(value):
         return None
     return value
@@ -161,7 +185,7 @@ def _interval(result: PairedBootstrap) -> str:
     return f"{result.mean_delta:+.1f} [{result.low:+.1f}, {result.high:+.1f}]"
 
 
-def _pm(stats: tuple[float, float] | None) -> str:
+def pm_text(stats: tuple[float, float] | None) -> str:
     if stats is None:
         return "n/a"
     mean, sd = stats
@@ -170,10 +194,12 @@ def _pm(stats: tuple[float, float] | None) -> str:
 
 def judge(con: duckdb.DuckDBPyConnection, method: str, baselines: list[str] | None = None, *,
           study: str | None = None, budget: int | None = None, seed: int = 0, n_resamples: int = 10_000,
-          confidence: float = 0.95) -> Verdict:
+          confidence: float = 0.95, metric: str = DEFAULT_METRIC) -> Verdict:
     """Judge `method` on every task the store has it on (at `budget`, or each task's largest budget with
-    action_shift evidence). `baselines` None means DEFAULT_BASELINES minus the method; named baselines must exist
-    in the store (a typo is an error, not missing evidence)."""
+    action_shift evidence), on `metric` (METRICS). `baselines` None means DEFAULT_BASELINES minus the method; named
+    baselines must exist in the store (a typo is an error, not missing evidence)."""
+    if metric not in METRICS:
+        raise VerdictError(f"--metric {metric!r}: expected {' or '.join(METRICS)}")
     inventory = con.execute(INVENTORY_SQL).fetchall()
     studies = sorted({row[0] for row in inventory})
     if study is not None and study not in studies:
@@ -203,7 +229,7 @@ def judge(con: duckdb.DuckDBPyConnection, method: str, baselines: list[str] | No
     per_seed: dict[tuple, dict[int, SeedValues]] = {}
     seed_studies: dict[tuple, list[str]] = {}
     for task, name, run_budget, seed_number, study_name, source, shift, worst, variants in con.execute(
-            SEEDS_SQL, {"study": study, "methods": names}).fetchall():
+            SEEDS_SQL.format(rate=METRICS[metric][0]), {"study": study, "methods": names}).fetchall():
         per_seed.setdefault((task, name, run_budget), {})[seed_number] = SeedValues(source, shift, worst, variants)
         seed_studies.setdefault((task, name, run_budget, seed_number), []).append(study_name)
     for (task, name, run_budget, seed_number), cell_studies in seed_studies.items():
@@ -225,13 +251,14 @@ def judge(con: duckdb.DuckDBPyConnection, method: str, baselines: list[str] | No
             with_shift = [b for b in budgets if "action_shift" in evidence[(task, method, b)]]
             chosen = max(with_shift or budgets)
         tasks.append(_judge_task(task, chosen, method, requested, evidence, per_seed, seed_studies, seed,
-                                 n_resamples, confidence))
+                                 n_resamples, confidence, metric))
     tasks = [_with_audit_signal(con, study, task) for task in tasks]
     if not tasks:
         all_budgets = sorted({b for _, name, b in evidence if name == method})
         raise VerdictError(f"method {method!r} has no episodes at budget {budget}{where}; its budgets: "
                            f"{', '.join(map(str, all_budgets))}")
-    return Verdict(method, tuple(requested), study, seed, n_resamples, confidence, tuple(tasks), not_at_budget)
+    return Verdict(method, tuple(requested), study, seed, n_resamples, confidence, tuple(tasks), not_at_budget,
+                   metric)
 
 
 AUDIT_ROW = "audit signals (visual_cost)"
@@ -278,10 +305,10 @@ def _compare(baseline: str, mine: dict[int, SeedValues], theirs: dict[int, SeedV
 
 
 def _judge_task(task, budget, method, requested, evidence, per_seed, seed_studies, seed, n_resamples,
-                confidence) -> TaskVerdict:
+                confidence, metric) -> TaskVerdict:
     mine = per_seed.get((task, method, budget), {})
     families = evidence[(task, method, budget)]
-    comparisons, missing = [], {}
+    comparisons, missing, paired = [], {}, []
     for baseline in requested:
         theirs = per_seed.get((task, baseline, budget), {})
         if (task, baseline, budget) not in evidence:
@@ -292,6 +319,7 @@ def _judge_task(task, budget, method, requested, evidence, per_seed, seed_studie
             missing[baseline] = "no action_shift episodes"
         else:
             comparisons.append(_compare(baseline, mine, theirs, seed, n_resamples, confidence))
+            paired.append(_paired_series(baseline, mine, theirs))
     # The strongest baseline relative to M first; baselines without a shared seed last.
     explaining = sorted((c for c in comparisons if not c.ruled_out),
                         key=lambda c: (c.shift is None, c.shift.mean_delta if c.shift else 0.0, c.baseline))
@@ -305,12 +333,24 @@ def _judge_task(task, budget, method, requested, evidence, per_seed, seed_studie
         reason = "explained by " + ", ".join(c.explanation() for c in explaining)
     credited = shift is not None and bool(comparisons) and not explaining
 
-    flags = _flags(method, source, shift, comparisons, families)
+    # The flag's "source success overstates" compares with event success: under the stable metric source is not it.
+    flags = _flags(method, source if metric == DEFAULT_METRIC else None, shift, comparisons, families)
     checklist = _checklist(task, method, mine, source, shift, worst, comparisons, missing, requested, families,
-                           n_resamples, confidence)
+                           n_resamples, confidence, METRICS[metric][1])
     studies = sorted({s for key, names in seed_studies.items() if key[:3] == (task, method, budget) for s in names})
+    stability = assess(sorted(_values(mine, "shift")), paired, credited, seed=seed, confidence=confidence,
+                       decided_by_seeds=shift is not None and bool(comparisons))
     return TaskVerdict(task, budget, tuple(studies), tuple(sorted(mine)), source, shift, worst, tuple(comparisons),
-                       missing, credited, tuple(c.baseline for c in explaining), reason, checklist, flags)
+                       missing, credited, tuple(c.baseline for c in explaining), reason, checklist, flags, stability,
+                       metric)
+
+
+def _paired_series(baseline: str, mine: dict[int, SeedValues], theirs: dict[int, SeedValues]) -> PairedSeries:
+    """Per shared seed, M minus the baseline on shifted and on worst-shift success: the stability's input."""
+    pairs = {field: pair_seeds(_values(mine, field), _values(theirs, field)) for field in ("shift", "worst")}
+    deltas = {field: {s: a - b for s, a, b in zip(p.seeds, p.a, p.b)} for field, p in pairs.items()}
+    shared = sorted(set(deltas["shift"]) & set(deltas["worst"]))
+    return PairedSeries(baseline, {s: deltas["shift"][s] for s in shared}, {s: deltas["worst"][s] for s in shared})
 
 
 def _flags(method, source, shift, comparisons, families) -> tuple[str, ...]:
@@ -336,7 +376,7 @@ def _flags(method, source, shift, comparisons, families) -> tuple[str, ...]:
 
 
 def _checklist(task, method, mine, source, shift, worst, comparisons, missing, requested, families, n_resamples,
-               confidence) -> tuple[ChecklistRow, ...]:
+               confidence, metric_words) -> tuple[ChecklistRow, ...]:
     """Table IV's evidence rows for one task, each present or missing, with what was found."""
     episodes = sum(f[0] for f in families.values())
     stable_rows = sum(f[1] for f in families.values())
@@ -351,13 +391,13 @@ def _checklist(task, method, mine, source, shift, worst, comparisons, missing, r
     judged_on = [c.baseline for c in comparisons]
     return (
         ChecklistRow("source success (nominal)", source is not None,
-                     f"{_pm(source)} % over {len(_values(mine, 'source'))} seeds" if source
+                     f"{pm_text(source)} % {metric_words} over {len(_values(mine, 'source'))} seeds" if source
                      else f"no nominal-family episodes of {method}"),
         ChecklistRow("held-out shifts (action_shift)", shift is not None,
-                     f"{_pm(shift)} % over {len(shift_seeds)} seeds, {variants} variants" if shift
+                     f"{pm_text(shift)} % {metric_words} over {len(shift_seeds)} seeds, {variants} variants" if shift
                      else f"no action_shift episodes of {method}"),
         ChecklistRow("worst shift", shift is not None and variants >= 2,
-                     f"{_pm(worst)} % (worst of {variants} variants)" if shift and variants >= 2
+                     f"{pm_text(worst)} % (worst of {variants} variants)" if shift and variants >= 2
                      else "needs >= 2 action_shift variants"),
         ChecklistRow("paired-seed uncertainty", bool(comparisons) and not few,
                      (f">= 2 shared seeds with every baseline present; {n_resamples:,} resamples, "
@@ -381,17 +421,21 @@ def _checklist(task, method, mine, source, shift, worst, comparisons, missing, r
 
 def render_text(verdict: Verdict) -> str:
     """A markdown-ish block per task, each ending with its VERDICT line."""
-    lines = [f"# pgsim verdict: {verdict.method} against cheap-control baselines {', '.join(verdict.baselines)}",
-             f"Paired-seed bootstrap of {verdict.method} minus each baseline on shifted and worst-shift success "
+    words = METRICS[verdict.metric][1]
+    lines = [f"# pgsim verdict: {verdict.method} against cheap-control baselines {', '.join(verdict.baselines)}, on "
+             f"{verdict.metric}",
+             f"Paired-seed bootstrap of {verdict.method} minus each baseline on shifted and worst-shift {words} "
              f"({verdict.n_resamples:,} resamples, {verdict.confidence:.0%} CI, seed {verdict.seed}); credited on a "
              "task only if both CIs' lower ends are > 0 against every baseline present. Flags: seed sd > "
              f"{SEED_SD_THRESHOLD_PP:.0f} pp or a CI wider than {CI_WIDTH_THRESHOLD_PP:.0f} pp; an all-zero stable "
-             "evaluator.", ""]
+             f"evaluator. Stability: the share of {STABILITY_RESAMPLES} seed resamples that repeat the answer "
+             f"(stable at >= {STABLE_SHARE:.0%}), and the seeds the per-seed spread needs for a credit that stable.",
+             ""]
     for task in verdict.tasks:
         lines += [f"## {task.task}: budget {task.budget}, study {', '.join(task.studies)}, seeds "
                   f"{','.join(map(str, task.seeds))}",
-                  f"{verdict.method}: source {_pm(task.source)}, shift avg. {_pm(task.shift)}, worst shift "
-                  f"{_pm(task.worst)} (% mean ± sd over seeds)", ""]
+                  f"{verdict.method}: source {pm_text(task.source)}, shift avg. {pm_text(task.shift)}, worst shift "
+                  f"{pm_text(task.worst)} (% mean ± sd over seeds)", ""]
         if task.comparisons:
             lines += ["| Baseline | Shared seeds | Baseline shift % | Shift Δ pp [CI] | Worst Δ pp [CI] "
                       "| Ruled out |", "|---|---|---|---|---|---|"]
@@ -406,9 +450,11 @@ def render_text(verdict: Verdict) -> str:
         lines += [f"- [{'x' if row.present else ' '}] {row.item}: {'present' if row.present else 'MISSING'} — "
                   f"{row.detail}" for row in task.checklist]
         lines += ["", "Flags:"] + ([f"- {flag}" for flag in task.flags] or ["- none"])
+        if task.stability is not None:
+            lines += ["", task.stability.text(task.credited)]
         lines += ["", task.line, ""]
     for task, budgets in verdict.not_at_budget.items():
         lines.append(f"not judged: {task} has {verdict.method} only at budget {', '.join(map(str, budgets))}")
     credited = sum(task.credited for task in verdict.tasks)
-    lines.append(f"{verdict.method}: credited on {credited} of {len(verdict.tasks)} task(s)")
+    lines.append(f"{verdict.method}: credited on {credited} of {len(verdict.tasks)} task(s), on {verdict.metric}")
     return "\n".join(lines)

@@ -99,6 +99,8 @@ def checked_budget(con, study: str | None, budget: int | None) -> int | None:
 
 
 BUDGET_HELP = "Training budget (env steps) to show; default: every budget for tables, the study's largest otherwise."
+METRIC_HELP = ("Success metric the gate judges on: success_once (event success, the goal entered at any step; the "
+               "paper's tables) or stable_success (the goal held over the final 5 steps).")
 
 
 def report_missing(missing: list[str], produced: int) -> None:
@@ -211,24 +213,33 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
             baselines: Optional[str] = typer.Option(
                 None, "--baselines", help="Comma-separated cheap-control baselines (default: vanilla, smooth, dr, "
                 "pg, l1, energy, minus the method)."),
-            study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
+            study: Optional[list[str]] = typer.Option(
+                None, "--study", help=STUDY_HELP + " Repeat it (--study A --study B) to put the studies' verdicts "
+                "side by side, one row per task and study, marking where the credit flips."),
             budget: Optional[int] = typer.Option(
                 None, "--budget", help="Training budget to judge (default: per task, the method's largest with "
                 "action_shift episodes)."),
+            metric: str = typer.Option("success_once", "--metric", help=METRIC_HELP),
             seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resampling."),
             output_format: str = typer.Option("text", "--format", help="text or json")):
     """The falsification checklist as a gate: exit 0 if the method beats every cheap-control baseline on every
-    task (paired-seed bootstrap CIs of shifted and worst-shift success above zero), 1 if not."""
-    from pgsim.analysis.verdict import VerdictError, judge, render_text
+    task (paired-seed bootstrap CIs of shifted and worst-shift success above zero), 1 if not; each task says how
+    stable its answer is under seed resampling."""
+    from pgsim.analysis.verdict import METRICS, VerdictError, judge, render_text
 
     if output_format not in {"text", "json"}:
         fail(f"--format {output_format!r}: expected text or json")
+    if metric not in METRICS:
+        fail(f"--metric {metric!r}: expected {' or '.join(METRICS)}")
     the_store = open_store(store, must_exist=True)
-    selected = select_study(the_store, study)
-    con = analysis_views(the_store, selected)
     names = baselines.split(",") if baselines is not None else None
+    requested = list(dict.fromkeys(study or []))
+    if len(requested) > 1:
+        compare_verdicts(the_store, method, names, requested, budget, metric, seed, output_format)
+    selected = select_study(the_store, requested[0] if requested else None)
+    con = analysis_views(the_store, selected)
     try:
-        result = judge(con, method, names, study=selected, budget=budget, seed=seed)
+        result = judge(con, method, names, study=selected, budget=budget, seed=seed, metric=metric)
     except VerdictError as exc:
         fail(str(exc))
     if output_format == "json":
@@ -236,3 +247,30 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
     else:
         console.print(render_text(result), highlight=False, markup=False)
     raise typer.Exit(result.exit_code)
+
+
+def compare_verdicts(the_store, method: str, names: list[str] | None, studies: list[str], budget: int | None,
+                     metric: str, seed: int, output_format: str) -> None:
+    """`--study A --study B`: each study judged on its own, side by side; exits (0 only if credited everywhere).
+    A study without the method is a row saying so; a bad --baselines or --budget is an error as for one study."""
+    from pgsim.analysis.verdict import VerdictError, judge
+    from pgsim.analysis.verdict_studies import compare_studies, render_comparison
+
+    verdicts = {}
+    for name in studies:
+        selected = select_study(the_store, name)  # a study the store lacks: one line listing those it has
+        try:
+            verdicts[name] = judge(analysis_views(the_store, selected), method, names, study=selected, budget=budget,
+                                   seed=seed, metric=metric)
+        except VerdictError as exc:
+            if "no episodes" not in str(exc):  # of the method, or at --budget: a row saying so
+                fail(f"study {name!r}: {exc}")
+            verdicts[name] = str(exc)
+    if all(isinstance(v, str) for v in verdicts.values()):
+        fail(f"no study judged {method!r}: " + "; ".join(f"{name}: {why}" for name, why in verdicts.items()))
+    comparison = compare_studies(method, metric, verdicts)
+    if output_format == "json":
+        sys.stdout.write(json.dumps(comparison.to_dict()) + "\n")
+    else:
+        console.print(render_comparison(comparison), highlight=False, markup=False)
+    raise typer.Exit(comparison.exit_code)

@@ -6,7 +6,9 @@ worst shift and delta is computed here from those counts, and every expected int
 
 import hashlib
 import json
+import math
 import re
+from statistics import NormalDist
 import subprocess
 import sys
 
@@ -17,6 +19,8 @@ from typer.testing import CliRunner
 
 from pgsim.analysis.verdict import (CI_WIDTH_THRESHOLD_PP, SEED_SD_THRESHOLD_PP, VerdictError, judge,
                                     render_text)
+from pgsim.analysis.verdict_stability import GATE_RESAMPLES, STABILITY_RESAMPLES, STABLE_SHARE
+from pgsim.analysis.verdict_studies import compare_studies
 from pgsim.orchestrator.cli import app
 from pgsim.schema.cells import Cell
 from pgsim.schema.registry import DEFAULT_VARIANTS, METHODS
@@ -358,6 +362,184 @@ def test_synthetic_store_every_task_and_family(tmp_path):
     assert result.exit_code == (0 if all(t.credited for t in result.tasks) else 1)
 
 
+# -- the metric: event success or the goal held ------------------------------------------------------------------
+
+def test_stable_metric_sees_what_event_success_does_not(tmp_path):
+    """Both methods enter the goal equally often; only energy holds it. Event success cannot tell them apart, the
+    stable metric credits energy, each from its own per-variant rates."""
+    root = tmp_path / "store"
+    held = [12, 14, 13, 12, 15]
+    for seed in range(5):
+        counts = level_counts(16)
+        write_method(root, "energy", seed, counts, nominal=16, stable=held[seed])
+        write_method(root, "vanilla", seed, counts, nominal=16, stable=seed % 2)
+    con = connect(Store(str(root)))
+    event = judge(con, "energy", ["vanilla"])
+    stable = judge(con, "energy", ["vanilla"], metric="stable_success")
+    assert not event.tasks[0].credited and event.tasks[0].comparisons[0].shift.mean_delta == 0.0
+    (task,) = stable.tasks
+    assert task.credited and stable.metric == task.metric == "stable_success"
+    assert task.line == f"VERDICT {TASK} [stable_success]: credited" and event.tasks[0].line.startswith(
+        f"VERDICT {TASK}: NOT credited")
+    # Per seed, stable shift avg. = mean over the variants of min(held, successes) / EPISODES; worst the min.
+    mine = [[min(held[s], c) for c in level_counts(16)] for s in range(5)]
+    theirs = [[min(s % 2, c) for c in level_counts(16)] for s in range(5)]
+    shift = [shift_pp(m) - shift_pp(t) for m, t in zip(mine, theirs)]
+    worst = [worst_pp(m) - worst_pp(t) for m, t in zip(mine, theirs)]
+    (comparison,) = task.comparisons
+    for got, deltas in ((comparison.shift, shift), (comparison.worst, worst)):
+        assert (got.mean_delta, got.low, got.high) == pytest.approx(loop_interval(deltas), abs=1e-9)
+    assert task.source[0] == pytest.approx(100 * np.mean(held) / EPISODES)
+    rows = {row.item: row for row in task.checklist}
+    assert "% stable success (goal held over the final 5 steps) over 5 seeds" in rows["source success (nominal)"].detail
+    assert "% event success over 5 seeds" in {r.item: r for r in event.tasks[0].checklist}[
+        "source success (nominal)"].detail
+    text = render_text(stable)
+    assert text.splitlines()[0].endswith("on stable_success") and text.endswith("1 of 1 task(s), on stable_success")
+
+
+def test_event_metric_reads_the_same_numbers_as_seed_summary(tmp_path):
+    store = clear_winner_store(tmp_path / "store")
+    con = connect(store)
+    task = judge(con, "energy").tasks[0]
+    values = con.execute("SELECT 100 * source, 100 * shift_avg, 100 * worst_shift FROM seed_summary WHERE "
+                         "method = 'energy' ORDER BY seed").fetchall()
+    for index, stats in enumerate((task.source, task.shift, task.worst)):
+        column = [row[index] for row in values]
+        assert stats == (np.mean(column), np.std(column, ddof=1))
+    with pytest.raises(VerdictError, match=r"^--metric 'stable': expected success_once or stable_success$"):
+        judge(con, "energy", metric="stable")
+
+
+# -- how stable a verdict is -------------------------------------------------------------------------------------
+
+def delta_store(root, deltas, base=8):
+    """energy = vanilla + deltas[seed] successes on every action_shift variant: shift and worst deltas are both
+    100 * deltas[seed] / EPISODES pp."""
+    for seed, delta in enumerate(deltas):
+        write_method(root, "energy", seed, [base + delta] * 5)
+        write_method(root, "vanilla", seed, [base] * 5)
+    return judge(connect(Store(str(root))), "energy", ["vanilla"]).tasks[0]
+
+
+def needed_seeds(deltas):
+    """The documented normal-approximation sample size, by hand."""
+    pp = 100 * np.array(deltas) / EPISODES
+    z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(STABLE_SHARE)
+    return max(2, math.ceil((z * pp.std(ddof=1) / pp.mean()) ** 2))
+
+
+def test_a_huge_effect_is_stable_and_needs_few_seeds(tmp_path):
+    task = delta_store(tmp_path / "huge", [10, 11, 12, 10, 11])
+    assert task.credited and task.stability.agreement == 1.0 and task.stability.stable
+    assert task.stability.resamples == STABILITY_RESAMPLES == 400 and GATE_RESAMPLES == 1000
+    assert task.stability.seeds_needed == needed_seeds([10, 11, 12, 10, 11]) == 2
+    assert task.stability.seeds == 5 and task.stability.binding == "vanilla, shift avg."
+    assert task.stability.text(True) == ("stability: stable — the gate answers credited under 100% of 400 seed "
+                                         "resamples; the observed per-seed spread needs ~2 seeds for a credit in 80% "
+                                         "of fresh draws (binding: vanilla, shift avg.; 5 observed)")
+
+
+def test_a_null_effect_is_stably_not_credited_and_no_seed_count_helps(tmp_path):
+    task = delta_store(tmp_path / "null", [-2, -1, 0, 1, 2])
+    assert not task.credited
+    # "NOT credited" repeats unless a resample draws mostly the positive seeds (documented: a high agreement).
+    assert 0.85 <= task.stability.agreement < 1.0
+    assert task.stability.seeds_needed is None
+    assert task.stability.note == ("mean Δ vs vanilla on shift avg. is +0.0 pp: no number of seeds would credit it "
+                                   "(more would make NOT credited surer)")
+
+
+def test_a_borderline_effect_is_a_coin_flip_and_its_seed_estimate_holds(tmp_path):
+    pattern = [-1, 0, 1, 2, 3]  # mean +5 pp, sd 7.9 pp: the CI's lower end sits at about zero with 5 seeds
+    five = delta_store(tmp_path / "five", pattern)
+    assert abs(five.comparisons[0].shift.low) <= 2.0
+    assert 0.35 <= five.stability.agreement <= 0.75 and not five.stability.stable
+    assert five.stability.seeds_needed == needed_seeds(pattern) == 20
+    # With the seeds it asks for (the same spread four times over) the credit comes out about as often as promised.
+    twenty = delta_store(tmp_path / "twenty", pattern * 4)
+    assert twenty.credited and twenty.stability.seeds == 20
+    assert twenty.stability.agreement >= STABLE_SHARE - 0.05 and twenty.stability.agreement > five.stability.agreement
+    again = delta_store(tmp_path / "again", pattern)
+    assert again.stability == five.stability  # its own generators: the same numbers every time
+
+
+def test_stability_is_not_assessed_without_evidence_and_one_seed_has_no_spread(tmp_path):
+    root = tmp_path / "store"
+    for seed in range(3):
+        write_method(root, "energy", seed, level_counts(15))
+    (alone,) = judge(connect(Store(str(root))), "energy").tasks
+    assert alone.stability.agreement is None and "rests on missing evidence" in alone.stability.text(False)
+    write_method(root, "vanilla", 1, level_counts(2))
+    (task,) = judge(connect(Store(str(root))), "energy", ["vanilla"]).tasks
+    assert task.stability.agreement == 1.0 and task.stability.seeds_needed is None
+    assert task.stability.note.startswith("1 shared seed with vanilla: no per-seed spread")
+
+
+# -- two studies side by side --------------------------------------------------------------------------------------
+
+def two_study_store(root):
+    """Study A: energy clearly beats vanilla on PushCube and PullCube. Study B: the same on PushCube, a tie on
+    PullCube (its credit flips); B also has PokeCube, where A has nothing; and pg only in A."""
+    for seed in range(4):
+        for study in ("A", "B"):
+            write_method(root, "energy", seed, level_counts(15), study=study)
+            write_method(root, "vanilla", seed, level_counts(5), study=study)
+        write_method(root, "energy", seed, level_counts(15), task="PullCube-v1", study="A")
+        write_method(root, "vanilla", seed, level_counts(4), task="PullCube-v1", study="A")
+        write_method(root, "energy", seed, level_counts(10 + (1, -1)[seed % 2]), task="PullCube-v1", study="B")
+        write_method(root, "vanilla", seed, level_counts(10), task="PullCube-v1", study="B")
+        write_method(root, "energy", seed, level_counts(15), task="PokeCube-v1", study="B")
+        write_method(root, "vanilla", seed, level_counts(3), task="PokeCube-v1", study="B")
+        write_method(root, "pg", seed, level_counts(3), study="A")
+    return Store(str(root))
+
+
+def test_two_studies_side_by_side_mark_the_flip(tmp_path):
+    store = two_study_store(tmp_path / "store")
+    verdicts = {study: judge(connect(store, study=study), "energy", ["vanilla"], study=study) for study in "AB"}
+    comparison = compare_studies("energy", "success_once", verdicts)
+    assert comparison.flipped == ("PullCube-v1",) and comparison.exit_code == 1
+    rows = [(r.task, r.study, r.credited, r.credit) for r in comparison.rows]
+    assert rows == [("PokeCube-v1", "A", None, "only in B"), ("PokeCube-v1", "B", True, "only in B"),
+                    ("PullCube-v1", "A", True, "FLIPS"), ("PullCube-v1", "B", False, "FLIPS"),
+                    ("PushCube-v1", "A", True, "same"), ("PushCube-v1", "B", True, "same")]
+    pull_b = comparison.rows[3]
+    assert pull_b.answer == verdicts["B"].tasks[1].line.split(": ", 1)[1]
+    assert pull_b.answer.startswith("NOT credited — explained by vanilla")
+    assert pull_b.agreement == verdicts["B"].tasks[1].stability.agreement
+    assert comparison.rows[0].answer == "not judged: the study has no PokeCube-v1 episodes of the method"
+
+    out = invoke("--store", store.paths.root, "--method", "energy", "--baselines", "vanilla", "--study", "A",
+                 "--study", "B")
+    assert out.exit_code == 1, out.output
+    lines = out.stdout.splitlines()
+    assert lines[0] == "# pgsim verdict: energy on success_once, studies A, B side by side"
+    table = [line for line in lines if line.startswith("| Pu")]
+    assert [line.split(" | ")[1] for line in table] == ["A", "B", "A", "B"]
+    assert [line.rstrip(" |").rsplit(" | ", 1)[1] for line in table] == ["FLIPS", "FLIPS", "same", "same"]
+    assert lines[-1] == "credit flips between studies on 1 of 3 task(s): PullCube-v1"
+    data = json.loads(invoke("--store", store.paths.root, "--method", "energy", "--baselines", "vanilla", "--study",
+                             "B", "--study", "A", "--format", "json").stdout)
+    assert data["studies"] == ["B", "A"] and data["flipped"] == ["PullCube-v1"] and data["exit_code"] == 1
+    assert data["verdicts"]["A"] == json.loads(json.dumps(verdicts["A"].to_dict()))
+    same = invoke("--store", store.paths.root, "--method", "energy", "--baselines", "vanilla", "--study", "A",
+                  "--study", "A")  # a repeated name is one study
+    assert same.exit_code == 0 and "side by side" not in same.stdout  # A credits energy on both of its tasks
+
+
+def test_a_study_without_the_method_is_a_row_not_an_error(tmp_path):
+    store = two_study_store(tmp_path / "store")
+    out = invoke("--store", store.paths.root, "--method", "pg", "--baselines", "vanilla", "--study", "A", "--study",
+                 "B")
+    assert out.exit_code == 1, out.output
+    (row,) = [line for line in out.stdout.splitlines() if line.startswith("| PushCube-v1 | B |")]
+    assert "the store has no episodes of method 'pg' in study 'B'; it has: energy, vanilla" in row
+    assert out.stdout.splitlines()[-1] == "the credit does not flip between studies on any of 1 task(s)"
+    out = invoke("--store", store.paths.root, "--method", "l1", "--study", "A", "--study", "B")
+    assert out.exit_code == 2 and out.stderr.startswith("error: no study judged 'l1': A: the store has no episodes")
+
+
 # -- the CLI --------------------------------------------------------------------------------------------------
 
 def invoke(*args):
@@ -388,12 +570,17 @@ def test_cli_exit_codes_lines_and_json(tmp_path):
                            "l1, pg, smooth, vanilla (pass one of them to --method)"),
     (["--method", "energy", "--baselines", "vanilla,energie"], "error: baseline(s) energie unknown to the store"),
     (["--method", "energy", "--format", "yaml"], "error: --format 'yaml': expected text or json"),
+    (["--method", "energy", "--metric", "held"], "error: --metric 'held': expected success_once or stable_success"),
+    (["--method", "energy", "--study", "built", "--study", "other"],
+     "error: --study 'other': store "),
 ])
 def test_cli_errors_are_one_line_exit_2(tmp_path, args, message):
     store = clear_winner_store(tmp_path / "store", seeds=range(2))
     out = invoke("--store", store.paths.root, *args)
     assert out.exit_code == 2 and out.stdout == ""
     assert len(out.stderr.strip().splitlines()) == 1 and out.stderr.startswith(message)
+    if "--study" in args:
+        assert out.stderr.strip().endswith("has no study of that name; it holds built")
 
 
 def test_cli_missing_store_and_empty_store(tmp_path):
