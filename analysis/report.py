@@ -34,7 +34,9 @@ from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success
 from pgsim.analysis.stats import mean_and_sd, pair_seeds, paired_bootstrap
 from pgsim.analysis.tables import (TABLE_SECTIONS, TABLES, MissingEvidence, TableResult, at_budget, check_budget,
                                    largest_budget, of_study, query_rows, study_budgets)
-from pgsim.analysis.verdict import VerdictError, judge
+from pgsim.analysis.report_verdict import PLAIN_RL, UnknownMethod, judged_methods, verdict_tables
+from pgsim.analysis.report_verdict import VERDICT_METHOD  # noqa: F401  (report.VERDICT_METHOD, as before)
+from pgsim.analysis.verdict import DEFAULT_METRIC, METRICS
 from pgsim.analysis.vocabulary import FAMILY_LABELS, LEARNED_SAFETY_METHOD, encoder_label, method_order
 from pgsim.analysis.vocabulary import short_label as label
 from pgsim.schema.registry import COST_FORMS, FAMILIES
@@ -45,8 +47,9 @@ from pgsim.analysis.formatting import pct
 
 # (key, heading, minimum report, why it matters): Table IV of the paper.
 SECTIONS = [
-    ("verdict", "Checklist verdict", "", "Could PG-SimRL's robustness already be explained by a cheap action-cost "
-     "baseline under the same held-out shifts? (`pgsim verdict --method pg`; other methods: `--method NAME`)"),
+    ("verdict", "Checklist verdict", "", "Could a method's robustness already be explained by a cheap action-cost "
+     "baseline under the same held-out shifts? (`pgsim verdict --method NAME`; `pgsim report --method NAME` judges "
+     "one method only)"),
     ("source", "Source task", "Nominal success, reward terms, training budget",
      "Shows what the policy was actually optimized to satisfy."),
     ("replay", "Held-out replay", "Mean and worst success under action, contact, material, and geometry shifts",
@@ -64,7 +67,6 @@ SECTIONS = [
 FIGURE_SECTIONS = {"learning": "source", "4": "replay", "5": "replay", "3": "baselines", "8": "baselines",
                    "2": "failures", "9": "failures", "10": "uncertainty", "11": "failures", "13": "failures"}
 BOOTSTRAP_RESAMPLES = 10_000
-VERDICT_METHOD = LEARNED_SAFETY_METHOD  # the method whose credit the checklist questions
 
 
 class UnknownStudy(LookupError):
@@ -85,6 +87,10 @@ class Report:
     """(item, why) for every table, figure or summary whose inputs the store lacks"""
     errors: list[tuple[str, str]] = field(default_factory=list)
     """(item, error) for every item that failed for another reason (a bug, not a gap in the store)"""
+    judged: list[str] = field(default_factory=list)
+    """the methods the checklist verdict judges, and why those (`judged_because`)"""
+    judged_because: str = ""
+    metric: str = DEFAULT_METRIC
 
 
 # -- the bundle's own summaries --------------------------------------------------------------------------------
@@ -260,28 +266,6 @@ def visual_audit(con: duckdb.DuckDBPyConnection, study: str | None = None,
                         for r in rows])
 
 
-def verdict_tables(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None,
-                   method: str = VERDICT_METHOD) -> list[TableResult]:
-    """`pgsim verdict` for `method` against its default cheap-control baselines (at `budget`, else each task's
-    largest): one row per task with the VERDICT line and flags, and the Table IV checklist each task was judged
-    on."""
-
-    try:
-        verdict = judge(con, method, study=study, budget=budget)
-    except VerdictError as exc:
-        raise MissingEvidence(f"verdict for {method}: {exc}") from None
-    lines = TableResult(f"Verdict: {method} against {', '.join(verdict.baselines)} (paired-seed bootstrap, "
-                        f"{verdict.n_resamples:,} resamples; credited only if every baseline is ruled out)",
-                        ["Task", "Budget", "Seeds", "Verdict", "Flags"],
-                        [[task.task, task.budget, ",".join(map(str, task.seeds)), task.line,
-                          "; ".join(task.flags) or "none"] for task in verdict.tasks])
-    checklist = TableResult(f"Checklist (Table IV) behind the verdict for {method}",
-                            ["Task", "Evidence", "Present", "Detail"],
-                            [[task.task, row.item, "yes" if row.present else "MISSING", row.detail]
-                             for task in verdict.tasks for row in task.checklist])
-    return [lines, checklist]
-
-
 SUMMARIES: dict[str, tuple[str, Callable[..., TableResult]]] = {
     "source summary": ("source", source_summary),
     "held-out replay summary": ("replay", replay_summary),
@@ -371,10 +355,14 @@ def _version() -> str:
 
 
 def build_report(store: Store, study: str | None = None, ledger_rows: list[dict] | None = None,
-                 generated_at: datetime.datetime | None = None, budget: int | None = None) -> Report:
+                 generated_at: datetime.datetime | None = None, budget: int | None = None,
+                 method: str | None = None, metric: str = DEFAULT_METRIC) -> Report:
     """The bundle of one study of the store (`study`, else its only one) at one budget (`budget`, else the
     study's largest): every summary, registry table and figure that has its inputs, and the list of those that do
-    not. UnknownStudy / tables.UnknownBudget (one line each) when the store cannot show what was asked for."""
+    not; the verdict judges `method`, else judged_methods' choice, on `metric`. UnknownStudy /
+    tables.UnknownBudget / UnknownMethod (one line each) when the store cannot show what was asked for."""
+    if metric not in METRICS:
+        raise UnknownMethod(f"--metric {metric!r}: expected {' or '.join(METRICS)}")
     try:
         study = resolve_study(store, study)
     except StoreError as exc:
@@ -384,7 +372,8 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
     cache_views(con, study)
     studies, counts = store_overview(con, study)
     shown = check_budget(con, study, budget) if budget is not None else largest_budget(con, study)
-    report = Report(html="", study=study, budget=shown)
+    judged, because = judged_methods(con, study, method)
+    report = Report(html="", study=study, budget=shown, judged=judged, judged_because=because, metric=metric)
     blocks: dict[str, list[str]] = {key: [] for key, *_ in SECTIONS}
 
     def attempt(kind: str, name: str, section: str, make: Callable[[], Any]) -> None:
@@ -408,7 +397,13 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
             report.tables.append(name if kind == "table" else item)
 
     # One budget for every item: the tables beside a figure show the checkpoints it shows.
-    attempt("verdict", VERDICT_METHOD, "verdict", lambda: verdict_tables(con, study, shown))
+    blocks["verdict"].append(f'<p class="judged">Judged on {html.escape(metric)}: '
+                             f'{html.escape(", ".join(judged) or "no method")} ({html.escape(because)}).</p>')
+    if not judged:
+        report.missing.append(("verdict", f"the checklist verdict needs a method besides {PLAIN_RL}; the store has "
+                                          "none"))
+    for name in judged:
+        attempt("verdict", name, "verdict", lambda name=name: verdict_tables(con, study, shown, name, metric))
     for name, (section, summary) in SUMMARIES.items():
         attempt("summary", name, section, lambda summary=summary: summary(con, study, shown))
     for name, table in TABLES.items():
@@ -456,9 +451,10 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
 
 
 def write_report(store: Store, out: str | Path, study: str | None = None, ledger_rows: list[dict] | None = None,
-                 budget: int | None = None) -> tuple[Path, Report]:
+                 budget: int | None = None, method: str | None = None,
+                 metric: str = DEFAULT_METRIC) -> tuple[Path, Report]:
     """Build the bundle and write it to `out` (parent folders created); returns the path and the report."""
-    report = build_report(store, study, ledger_rows, budget=budget)
+    report = build_report(store, study, ledger_rows, budget=budget, method=method, metric=metric)
     path = Path(out).expanduser()
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.tmp")

@@ -157,9 +157,13 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
            out: Path = typer.Option(Path("report.html"), "--out", help="HTML file to write."),
            study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
            budget: Optional[int] = typer.Option(None, "--budget", help=BUDGET_HELP),
-           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP)):
+           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           method: Optional[str] = typer.Option(
+               None, "--method", help="The one method the checklist verdict judges (default: pg and every method "
+               "outside the cheap-control baselines; on a store of those only, each but vanilla)."),
+           metric: str = typer.Option("success_once", "--metric", help=METRIC_HELP)):
     """Write the evidence bundle (paper Table IV) as one self-contained HTML file: tables, figures, missing evidence."""
-    from pgsim.analysis.report import UnknownStudy, write_report
+    from pgsim.analysis.report import UnknownMethod, UnknownStudy, write_report
     from pgsim.analysis.tables import UnknownBudget
 
     if out.exists() and out.is_dir():
@@ -167,8 +171,9 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
     the_store = open_store(store, must_exist=True)
     selected = select_study(the_store, study)
     try:
-        path, bundle = write_report(the_store, out, selected, existing_ledger_rows(the_store, ledger), budget=budget)
-    except (UnknownStudy, UnknownBudget) as exc:
+        path, bundle = write_report(the_store, out, selected, existing_ledger_rows(the_store, ledger), budget=budget,
+                                    method=method, metric=metric)
+    except (UnknownStudy, UnknownBudget, UnknownMethod) as exc:
         fail(str(exc))
     except (StoreError, OSError) as exc:  # the store went away mid-read (S3 errors carry no secrets)
         fail(f"store {the_store.paths.root}: {str(exc).splitlines()[0]}")
@@ -176,6 +181,8 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
         errors.print(f"missing evidence: {item}: {message}", highlight=False, markup=False)
     for item, message in bundle.errors:
         errors.print(f"[red]error:[/red] {item} failed: {message}", highlight=False)
+    console.print(f"verdict on {bundle.metric}: {', '.join(bundle.judged) or 'no method'} ({bundle.judged_because})",
+                  highlight=False, markup=False)
     console.print(f"{len(bundle.tables)} tables, {len(bundle.figures)} figures, {len(bundle.missing)} missing, "
                   f"{len(bundle.errors)} errors", highlight=False)
     console.print(str(path), highlight=False, markup=False)

@@ -17,7 +17,7 @@ import pyarrow.dataset as ds
 import pytest
 
 from pgsim.analysis import report as report_module
-from pgsim.analysis.report import UnknownStudy, build_report, write_report
+from pgsim.analysis.report import UnknownMethod, UnknownStudy, build_report, write_report
 from pgsim.analysis.tables import TABLES, MissingEvidence, UnknownBudget
 from pgsim.analysis.vocabulary import FAMILY_LABELS
 from pgsim.store.files import Store
@@ -335,27 +335,76 @@ def test_pgsim_report_cli(toy_store, tmp_path):
     assert nowhere.returncode == 2 and len(nowhere.stderr.strip().splitlines()) == 1
 
 
-def test_the_verdict_for_pg_is_embedded_or_named_missing(synthetic_store, synthetic_report, tmp_path):
+def test_the_verdict_judges_pg_and_every_method_outside_the_cheap_controls(synthetic_store, synthetic_report):
     from pgsim.analysis.verdict import judge
     from pgsim.store.duck import connect
 
     path, report = synthetic_report
     text = path.read_text()
-    verdict = judge(connect(Store(str(synthetic_store))), "pg")
-    assert "verdict pg" in report.tables and len(verdict.tasks) == 2
-    sections = outline(text).sections
-    assert sections["verdict"] == ["verdict-pg", "verdict-pg-1"]
-    for task in verdict.tasks:
-        assert f"<td>{task.line}</td>" in text
-        for row in task.checklist:
-            assert f"<td>{row.item}</td><td>{'yes' if row.present else 'MISSING'}</td>" in text
+    # The synthetic store's methods: the seven built-ins and energy@0.02, energy@0.1.
+    assert report.judged == ["pg", "pg+dr", "energy@0.02", "energy@0.1"] and report.metric == "success_once"
+    assert report.judged_because == ("pg and each method outside the cheap-control baselines (vanilla, smooth, dr, "
+                                     "pg, l1, energy) that the store has")
+    assert ('<p class="judged">Judged on success_once: pg, pg+dr, energy@0.02, energy@0.1 (pg and each method '
+            "outside the cheap-control baselines") in text
+    assert [f"verdict {name}" for name in report.judged] == [t for t in report.tables if t.startswith("verdict")]
+    assert outline(text).sections["verdict"][:2] == ["verdict-pg", "verdict-pg-1"]
+    for method in report.judged:
+        verdict = judge(connect(Store(str(synthetic_store))), method)
+        assert len(verdict.tasks) == 2
+        for task in verdict.tasks:
+            stability = task.stability
+            assert f"<td>{task.line}</td><td>{'stable' if stability.stable else 'UNSTABLE'}: " \
+                   f"{stability.agreement:.0%} of 400 seed resamples repeat it;" in text
+            for row in task.checklist:
+                assert f"<td>{row.item}</td><td>{'yes' if row.present else 'MISSING'}</td>" in text
 
+
+def test_a_store_of_cheap_controls_judges_each_but_vanilla_and_method_picks_one(tmp_path):
     root = tmp_path / "no pg"
+    methods = [m for m in SYNTHETIC_METHODS if m["name"] in ("vanilla", "energy", "l1")]
+    write_synthetic_store(str(root), tasks=("PushCube-v1",), methods=methods, seeds=range(3), episodes=4,
+                          families=("nominal", "action_shift"), train_iterations=2)
+    report = build_report(Store(str(root)))
+    assert report.judged == ["l1", "energy"] and "verdict l1" in report.tables and "verdict energy" in report.tables
+    assert report.judged_because == ("the store has no pg and no method outside the cheap-control baselines: each "
+                                     "method but vanilla, against the others")
+    assert "Nothing in this store for this row" not in report.html.split('<section id="source">')[0]
+    one = build_report(Store(str(root)), method="energy", metric="stable_success")
+    assert one.judged == ["energy"] and one.judged_because == "the method --method names"
+    assert [t for t in one.tables if t.startswith("verdict")] == ["verdict energy"]
+    assert "Checklist (Table IV) behind the verdict for energy on stable_success" in one.html
+    assert "VERDICT PushCube-v1 [stable_success]: NOT credited" in one.html  # the synthetic stable rate is 0
+    with pytest.raises(UnknownMethod, match=r"^--method 'pg': the study has no episodes of it; it has: vanilla, "
+                                            r"l1, energy$"):
+        build_report(Store(str(root)), method="pg")
+    with pytest.raises(UnknownMethod, match=r"^--metric 'held': expected success_once or stable_success$"):
+        build_report(Store(str(root)), metric="held")
+    only_vanilla = tmp_path / "vanilla"
+    write_synthetic_store(str(only_vanilla), tasks=("PushCube-v1",), methods=methods[:1], seeds=range(2), episodes=2,
+                          families=("nominal", "action_shift"), train_iterations=2)
+    bare = build_report(Store(str(only_vanilla)))
+    assert bare.judged == [] and dict(bare.missing)["verdict"] == ("the checklist verdict needs a method besides "
+                                                                   "vanilla; the store has none")
+
+
+def test_pgsim_report_cli_method_and_metric(tmp_path):
+    root = tmp_path / "store"
     methods = [m for m in SYNTHETIC_METHODS if m["name"] in ("vanilla", "energy")]
     write_synthetic_store(str(root), tasks=("PushCube-v1",), methods=methods, seeds=range(2), episodes=2,
                           families=("nominal", "action_shift"), train_iterations=2)
-    missing = dict(build_report(Store(str(root))).missing)
-    assert "method 'pg'" in missing["verdict pg"]
+    command = [sys.executable, "-m", "pgsim.orchestrator", "report", "--store", str(root), "--out",
+               str(tmp_path / "r.html")]
+    done = subprocess.run([*command, "--metric", "stable_success"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[0] == ("verdict on stable_success: energy (the store has no pg and no method "
+                                           "outside the cheap-control baselines: each method but vanilla, against "
+                                           "the others)")
+    for extra, message in ((["--method", "pg"], "error: --method 'pg': the study has no episodes of it; it has: "
+                                                "vanilla, energy"),
+                           (["--metric", "x"], "error: --metric 'x': expected success_once or stable_success")):
+        bad = subprocess.run([*command, *extra], capture_output=True, text=True, timeout=300)
+        assert bad.returncode == 2 and bad.stderr.strip() == message
 
 
 # -- one budget for the whole bundle ----------------------------------------------------------------------------
