@@ -33,8 +33,10 @@ install: $(STAMP)
 demo: install
 	$(BIN)/pgsim run dags/toy.yaml --store $(STORE)
 	$(BIN)/pgsim tables --store $(STORE) --only VI,VII
-	# On the toy the gate does not credit pg over vanilla on event success (exit 1 is the finding, not a failure).
-	-$(BIN)/pgsim verdict --store $(STORE) --method pg
+	# Both verdicts: on event success the gate does not credit pg (exit 1 is the finding, not a failure): vanilla's
+	# high-impulse exploit enters the goal too. On stable success (goal held over the final 5 steps) it does.
+	-$(BIN)/pgsim verdict --store $(STORE) --method pg --metric success_once
+	$(BIN)/pgsim verdict --store $(STORE) --method pg --metric stable_success
 	$(BIN)/pgsim report --store $(STORE) --out $(STORE)/report.html
 
 lint: install
