@@ -14,8 +14,8 @@ from conftest import write_spec
 from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
-from pgsim.orchestrator.plan import (DEFAULT_REPLAY_S_PER_EPISODE, DEFAULT_TRAIN_START_S, DEFAULT_TRAIN_STEPS_PER_S,
-                                    plan_studies)
+from pgsim.orchestrator.plan import (DEFAULT_AUDIT_S_PER_REPLAY, DEFAULT_REPLAY_S_PER_EPISODE, DEFAULT_TRAIN_START_S,
+                                    DEFAULT_TRAIN_STEPS_PER_S, plan_studies)
 from pgsim.schema.cells import canonical_json, expand_cells
 from pgsim.schema.spec import load_spec
 
@@ -104,7 +104,7 @@ def test_plan_cli_on_the_paper_studies_text_and_json():
     distinct = distinct_cells_of(paper_specs())
     assert document["distinct"]["train_steps"] == 35_389_440
     assert document["distinct"]["cells"] == {kind: sum(cell.kind == kind for cell in distinct)
-                                             for kind in ("train", "replay")}
+                                             for kind in ("train", "replay", "audit")}
     push_rate = next(rate for rate in document["rates"] if rate["task"] == "PushCube-v1")
     assert push_rate["train_source"] == push_rate["replay_source"] == push_rate["train_start_source"] == "default"
     # core-hours are the defaults' arithmetic: every train step over the task's rate, every replay episode at its cost
@@ -120,6 +120,8 @@ def cell_cost(cell) -> float:
     if cell.kind == "train":
         task = cell.identity["task"]
         return DEFAULT_TRAIN_START_S[task] + cell.identity["ppo"]["checkpoint_every"] / DEFAULT_TRAIN_STEPS_PER_S[task]
+    if cell.kind == "audit":
+        return len(cell.identity["scored"]) * DEFAULT_AUDIT_S_PER_REPLAY
     episodes = len(cell.identity["variants"]) * cell.identity["episodes"]
     return episodes * DEFAULT_REPLAY_S_PER_EPISODE[cell.parent["task"]]
 
