@@ -40,22 +40,31 @@ def default_spec_path() -> Path:
 
 def open_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
     """The store at a directory or s3://bucket/prefix, checked before anything runs (one line and exit 2 if not):
-    reading commands need it to exist (`must_exist`); `writable` (default: when it need not exist yet, as for
-    `run`) also checks that cells can write to it (Store.check_access(write=True): one probe object on S3)."""
+    see checked_store."""
+    try:
+        return checked_store(store_dir, must_exist, writable)
+    except StoreError as exc:
+        fail(str(exc))
+
+
+def checked_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
+    """The store at a directory or s3://bucket/prefix, or a one-line StoreError naming the fix (the CLI's
+    open_store and the Python API share it): reading needs it to exist (`must_exist`); `writable` (default: when it
+    need not exist yet, as for `run`) also checks that cells can write to it (Store.check_access(write=True): one
+    probe object on S3)."""
     writable = not must_exist if writable is None else writable
     try:
         the_store = Store(store_dir)
         root = the_store.paths.root
         if the_store.paths.is_local and must_exist and not Path(root).is_dir():
-            fail(f"store {store_dir!r} does not exist; run `pgsim run SPEC --store {store_dir}` first")
+            raise StoreError(f"store {store_dir!r} does not exist; run `pgsim run SPEC --store {store_dir}` first")
         the_store.check_access(write=writable)
         if must_exist and not the_store.paths.is_local and the_store.is_empty():
-            fail(f"store {root} holds nothing yet; run `pgsim run SPEC --store {root} --ledger URL` first")
+            raise StoreError(f"store {root} holds nothing yet; run `pgsim run SPEC --store {root} --ledger URL` "
+                             "first")
         the_store.check_format()  # a store from before the shared cell pool: refused by every command
-    except StoreError as exc:
-        fail(str(exc))
     except OSError as exc:  # listing or reading the marker failed after access was granted (S3 errors carry no secret)
-        fail(f"store {store_dir}: {str(exc).splitlines()[0]}")
+        raise StoreError(f"store {store_dir}: {str(exc).splitlines()[0]}") from None
     return the_store
 
 

@@ -46,7 +46,7 @@ def print_arrow(result, output_format: str) -> None:
     elif output_format == "csv":
         import csv
 
-        writer = csv.writer(sys.stdout)
+        writer = csv.writer(sys.stdout, lineterminator="\n")  # not csv's \r\n: tail, grep and [[ ]] read lines
         writer.writerow(result.column_names)
         for row in rows:
             writer.writerow([row[name] for name in result.column_names])

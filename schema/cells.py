@@ -122,6 +122,9 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     if traced:  # absent when off, as frames
         extras["trajectories"] = json.dumps(traced)
         replay_extras["trajectories"] = traced
+    for key, value in spec.replay.identity_extras().items():  # policy, horizon: absent at their defaults
+        extras[key] = json.dumps(value)
+        replay_extras[key] = value
     train_kind, replay_kind = json.dumps("train"), json.dumps("replay")
     audit = spec.audit
     audited = set() if audit is None else set(audit.audited_families(list(spec.replay.families)))

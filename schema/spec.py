@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import yaml
 from pydantic import BaseModel, Field, ValidationError, field_validator, model_serializer, model_validator
@@ -296,6 +296,41 @@ class ReplayConfig(_Strict):
     trajectories: NonNegativeInt = 0
     """Trace the first this many episodes of every variant step by step into the `trajectories` table
     (position, velocity, in-goal per step; Fig. 2). 0 = off."""
+    policy: str = "mean"
+    """`mean`: the policy's deterministic mean action (the default); `sample`: actions drawn from the policy's
+    Gaussian, the noise of each episode from its own generator seeded by its episode seed. In the replay
+    identity only when not the default."""
+    horizon: str = "full"
+    """`full`: every episode runs the whole horizon (terminations ignored; the default); `until_success`: each
+    episode stops at its first success (README, "Replay settings"). In the replay identity only when not the
+    default."""
+
+    POLICIES: ClassVar[tuple[str, ...]] = ("mean", "sample")
+    HORIZONS: ClassVar[tuple[str, ...]] = ("full", "until_success")
+
+    @field_validator("policy")
+    @classmethod
+    def _known_policy(cls, value: str) -> str:
+        if value not in cls.POLICIES:
+            raise ValueError(f"unknown replay policy {value!r}; expected one of {', '.join(cls.POLICIES)}")
+        return value
+
+    @field_validator("horizon")
+    @classmethod
+    def _known_horizon(cls, value: str) -> str:
+        if value not in cls.HORIZONS:
+            raise ValueError(f"unknown replay horizon {value!r}; expected one of {', '.join(cls.HORIZONS)}")
+        return value
+
+    def identity_extras(self) -> dict[str, str]:
+        """The replay settings a replay identity holds: each only when it is not its default, so the ids of
+        replays written before the settings existed keep their meaning."""
+        extras = {}
+        if self.policy != self.POLICIES[0]:
+            extras["policy"] = self.policy
+        if self.horizon != self.HORIZONS[0]:
+            extras["horizon"] = self.horizon
+        return extras
 
     @field_validator("families")
     @classmethod

@@ -1,8 +1,12 @@
-"""Replay a frozen checkpoint under one family's variants: deterministic actions, explicit per-episode seeds.
+"""Replay a frozen checkpoint under one family's variants: explicit per-episode seeds.
 
-Every episode runs the full horizon (terminations are ignored, as in ManiSkill's evaluation), so the event-based
+By default (`replay.policy: mean`, `replay.horizon: full`) actions are the policy's deterministic mean and every
+episode runs the full horizon (terminations are ignored, as in ManiSkill's evaluation), so the event-based
 source criterion (`success_once`), the final-state criterion (`success_at_end`) and the stable criterion (goal
-held over the final STABLE_WINDOW steps) are all read off the same trajectory.
+held over the final STABLE_WINDOW steps) are all read off the same trajectory. `policy: sample` draws actions
+from the policy's Gaussian (each episode's noise from a generator seeded by its episode seed, so an outcome still
+depends on its own seed alone); `horizon: until_success` ends each episode at its first success and computes its
+metrics over the steps it ran (README, "Replay settings").
 """
 
 from __future__ import annotations
@@ -24,14 +28,21 @@ from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.train import Agent, NumpyPolicy
 
 
+POLICY_NOISE_STREAM = 0x706F6C  # keeps an episode's action noise apart from anything else seeded by its seed
+
+
 def rollout_episodes(agent: Agent, env, seeds: np.ndarray, render_steps: tuple[int, ...] = (),
-                     trace: bool = False) -> dict[str, np.ndarray]:
+                     trace: bool = False, policy_mode: str = "mean",
+                     stop_at_success: bool = False) -> dict[str, np.ndarray]:
     """Run len(seeds) episodes, env.num_envs side by side, each for the full horizon.
 
     Returns arrays of shape (episodes, steps, ...), and "frames" (episodes, len(render_steps), H, W, 3) when
     frames are rendered: after the step-th action for each step in `render_steps` (0: right after the reset).
     The last batch is padded with extra seeds whose episodes are dropped, so every episode's outcome depends only
-    on its own seed.
+    on its own seed. `policy_mode` "sample" draws each action from N(mean, std), episode by episode from a
+    generator seeded by (episode seed, POLICY_NOISE_STREAM). `stop_at_success`: a batch whose episodes have all
+    succeeded stops stepping when nothing is rendered (what an episode does after its first success is not
+    used then; see `episode_lengths`), so arrays may hold fewer steps than the horizon.
     """
     slots = env.num_envs
     policy = agent.numpy_policy()  # the weights are frozen: one snapshot serves every batch
@@ -40,14 +51,33 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray, render_steps: tuple[i
         chunk = list(seeds[start:start + slots])
         padding = slots - len(chunk)
         chunk += [int(chunk[-1]) + 1 + i for i in range(padding)]
-        batch = _rollout_batch(policy, env, np.array(chunk), render_steps, trace)
+        batch = _rollout_batch(policy, env, np.array(chunk), render_steps, trace, policy_mode,
+                               stop_at_success and not render_steps)
         batches.append({key: value[:slots - padding] for key, value in batch.items()})
+    steps = min(batch["success"].shape[1] for batch in batches)  # batches that stopped early: the common prefix
+    if any(batch["success"].shape[1] != steps for batch in batches):
+        batches = [_pad_steps(batch, env.max_episode_steps) for batch in batches]
     return {key: np.concatenate([batch[key] for batch in batches]) for key in batches[0]}
 
 
+def _pad_steps(batch: dict[str, np.ndarray], horizon: int) -> dict[str, np.ndarray]:
+    """A batch that stopped early, padded to the horizon by repeating its last step: every one of its episodes
+    had ended by then, so the padding is never read (episode_lengths stops at the first success)."""
+    padded = {}
+    for key, value in batch.items():
+        missing = horizon - value.shape[1]
+        padded[key] = value if missing == 0 else np.concatenate([value, np.repeat(value[:, -1:], missing, axis=1)],
+                                                                 axis=1)
+    return padded
+
+
 def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, render_steps: tuple[int, ...],
-                   trace: bool = False) -> dict[str, np.ndarray]:
+                   trace: bool = False, policy_mode: str = "mean",
+                   stop_when_all_succeeded: bool = False) -> dict[str, np.ndarray]:
     observation = env.reset(seeds)
+    noise = None if policy_mode == "mean" else [np.random.default_rng([int(seed), POLICY_NOISE_STREAM])
+                                                 for seed in seeds]
+    succeeded = np.zeros(len(seeds), dtype=bool)
     horizon = env.max_episode_steps
     keys = ("action", "reward", "success", "torque", "joint_velocity", "speed") + (("position", "velocity") if trace else ())
     record: dict[str, list] = {key: [] for key in keys}
@@ -55,7 +85,11 @@ def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, render_steps: tu
     if rendered:
         record["frames"] = [env.render_frames()] if 0 in rendered else []
     for step in range(horizon):
-        action = np.clip(policy.mean(observation).astype(np.float64), env.action_low, env.action_high)
+        mean = policy.mean(observation)
+        if noise is not None:  # the float32 arithmetic of NumpyPolicy.sample, one generator per episode
+            draws = np.stack([rng.standard_normal(mean.shape[1], dtype=np.float32) for rng in noise])
+            mean = mean + policy.std * draws
+        action = np.clip(mean.astype(np.float64), env.action_low, env.action_high)
         observation, reward, _, _, info = env.step(action)
         record["action"].append(action)
         record["reward"].append(reward)
@@ -63,11 +97,24 @@ def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, render_steps: tu
             record[key].append(info[key])
         if step + 1 in rendered:
             record["frames"].append(env.render_frames())
+        succeeded |= np.asarray(info["success"], dtype=bool)
+        if stop_when_all_succeeded and succeeded.all():
+            break
     return {key: np.stack(values, axis=1) for key, values in record.items()}
 
 
-def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible_speed: float | None) -> dict:
-    """Per-episode outcome and effort metrics from `rollout_episodes` arrays; each value has shape (episodes,)."""
+def episode_lengths(success: np.ndarray) -> np.ndarray:
+    """Steps each episode runs under `horizon: until_success`: up to and including its first success (the
+    whole recorded horizon when it never succeeds)."""
+    return np.where(success.any(axis=1), np.argmax(success, axis=1) + 1, success.shape[1])
+
+
+def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible_speed: float | None,
+                    stop_at_success: bool = False) -> dict:
+    """Per-episode outcome and effort metrics from `rollout_episodes` arrays; each value has shape (episodes,).
+    `stop_at_success`: each episode ends at its first success and every metric covers the steps it ran."""
+    if stop_at_success:
+        return _stopped_episode_metrics(trajectory, cost_form, plausible_speed)
     actions = trajectory["action"]  # (E, T, A)
     success = trajectory["success"].astype(bool)  # (E, T)
     speed = trajectory["speed"]
@@ -103,6 +150,58 @@ def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible
     return metrics
 
 
+def _stopped_episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str,
+                             plausible_speed: float | None) -> dict:
+    """episode_metrics for episodes that end at their first success (length L = steps run): sums and means over
+    the L steps, `success_at_end` at step L, and `stable_success` the goal held over the last STABLE_WINDOW of
+    the L steps (all of them when L is shorter). The success at step L is the first, so the steps before it
+    missed the goal: stable holds only where the window is that one step, which at STABLE_WINDOW 5 means an
+    episode that succeeds on its very first step (README, "Replay settings")."""
+    actions = trajectory["action"]
+    success = trajectory["success"].astype(bool)
+    speed = trajectory["speed"]
+    episodes, steps = success.shape
+    lengths = episode_lengths(success)
+    index = np.arange(steps)[None, :]
+    ran = index < lengths[:, None]  # (E, T): the steps each episode ran
+    previous = np.concatenate([actions[:, :1], actions[:, :-1]], axis=1)
+    flat, flat_previous = actions.reshape(-1, actions.shape[2]), previous.reshape(-1, actions.shape[2])
+    cost = action_cost(cost_form, flat, flat_previous).reshape(episodes, steps)
+
+    def total(values: np.ndarray) -> np.ndarray:  # over the steps run; `values` (E, T)
+        return np.where(ran, values, 0.0).sum(axis=1)
+
+    def mean(values: np.ndarray) -> np.ndarray:
+        return total(values) / lengths
+
+    success_once = success.any(axis=1)
+    first_entry = np.argmax(success, axis=1)
+    window = ran & (index >= (lengths - STABLE_WINDOW)[:, None])
+    stable = (success | ~window).all(axis=1)
+    torque = trajectory["torque"]
+    metrics = {
+        "success_once": success_once,
+        "success_at_end": success[np.arange(episodes), lengths - 1],
+        "stable_success": stable,
+        "task_return": total(trajectory["reward"]),
+        "cost_return": total(cost),
+        "length": lengths,
+        "action_l1": mean(np.abs(actions).sum(axis=2)),
+        "action_energy": mean(np.square(actions).sum(axis=2)),
+        "action_norm": mean(np.linalg.norm(actions, axis=2)),
+        "action_delta": total(np.linalg.norm(actions - previous, axis=2)) / np.maximum(lengths - 1, 1),
+        "torque_abs": mean(np.abs(torque).sum(axis=2)),
+        "torque_power": mean(np.abs(torque * trajectory["joint_velocity"]).sum(axis=2)),
+        "entry_speed": np.where(success_once, speed[np.arange(episodes), first_entry], np.nan),
+        "peak_speed": np.where(ran, speed, -np.inf).max(axis=1),
+    }
+    if plausible_speed is not None:
+        fast_entry = success_once & (metrics["entry_speed"] > plausible_speed)
+        metrics["exploit"] = fast_entry & ~stable
+        metrics["plausible"] = stable & ~fast_entry
+    return metrics
+
+
 
 def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
                       frame_rows: list[dict[str, Any]] | None = None,
@@ -122,6 +221,7 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     encoders = [] if audit is None else audit_encoders(audit, cell.get("locations") or {})
     render_size = frames["size"] if frames else audit["size"] if audit else None
     traced = identity.get("trajectories", 0)
+    policy_mode, stop_at_success = identity.get("policy", "mean"), identity.get("horizon") == "until_success"
     method = ResolvedMethod.model_validate(train["method"])
     run_id = run_id_of(train)
     count = identity["episodes"]
@@ -144,8 +244,9 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
         env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),
                             bias=variant.get("bias", 0.0))
         plan = RenderPlan.of(frames, audit, base.max_episode_steps)
-        trajectory = rollout_episodes(agent, env, seeds, plan.steps, trace=bool(traced))
-        metrics = episode_metrics(trajectory, method.cost, base.plausible_speed)
+        trajectory = rollout_episodes(agent, env, seeds, plan.steps, trace=bool(traced), policy_mode=policy_mode,
+                                      stop_at_success=stop_at_success)
+        metrics = episode_metrics(trajectory, method.cost, base.plausible_speed, stop_at_success)
         where = (cell["cell_id"], identity, train, variant["name"])
         if plan.steps and frame_rows is not None:
             saved = audit["saved_episodes"] if audit and identity["family"] == "nominal" else 0
@@ -153,7 +254,8 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
         if encoders and embedding_rows is not None:
             embedding_rows.extend(_embedding_rows(trajectory["frames"], indices, plan, encoders, *where))
         if traced and trajectory_rows is not None:
-            trajectory_rows.extend(_trajectory_rows(trajectory, indices[:traced], *where))
+            lengths = episode_lengths(trajectory["success"].astype(bool)) if stop_at_success else None
+            trajectory_rows.extend(_trajectory_rows(trajectory, indices[:traced], *where, lengths=lengths))
         wall_s = (time.perf_counter() - started) / count
         for row_index, (episode, seed) in enumerate(zip(indices, seeds)):
             row = {
@@ -246,13 +348,15 @@ def _embedding_rows(frames: np.ndarray, episodes: np.ndarray, plan: RenderPlan, 
 
 
 def _trajectory_rows(trajectory: dict[str, np.ndarray], episodes: np.ndarray, cell_id: str, identity: dict,
-                     train: dict, variant: str) -> list[dict[str, Any]]:
-    """`trajectories` rows (one per step) of the first len(episodes) episodes of a variant's rollout arrays."""
+                     train: dict, variant: str, lengths: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """`trajectories` rows (one per step) of the first len(episodes) episodes of a variant's rollout arrays
+    (the first `lengths[i]` steps of each where episodes stop at their first success)."""
     rows = []
     for row_index, episode in enumerate(episodes):
         position, velocity = trajectory["position"][row_index], trajectory["velocity"][row_index]
         in_goal = trajectory["success"][row_index]
-        for step in range(position.shape[0]):
+        steps = position.shape[0] if lengths is None else int(lengths[row_index])
+        for step in range(steps):
             rows.append({**_step_key(cell_id, identity, train, variant, episode, step + 1),
                          "position": None if np.isnan(position[step]) else float(position[step]),
                          "velocity": None if np.isnan(velocity[step]) else float(velocity[step]),

@@ -1,0 +1,173 @@
+"""pgsim from Python, for notebooks: open a store as the CLI does, read it as data.
+
+    import pgsim
+    store = pgsim.open_store("runs/toy")          # a folder or s3://bucket/prefix; study="NAME" when it holds several
+    store.studies                                 # every study the store records; store.study: the one shown
+    store.sql("SELECT method, avg(stable_success::INT) AS held FROM episodes GROUP BY ALL")   # a pyarrow.Table
+    store.relation("SELECT * FROM seed_summary").filter("method = 'pg'").aggregate("avg(shift_avg)")  # DuckDB
+    store.table("VII")                            # TableResult: .title, .columns, .rows, .notes; .to_arrow()
+    store.verdict("pg", metric="stable_success")  # Verdict: .credited, .tasks[i].comparisons, .stability, .to_dict()
+
+The guarantees are `pgsim query`'s: SQL runs over the store's views on a DuckDB connection whose file access is
+locked to the store, and only SELECT / EXPLAIN statements run (store.duck.check_read_only; anything else raises
+QueryRefused). A relation is built over the query's result on a private connection with no file access at all,
+so nothing done to it (write_parquet, COPY, ...) can touch the store. Errors are one line, as the CLI's:
+StoreError (the store, the study), QueryRefused, VerdictError, MissingEvidence (a table without its inputs),
+LookupError (a table the registry lacks).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import duckdb
+import pyarrow as pa
+
+from pgsim.analysis.render import TableResult
+from pgsim.orchestrator.cli_common import checked_store
+from pgsim.store.files import Store
+from pgsim.store.paths import StoreError
+
+__all__ = ["PgsimStore", "open_store"]
+
+
+def open_store(uri: str, study: str | None = None, *, ledger: str | None = None) -> PgsimStore:
+    """The store at a folder or s3://bucket/prefix (AWS credentials from the environment, as the CLI reads them),
+    showing `study` (default: its only one). `ledger`: a SQLAlchemy URL whose rows fill the `cells` view (default:
+    the store's own SQLite ledger, when a local store has one)."""
+    store = checked_store(str(uri), must_exist=True)
+    return PgsimStore(store, _selected_study(store, study), _ledger_rows(store, ledger))
+
+
+def _selected_study(store: Store, study: str | None) -> str | None:
+    """store.duck.resolve_study's rule (the one asked for, else the only one), worded for a Python caller."""
+    studies = store.studies()
+    held = ", ".join(studies) or "no study yet"
+    if study is not None and study not in studies:
+        raise StoreError(f"study={study!r}: store {store.paths.root} has no study of that name; it holds {held}")
+    if study is None and len(studies) > 1:
+        raise StoreError(f"store {store.paths.root} holds several studies ({held}): open_store(uri, study=NAME)")
+    return study if study is not None else (studies[0] if studies else None)
+
+
+def _ledger_rows(store: Store, url: str | None) -> list[dict]:
+    from pgsim.orchestrator.ledger import Ledger, sqlite_url
+
+    if url:
+        return Ledger(url).rows()
+    if store.paths.is_local and store.paths.ledger_path.exists():
+        return Ledger(sqlite_url(store.paths.ledger_path)).rows()
+    return []
+
+
+@dataclass(frozen=True)
+class Table:
+    """A paper table as data: TableResult's title, columns, rows and notes, and the rows as Arrow."""
+
+    title: str
+    columns: list[str]
+    rows: list[list]
+    notes: list[str]
+
+    def to_arrow(self) -> pa.Table:
+        """One column per table column (a repeated header gets a suffix): numbers where every cell is one, else the
+        cells as the table prints them ("12.0 ± 3.1", "+4.0 [+1.0, +7.0]"); an empty cell is null."""
+        columns = {}
+        for index, name in enumerate(_unique(self.columns)):
+            values = [row[index] for row in self.rows]
+            kind = _column_type(values)
+            columns[name] = pa.array(values if kind != pa.string() else
+                                     [None if v is None else str(v) for v in values], type=kind)
+        return pa.table(columns) if columns else pa.table({})
+
+    def render(self, output_format: str = "md") -> str:
+        return TableResult(self.title, self.columns, self.rows, self.notes).render(output_format)
+
+
+def _unique(columns: list[str]) -> list[str]:
+    seen: dict[str, int] = {}
+    names = []
+    for column in columns:
+        seen[column] = seen.get(column, 0) + 1
+        names.append(column if seen[column] == 1 else f"{column} ({seen[column]})")
+    return names
+
+
+def _column_type(values: list) -> pa.DataType:
+    present = [v for v in values if v is not None]
+    if present and all(isinstance(v, int) and not isinstance(v, bool) for v in present):
+        return pa.int64()
+    if present and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in present):
+        return pa.float64()
+    return pa.string()
+
+
+class PgsimStore:
+    """One study of a store, read-only: SQL, the paper's tables and the checklist verdict, as data."""
+
+    def __init__(self, store: Store, study: str | None, ledger_rows: list[dict]):
+        from pgsim.analysis.audit_data import attach_audit_settings
+        from pgsim.store.duck import connect
+
+        self.store, self.study = store, study
+        self.studies: tuple[str, ...] = tuple(store.studies())
+        self._con = connect(store, ledger_rows, study=study)
+        attach_audit_settings(self._con, store, study)  # the audit tables read the study's encoder and pool here
+        self._results = duckdb.connect(":memory:", config={"autoinstall_known_extensions": False,
+                                                           "autoload_known_extensions": False})
+        self._results.execute("SET enable_external_access = false")
+        self._results.execute("SET lock_configuration = true")
+        self._names = itertools.count()
+
+    def __repr__(self) -> str:
+        return f"<pgsim store {self.store.paths.root} study={self.study!r}>"
+
+    def sql(self, query: str) -> pa.Table:
+        """The rows of one read-only statement over the study's views (`pgsim query`'s gate)."""
+        from pgsim.store.duck import run_query
+
+        return run_query(self._con, query)
+
+    def relation(self, query: str) -> duckdb.DuckDBPyRelation:
+        """`sql(query)` as a DuckDB relation to filter, aggregate or join further (on a connection without file
+        access: the store's views are not in it, only this result)."""
+        name = f"result_{next(self._names)}"
+        self._results.register(name, self.sql(query))
+        return self._results.sql(f"SELECT * FROM {name}")
+
+    def table(self, number: str, budget: int | None = None) -> Table:
+        """Paper table `number` (e.g. "VII") of the study, at `budget` (default: as `pgsim tables` shows it)."""
+        from pgsim.analysis.tables import TABLES, check_budget
+
+        key = str(number).strip().upper()
+        if key not in TABLES:
+            raise LookupError(f"no table {number!r}; known tables: {', '.join(TABLES)}")
+        if budget is not None:
+            check_budget(self._con, self.study, budget)
+        result = TABLES[key](self._con, self.study, budget)
+        return Table(result.title, list(result.columns), [list(row) for row in result.rows], list(result.notes))
+
+    @property
+    def tables(self) -> tuple[str, ...]:
+        """The paper's table numbers, in paper order (whether the study has their inputs or not)."""
+        from pgsim.analysis.tables import TABLES
+
+        return tuple(TABLES)
+
+    def verdict(self, method: str, *, metric: str = "success_once", baselines: list[str] | None = None,
+                budget: int | None = None, seed: int = 0):
+        """`pgsim verdict --method METHOD` of the study as data (analysis.verdict.Verdict)."""
+        from pgsim.analysis.verdict import judge
+
+        return judge(self._con, method, baselines, study=self.study, budget=budget, seed=seed, metric=metric)
+
+    def close(self) -> None:
+        self._con.close()
+        self._results.close()
+
+    def __enter__(self) -> PgsimStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
