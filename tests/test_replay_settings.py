@@ -132,3 +132,24 @@ def test_a_toy_study_under_both_settings_runs_and_writes_the_steps_it_ran(tmp_pa
     lengths = {row["episode"]: row["length"] for row in episodes if row["variant"] == "nominal"}
     for episode in (0, 1):
         assert max(row["step"] for row in traced if row["episode"] == episode) == lengths[episode]
+
+
+def test_the_report_header_names_the_replay_settings_of_the_stored_spec(tmp_path):
+    from pgsim.analysis.replay_settings import replay_settings_text
+    from pgsim.analysis.report import build_report
+    from pgsim.store.files import Store
+    from pgsim.store.synthetic import write_synthetic_store
+
+    root = str(tmp_path / "store")
+    write_synthetic_store(root, tasks=["PushCube-v1"], seeds=range(2), episodes=4, train_iterations=2)
+    store = Store(root)
+    assert replay_settings_text(store, "synthetic").startswith("unknown")  # no stored spec: said, not guessed
+    store.write_bytes(store.paths.study_spec("synthetic"), b"study: synthetic\nreplay: {episodes: 4}\n")
+    assert replay_settings_text(store, "synthetic").startswith("policy mean (the policy's deterministic mean action); "
+                                                               "horizon full")
+    store.write_bytes(store.paths.study_spec("synthetic"),
+                      b"study: synthetic\nreplay: {policy: sample, horizon: until_success}\n")
+    header = build_report(store, "synthetic").html.split("</table>", 1)[0]
+    assert ("<td>Replay</td><td>policy sample (actions drawn from the policy, noise seeded by each episode&#x27;s "
+            "seed); horizon until_success (each episode ends at its first success); every table and figure</td>"
+            in header)

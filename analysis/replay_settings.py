@@ -1,0 +1,41 @@
+"""Which replay settings (`replay.policy`, `replay.horizon`) a study's tables were computed under, from its stored
+spec: the report's header names them, since sampled actions or episodes stopped at their first success change
+every success rate it shows (README, "Replay settings")."""
+
+from __future__ import annotations
+
+import yaml
+
+from pgsim.schema.spec import ReplayConfig
+from pgsim.store.files import Store
+
+POLICY_TEXT = {"mean": "mean (the policy's deterministic mean action)",
+               "sample": "sample (actions drawn from the policy, noise seeded by each episode's seed)"}
+HORIZON_TEXT = {"full": "full (every episode runs the whole horizon)",
+                "until_success": "until_success (each episode ends at its first success)"}
+
+
+def replay_settings(store: Store, study: str) -> tuple[str, str] | None:
+    """(policy, horizon) of the study's stored spec (the defaults where it leaves them out); None without a
+    readable stored spec."""
+    recorded = store.study_spec(study)
+    try:
+        data = yaml.safe_load(recorded[0]) if recorded else None
+    except yaml.YAMLError:
+        return None
+    if not isinstance(data, dict):
+        return None
+    replay = data.get("replay") if isinstance(data.get("replay"), dict) else {}
+    defaults = ReplayConfig.model_fields
+    return (str(replay.get("policy", defaults["policy"].default)),
+            str(replay.get("horizon", defaults["horizon"].default)))
+
+
+def replay_settings_text(store: Store, study: str | None) -> str:
+    """The report header's line: every table and figure of the study used these replay settings."""
+    settings = None if study is None else replay_settings(store, study)
+    if settings is None:
+        return "unknown (no stored spec for this study)"
+    policy, horizon = settings
+    return (f"policy {POLICY_TEXT.get(policy, policy)}; horizon {HORIZON_TEXT.get(horizon, horizon)}; "
+            "every table and figure")
