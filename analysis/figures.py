@@ -8,6 +8,8 @@ figure whose inputs are not in the store raises `MissingEvidence` naming what is
   3         energy-coefficient sweep: shift average vs lambda, error bars = sd over seeds  (episodes)
   4         strict-replay heatmap: method x replay family source-success %                 (episodes)
   5         best baseline under true dynamics: PG vs the best of vanilla/smooth/dr         (episodes)
+  6, 7, 12  the result figures beside the tables (analysis/figures_results.py): evidence dashboard, same-budget
+            comparison, DR-tuning comparison                                   (seed_summary, family_success)
   8         success vs effort: source success vs mean effort, Pareto frontier              (episodes)
   9-13      the visual audit (analysis/audit_figures.py): selection score vs shift, bootstrap diagnostic,
             audit gap scatter, saved nominal frames                            (episodes, visual_costs, frames)
@@ -536,8 +538,20 @@ def _audit_figure(number: str) -> Callable[..., FigureResult]:
     return make
 
 
+def _result_figure(number: str) -> Callable[..., FigureResult]:
+    """Fig. `number` of analysis/figures_results (6, 7, 12), imported when drawn, as the audit's figures are."""
+    def make(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> FigureResult:
+        from pgsim.analysis.figures_results import RESULT_FIGURES
+
+        return RESULT_FIGURES[number](con, study, budget)
+
+    make.__name__ = f"result_figure_{number}"
+    return make
+
+
 FIGURES: dict[str, Callable[..., FigureResult]] = {
     "2": toy_trajectories, "3": energy_sweep, "4": strict_replay_heatmap, "5": true_dynamics_baselines,
-    "8": effort_pareto, "9": _audit_figure("9"), "10": _audit_figure("10"), "11": _audit_figure("11"),
-    "13": _audit_figure("13"), "learning": learning_curves,
+    "6": _result_figure("6"), "7": _result_figure("7"), "8": effort_pareto, "9": _audit_figure("9"),
+    "10": _audit_figure("10"), "11": _audit_figure("11"), "12": _result_figure("12"), "13": _audit_figure("13"),
+    "learning": learning_curves,
 }

@@ -229,7 +229,8 @@ def test_a_store_without_the_inputs_names_what_is_missing(tmp_path):
                           families=("nominal", "action_shift"), train_iterations=2)
     con = connect(Store(str(root)))
     expected = {"2": "enable `replay.trajectories`", "3": "two or more lambdas", "4": "strict-replay episodes",
-                "5": "true_friction, restitution or geometry episodes of pg"}
+                "5": "true_friction, restitution or geometry episodes of pg",
+                "12": "DR-only methods, train-time dr"}
     for name, words in expected.items():
         with pytest.raises(MissingEvidence, match=words.replace("(", r"\(")) as caught:
             FIGURES[name](con, STUDY)
@@ -314,7 +315,7 @@ def test_figures_show_one_study_of_several(tmp_path):
                               families=("nominal", "action_shift", "geometry"), train_iterations=2,
                               rng=np.random.default_rng(seed))
     every = connect(Store(str(root)))  # no study selected: the views show both
-    for name in ("4", "5", "8", "learning"):
+    for name in ("4", "5", "6", "7", "8", "12", "learning"):
         with pytest.raises(SeveralStudies, match=r"several studies \(alpha, beta\).*--study"):
             FIGURES[name](every)
     for study in ("alpha", "beta"):
@@ -337,5 +338,5 @@ def test_pgsim_figures_writes_files_and_names_missing_ones(store_root, tmp_path)
                                                                 "learning_curves.png", "learning_curves.svg")]
     bad = subprocess.run([sys.executable, "-m", "pgsim.orchestrator", "figures", "--store", str(store_root),
                           "--out", str(out), "--only", "99"], capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and bad.stderr.strip() == ("error: --only '99': no figure 99; available: 2, 3, 4, 5, 8, "
-                                                          "9, 10, 11, 13, learning")
+    assert bad.returncode == 2 and bad.stderr.strip() == ("error: --only '99': no figure 99; available: 2, 3, 4, 5, 6, "
+                                                          "7, 8, 9, 10, 11, 12, 13, learning")
