@@ -65,8 +65,9 @@ SECTIONS = [
 ]
 # Where each figure goes (each table's section is in its tables.REGISTRY entry: TABLE_SECTIONS); a figure or table
 # with no section lands in "other".
-FIGURE_SECTIONS = {"learning": "source", "4": "replay", "5": "replay", "3": "baselines", "8": "baselines",
-                   "2": "failures", "9": "failures", "10": "uncertainty", "11": "failures", "13": "failures"}
+FIGURE_SECTIONS = {"learning": "source", "4": "replay", "5": "replay", "6": "replay", "7": "replay", "3": "baselines",
+                   "8": "baselines", "12": "baselines", "2": "failures", "9": "failures", "10": "uncertainty",
+                   "11": "failures", "13": "failures"}
 BOOTSTRAP_RESAMPLES = 10_000
 
 
