@@ -139,7 +139,7 @@ def rows_of(root: Path, table: str) -> list[dict]:
 
 def test_report_loads_in_chromium_without_console_errors_and_shows_its_figures(synthetic_report, tmp_path):
     path, report = synthetic_report
-    assert report.figures == ["2", "3", "4", "5", "8", "learning"] and not report.errors
+    assert report.figures == ["2", "3", "4", "5", "6", "7", "8", "12", "learning"] and not report.errors
     problems = load_in_chromium(path, tmp_path / "shot.png", tmp_path / "profile")
     assert problems == []
     coloured = coloured_mask(tmp_path / "shot.png")
