@@ -29,7 +29,8 @@ import numpy as np
 
 from pgsim.analysis.audit_tables import audit_signal
 from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds, paired_bootstrap
-from pgsim.analysis.verdict_stability import STABILITY_RESAMPLES, STABLE_SHARE, PairedSeries, Stability, assess
+from pgsim.analysis.verdict_stability import (GATE_RESAMPLES, STABILITY_RESAMPLES, STABLE_SHARE, PairedSeries,
+                                             Stability, assess)
 from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, STRICT_SHIFT_FAMILIES
 from pgsim.schema.registry import STABLE_WINDOW, task_info
 
@@ -166,7 +167,9 @@ class Verdict:
         for task, data in zip(self.tasks, result["tasks"]):
             data["verdict_line"] = task.line
         result.update(credited=self.credited, exit_code=self.exit_code,
-                      thresholds={"seed_sd_pp": SEED_SD_THRESHOLD_PP, "ci_width_pp": CI_WIDTH_THRESHOLD_PP})
+                      thresholds={"seed_sd_pp": SEED_SD_THRESHOLD_PP, "ci_width_pp": CI_WIDTH_THRESHOLD_PP,
+                                  "stability_resamples": STABILITY_RESAMPLES, "gate_resamples": GATE_RESAMPLES,
+                                  "stable_share": STABLE_SHARE})
         return result
 
 

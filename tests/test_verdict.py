@@ -562,7 +562,9 @@ def test_cli_exit_codes_lines_and_json(tmp_path):
     expected = judge(connect(winner, study="built"), "energy", study="built", seed=3).to_dict()
     assert data == json.loads(json.dumps(expected))
     assert data["credited"] is True and data["tasks"][0]["verdict_line"] == f"VERDICT {TASK}: credited"
-    assert data["thresholds"] == {"seed_sd_pp": 20.0, "ci_width_pp": 50.0}
+    assert data["thresholds"] == {"seed_sd_pp": 20.0, "ci_width_pp": 50.0, "stability_resamples": 400,
+                                  "gate_resamples": 1000, "stable_share": 0.8}
+    assert data["tasks"][0]["stability"]["agreement"] == expected["tasks"][0]["stability"]["agreement"] == 1.0
 
 
 @pytest.mark.parametrize("args, message", [
