@@ -69,7 +69,7 @@ REGISTRY: dict[str, TableEntry] = {
     "I": TableEntry(table_i, "seed_summary", "baselines"),
     "II": TableEntry(table_ii, "seed_summary", "baselines"),
     "III": TableEntry(table_iii, "family_success", "baselines"),
-    "VI": TableEntry(table_vi, "episodes", "failures"),
+    "VI": TableEntry(table_vi, "seed_effort", "failures"),
     "VII": TableEntry(table_vii, "seed_summary", "replay"),
     "VIII": TableEntry(table_viii, "seed_summary", "baselines"),
     "IX": TableEntry(table_ix, "family_success", "replay"),
@@ -94,15 +94,13 @@ given, and Tables XVIII and XIX, at the smallest unless given (the paper's early
 
 TABLES: dict[str, Callable[..., TableResult]] = {number: table.build for number, table in REGISTRY.items()}
 """The builders of REGISTRY, by paper number (`pgsim tables --only`, the report)."""
-TABLE_SOURCES = {number: table.reads for number, table in REGISTRY.items()}
-"""The view(s) each table reads (README "Tables")."""
 TABLE_SECTIONS = {number: table.section for number, table in REGISTRY.items()}
 """The report section each table is shown in."""
 
 __all__ = [
     "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_SEED", "EFFORT_COLUMNS", "Evidence", "FAMILY_LABELS", "GridTask",
     "HIGH_VARIANCE_RATIO", "MATERIALIZED_PREFIX", "MissingEvidence", "REGISTRY", "STRICT_FAMILIES",
-    "TABLES", "TABLE_SECTIONS", "TABLE_SOURCES", "TIE_TOLERANCE", "TableEntry", "TableResult", "UnknownBudget",
+    "TABLES", "TABLE_SECTIONS", "TIE_TOLERANCE", "TableEntry", "TableResult", "UnknownBudget",
     "at_budget", "check_budget", "largest_budget", "materialize_aggregates", "of_study", "query_rows",
     "short_label", "store_studies", "study_budgets",
     "table_i", "table_ii", "table_iii", "table_vi", "table_vii", "table_viii", "table_ix", "table_x", "table_xi",

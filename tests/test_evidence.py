@@ -72,8 +72,9 @@ def test_accept_drop_and_complete_where_shown():
 
 def test_the_registry_is_the_one_list_of_tables():
     assert list(tables.TABLES) == list(tables.REGISTRY)
-    assert list(tables.TABLE_SOURCES) == list(tables.TABLE_SECTIONS) == list(tables.REGISTRY)
-    assert tables.TABLES["XI"] is tables.table_xi and tables.TABLE_SOURCES["XV"] == "seed_effort, family_success"
+    assert list(tables.TABLE_SECTIONS) == list(tables.REGISTRY)
+    assert tables.TABLES["XI"] is tables.table_xi and tables.REGISTRY["XV"].reads == "seed_effort, family_success"
+    assert tables.REGISTRY["VI"].reads == "seed_effort"  # TABLE_VI_SQL reads {seed_effort}, as README says
     sections = {key for key, *_ in SECTIONS}
     for number, entry in tables.REGISTRY.items():
         assert entry.section in sections, f"Table {number}: section {entry.section!r} is not a report section"
