@@ -3,8 +3,8 @@
 # literally, lambda * T^-1 sum_t c(a_t) per episode, delivered as lambda * c(a_t) / T every step: a 50x weaker
 # per-step cost at T = 50), with vanilla as the no-cost reference. The tables name the episode_mean runs
 # energy@episode_mean and l1@episode_mean. The vanilla, energy and l1 runs are the train cells of
-# dags/paper-131k-pushcube.yaml (ids hash content; a train id holds no replay settings), so a store that ran it trains
-# only the 10 episode_mean runs (the 32-episode replays are new).
+# dags/paper-131k-pushcube.yaml (ids hash content), and so are their replays (the same families at 32 episodes): a
+# store that ran it trains and replays only the 10 episode_mean runs.
 study: cost-scale
 tasks: [PushCube-v1]
 methods:

@@ -12,4 +12,4 @@ seeds: [0, 1, 2, 3, 4]
 budgets: [131072]
 replay:
   families: [nominal, action_shift]
-  episodes: 20
+  episodes: 32                        # per variant: the 1/160 granularity of Tables VII and XXI over five seeds

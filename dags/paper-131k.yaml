@@ -7,4 +7,4 @@ seeds: [0, 1, 2, 3, 4]
 budgets: [131072]
 replay:
   families: [nominal, action_shift, action_ood, friction_proxy, true_friction, restitution, geometry]
-  episodes: 20
+  episodes: 32                        # per variant: the 1/160 granularity of Tables VII and XXI over five seeds

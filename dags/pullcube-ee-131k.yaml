@@ -11,4 +11,4 @@ env:
   control_mode: pd_ee_delta_pos
 replay:
   families: [nominal, action_shift]
-  episodes: 20
+  episodes: 32                        # per variant: the 1/160 granularity of Tables VII and XXI over five seeds

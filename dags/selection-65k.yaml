@@ -7,7 +7,7 @@ seeds: [0, 1, 2, 3, 4]
 budgets: [65536]
 replay:
   families: [nominal, action_ood, friction_proxy]
-  episodes: 20
+  episodes: 32                        # per variant: the 1/160 granularity of Tables VII and XXI over five seeds
 # The visual audit (Sec. III): every nominal frame at 128 px, every 10th step, embedded by the frozen encoder and
 # scored against the manifold of the successful nominal episodes of all seven methods' 65k checkpoints.
 # CLIP needs a local weights file (no model hub is reachable): the study ships with the packaged ImageNet encoder

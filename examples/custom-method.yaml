@@ -6,8 +6,9 @@
 #   pgsim run examples/custom-method.yaml --store runs/custom-method
 #   pgsim verdict --store runs/custom-method --method plausibility
 #
-# The vanilla, pg, l1 and energy runs are the train cells of dags/paper-131k-pushcube.yaml (ids hash content; a train
-# id holds no replay settings): a store that ran it trains only the 5 plausibility runs (the 32-episode replays are new).
+# The vanilla, pg, l1 and energy runs are the train cells of dags/paper-131k-pushcube.yaml (ids hash content), and so
+# are their replays (the same families at 32 episodes): a store that ran it trains and replays only the 5 plausibility
+# runs.
 study: custom-method
 tasks: [PushCube-v1]
 methods:
