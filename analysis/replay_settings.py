@@ -1,6 +1,7 @@
 """Which replay settings (`replay.policy`, `replay.horizon`) a study's tables were computed under, from its stored
 spec: the report's header names them, since sampled actions or episodes stopped at their first success change
-every success rate it shows (README, "Replay settings")."""
+every success rate it shows (README, "Replay settings"); and whether its cells were computed in more than one
+numeric environment (README, "Numeric environment")."""
 
 from __future__ import annotations
 
@@ -39,3 +40,14 @@ def replay_settings_text(store: Store, study: str | None) -> str:
     policy, horizon = settings
     return (f"policy {POLICY_TEXT.get(policy, policy)}; horizon {HORIZON_TEXT.get(horizon, horizon)}; "
             "every table and figure")
+
+
+def study_environment_mix(store: Store, study: str | None) -> str | None:
+    """pgsim.arithmetic.environment_mix over the committed manifests of the study's cells: the report's line
+    when they were computed in more than one numeric environment."""
+    from pgsim.arithmetic import environment_mix
+
+    if study is None:
+        return None
+    manifests = (store.read_manifest(cell_id) for cell_id in store.study_cells(study))
+    return environment_mix(manifest for manifest in manifests if manifest is not None)

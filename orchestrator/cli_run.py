@@ -11,7 +11,9 @@ from typing import Optional
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
+from pgsim.arithmetic import environment_mix
 from pgsim.orchestrator.cli_common import (ADDRESS_HELP, DASHBOARD_HELP, LEDGER_HELP, RESOURCE_HELP, STORE_HELP, app,
                                            console, default_spec_path, errors, fail, load, open_ledger, open_store,
                                            select_study)
@@ -196,6 +198,12 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
                  if manifest.get("notes")}
     except LedgerError as exc:
         fail(str(exc))
+    try:  # cells computed on machines whose arithmetic differs: their numbers are not one draw (README)
+        mix = environment_mix(the_ledger.manifests(row["cell_id"] for row in rows if row["status"] == "done").values())
+    except LedgerError as exc:
+        fail(str(exc))
+    if mix:
+        console.print(Text.assemble(("note", "yellow"), " ", mix), highlight=False, soft_wrap=True)  # no markup
     for cell_id, notes in sorted(noted.items()):  # e.g. a resume state that was corrupt and what was retrained
         console.print(f"[yellow]note[/yellow] train {cell_id}:", highlight=False)
         for note in notes:

@@ -15,6 +15,7 @@ Measured on this machine: ~1-3% slower cells. Not pinned: PhysX's own arithmetic
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 
@@ -96,3 +97,81 @@ def kernel_problem() -> str | None:
         return (f"torch runs {capability} kernels: torch was loaded before pgsim set ATEN_CPU_CAPABILITY "
                 "(import pgsim before torch, or set the variables in the environment)")
     return None
+
+
+# -- the numeric environment a manifest records (README, "Numeric environment") --------------------------------
+# Flags that decide which kernels OpenBLAS, MKL and ATen pick; the rest of /proc/cpuinfo's list does not.
+KERNEL_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw", "avx512vl",
+                "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16")
+LIBRARIES = ("numpy", "torch", "sapien", "mani_skill")
+
+
+def _cpu_model_and_flags() -> tuple[str | None, list[str]]:
+    model, flags = None, set()
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            for line in cpuinfo:
+                if model is None and line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                elif not flags and line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return model or platform.processor() or None, [flag for flag in KERNEL_FLAGS if flag in flags]
+
+
+def _library_versions() -> dict[str, str | None]:
+    from importlib import metadata
+
+    versions = {}
+    for name in LIBRARIES:
+        try:
+            versions[name] = metadata.version(name.replace("_", "-"))
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+@functools.lru_cache(maxsize=1)  # fixed for the life of a process; run_cell asks once per cell
+def numeric_environment() -> dict:
+    """What decides this process's floating-point bits, recorded in every manifest: the CPU (model and the
+    kernel-relevant flags), the kernels numpy's OpenBLAS and torch actually run, and the library versions.
+    Two machines that differ here may give different numbers for one cell id (README, "Determinism")."""
+    import numpy
+    import torch
+
+    model, flags = _cpu_model_and_flags()
+    try:  # numpy >= 1.26 describes its build as data
+        blas = numpy.show_config(mode="dicts").get("Build Dependencies", {}).get("blas", {})
+    except TypeError:
+        blas = {}
+    return {"machine": platform.machine(), "cpu": model, "cpu_flags": flags,
+            "blas": f"{blas.get('name', 'unknown')} {blas.get('version', '')}".strip(),
+            "blas_core": openblas_core(), "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch_mkl": bool(torch.backends.mkl.is_available()), "versions": _library_versions()}
+
+
+def environment_label(environment: dict) -> str:
+    """One line naming a recorded numeric environment (what `pgsim status` and the report list)."""
+    versions = " ".join(f"{name} {version}" for name, version in sorted((environment.get("versions") or {}).items())
+                        if version)
+    return (f"{environment.get('cpu') or environment.get('machine') or 'unknown CPU'} "
+            f"[{','.join(environment.get('cpu_flags') or []) or 'no kernel flags'}], "
+            f"{environment.get('blas') or 'BLAS ?'} core {environment.get('blas_core') or '?'}, "
+            f"torch {environment.get('torch_cpu_capability') or '?'}, {versions or 'versions unknown'}")
+
+
+def environment_mix(manifests) -> str | None:
+    """The line readers print when committed cells were computed in more than one numeric environment: each
+    distinct environment with its cell count (cells whose manifest predates the record, as 'not recorded');
+    None when every recorded cell shares one environment, or nothing is recorded."""
+    counts: dict[str, int] = {}
+    for manifest in manifests:
+        environment = manifest.get("numeric_env")
+        label = "not recorded" if environment is None else environment_label(environment)
+        counts[label] = counts.get(label, 0) + 1
+    if len(counts) < 2:
+        return None
+    listed = "; ".join(f"{label} ({count} cells)" for label, count in sorted(counts.items(), key=lambda kv: -kv[1]))
+    return (f"the store mixes {len(counts)} numeric environments, whose bits differ for one cell id: {listed} "
+            "(README, \"Numeric environment\")")

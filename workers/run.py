@@ -15,7 +15,7 @@ import traceback
 from typing import Any
 
 from pgsim.arithmetic import in_effect as kernel_pins
-from pgsim.arithmetic import kernel_problem
+from pgsim.arithmetic import kernel_problem, numeric_environment
 from pgsim.schema.cells import cell_id_of, previous_budgets, run_id_of, segment_identity
 from pgsim.schema.custom_term import TermError
 from pgsim.schema.registry import task_info
@@ -61,7 +61,7 @@ def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] |
         raise ValueError(f"cell {payload['cell_id']}: unknown kind {kind!r}")
     finished_at = time.time()
     manifest = {"cell_id": payload["cell_id"], "kind": kind, "worker": worker_name(), "started_at": started_at,
-                "finished_at": finished_at, "kernels": kernel_pins(), **outputs}
+                "finished_at": finished_at, "kernels": kernel_pins(), "numeric_env": numeric_environment(), **outputs}
     if kind != "noop":
         store.write_manifest(payload["cell_id"], manifest)
     return manifest
