@@ -31,7 +31,7 @@ import numpy as np
 from pgsim.analysis import figures as figure_module
 from pgsim.analysis.audit_data import attach_audit_settings, audit_settings
 from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success
-from pgsim.analysis.replay_settings import replay_settings_text
+from pgsim.analysis.replay_settings import replay_settings_text, study_environment_mix
 from pgsim.analysis.stats import mean_and_sd, pair_seeds, paired_bootstrap
 from pgsim.analysis.tables import (TABLE_SECTIONS, TABLES, MissingEvidence, TableResult, at_budget, check_budget,
                                    largest_budget, of_study, query_rows, study_budgets)
@@ -418,6 +418,7 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
     meta = [("Store", store.paths.root), ("Studies", ", ".join(studies) or "none"),
             ("Budget", _budget_text(shown, study_budgets(con, study))),
             ("Replay", replay_settings_text(store, study)),
+            *([("Numeric environments", mix)] if (mix := study_environment_mix(store, study)) else []),
             ("Rows", ", ".join(f"{view} {count:,}" for view, count in counts.items())),
             ("pgsim version", _version()), ("Generated", generated),
             ("Contents", f"{len(report.tables)} tables, {len(report.figures)} figures, "
