@@ -90,6 +90,14 @@ def test_until_success_ends_each_episode_at_its_first_success_and_measures_the_s
     stopped_run = rollout_episodes(agent, PointMass1D(2, autoreset=False), SEEDS, stop_at_success=True)
     stopped = episode_metrics(stopped_run, "energy", plausible_speed=0.6, stop_at_success=True)
     lengths = np.argmax(full_run["success"], axis=1) + 1
+    one_env = PointMass1D(5, autoreset=False)
+    one_batch = rollout_episodes(agent, one_env, SEEDS, stop_at_success=True)
+    assert (one_env.elapsed == lengths.max()).all() and lengths.max() < 50  # stopped once all its episodes ended
+    for key, values in episode_metrics(one_batch, "energy", 0.6, stop_at_success=True).items():
+        np.testing.assert_array_equal(values, stopped[key], err_msg=key)  # batches that stopped apart: padded
+    recomputed = episode_metrics(full_run, "energy", plausible_speed=0.6, stop_at_success=True)
+    for key, values in stopped.items():  # ... and what they skipped was never read
+        np.testing.assert_array_equal(values, recomputed[key], err_msg=key)
     assert full["success_once"].all() and not full["stable_success"].any() and (full["length"] == 50).all()
     assert stopped["length"].tolist() == lengths.tolist() and (lengths < 50).all()
     assert stopped["success_once"].all() and stopped["success_at_end"].all()  # the last step run is the success

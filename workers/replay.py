@@ -42,7 +42,7 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray, render_steps: tuple[i
     on its own seed. `policy_mode` "sample" draws each action from N(mean, std), episode by episode from a
     generator seeded by (episode seed, POLICY_NOISE_STREAM). `stop_at_success`: a batch whose episodes have all
     succeeded stops stepping when nothing is rendered (what an episode does after its first success is not
-    used then; see `episode_lengths`), so arrays may hold fewer steps than the horizon.
+    used then; see `episode_lengths`; its arrays are padded back to the horizon).
     """
     slots = env.num_envs
     policy = agent.numpy_policy()  # the weights are frozen: one snapshot serves every batch
@@ -54,9 +54,9 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray, render_steps: tuple[i
         batch = _rollout_batch(policy, env, np.array(chunk), render_steps, trace, policy_mode,
                                stop_at_success and not render_steps)
         batches.append({key: value[:slots - padding] for key, value in batch.items()})
-    steps = min(batch["success"].shape[1] for batch in batches)  # batches that stopped early: the common prefix
-    if any(batch["success"].shape[1] != steps for batch in batches):
-        batches = [_pad_steps(batch, env.max_episode_steps) for batch in batches]
+    # Batches that stopped early are padded back to the horizon, so an episode's sums run over arrays of one
+    # length whatever its batchmates did (numpy's pairwise sums round by length).
+    batches = [_pad_steps(batch, env.max_episode_steps) for batch in batches]
     return {key: np.concatenate([batch[key] for batch in batches]) for key in batches[0]}
 
 
