@@ -389,22 +389,25 @@ def test_a_store_of_cheap_controls_judges_each_but_vanilla_and_method_picks_one(
 
 
 def test_pgsim_report_cli_method_and_metric(tmp_path):
+    from typer.testing import CliRunner
+
+    from pgsim.orchestrator.cli import app
+
     root = tmp_path / "store"
     methods = [m for m in SYNTHETIC_METHODS if m["name"] in ("vanilla", "energy")]
     write_synthetic_store(str(root), tasks=("PushCube-v1",), methods=methods, seeds=range(2), episodes=2,
                           families=("nominal", "action_shift"), train_iterations=2)
-    command = [sys.executable, "-m", "pgsim.orchestrator", "report", "--store", str(root), "--out",
-               str(tmp_path / "r.html")]
-    done = subprocess.run([*command, "--metric", "stable_success"], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    command = ["report", "--store", str(root), "--out", str(tmp_path / "r.html")]
+    done = CliRunner().invoke(app, [*command, "--metric", "stable_success"])
+    assert done.exit_code == 0, done.output
     assert done.stdout.splitlines()[0] == ("verdict on stable_success: energy (the store has no pg and no method "
                                            "outside the cheap-control baselines: each method but vanilla, against "
                                            "the others)")
     for extra, message in ((["--method", "pg"], "error: --method 'pg': the study has no episodes of it; it has: "
                                                 "vanilla, energy"),
                            (["--metric", "x"], "error: --metric 'x': expected success_once or stable_success")):
-        bad = subprocess.run([*command, *extra], capture_output=True, text=True, timeout=300)
-        assert bad.returncode == 2 and bad.stderr.strip() == message
+        bad = CliRunner().invoke(app, [*command, *extra])
+        assert bad.exit_code == 2 and bad.stdout == "" and bad.stderr.strip() == message
 
 
 # -- one budget for the whole bundle ----------------------------------------------------------------------------
