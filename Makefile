@@ -11,7 +11,8 @@ STORE ?= runs/toy
 # test_verdict and test_figures need none of those either but add ~30 s, ~20 s and ~26 s (idle), which on a loaded
 # machine takes it past 2 minutes; `make test` runs them with everything else.
 CHECK_TESTS := tests/test_spec.py tests/test_stats.py tests/test_views.py tests/test_store.py tests/test_plan.py \
-	tests/test_workers.py tests/test_packaging.py tests/test_docker.py
+	tests/test_workers.py tests/test_packaging.py tests/test_docker.py tests/test_evidence.py tests/test_manifold.py \
+	tests/test_selection.py
 
 .PHONY: install demo check lint test bench clean
 
@@ -60,6 +61,8 @@ bench: install
 	$(BIN)/python benchmarks/tables_1m.py
 	$(BIN)/python benchmarks/noop_cells_cluster.py
 	$(BIN)/python benchmarks/toy_s3_postgres.py
+	$(BIN)/python benchmarks/audit_speed.py
+	$(BIN)/python benchmarks/visual_reward_cost.py
 	$(BIN)/python benchmarks/tables_s3.py
 	$(BIN)/python benchmarks/extend_run.py
 	$(BIN)/python benchmarks/kernel_pins.py
