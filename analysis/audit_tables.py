@@ -319,5 +319,3 @@ def audit_signal(con: duckdb.DuckDBPyConnection, study: str | None, budget: int,
 
 AUDIT_TABLES = {"XVIII": table_xviii, "XIX": table_xix, "XX": table_xx}
 """The audit's tables by paper number, each (connection, study=None, budget=None)."""
-AUDIT_TABLE_SOURCES = {"XVIII": "family_success, episodes (visual_cost)", "XIX": "family_success, episodes "
-                       "(visual_cost)", "XX": "visual_costs, episodes"}

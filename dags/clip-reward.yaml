@@ -24,7 +24,7 @@ seeds: [0, 1, 2]
 budgets: [131072]
 replay:
   families: [nominal, action_shift]   # Table XXII: source (nominal) success, shift average and worst variant
-  episodes: 20
+  episodes: 32        # per variant, as the other paper studies (Table VII's 1/160 granularity)
 audit:
   encoder: efficientnet_lite0
   fit_methods: [pg]   # the study's own audit scores every checkpoint against the same fit set as the reward
