@@ -80,7 +80,7 @@ def test_cli_errors_are_one_line(tmp_path):
 
 def test_packaged_toy_spec_is_the_default(tmp_path):
     out = pgsim("validate", check_rc=0)
-    assert "study 'toy' is valid: 125 cells (75 train, 50 replay)" in out.stdout
+    assert "study 'toy' is valid: 127 cells (75 train, 50 replay, 2 audit)" in out.stdout
 
 
 def test_studies_share_a_store_and_its_cells_and_readers_pick_one(tmp_path):

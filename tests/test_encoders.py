@@ -41,9 +41,9 @@ def clip_file(tmp_path_factory, clip_model):
 
 @pytest.fixture(scope="module")
 def vit_b_16():
-    import open_clip
-
-    return open_clip.create_model("ViT-B-16", pretrained=None).state_dict()
+    """The first tensors of a ViT-B-16 image tower (16-pixel patches: 197 positions), by shape: building the whole
+    random model to take two of its tensors cost ~10 s of the suite, and only their shapes are checked."""
+    return {"visual.class_embedding": torch.zeros(768), "visual.positional_embedding": torch.zeros(197, 768)}
 
 
 def scenes(size: int) -> np.ndarray:
@@ -156,10 +156,26 @@ def clip_setting(path) -> str:
     return "{encoder: clip, clip_checkpoint: " + json.dumps(str(path)) + "}"  # a YAML double-quoted string
 
 
-def validate(spec) -> subprocess.CompletedProcess:
+def validate(spec, *, in_process: bool = True):
+    """`pgsim validate SPEC` with no $PGSIM_CLIP_CHECKPOINT: in process (typer's runner; each subprocess costs ~5 s
+    of torch and open_clip imports), or once as a real process, which shows the exit code and stderr a shell sees.
+    Both give (returncode, stderr)."""
+    if in_process:
+        from typer.testing import CliRunner
+
+        from pgsim.orchestrator.cli import app
+
+        saved = os.environ.pop("PGSIM_CLIP_CHECKPOINT", None)
+        try:
+            result = CliRunner().invoke(app, ["validate", str(spec)])
+        finally:
+            if saved is not None:
+                os.environ["PGSIM_CLIP_CHECKPOINT"] = saved
+        return result.exit_code, result.stderr
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     env.pop("PGSIM_CLIP_CHECKPOINT", None)
-    return subprocess.run(PGSIM + ["validate", str(spec)], capture_output=True, text=True, timeout=180, env=env)
+    out = subprocess.run(PGSIM + ["validate", str(spec)], capture_output=True, text=True, timeout=180, env=env)
+    return out.returncode, out.stderr
 
 
 def test_bad_encoder_settings_stop_validate_in_one_line(tmp_path, awkward_dir, vit_b_16):
@@ -173,11 +189,12 @@ def test_bad_encoder_settings_stop_validate_in_one_line(tmp_path, awkward_dir, v
         "nowhere.pt": ["no file at", "nowhere.pt", "PGSIM_CLIP_CHECKPOINT"],
     }
     for index, (file, expected) in enumerate(cases.items()):
-        out = validate(write_audit_spec(tmp_path, f"clip{index}", clip_setting(awkward_dir / file)))
-        lines = out.stderr.strip().splitlines()
-        assert out.returncode == 2 and len(lines) == 1 and "Traceback" not in out.stderr, (file, out.stderr)
+        code, stderr = validate(write_audit_spec(tmp_path, f"clip{index}", clip_setting(awkward_dir / file)),
+                                in_process=index > 0)
+        lines = stderr.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and "Traceback" not in stderr, (file, stderr)
         assert "audit.clip_checkpoint" in lines[0] and all(text in lines[0] for text in expected), lines[0]
-    out = validate(write_audit_spec(tmp_path, "unknown", "{encoder: frame_diff, compare: [resnet50]}"))
-    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
-    assert "audit.compare" in out.stderr and "unknown encoder 'resnet50'" in out.stderr
-    assert "frame_diff" in out.stderr and "efficientnet_lite0" in out.stderr  # the names that exist
+    code, stderr = validate(write_audit_spec(tmp_path, "unknown", "{encoder: frame_diff, compare: [resnet50]}"))
+    assert code == 2 and len(stderr.strip().splitlines()) == 1, stderr
+    assert "audit.compare" in stderr and "unknown encoder 'resnet50'" in stderr
+    assert "frame_diff" in stderr and "efficientnet_lite0" in stderr  # the names that exist
