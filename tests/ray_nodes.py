@@ -137,8 +137,21 @@ def _port_is_free(port: int) -> bool:
     return True
 
 
-def free_port_range(size: int, low: int = 20000, high: int = 40000) -> tuple[int, int]:
-    """A run of `size` consecutive ports free right now (a random start, so parallel callers rarely collide)."""
+def _ephemeral_low(default: int = 32768) -> int:
+    """The first port of the kernel's ephemeral range, where free_port()'s picks (and every outgoing connection's
+    local port) land."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return default
+
+
+def free_port_range(size: int, low: int = 20000, high: int | None = None) -> tuple[int, int]:
+    """A run of `size` consecutive ports free right now (a random start, so parallel callers rarely collide), below
+    the ephemeral range: the node's other ports come from free_port(), i.e. from that range, and one of them once
+    fell inside a worker range reaching up to 40000 (Ray refused to start the node: 'worker_ports is trying to use
+    a port number ... used by other components')."""
+    high = min(40000, _ephemeral_low()) if high is None else high
     chooser = random.Random()
     for _ in range(200):
         start = chooser.randrange(low, high - size)
