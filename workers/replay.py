@@ -112,72 +112,36 @@ def episode_lengths(success: np.ndarray) -> np.ndarray:
 def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible_speed: float | None,
                     stop_at_success: bool = False) -> dict:
     """Per-episode outcome and effort metrics from `rollout_episodes` arrays; each value has shape (episodes,).
-    `stop_at_success`: each episode ends at its first success and every metric covers the steps it ran."""
-    if stop_at_success:
-        return _stopped_episode_metrics(trajectory, cost_form, plausible_speed)
+
+    `stop_at_success`: each episode ends at its first success (length L = steps run): sums and means cover the L
+    steps, `success_at_end` is read at step L, and `stable_success` is the goal held over the last STABLE_WINDOW of
+    the L steps (all of them when L is shorter). The success at step L is the first, so the steps before it missed
+    the goal: stable holds only where the window is that one step, which at STABLE_WINDOW 5 means an episode that
+    succeeds on its very first step (README, "Replay settings"). Over the full horizon nothing is masked, so those
+    metrics are numpy's plain sums and means of the arrays as recorded.
+    """
     actions = trajectory["action"]  # (E, T, A)
     success = trajectory["success"].astype(bool)  # (E, T)
     speed = trajectory["speed"]
     episodes, horizon = success.shape
+    lengths = episode_lengths(success) if stop_at_success else np.full(episodes, horizon)
+    index = np.arange(horizon)[None, :]
+    ran = index < lengths[:, None] if stop_at_success else None  # (E, T): the steps each episode ran
+
+    def total(values: np.ndarray) -> np.ndarray:  # over the steps run; `values` (E, T)
+        return values.sum(axis=1) if ran is None else np.where(ran, values, 0.0).sum(axis=1)
+
+    def mean(values: np.ndarray) -> np.ndarray:
+        return values.mean(axis=1) if ran is None else total(values) / lengths
+
     previous = np.concatenate([actions[:, :1], actions[:, :-1]], axis=1)
     flat, flat_previous = actions.reshape(-1, actions.shape[2]), previous.reshape(-1, actions.shape[2])
     cost = action_cost(cost_form, flat, flat_previous).reshape(episodes, horizon)
     success_once = success.any(axis=1)
     first_entry = np.argmax(success, axis=1)
     entry_speed = np.where(success_once, speed[np.arange(episodes), first_entry], np.nan)
-    stable = success[:, -STABLE_WINDOW:].all(axis=1)
-    torque = trajectory["torque"]
-    metrics = {
-        "success_once": success_once,
-        "success_at_end": success[:, -1],
-        "stable_success": stable,
-        "task_return": trajectory["reward"].sum(axis=1),
-        "cost_return": cost.sum(axis=1),
-        "length": np.full(episodes, horizon),
-        "action_l1": np.abs(actions).sum(axis=2).mean(axis=1),
-        "action_energy": np.square(actions).sum(axis=2).mean(axis=1),
-        "action_norm": np.linalg.norm(actions, axis=2).mean(axis=1),
-        "action_delta": np.linalg.norm(actions - previous, axis=2).sum(axis=1) / max(horizon - 1, 1),
-        "torque_abs": np.abs(torque).sum(axis=2).mean(axis=1),
-        "torque_power": np.abs(torque * trajectory["joint_velocity"]).sum(axis=2).mean(axis=1),
-        "entry_speed": entry_speed,
-        "peak_speed": speed.max(axis=1),
-    }
-    if plausible_speed is not None:
-        fast_entry = success_once & (entry_speed > plausible_speed)
-        metrics["exploit"] = fast_entry & ~stable
-        metrics["plausible"] = stable & ~fast_entry
-    return metrics
-
-
-def _stopped_episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str,
-                             plausible_speed: float | None) -> dict:
-    """episode_metrics for episodes that end at their first success (length L = steps run): sums and means over
-    the L steps, `success_at_end` at step L, and `stable_success` the goal held over the last STABLE_WINDOW of
-    the L steps (all of them when L is shorter). The success at step L is the first, so the steps before it
-    missed the goal: stable holds only where the window is that one step, which at STABLE_WINDOW 5 means an
-    episode that succeeds on its very first step (README, "Replay settings")."""
-    actions = trajectory["action"]
-    success = trajectory["success"].astype(bool)
-    speed = trajectory["speed"]
-    episodes, steps = success.shape
-    lengths = episode_lengths(success)
-    index = np.arange(steps)[None, :]
-    ran = index < lengths[:, None]  # (E, T): the steps each episode ran
-    previous = np.concatenate([actions[:, :1], actions[:, :-1]], axis=1)
-    flat, flat_previous = actions.reshape(-1, actions.shape[2]), previous.reshape(-1, actions.shape[2])
-    cost = action_cost(cost_form, flat, flat_previous).reshape(episodes, steps)
-
-    def total(values: np.ndarray) -> np.ndarray:  # over the steps run; `values` (E, T)
-        return np.where(ran, values, 0.0).sum(axis=1)
-
-    def mean(values: np.ndarray) -> np.ndarray:
-        return total(values) / lengths
-
-    success_once = success.any(axis=1)
-    first_entry = np.argmax(success, axis=1)
-    window = ran & (index >= (lengths - STABLE_WINDOW)[:, None])
-    stable = (success | ~window).all(axis=1)
+    window = index >= (lengths - STABLE_WINDOW)[:, None]
+    stable = (success | ~(window if ran is None else ran & window)).all(axis=1)
     torque = trajectory["torque"]
     metrics = {
         "success_once": success_once,
@@ -192,15 +156,14 @@ def _stopped_episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str,
         "action_delta": total(np.linalg.norm(actions - previous, axis=2)) / np.maximum(lengths - 1, 1),
         "torque_abs": mean(np.abs(torque).sum(axis=2)),
         "torque_power": mean(np.abs(torque * trajectory["joint_velocity"]).sum(axis=2)),
-        "entry_speed": np.where(success_once, speed[np.arange(episodes), first_entry], np.nan),
-        "peak_speed": np.where(ran, speed, -np.inf).max(axis=1),
+        "entry_speed": entry_speed,
+        "peak_speed": speed.max(axis=1) if ran is None else np.where(ran, speed, -np.inf).max(axis=1),
     }
     if plausible_speed is not None:
-        fast_entry = success_once & (metrics["entry_speed"] > plausible_speed)
+        fast_entry = success_once & (entry_speed > plausible_speed)
         metrics["exploit"] = fast_entry & ~stable
         metrics["plausible"] = stable & ~fast_entry
     return metrics
-
 
 
 def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
