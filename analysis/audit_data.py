@@ -17,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import duckdb
-import yaml
 
 from pgsim.analysis.aggregates import fetch_aggregates, query_rows, study_budgets
 from pgsim.analysis.evidence import GridTask
@@ -67,12 +66,8 @@ def read_audit_settings(store: Store, study: str | None) -> dict[str, AuditSetti
     read as YAML, not validated again: a reader need not have the files it names (the CLIP weights)."""
     settings = {}
     for name in store.studies() if study is None else [study]:
-        recorded = store.study_spec(name)
-        try:
-            data = yaml.safe_load(recorded[0]) if recorded else None
-        except yaml.YAMLError:
-            data = None
-        audit = data.get("audit") if isinstance(data, dict) else None
+        data = store.study_spec_data(name)
+        audit = data.get("audit") if data else None
         if isinstance(audit, dict):
             selection = SelectionConfig.model_validate(audit.get("selection") or {})
             settings[name] = AuditSettings(str(audit.get("encoder", AuditConfig.model_fields["encoder"].default)),

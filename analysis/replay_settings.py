@@ -5,7 +5,6 @@ numeric environment (README, "Numeric environment")."""
 
 from __future__ import annotations
 
-import yaml
 
 from pgsim.schema.spec import ReplayConfig
 from pgsim.store.files import Store
@@ -19,12 +18,8 @@ HORIZON_TEXT = {"full": "full (every episode runs the whole horizon)",
 def replay_settings(store: Store, study: str) -> tuple[str, str] | None:
     """(policy, horizon) of the study's stored spec (the defaults where it leaves them out); None without a
     readable stored spec."""
-    recorded = store.study_spec(study)
-    try:
-        data = yaml.safe_load(recorded[0]) if recorded else None
-    except yaml.YAMLError:
-        return None
-    if not isinstance(data, dict):
+    data = store.study_spec_data(study)
+    if data is None:
         return None
     replay = data.get("replay") if isinstance(data.get("replay"), dict) else {}
     defaults = ReplayConfig.model_fields

@@ -23,7 +23,6 @@ from __future__ import annotations
 import duckdb
 import pyarrow as pa
 import pyarrow.dataset as ds
-import yaml
 from pyarrow import fs as pafs
 
 from pgsim.schema.audit_spec import AuditConfig
@@ -111,12 +110,8 @@ def primary_encoders(store: Store, study: str | None) -> dict[str, str]:
     default = AuditConfig.model_fields["encoder"].default
     encoders = {}
     for name in names:
-        recorded = store.study_spec(name)
-        try:
-            data = yaml.safe_load(recorded[0]) if recorded else None
-        except yaml.YAMLError:  # record_study stores only specs that parsed; nothing to read from another
-            data = None
-        audit = data.get("audit") if isinstance(data, dict) else None
+        data = store.study_spec_data(name)
+        audit = data.get("audit") if data else None
         if isinstance(audit, dict):
             encoders[name] = str(audit.get("encoder", default))
     return encoders

@@ -258,6 +258,18 @@ class Store:
             return None
         return self.read_bytes(path).decode(), self.study_source(name) or path
 
+    def study_spec_data(self, name: str) -> dict[str, Any] | None:
+        """The mapping study `name` was last recorded with, parsed as plain YAML and not validated again (a reader
+        need not have the files a spec names, e.g. CLIP weights, to read its settings); None without one."""
+        import yaml
+
+        recorded = self.study_spec(name)
+        try:
+            data = yaml.safe_load(recorded[0]) if recorded else None
+        except yaml.YAMLError:  # record_study keeps only specs that parsed; nothing to read from another
+            return None
+        return data if isinstance(data, dict) else None
+
     # -- artifacts -------------------------------------------------------------------------------------------
     def put_artifact(self, data: bytes) -> str:
         digest = hashlib.sha256(data).hexdigest()
