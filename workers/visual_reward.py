@@ -23,8 +23,9 @@ import numpy as np
 class VisualReward:
     """Per-step visual costs of a batch env's slots during training (see the module docstring).
 
-    `env` must render (built with render_size; `render_frames()` -> (num_envs, H, W, 3) uint8, optionally
-    `render_slots(slots)` for a few slots); `encoder.embed_episodes((E, F+1, H, W, 3)) -> (E, F, D)`;
+    `env` must render (built with render_size; `render_frames()` -> (num_envs, H, W, 3) uint8 and
+    `render_slots(slots)` -> (len(slots), H, W, 3): a ManiSkill slot is a whole renderer, so only the slots due
+    are drawn); `encoder.embed_episodes((E, F+1, H, W, 3)) -> (E, F, D)`;
     `manifold.frame_costs((M, D)) -> (M,)`.
     """
 
@@ -73,7 +74,7 @@ class VisualReward:
 
     def _render(self, slots: np.ndarray) -> np.ndarray:
         started = time.perf_counter()
-        frames = render_slots(self.env, slots)
+        frames = self.env.render_slots(slots)
         self._render_seconds += time.perf_counter() - started
         return frames
 
@@ -84,15 +85,6 @@ class VisualReward:
                "visual_frames": self._scored, "visual_s": self._seconds, "visual_render_s": self._render_seconds}
         self._finished, self._scored, self._seconds, self._render_seconds = [], 0, 0.0, 0.0
         return row
-
-
-def render_slots(env, slots: np.ndarray) -> np.ndarray:
-    """Frames of some slots, (len(slots), H, W, 3) uint8. A ManiSkill slot is a whole renderer, so only the
-    slots asked for are rendered where the env can; the toy draws every slot at once for free."""
-    render_some = getattr(env, "render_slots", None)
-    if render_some is not None:
-        return render_some(slots)
-    return env.render_frames()[slots]
 
 
 def load_visual_inputs(method, payload: dict[str, Any], store, inputs: dict[str, dict]):
