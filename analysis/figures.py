@@ -135,6 +135,18 @@ def selection_label(study: str | None, budget: int | None) -> str:
     return ", ".join(parts)
 
 
+def success_heatmap(axis, success: np.ndarray, columns: list[str], rows: list[str], column_fontsize: int):
+    """A methods x columns heatmap of success % (0-100), each cell written in it; returns the image (colorbar)."""
+    image = axis.imshow(success, vmin=0, vmax=100, cmap="viridis", aspect="auto")
+    axis.set_xticks(range(len(columns)), columns, rotation=30, ha="right", fontsize=column_fontsize)
+    axis.set_yticks(range(len(rows)), rows, fontsize=8)
+    for (i, j), value in np.ndenumerate(success):
+        if not np.isnan(value):
+            axis.text(j, i, f"{value:.0f}", ha="center", va="center", fontsize=7,
+                      color="white" if value < 60 else "black")
+    return image
+
+
 def _labelled(result: FigureResult, study: str | None, budget: int | None) -> FigureResult:
     """The figure with its study and budget in its title (the HTML caption) and above its panels (PNG/SVG)."""
     text = selection_label(study, budget)
@@ -322,14 +334,8 @@ def strict_replay_heatmap(con: duckdb.DuckDBPyConnection, study: str | None = No
     figure, axes = _panels(len(tasks), width=5.2, height=0.9 + 0.42 * max(len(data[t]["methods"]) for t in tasks))
     for axis, task in zip(axes[0], tasks):
         panel = data[task]
-        image = axis.imshow(panel["success"], vmin=0, vmax=100, cmap="viridis", aspect="auto")
-        axis.set_xticks(range(len(panel["families"])), [FAMILY_LABELS.get(f, f) for f in panel["families"]],
-                        rotation=30, ha="right", fontsize=8)
-        axis.set_yticks(range(len(panel["methods"])), [label(m) for m in panel["methods"]], fontsize=8)
-        for (i, j), value in np.ndenumerate(panel["success"]):
-            if not np.isnan(value):
-                axis.text(j, i, f"{value:.0f}", ha="center", va="center", fontsize=7,
-                          color="white" if value < 60 else "black")
+        image = success_heatmap(axis, panel["success"], [FAMILY_LABELS.get(f, f) for f in panel["families"]],
+                                [label(m) for m in panel["methods"]], column_fontsize=8)
         axis.set_title(task, fontsize=10)
     figure.colorbar(image, ax=axes[0].tolist(), label="event success %", shrink=0.9)
     return _labelled(FigureResult("fig4_strict_replay_heatmap", "Fig. 4. Strict-replay success across methods and "

@@ -26,7 +26,7 @@ from matplotlib.figure import Figure
 
 from pgsim.analysis.aggregates import SHIFT_NEEDS, family_groups, grid_scope, per_seed_groups, shift_rows
 from pgsim.analysis.evidence import Evidence, MissingEvidence
-from pgsim.analysis.figures import FigureResult, _labelled, _panels, figure_budget, shown_study
+from pgsim.analysis.figures import FigureResult, _labelled, _panels, figure_budget, shown_study, success_heatmap
 from pgsim.analysis.formatting import at_budget, dr_label, of_study
 from pgsim.analysis.stats import spearman
 from pgsim.analysis.tables_variants import dr_key, one_method_per_key
@@ -182,13 +182,8 @@ def evidence_dashboard(con: duckdb.DuckDBPyConnection, study: str | None = None,
     for column, (task, panel) in enumerate(data.items()):
         heat = figure.add_subplot(grid[0, column])
         heatmaps.append(heat)
-        image = heat.imshow(panel["success"], vmin=0, vmax=100, cmap="viridis", aspect="auto")
-        heat.set_xticks(range(len(panel["surfaces"])), panel["surfaces"], rotation=30, ha="right", fontsize=7)
-        heat.set_yticks(range(len(panel["methods"])), [short_label(m) for m in panel["methods"]], fontsize=8)
-        for (i, j), value in np.ndenumerate(panel["success"]):
-            if not np.isnan(value):
-                heat.text(j, i, f"{value:.0f}", ha="center", va="center", fontsize=7,
-                          color="white" if value < 60 else "black")
+        image = success_heatmap(heat, panel["success"], panel["surfaces"], [short_label(m) for m in panel["methods"]],
+                                column_fontsize=7)
         heat.set_title(task, fontsize=10)
         agreement = figure.add_subplot(grid[1, column])
         names = panel["surfaces"][1:]
