@@ -44,7 +44,7 @@ from pgsim.schema.registry import COST_FORMS, FAMILIES
 from pgsim.store.duck import connect, resolve_study
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
-from pgsim.analysis.formatting import pct
+from pgsim.analysis.formatting import pct, pm
 
 # (key, heading, minimum report, why it matters): Table IV of the paper.
 SECTIONS = [
@@ -97,7 +97,7 @@ class Report:
 
 # -- the bundle's own summaries --------------------------------------------------------------------------------
 def _pct(mean: float, sd: float) -> str:
-    return pct(mean) if np.isnan(sd) else f"{100 * mean:.1f} ± {100 * sd:.1f}"
+    return pm(100 * mean, 100 * sd)  # fractions as '% ± sd', the mean alone where sd is undefined
 
 
 SOURCE_SQL = """
@@ -171,8 +171,8 @@ def replay_summary(con: duckdb.DuckDBPyConnection, study: str | None = None,
                 elif family == "nominal":
                     row.append(pct(np.mean([v[0] for v in values])))
                 else:
-                    row.append(f"{100 * np.mean([v[0] for v in values]):.1f} "
-                               f"({100 * np.mean([v[1] for v in values]):.1f})")
+                    row.append(f"{pct(np.mean([v[0] for v in values]))} "
+                               f"({pct(np.mean([v[1] for v in values]))})")
             body.append(row)
     return TableResult("Held-out replay: event success per family, % mean over seeds (worst variant in brackets), "
                        f"at {budget:,} steps", ["Task", "Method", "Budget",

@@ -128,7 +128,7 @@ def _best_strict_row(strict: dict) -> str:
         return "—"
     top = max(c[0] for c in candidates)
     _, m, f, seed = next(c for c in candidates if c[0] >= top - TIE_TOLERANCE)
-    return f"{SHORT_METHOD_LABELS[m]} / {FAMILY_SHORT_LABELS[f]}, seed {seed} ({100 * top:.1f}%)"
+    return f"{SHORT_METHOD_LABELS[m]} / {FAMILY_SHORT_LABELS[f]}, seed {seed} ({pct(top)}%)"
 
 
 def table_xv(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:

@@ -34,7 +34,7 @@ def table_i(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: in
         pairs = evidence.pair_seeds(slot, found, "energy", "pg")
         if pairs is None:
             continue
-        body_rows.append((slot, [slot.task, f"{100 * means[best]:.1f} ({SHORT_METHOD_LABELS[best]})",
+        body_rows.append((slot, [slot.task, f"{pct(means[best])} ({SHORT_METHOD_LABELS[best]})",
                                  pct(means['pg']), pct(means['energy']),
                                  delta_text(seed_bootstrap(pairs))]))
     evidence.raise_if_empty("run dags/paper-131k.yaml")

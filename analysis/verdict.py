@@ -28,6 +28,7 @@ import duckdb
 import numpy as np
 
 from pgsim.analysis.audit_tables import audit_signal
+from pgsim.analysis.formatting import pct
 from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds, paired_bootstrap
 from pgsim.analysis.verdict_stability import (GATE_RESAMPLES, STABILITY_RESAMPLES, STABLE_SHARE, PairedSeries,
                                              Stability, assess)
@@ -414,7 +415,7 @@ def _checklist(task, method, mine, source, shift, worst, comparisons, missing, r
                       + (f" ({task} cannot run {', '.join(cannot)})" if cannot else ""))
                      if strict_missing else f"all present: {', '.join(STRICT_SHIFT_FAMILIES)}"),
         ChecklistRow("failure cases (stable evaluator)", stable_rows > 0,
-                     f"{100 * stable / stable_rows:.1f}% of {stable_rows} episodes hold the goal over the final "
+                     f"{pct(stable / stable_rows)}% of {stable_rows} episodes hold the goal over the final "
                      f"{STABLE_WINDOW} steps" if stable_rows else "no stable_success recorded"),
         ChecklistRow(AUDIT_ROW, visual > 0,
                      f"visual_cost on {visual} of {episodes} episodes" if visual
