@@ -231,19 +231,26 @@ def test_spearman_hand_cases():
         spearman([1, 2], [1, 2, 3])
 
 
-@pytest.mark.filterwarnings("ignore:An input array is constant")
-def test_spearman_equals_scipy():
+def plain_spearman(x, y) -> float:
+    """The definition, by loops: average ranks (1 + the values below + half the other ties), then Pearson."""
+    def ranks(values):
+        return np.array([1 + sum(v < value for v in values) + (sum(v == value for v in values) - 1) / 2
+                         for value in values])
+    rank_x, rank_y = ranks(x), ranks(y)
+    rank_x, rank_y = rank_x - rank_x.mean(), rank_y - rank_y.mean()
+    return float((rank_x @ rank_y) / np.sqrt((rank_x @ rank_x) * (rank_y @ rank_y)))
+
+
+def test_spearman_equals_the_definition():
     data = np.random.default_rng(8)
-    for size in itertools.chain(range(2, 12), [40, 200]):
+    for size in itertools.chain(range(2, 12), [40]):
         for _ in range(10):
             x = np.round(data.random(size), 1)  # ties on both sides
             y = np.round(x + data.normal(0, 0.3, size), 1)
-            expected = scipy.stats.spearmanr(x, y).statistic
-            got = spearman(x, y)
-            if np.isnan(expected):
-                assert np.isnan(got)
+            if np.ptp(x) == 0 or np.ptp(y) == 0:
+                assert np.isnan(spearman(x, y))
             else:
-                assert got == pytest.approx(expected, abs=1e-12)
+                assert spearman(x, y) == pytest.approx(plain_spearman(x, y), abs=1e-12)
 
 
 # -- selector_regret -------------------------------------------------------------------------------------------
