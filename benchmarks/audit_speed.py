@@ -3,11 +3,12 @@
 1. Frames/s embedded by each encoder at batch 32 (128 x 128 frames rendered by the toy), one torch thread (what
    a worker runs with: train cells set ppo.torch_threads, 1 by default, and a replay cell has one CPU).
 2. One checkpoint's nominal replay of PushCube (20 episodes x 50 steps in 4 slots: what a replay cell runs)
-   plain, with rendering only (every `every`-th step at 128 x 128, no encoder), and audited with the shipped
-   encoder at each stride; rounds alternate the sides so load from anything else on the 2 shared cores hits all
-   alike. Prints each side's wall and CPU time over plain (goal: audited <= 1.25), and splits the first stride's
-   extra CPU into rendering and embedding per frame. The checkpoint is untrained: every episode runs the full
-   horizon whatever the policy, so its time is a trained checkpoint's.
+   plain, with rendering only (every `every`-th step at 128 x 128, no encoder) with ManiSkill's full Panda meshes
+   and with the light ones (`audit.meshes`), and audited with the shipped encoder at each stride (light meshes,
+   the default; and full meshes at the first stride); rounds alternate the sides so load from anything else on
+   the 2 shared cores hits all alike. Prints each side's wall and CPU time over plain (goal: audited <= 1.25),
+   and splits the first stride's extra time into rendering and embedding per frame. The checkpoint is untrained:
+   every episode runs the full horizon whatever the policy, so its time is a trained checkpoint's.
 
     .venv/bin/python benchmarks/audit_speed.py [--rounds 3] [--every 10,25,50] [--threads 1] [--skip-clip]
 
@@ -29,6 +30,7 @@ import numpy as np
 import torch
 
 from pgsim.schema.cells import expand_cells
+from pgsim.schema.registry import mesh_identity
 from pgsim.schema.spec import parse_spec
 from pgsim.workers.audit.encoders import load_encoder
 from pgsim.workers.envs.point_mass import render_scene
@@ -71,18 +73,19 @@ def write_clip_file(folder: str) -> str:
     return path
 
 
-def replay_payloads(strides: list[int]) -> dict[str, dict]:
+def replay_payloads(strides: list[int], meshes: str) -> dict[str, dict]:
     """The nominal replay cell of a one-checkpoint PushCube study: plain; rendering only (the first stride's
-    frames, no encoder); audited at each stride. All keep the plain cell's id, so they replay the same seeds."""
+    frames, no encoder); audited at each stride (with the full meshes, the first stride only). All keep the plain
+    cell's id, so they replay the same seeds."""
     spec = parse_spec({"study": "audit-speed", "tasks": [TASK], "methods": ["vanilla"], "seeds": [0],
                        "budgets": [1024], "ppo": {"checkpoint_every": 1024},
                        "replay": {"families": ["nominal"], "episodes": 20}})
     plain = next(cell for cell in expand_cells(spec) if cell.kind == "replay").payload()
     payloads = {"plain": plain}
-    for index, every in enumerate(strides):
+    for every in strides if meshes == "light" else strides[:1]:
         audit = {"encoders": ["efficientnet_lite0"], "weights": {"efficientnet_lite0": None}, "size": SIZE,
-                 "every": every, "saved_episodes": 1, "batch": 32}
-        if index == 0:
+                 "every": every, "saved_episodes": 1, "batch": 32, "meshes": mesh_identity(meshes)}
+        if len(payloads) == 1:
             payloads[f"rendered every {every}"] = _with_audit(plain, {**audit, "encoders": [], "weights": {}})
         payloads[f"audited every {every}"] = _with_audit(plain, audit)
     return payloads
@@ -100,21 +103,14 @@ def _one_episode(payload: dict) -> dict:
     return short
 
 
-def compare_replays(rounds: int, strides: list[int]) -> None:
-    from pgsim.workers.envs import make_env
-
-    payloads = replay_payloads(strides)
-    probe = make_env(TASK, payloads["plain"]["parent"]["env"], num_envs=1, autoreset=False)
-    torch.manual_seed(0)
-    agent = Agent(probe.obs_dim, probe.act_dim, 64).eval()
-    del probe
-    # Once per process, outside every timer (as in a long-lived worker): ManiSkill's CPU renderer compiles its
-    # pipeline on the first frame (~8 s), the encoder's weights are read and its first forward pass sets up.
+def measure(agent, payloads: dict[str, dict], rounds: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Median wall and CPU seconds of each side over `rounds` rounds that alternate the sides, after one warm-up
+    episode per side outside every timer (as in a long-lived worker: ManiSkill's CPU renderer compiles its
+    pipeline on the first frame, ~8 s; the encoder's weights are read and its first forward pass sets up)."""
     started = time.perf_counter()
     for payload in payloads.values():
         replay_checkpoint(agent, _one_episode(payload), max_slots=1, frame_rows=[], embedding_rows=[])
-    print(f"  warm-up (the renderer's first frame, weights, one episode per side): "
-          f"{time.perf_counter() - started:.1f} s", flush=True)
+    print(f"  warm-up: {time.perf_counter() - started:.1f} s", flush=True)
     wall: dict[str, list[float]] = {side: [] for side in payloads}
     cpu: dict[str, list[float]] = {side: [] for side in payloads}
     counts: dict[str, tuple[int, int]] = {}
@@ -134,14 +130,41 @@ def compare_replays(rounds: int, strides: list[int]) -> None:
         print(f"  {side:<17} wall {wall_median[side]:6.2f} s, CPU {cpu_median[side]:6.2f} s "
               f"(wall by round: {', '.join(f'{t:.1f}' for t in wall[side])}); {counts[side][0]:3d} PNG, "
               f"{counts[side][1]:3d} embeddings  {ratio}", flush=True)
+    return wall_median, cpu_median
+
+
+def compare_replays(rounds: int, strides: list[int]) -> None:
+    """The light meshes' sides first, then the full meshes' (each phase alternates its own sides and has its own
+    plain side: a full-mesh replay between two light ones leaves the renderer's caches to the other meshes)."""
+    from pgsim.workers.envs import make_env
+
+    probe = make_env(TASK, replay_payloads(strides, "light")["plain"]["parent"]["env"], num_envs=1,
+                     autoreset=False)
+    torch.manual_seed(0)
+    agent = Agent(probe.obs_dim, probe.act_dim, 64).eval()
+    del probe
+    results = {}
+    for meshes in ("light", "full"):
+        print(f"  {meshes} meshes (audit.meshes: {meshes})", flush=True)
+        results[meshes] = measure(agent, replay_payloads(strides, meshes), rounds)
     first = strides[0]
-    plain, rendered, audited = (cpu_median[key] for key in ("plain", f"rendered every {first}",
-                                                             f"audited every {first}"))
     frames = 20 * len(range(first, 51, first))
-    print(f"  -> audited / plain (every {first}) CPU {audited / plain:.2f} (goal <= 1.25): rendering "
-          f"{(rendered - plain) / plain:+.0%} ({(rendered - plain) / frames * 1000:.0f} ms CPU a frame), embedding "
-          f"{(audited - rendered) / plain:+.0%} ({(audited - rendered) / frames * 1000:.0f} ms CPU a frame); "
-          f"a 50-step episode simulates in {plain / 20 * 1000:.0f} ms CPU")
+    for label, index in (("wall", 0), ("CPU", 1)):
+        light, full = results["light"][index], results["full"][index]
+        per_frame = {meshes: (median[f"rendered every {first}"] - median["plain"]) / frames * 1000
+                     for meshes, median in (("light", light), ("full", full))}
+        print(f"  -> {label}, every {first}: a frame costs {per_frame['full']:.1f} ms to render with the full "
+              f"meshes, {per_frame['light']:.1f} ms with the light ones, "
+              f"{(light[f'audited every {first}'] - light[f'rendered every {first}']) / frames * 1000:.1f} ms to "
+              f"embed; a 50-step episode simulates in {light['plain'] / 20 * 1000:.0f} ms")
+    wall, cpu = results["light"]
+    for every in strides:
+        print(f"  -> audited every {every} ({len(range(every, 51, every))} frame(s) an episode) / plain: wall "
+              f"{wall[f'audited every {every}'] / wall['plain']:.2f}, CPU "
+              f"{cpu[f'audited every {every}'] / cpu['plain']:.2f} (goal <= 1.25)")
+    wall, cpu = results["full"]
+    print(f"  -> with the full meshes, audited every {first} / plain: wall "
+          f"{wall[f'audited every {first}'] / wall['plain']:.2f}, CPU {cpu[f'audited every {first}'] / cpu['plain']:.2f}")
 
 
 def main() -> None:

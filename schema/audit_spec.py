@@ -57,6 +57,9 @@ class AuditConfig(Strict):
     """Nominal episodes per checkpoint whose frames are also saved as PNG (Fig. 13), at the audit's size/stride."""
     batch: PositiveInt = 32
     """Frames per encoder forward pass."""
+    meshes: Literal["light", "full"] = "light"
+    """Robot meshes the frames are drawn with: light = the Panda's visual meshes with a tenth of the triangles
+    (the same picture at 128 px, about a third of the CPU renderer's cost), full = ManiSkill's own."""
     selection: SelectionConfig = Field(default_factory=SelectionConfig)
 
     @field_validator("encoder")

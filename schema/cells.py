@@ -20,7 +20,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from pgsim.schema.registry import WORKER_SEMANTICS_VERSION, task_info
+from pgsim.schema.registry import WORKER_SEMANTICS_VERSION, mesh_identity, task_info
 from pgsim.schema.spec import StudySpec
 
 ID_LENGTH = 20  # hex characters of sha256: 80 bits, collision-free for any grid a person can run
@@ -199,7 +199,8 @@ def _visual_term(audit, stride: int, manifold_cell_id: str) -> dict[str, Any]:
     """A visual method's term as its train cells hold it (schema.spec.VisualTerm): the study's primary audit
     encoder at the audit's frame size and batch, against the manifold of one audit cell (its id: content)."""
     return {"stride": stride, "encoder": audit.encoder, "weights": audit.weights()[audit.encoder],
-            "size": audit.size, "batch": audit.batch, "manifold_cell_id": manifold_cell_id}
+            "size": audit.size, "batch": audit.batch, "manifold_cell_id": manifold_cell_id,
+            "meshes": mesh_identity(audit.meshes)}
 
 
 def _manifold_cell(audit, task: str, source: dict[str, Any], replay_cells: list[Cell]) -> Cell:
@@ -214,7 +215,7 @@ def _manifold_cell(audit, task: str, source: dict[str, Any], replay_cells: list[
 def _replay_audit(audit) -> dict[str, Any]:
     """What an audited replay adds to its identity: how it renders, and which encoders (with weights) embed."""
     return {"encoders": audit.encoders, "weights": audit.weights(), "size": audit.size, "every": audit.every,
-            "saved_episodes": audit.saved_episodes, "batch": audit.batch}
+            "saved_episodes": audit.saved_episodes, "batch": audit.batch, "meshes": mesh_identity(audit.meshes)}
 
 
 def expand_audit_cells(spec: StudySpec, replay_cells: list[Cell]) -> list[Cell]:

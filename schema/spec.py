@@ -202,6 +202,8 @@ class VisualTerm(_Strict):
     size: PositiveInt
     batch: PositiveInt
     manifold_cell_id: str
+    meshes: str = "full"
+    """The robot meshes frames are drawn with (registry.mesh_identity); ids from before the setting drew full."""
 
 
 class CustomTerm(_Strict):

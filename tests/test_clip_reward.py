@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
 from pgsim.schema.cells import expand_cells
+from pgsim.schema.registry import LIGHT_MESH_DIGEST
 from pgsim.schema.spec import ResolvedMethod, load_spec
 from pgsim.workers.run import CellError
 from pgsim.workers.visual_reward import load_visual_inputs
@@ -69,7 +70,7 @@ def test_visual_train_cells_depend_on_the_manifold_audit_of_the_named_method(tmp
             assert manifold.kind == "audit" and manifold.identity["fit"] == manifold.identity["scored"] == \
                 vanilla_nominal
             assert visual == {"stride": 5, "encoder": "frame_diff", "weights": None, "size": 32, "batch": 32,
-                              "manifold_cell_id": manifold.cell_id}
+                              "manifold_cell_id": manifold.cell_id, "meshes": f"light:{LIGHT_MESH_DIGEST}"}
             assert list(by_id).index(manifold.cell_id) < list(by_id).index(cell.cell_id)  # dependency order
     plain = ResolvedMethod.model_validate({"name": "pg", "cost": "norm", "lambda": 0.05, "dr": None})
     assert "visual" not in plain.model_dump(by_alias=True)  # other methods' canonical form is unchanged

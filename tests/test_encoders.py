@@ -109,7 +109,12 @@ def test_efficientnet_lite0_with_the_shipped_weights_classifies_a_photo():
     encoder = load_encoder("efficientnet_lite0")
     pixels = torch.from_numpy(np.asarray(photo).copy())[None]  # 600 x 512: resized and center-cropped to 224
     with torch.no_grad():
-        logits = model.eval()._fc(encoder.network(encoder._preprocess(pixels)))
+        inputs = encoder._preprocess(pixels, 224)  # the training crops' size (the audit embeds at 128)
+        logits = model.eval()._fc(model.features(inputs))
+        # the encoder's network (BatchNorm folded into the convolutions, channels-last) is the same function
+        folded = encoder.network(inputs.contiguous(memory_format=torch.channels_last))
+        assert torch.allclose(folded, model.features(inputs), rtol=1e-4, atol=1e-4)
+        assert int(model._fc(folded).argmax()) == 652
     assert int(logits.argmax()) == 652, logits.topk(5)
 
 
@@ -198,3 +203,6 @@ def test_bad_encoder_settings_stop_validate_in_one_line(tmp_path, awkward_dir, v
     assert code == 2 and len(stderr.strip().splitlines()) == 1, stderr
     assert "audit.compare" in stderr and "unknown encoder 'resnet50'" in stderr
     assert "frame_diff" in stderr and "efficientnet_lite0" in stderr  # the names that exist
+    code, stderr = validate(write_audit_spec(tmp_path, "meshes", "{encoder: frame_diff, meshes: low-poly}"))
+    assert code == 2 and len(stderr.strip().splitlines()) == 1, stderr
+    assert "audit.meshes" in stderr and "'light'" in stderr and "'full'" in stderr, stderr

@@ -16,4 +16,6 @@ def test_wheel_holds_only_the_pgsim_package(tmp_path):
     for sub in ("schema", "store", "workers", "workers/envs", "orchestrator", "analysis", "dags"):
         assert f"pgsim/{sub}/__init__.py" in names, sub
     assert "pgsim/dags/toy.yaml" in names
+    light = {name.rsplit("/", 1)[1] for name in names if name.startswith("pgsim/workers/envs/assets/panda_light/")}
+    assert {"manifest.json", "link0.glb", "hand.glb", "finger.glb"} <= light, light  # the audit's light meshes
     assert not any(name.startswith("pgsim/tests") for name in names)

@@ -121,7 +121,7 @@ def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration, visu
     from pgsim.workers.train import env_base_seed, train_segment
 
     start = segment["budget"] - ppo.checkpoint_every
-    render = {} if visual is None else {"render_size": method.visual.size}
+    render = {} if visual is None else {"render_size": method.visual.size, "render_meshes": method.visual.meshes}
     env = make_env(segment["task"], segment["env"], num_envs=ppo.num_envs,
                    base_seed=env_base_seed(segment["seed"], start, ppo), **render)
     term = None

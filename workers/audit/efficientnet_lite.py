@@ -39,7 +39,7 @@ class SamePaddingConv2d(nn.Conv2d):
         pad_w = _same_padding(width, self.kernel_size[1], self.stride[1])
         if pad_h or pad_w:
             x = F.pad(x, [pad_w // 2, pad_w - pad_w // 2, pad_h // 2, pad_h - pad_h // 2])
-        return F.conv2d(x, self.weight, None, self.stride, 0, self.dilation, self.groups)
+        return F.conv2d(x, self.weight, self.bias, self.stride, 0, self.dilation, self.groups)
 
 
 def _same_padding(size: int, kernel: int, stride: int) -> int:
@@ -104,6 +104,28 @@ class EfficientNetLite0(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self._fc(self.features(x))
+
+
+def folded_for_inference(model: EfficientNetLite0) -> EfficientNetLite0:
+    """A copy of an eval-mode model for frozen use: every BatchNorm folded into the convolution before it (weight
+    x gamma / sqrt(var + eps), a bias of beta - mean x that scale) and the weights in channels-last layout, which
+    oneDNN's depthwise convolutions run about twice as fast on a CPU. Same function, to float rounding."""
+    import copy
+
+    folded = copy.deepcopy(model).eval()
+    pairs = [(folded, "_conv_stem", "_bn0"), (folded, "_conv_head", "_bn1")]
+    for block in folded._blocks:
+        if block.has_expansion:
+            pairs.append((block, "_expand_conv", "_bn0"))
+        pairs += [(block, "_depthwise_conv", "_bn1"), (block, "_project_conv", "_bn2")]
+    with torch.no_grad():
+        for owner, conv_name, norm_name in pairs:
+            conv, norm = getattr(owner, conv_name), getattr(owner, norm_name)
+            scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+            conv.weight.copy_(conv.weight * scale.reshape(-1, 1, 1, 1))
+            conv.bias = nn.Parameter(norm.bias - norm.running_mean * scale)
+            setattr(owner, norm_name, nn.Identity())
+    return folded.to(memory_format=torch.channels_last)
 
 
 def shipped_weights_path() -> str:

@@ -29,7 +29,10 @@ from pgsim.schema.audit_spec import CLIP_HOW, file_sha256
 from pgsim.schema.registry import ENCODERS
 
 FRAME_DIFF_GRID = 16
-NETWORK_INPUT = 224  # both networks were trained on 224 x 224 crops
+CLIP_INPUT = 224  # the ViT's patch grid (7 x 7 of 32 pixels) is fixed: CLIP's 224 x 224 crops
+# EfficientNet is fully convolutional and pooled, so it takes the audit's default frame size as it is rendered:
+# upsampling 128-pixel frames to its 224 training crops made the embedding 3x the cost for no new pixels.
+EFFICIENTNET_INPUT = 128
 EMBEDDING_THREADS = 1  # a replay cell has one CPU by default; the count changes the bits, so it is fixed
 # OpenAI's released CLIP files are TorchScript archives, not state dicts; their tensor names are open_clip's.
 CONVERT_HOW = ("save its state dict once, e.g. torch.save(torch.jit.load(FILE, map_location='cpu').state_dict(), OUT) "
@@ -78,11 +81,13 @@ def _grid_means(images: np.ndarray, grid: int) -> np.ndarray:
 
 class NetworkEncoder(Encoder):
     """A frozen torch image network: frames resized (bicubic, shortest side) and center-cropped to its input
-    size, normalized with its training mean/std, run `batch` frames at a time."""
+    size, normalized with its training mean/std, run `batch` frames at a time (channels-last when the network's
+    weights are laid out so)."""
 
-    def __init__(self, name: str, dim: int, network, mean, std, batch: int):
-        self.name, self.dim, self.batch = name, dim, batch
-        self.network = network
+    def __init__(self, name: str, dim: int, network, mean, std, batch: int, input_size: int,
+                 channels_last: bool = False):
+        self.name, self.dim, self.batch, self.input_size = name, dim, batch, input_size
+        self.network, self.channels_last = network, channels_last
         self.mean, self.std = _channel_tensor(mean), _channel_tensor(std)
 
     def embed_episodes(self, frames: np.ndarray) -> np.ndarray:
@@ -100,23 +105,27 @@ class NetworkEncoder(Encoder):
             with torch.no_grad():
                 for start in range(0, len(flat), self.batch):
                     inputs = self._preprocess(torch.from_numpy(flat[start:start + self.batch]))
+                    if self.channels_last:
+                        inputs = inputs.contiguous(memory_format=torch.channels_last)
                     vectors[start:start + len(inputs)] = self.network(inputs).float().numpy()
         finally:
             torch.set_num_threads(threads)
         return vectors.reshape(episodes, count - 1, self.dim)
 
-    def _preprocess(self, pixels):
+    def _preprocess(self, pixels, input_size: int | None = None):
         import torch.nn.functional as F
 
+        side = input_size or self.input_size
         images = pixels.permute(0, 3, 1, 2).float() / 255.0
         height, width = images.shape[-2:]
-        scale = NETWORK_INPUT / min(height, width)
-        size = (max(NETWORK_INPUT, round(height * scale)), max(NETWORK_INPUT, round(width * scale)))
-        # antialias: the same result as PIL's bicubic when a large render is shrunk; bicubic overshoots, so clamp
-        # back to the pixel range as PIL's uint8 output does
-        images = F.interpolate(images, size=size, mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
-        top, left = (size[0] - NETWORK_INPUT) // 2, (size[1] - NETWORK_INPUT) // 2
-        images = images[:, :, top:top + NETWORK_INPUT, left:left + NETWORK_INPUT]
+        if (height, width) != (side, side):
+            scale = side / min(height, width)
+            size = (max(side, round(height * scale)), max(side, round(width * scale)))
+            # antialias: the same result as PIL's bicubic when a large render is shrunk; bicubic overshoots, so
+            # clamp back to the pixel range as PIL's uint8 output does
+            images = F.interpolate(images, size=size, mode="bicubic", align_corners=False, antialias=True)
+            top, left = (size[0] - side) // 2, (size[1] - side) // 2
+            images = images.clamp(0, 1)[:, :, top:top + side, left:left + side]
         return (images - self.mean) / self.std
 
 
@@ -203,13 +212,14 @@ def _efficientnet_weights_path() -> str:
 def _efficientnet_lite0(batch: int) -> Encoder:
     import torch
 
-    from pgsim.workers.audit.efficientnet_lite import HEAD_CHANNELS, INPUT_MEAN, INPUT_STD, EfficientNetLite0
+    from pgsim.workers.audit.efficientnet_lite import (HEAD_CHANNELS, INPUT_MEAN, INPUT_STD, EfficientNetLite0,
+                                                       folded_for_inference)
 
     network = EfficientNetLite0()
     network.load_state_dict(torch.load(_efficientnet_weights_path(), map_location="cpu", weights_only=True),
                             strict=True)
-    return NetworkEncoder("efficientnet_lite0", HEAD_CHANNELS, network.eval().features, (INPUT_MEAN,) * 3,
-                          (INPUT_STD,) * 3, batch)
+    return NetworkEncoder("efficientnet_lite0", HEAD_CHANNELS, folded_for_inference(network.eval()).features,
+                          (INPUT_MEAN,) * 3, (INPUT_STD,) * 3, batch, EFFICIENTNET_INPUT, channels_last=True)
 
 
 def _clip_architecture(clip_model: str, device: str = "cpu"):
@@ -241,7 +251,7 @@ def _clip(clip_checkpoint: str | None, clip_model: str, batch: int) -> Encoder:
     def embed(images):  # what model.encode_image(images, normalize=True) computes, without the text tower
         return F.normalize(visual(images), dim=-1)
 
-    return NetworkEncoder("clip", int(visual.output_dim), embed, config["mean"], config["std"], batch)
+    return NetworkEncoder("clip", int(visual.output_dim), embed, config["mean"], config["std"], batch, CLIP_INPUT)
 
 
 @lru_cache(maxsize=2)

@@ -9,8 +9,11 @@ from pgsim.schema.spec import ResolvedEnv
 
 
 def make_env(task: str, env_settings: ResolvedEnv | dict[str, Any], *, num_envs: int, base_seed: int = 0,
-             autoreset: bool = True, physics: dict[str, float] | None = None, render_size: int | None = None):
-    """`env_settings`: the cell identity's resolved env (validated here, so a worker never reads a raw dict)."""
+             autoreset: bool = True, physics: dict[str, float] | None = None, render_size: int | None = None,
+             render_meshes: str | None = None):
+    """`env_settings`: the cell identity's resolved env (validated here, so a worker never reads a raw dict);
+    `render_meshes`: the robot meshes frames are drawn with, as a cell id holds them ("full", "light:<digest>";
+    ManiSkill only: the toy's renderer has no meshes)."""
     settings = env_settings if isinstance(env_settings, ResolvedEnv) else ResolvedEnv.model_validate(env_settings)
     info = task_info(task)
     kind = info["kind"] if info else None
@@ -23,7 +26,8 @@ def make_env(task: str, env_settings: ResolvedEnv | dict[str, Any], *, num_envs:
         from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
         return ManiSkillBatchEnv(task.removeprefix(MANISKILL_PREFIX), num_envs, settings, base_seed=base_seed,
-                                 autoreset=autoreset, physics=physics, render_size=render_size)
+                                 autoreset=autoreset, physics=physics, render_size=render_size,
+                                 render_meshes=render_meshes)
     if kind == "gym":
         from pgsim.workers.envs.gym_adapter import GymBatchEnv
 

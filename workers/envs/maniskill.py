@@ -25,6 +25,7 @@ import numpy as np
 from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS
 from pgsim.schema.spec import ResolvedEnv
 from pgsim.workers.envs.base import SlotLoop
+from pgsim.workers.envs.light_meshes import use_light_meshes, wants_light_meshes
 
 # The object whose contact physics a family perturbs: the cube in all three tasks (PokeCube's peg is the tool).
 OBJECT_ATTRIBUTE = {"PushCube-v1": "obj", "PullCube-v1": "obj", "PokeCube-v1": "cube"}
@@ -53,7 +54,7 @@ class ManiSkillBatchEnv(SlotLoop):
 
     def __init__(self, task: str, num_envs: int, settings: ResolvedEnv | dict[str, Any], base_seed: int = 0,
                  autoreset: bool = True, physics: dict[str, float] | None = None, render_size: int | None = None,
-                 record_effort: bool | None = None):
+                 record_effort: bool | None = None, render_meshes: str | None = None):
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401 - registers the tasks
 
@@ -74,6 +75,7 @@ class ManiSkillBatchEnv(SlotLoop):
             "render_mode": "rgb_array", "human_render_camera_configs": {"width": render_size, "height": render_size}}
         if render_size is not None:
             _keep_renderer()
+        self.light_meshes = render_size is not None and wants_light_meshes(render_meshes)
         self.envs = []
         for _ in range(num_envs):
             env = gym.make(task, num_envs=1, obs_mode="state", control_mode=settings.control_mode,
@@ -94,6 +96,7 @@ class ManiSkillBatchEnv(SlotLoop):
         self._physics_applied = [False] * num_envs
         self._drive_gains: list[tuple | None] = [None] * num_envs
         self._handles: list[tuple | None] = [None] * num_envs
+        self._lit_scenes: list[Any] = [None] * num_envs  # the scene each slot's light meshes were put into
 
     # -- physics --------------------------------------------------------------------------------------------
     def set_physics(self, physics: dict[str, float]) -> None:
@@ -220,5 +223,11 @@ class ManiSkillBatchEnv(SlotLoop):
     def render_slots(self, slots) -> np.ndarray:
         """The frames of some slots, (len(slots), size, size, 3) uint8: each slot renders alone, so a training
         reward that needs a few slots' frames (workers/visual_reward.py) pays for those only."""
-        frames = [_to_numpy(self.envs[int(index)].render()) for index in slots]
+        frames = []
+        for index in slots:
+            env = self.envs[int(index)]
+            if self.light_meshes and self._lit_scenes[int(index)] is not env.unwrapped.scene:
+                use_light_meshes(env.unwrapped)  # once per built scene (a rebuilt one has the full meshes again)
+                self._lit_scenes[int(index)] = env.unwrapped.scene
+            frames.append(_to_numpy(env.render()))
         return np.stack([frame.reshape(-1, *frame.shape[-3:])[0] for frame in frames])
