@@ -181,3 +181,31 @@ def test_probe_script_trains_replays_and_refuses_bad_settings():
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode != 0 and "num_envs" in bad.stderr
     assert "--ppo: num_envs: Input should be greater than 0" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_the_import_heap_is_frozen_once_and_cell_envs_are_still_collected():
+    """ManiSkill collects garbage whenever it builds a scene; the first env of a process freezes the heap that
+    imports made (so those collections walk only newer objects), later envs freeze nothing more (the count only
+    drops, as frozen objects are freed by reference counting), and a finished
+    cell's envs are freed. Run in a fresh interpreter, whose heap no other test has touched."""
+    import subprocess
+    import sys
+
+    script = """
+import gc, weakref
+import pgsim
+from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
+settings = {"max_episode_steps": 50}
+assert gc.get_freeze_count() == 0
+first = ManiSkillBatchEnv("PushCube-v1", 1, settings)
+frozen = gc.get_freeze_count()
+assert frozen > 100_000, frozen
+gone = weakref.ref(first.envs[0].unwrapped)
+del first
+second = ManiSkillBatchEnv("PushCube-v1", 1, settings)
+gc.collect()
+assert gc.get_freeze_count() <= frozen and gone() is None, (gc.get_freeze_count(), frozen, gone())
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stdout + out.stderr[-2000:]

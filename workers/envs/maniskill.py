@@ -18,6 +18,7 @@ Physics variants (keys of a replay variant; each family changes one channel, the
 
 from __future__ import annotations
 
+import gc
 from typing import Any
 
 import numpy as np
@@ -31,6 +32,7 @@ from pgsim.workers.envs.light_meshes import use_light_meshes, wants_light_meshes
 OBJECT_ATTRIBUTE = {"PushCube-v1": "obj", "PullCube-v1": "obj", "PokeCube-v1": "cube"}
 
 _RENDERER_KEPT: list = []
+_HEAP_FROZEN: list = []
 
 
 def _keep_renderer() -> None:
@@ -41,6 +43,18 @@ def _keep_renderer() -> None:
         import sapien
 
         _RENDERER_KEPT.append(sapien.render.RenderSystem(sapien.Device("cpu")))
+
+
+def _freeze_import_heap() -> None:
+    """Once per process, before its first ManiSkill env: move every object alive now (the imported torch, Ray,
+    SAPIEN and ManiSkill modules, ~340k objects) to the garbage collector's permanent generation. ManiSkill runs a
+    full gc.collect() whenever it builds a scene, and walking that heap cost ~0.2 s a scene: 0.8 of the 0.9 s
+    that building a replay's four slots took. Objects made later (every cell's envs) are collected as before; the
+    frozen ones are module state that lives as long as the process anyway."""
+    if not _HEAP_FROZEN:
+        gc.collect()
+        gc.freeze()
+        _HEAP_FROZEN.append(True)
 
 
 def _to_numpy(value) -> np.ndarray:
@@ -76,6 +90,7 @@ class ManiSkillBatchEnv(SlotLoop):
         if render_size is not None:
             _keep_renderer()
         self.light_meshes = render_size is not None and wants_light_meshes(render_meshes)
+        _freeze_import_heap()
         self.envs = []
         for _ in range(num_envs):
             env = gym.make(task, num_envs=1, obs_mode="state", control_mode=settings.control_mode,
