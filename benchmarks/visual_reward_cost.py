@@ -2,7 +2,8 @@
 
 Trains a few PPO iterations of one task (default PushCube-v1, default PPO settings: 16 envs x 64 steps, one torch
 thread, CPU simulator) as `vanilla`, then as a visual method with each encoder (render every `--stride` steps of
-each env's episode and its reset frame at the audit's 128 px, embed, score on a manifold). Prints seconds per 1,000
+each env's episode and its reset frame at the audit's 128 px with the default light robot meshes, embed, score on a
+manifold). Prints seconds per 1,000
 env steps of each, their ratio, and the visual term's own share (render + embed + score, timed inside the term).
 
 The manifold is fit on embeddings of frames of a few random-action episodes of the same task: a k-NN search over a
@@ -24,7 +25,7 @@ import pgsim  # noqa: F401, I001 - first: it pins the CPU kernels before numpy a
 import numpy as np
 import torch
 
-from pgsim.schema.registry import TASKS
+from pgsim.schema.registry import TASKS, mesh_identity
 from pgsim.schema.spec import PPOConfig, ResolvedMethod
 from pgsim.workers.audit.encoders import load_encoder
 from pgsim.workers.audit.manifold import Manifold
@@ -43,10 +44,13 @@ def random_clip_checkpoint(folder: str) -> str:
     return path
 
 
+MESHES = mesh_identity("light")  # the robot meshes a spec's default audit draws with (audit.meshes: light)
+
+
 def fit_manifold(task: str, encoder, stride: int, episodes: int = 8) -> Manifold:
     """A manifold of `episodes` random-action episodes' frames (every `stride` steps) of `task`."""
     env = make_env(task, {k: v for k, v in TASKS[task].items() if k not in ("kind", "families")},
-                   num_envs=episodes, autoreset=False, render_size=SIZE)
+                   num_envs=episodes, autoreset=False, render_size=SIZE, render_meshes=MESHES)
     rng = np.random.default_rng(0)
     env.reset(np.arange(episodes))
     frames = [env.render_frames()]
@@ -62,13 +66,15 @@ def fit_manifold(task: str, encoder, stride: int, episodes: int = 8) -> Manifold
 def timed_training(task: str, ppo: PPOConfig, encoder=None, manifold=None, stride: int = 10) -> dict:
     env_settings = {k: v for k, v in TASKS[task].items() if k not in ("kind", "families")}
     started = time.perf_counter()
-    env = make_env(task, env_settings, num_envs=ppo.num_envs, render_size=SIZE if encoder else None)
+    env = make_env(task, env_settings, num_envs=ppo.num_envs, render_size=SIZE if encoder else None,
+                   render_meshes=MESHES)
     built = time.perf_counter() - started
     if encoder is None:
         method, term = ResolvedMethod.model_validate({"name": "vanilla", "cost": "none", "lambda": 0.0}), None
     else:
         method = ResolvedMethod.model_validate({"name": "clip_reward", "cost": "visual", "lambda": 0.05, "visual": {
-            "stride": stride, "encoder": encoder.name, "size": SIZE, "batch": 32, "manifold_cell_id": "bench"}})
+            "stride": stride, "encoder": encoder.name, "size": SIZE, "batch": 32, "manifold_cell_id": "bench",
+            "meshes": MESHES}})
         term = VisualReward(env, encoder, manifold, stride)
     rows: list[dict] = []
     train_segment(env, ppo, method, 0, 0, None, rows.append, term)
