@@ -71,6 +71,18 @@ def cell_id_of(identity: dict[str, Any]) -> str:
     return hash_canonical(canonical_json(identity))
 
 
+REPLAY_SETTINGS = ("policy", "horizon", "paired_draws")
+
+
+def draw_id(cell_id: str, identity: dict[str, Any]) -> str:
+    """The id a replay's episode seeds are drawn from: the replay's own id, or, for a replay whose identity says
+    `paired_draws`, the id of the same replay at the default policy and horizon, so both draw the same episodes
+    (the same initial states; with `policy: sample`, the same noise streams too)."""
+    if not identity.get("paired_draws"):
+        return cell_id
+    return cell_id_of({key: value for key, value in identity.items() if key not in REPLAY_SETTINGS})
+
+
 def run_id_of(train_identity: dict[str, Any]) -> str:
     """The id of the training run a train cell is a segment of: its identity without the budget."""
     run = {key: value for key, value in train_identity.items() if key != "budget"}

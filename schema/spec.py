@@ -324,14 +324,18 @@ class ReplayConfig(_Strict):
             raise ValueError(f"unknown replay horizon {value!r}; expected one of {', '.join(cls.HORIZONS)}")
         return value
 
-    def identity_extras(self) -> dict[str, str]:
+    def identity_extras(self) -> dict[str, Any]:
         """The replay settings a replay identity holds: each only when it is not its default, so the ids of
-        replays written before the settings existed keep their meaning."""
-        extras = {}
+        replays written before the settings existed keep their meaning. With either, `paired_draws` says that
+        the replay draws the episodes (seeds) the same replay at the default settings draws (cells.draw_id), so
+        a comparison of the settings is paired episode by episode; ids made before it drew from their own id."""
+        extras: dict[str, Any] = {}
         if self.policy != self.POLICIES[0]:
             extras["policy"] = self.policy
         if self.horizon != self.HORIZONS[0]:
             extras["horizon"] = self.horizon
+        if extras:
+            extras["paired_draws"] = True
         return extras
 
     @field_validator("families")

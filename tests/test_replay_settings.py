@@ -161,3 +161,30 @@ def test_the_report_header_names_the_replay_settings_of_the_stored_spec(tmp_path
     assert ("<td>Replay</td><td>policy sample (actions drawn from the policy, noise seeded by each episode&#x27;s "
             "seed); horizon until_success (each episode ends at its first success); every table and figure</td>"
             in header)
+
+
+def test_other_settings_draw_the_default_replays_episodes_so_a_comparison_is_paired(tmp_path):
+    """Replays under sample and sample + until_success both draw the very episodes of the default replay of their
+    checkpoint: the same episode seeds and noise streams, so event success (which stopping cannot change) is equal
+    episode by episode. (Sampled actions: the tiny vanilla run's mean policy reaches the goal in no episode.)"""
+    from pgsim.schema.cells import draw_id
+
+    plain = spec_with(tmp_path)
+    sampled = spec_with(tmp_path, "  policy: sample\n", "sampled")
+    stopped = spec_with(tmp_path, "  policy: sample\n  horizon: until_success\n", "stopped")
+    by_key = {}
+    for path in (plain, sampled, stopped):
+        for cell in expand_cells(load_spec(path)):
+            if cell.kind == "replay":
+                by_key.setdefault((cell.identity["train_cell_id"], cell.identity["family"]), []).append(cell)
+    for default, *others in by_key.values():
+        assert draw_id(default.cell_id, default.identity) == default.cell_id  # the default draws from its own id
+        for other in others:
+            assert other.identity["paired_draws"] and draw_id(other.cell_id, other.identity) == default.cell_id
+    outcome = {}
+    for path in (sampled, stopped):
+        run_in_process(load_spec(path), tmp_path / f"{path.parent.name}-store")
+        outcome[path] = sorted((row["train_cell_id"], row["variant"], row["episode"], row["episode_seed"],
+                                row["success_once"])
+                               for row in map(dict, result_rows(tmp_path / f"{path.parent.name}-store", "episodes")))
+    assert outcome[sampled] == outcome[stopped] and any(entry[-1] for entry in outcome[sampled])

@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from pgsim.schema.cells import run_id_of
+from pgsim.schema.cells import draw_id, run_id_of
 from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS, STABLE_WINDOW
 from pgsim.schema.spec import ResolvedMethod
 from pgsim.workers.costs import action_cost
@@ -188,12 +188,13 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     method = ResolvedMethod.model_validate(train["method"])
     run_id = run_id_of(train)
     count = identity["episodes"]
+    draws = draw_id(cell["cell_id"], identity)  # whose episodes: its own, or the default-settings replay's
     rows: list[dict[str, Any]] = []
     scene, base = None, None
     for variant_index, variant in enumerate(identity["variants"]):
         started = time.perf_counter()
         indices = np.arange(variant_index * count, (variant_index + 1) * count)
-        seeds = np.array([episode_seed(cell["cell_id"], int(i)) for i in indices])
+        seeds = np.array([episode_seed(draws, int(i)) for i in indices])
         physics = {key: value for key, value in variant.items() if key in PHYSICS_KEYS}
         # Build a scene only when a variant needs a different one (object size, bounce threshold); damping and
         # materials are set on the scene already built, and every episode starts from its own seeded reset.
