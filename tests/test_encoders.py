@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from pgsim.workers.audit.encoders import FrameDiffEncoder, check_encoder, load_encoder
-from pgsim.workers.audit.efficientnet_lite import EfficientNetLite0, shipped_weights_path
+from pgsim.workers.audit.encoders import FrameDiffEncoder, check_encoder, load_encoder, shipped_weights_path
+from pgsim.workers.audit.efficientnet_lite import EfficientNetLite0
 from pgsim.workers.envs.point_mass import render_scene
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing here may reach a model hub (pretrained=None throughout)

@@ -230,3 +230,21 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     a_file.write_text("x")
     result = invoke(one, "--store", a_file)
     assert result.exit_code == 2 and "is a file, not a directory" in result.stderr
+
+
+def test_plan_and_validate_of_an_audited_study_do_not_import_torch():
+    """`pgsim plan` must answer in well under its 2 s goal: checking the audit's shipped EfficientNet weights once
+    imported torch (1.3 s) through the architecture module. A fresh interpreter plans and validates the audited
+    selection study and has not loaded torch."""
+    script = f"""
+import sys
+from typer.testing import CliRunner
+from pgsim.orchestrator.cli import app
+for args in (["plan", {str(DAGS / "selection-65k.yaml")!r}], ["validate", {str(DAGS / "selection-65k.yaml")!r}]):
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, (args, result.output)
+assert "torch" not in sys.modules, "torch was imported"
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stdout[-1500:] + out.stderr[-1500:]
