@@ -176,10 +176,6 @@ CLIP_CHECKPOINT_VARIABLE = "PGSIM_CLIP_CHECKPOINT"
 # Panda's visual meshes with a tenth of the triangles (workers/envs/light_meshes.py; ~3x cheaper frames on a CPU
 # renderer, the same picture at 128 px), "full" = ManiSkill's own. A cell id holds "light:<digest>" (the committed
 # files' digest; tests/test_light_meshes.py checks it) or "full"; an id without the key drew with full meshes.
-MESHES: dict[str, str] = {
-    "light": "the Panda's visual meshes with 10% of their triangles (pgsim's committed copies)",
-    "full": "ManiSkill's own visual meshes",
-}
 LIGHT_MESH_DIGEST = "7df1dd100903"
 
 
