@@ -59,7 +59,7 @@ def test_a_cell_naming_other_light_meshes_stops():
         wants_light_meshes("light:000000000000")
 
 
-def test_audited_pushcube_replay_embeds_light_mesh_frames():
+def test_audited_pushcube_replay_embeds_light_mesh_frames(tmp_path):
     """A PushCube nominal replay audited as a spec asks (the default light meshes, efficientnet_lite0 at 128 px,
     every 25 steps): one 1280-d embedding per episode and audited step, the first episode's frames saved as PNG,
     and the id names the light meshes. A replay whose id names other light meshes stops before any episode."""
@@ -69,8 +69,10 @@ def test_audited_pushcube_replay_embeds_light_mesh_frames():
 
     from pgsim.schema.cells import expand_cells
     from pgsim.schema.spec import parse_spec
+    from pgsim.store.files import Store
     from pgsim.workers.replay import replay_checkpoint
-    from pgsim.workers.train import Agent
+    from pgsim.workers.run import CellError, describe_failure, run_cell
+    from pgsim.workers.train import Agent, checkpoint_bytes
 
     spec = parse_spec({"study": "audited-pushcube", "tasks": ["PushCube-v1"], "methods": ["vanilla"], "seeds": [0],
                        "budgets": [1024], "ppo": {"checkpoint_every": 1024},
@@ -86,10 +88,20 @@ def test_audited_pushcube_replay_embeds_light_mesh_frames():
     assert {row["encoder"] for row in embeddings} == {"efficientnet_lite0"}
     assert all(len(row["vector"]) == 1280 and np.isfinite(row["vector"]).all() for row in embeddings)
     assert sorted(row["step"] for row in frames) == [25, 50] and all(row["episode"] == 0 for row in frames)
+    # a replay cell whose id names other light meshes fails in one line, before any episode is written
     stale = copy.deepcopy(payload)
     stale["identity"]["audit"]["meshes"] = "light:000000000000"
-    with pytest.raises(ValueError, match="names light meshes 000000000000"):
-        replay_checkpoint(agent, stale, frame_rows=[], embedding_rows=[])
+    store = Store(str(tmp_path / "store"))
+    dims = payload_dims(payload)
+    digest = store.put_artifact(checkpoint_bytes(agent, {"obs_dim": dims[0], "act_dim": dims[1], "hidden_size": 64}))
+    train_cell_id = payload["identity"]["train_cell_id"]
+    with pytest.raises(CellError) as refused:
+        run_cell(stale, store.paths.root, {train_cell_id: {"checkpoints": {"1024": digest}}})
+    message = str(refused.value)
+    assert message.startswith(f"replay cell {payload['cell_id']}: this cell's id names light meshes 000000000000, "
+                              f"but this pgsim's ") and "\n" not in message
+    assert describe_failure(refused.value) == message  # what the ledger records: the line, no traceback
+    assert not store.table_parts("episodes")
 
 
 def payload_dims(payload) -> tuple[int, int]:

@@ -19,6 +19,7 @@ from pgsim.arithmetic import kernel_problem, numeric_environment
 from pgsim.schema.cells import cell_id_of, previous_budgets, run_id_of, segment_identity
 from pgsim.schema.custom_term import TermError
 from pgsim.schema.registry import task_info
+from pgsim.workers.envs.light_meshes import MeshError
 from pgsim.store.files import ArtifactError, Store
 
 
@@ -122,15 +123,16 @@ def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration, visu
 
     start = segment["budget"] - ppo.checkpoint_every
     render = {} if visual is None else {"render_size": method.visual.size, "render_meshes": method.visual.meshes}
-    env = make_env(segment["task"], segment["env"], num_envs=ppo.num_envs,
-                   base_seed=env_base_seed(segment["seed"], start, ppo), **render)
-    term = None
-    if visual is not None:
-        from pgsim.workers.visual_reward import VisualReward
-        term = VisualReward(env, *visual, stride=method.visual.stride)
     try:
+        env = make_env(segment["task"], segment["env"], num_envs=ppo.num_envs,
+                       base_seed=env_base_seed(segment["seed"], start, ppo), **render)
+        term = None
+        if visual is not None:
+            from pgsim.workers.visual_reward import VisualReward
+            term = VisualReward(env, *visual, stride=method.visual.stride)
         return train_segment(env, ppo, method, segment["seed"], start, resume, on_iteration, term)
-    except TermError as exc:  # a custom method's term: not the code its id names, or a result that is no cost
+    # a custom method's term (not the code its id names, or a result that is no cost); a visual method's meshes
+    except (TermError, MeshError) as exc:
         raise CellError(f"train cell {cell_id_of(segment)}: {exc}") from None
 
 
@@ -202,7 +204,7 @@ def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> d
     try:
         rows = replay_checkpoint(agent, payload, max_slots=max_slots, frame_rows=frame_rows,
                                  trajectory_rows=trajectory_rows, embedding_rows=embedding_rows)
-    except EncoderError as exc:
+    except (EncoderError, MeshError) as exc:  # an encoder or light meshes other than the ones the id names
         raise CellError(f"replay cell {payload['cell_id']}: {exc}") from None
     parts = [store.write_part("episodes", rows, payload["cell_id"])]
     if frame_rows:

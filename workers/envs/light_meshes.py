@@ -23,6 +23,11 @@ MANIFEST = "manifest.json"
 SOURCE_DIR = "assets/robots/panda/franka_description/meshes/visual"  # inside the mani_skill package
 
 
+class MeshError(ValueError):
+    """A cell id names light meshes other than these files (its frames would not be what the id says); one line,
+    which the worker reports as the cell's failure."""
+
+
 @lru_cache(maxsize=1)
 def light_meshes() -> dict[str, str]:
     """Source file name (e.g. link3.glb) -> the light copy's path, from the manifest."""
@@ -46,7 +51,7 @@ def wants_light_meshes(meshes: str | None) -> bool:
         return False
     digest = meshes.partition(":")[2]
     if digest != light_mesh_digest():
-        raise ValueError(f"this cell's id names light meshes {digest}, but this pgsim's "
+        raise MeshError(f"this cell's id names light meshes {digest}, but this pgsim's "
                          f"{LIGHT_MESH_DIR} are {light_mesh_digest()}: run it with the pgsim version that made the "
                          "id, or rerun the study (new meshes give new cell ids)")
     return True
