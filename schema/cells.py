@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pgsim.schema.registry import WORKER_SEMANTICS_VERSION, mesh_identity, task_info
-from pgsim.schema.spec import StudySpec
+from pgsim.schema.spec import ReplayConfig, StudySpec
 
 ID_LENGTH = 20  # hex characters of sha256: 80 bits, collision-free for any grid a person can run
 
@@ -71,16 +71,13 @@ def cell_id_of(identity: dict[str, Any]) -> str:
     return hash_canonical(canonical_json(identity))
 
 
-REPLAY_SETTINGS = ("policy", "horizon", "paired_draws")
-
-
 def draw_id(cell_id: str, identity: dict[str, Any]) -> str:
     """The id a replay's episode seeds are drawn from: the replay's own id, or, for a replay whose identity says
     `paired_draws`, the id of the same replay at the default policy and horizon, so both draw the same episodes
     (the same initial states; with `policy: sample`, the same noise streams too)."""
     if not identity.get("paired_draws"):
         return cell_id
-    return cell_id_of({key: value for key, value in identity.items() if key not in REPLAY_SETTINGS})
+    return cell_id_of({key: value for key, value in identity.items() if key not in ReplayConfig.SETTING_KEYS})
 
 
 def run_id_of(train_identity: dict[str, Any]) -> str:

@@ -309,6 +309,8 @@ class ReplayConfig(_Strict):
 
     POLICIES: ClassVar[tuple[str, ...]] = ("mean", "sample")
     HORIZONS: ClassVar[tuple[str, ...]] = ("full", "until_success")
+    SETTING_KEYS: ClassVar[tuple[str, ...]] = ("policy", "horizon", "paired_draws")
+    """Every key identity_extras may add to a replay identity (cells.draw_id drops them to find the default's)."""
 
     @field_validator("policy")
     @classmethod
@@ -336,6 +338,7 @@ class ReplayConfig(_Strict):
             extras["horizon"] = self.horizon
         if extras:
             extras["paired_draws"] = True
+        assert set(extras) <= set(self.SETTING_KEYS)
         return extras
 
     @field_validator("families")

@@ -67,12 +67,13 @@ def use_light_meshes(env) -> int:
     for scene in env.scene.sub_scenes:
         for entity in scene.entities:
             body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
-            if body is None or not any(_light_file(shape, lights) for shape in body.render_shapes):
+            shapes = [] if body is None else body.render_shapes
+            paths = [_light_file(shape, lights) for shape in shapes]
+            if not any(paths):
                 continue
             light = sapien.render.RenderBodyComponent()
             light.name, light.visibility, light.shading_mode = body.name, body.visibility, body.shading_mode
-            for shape in body.render_shapes:
-                path = _light_file(shape, lights)
+            for shape, path in zip(shapes, paths):
                 if path is None:
                     light.attach(shape.clone())
                     continue
