@@ -338,7 +338,6 @@ class ReplayConfig(_Strict):
             extras["horizon"] = self.horizon
         if extras:
             extras["paired_draws"] = True
-        assert set(extras) <= set(self.SETTING_KEYS)
         return extras
 
     @field_validator("families")

@@ -19,8 +19,8 @@ from pgsim.arithmetic import kernel_problem, numeric_environment
 from pgsim.schema.cells import cell_id_of, previous_budgets, run_id_of, segment_identity
 from pgsim.schema.custom_term import TermError
 from pgsim.schema.registry import task_info
-from pgsim.workers.envs.light_meshes import MeshError
 from pgsim.store.files import ArtifactError, Store
+from pgsim.workers.envs.light_meshes import MeshError
 
 
 class CellError(RuntimeError):
