@@ -176,7 +176,7 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     train_cells: list[Cell] = []
     replay_cells: list[Cell] = []
     for task in spec.tasks:
-        env_dict = spec.env.resolve(task_info(task))
+        env_dict = spec.env.resolve(task_info(task), task)
         env = canonical_json(env_dict)
         task_json = json.dumps(task)
         for method, method_json in methods:
@@ -187,7 +187,7 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     visual_train: list[Cell] = []
     visual_replay: list[Cell] = []
     for task in spec.tasks:
-        env_dict = spec.env.resolve(task_info(task))
+        env_dict = spec.env.resolve(task_info(task), task)
         env = canonical_json(env_dict)
         task_json = json.dumps(task)
         for method in visual_methods:

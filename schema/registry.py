@@ -128,6 +128,19 @@ MANISKILL_ENV_DEFAULTS: dict[str, Any] = {
     "sim_backend": "cpu",
 }
 
+# The lean stepper (workers/envs/lean.py): ManiSkill's scenes and resets, pgsim's per-step path, proven the same
+# simulator step for step (tests/test_lean_stepper.py) for these tasks under these controllers, at this mani-skill.
+# `env.stepper` defaults to it where it covers the task and controller, and to ManiSkill's own env.step() elsewhere.
+LEAN_TASKS = ("PushCube-v1", "PullCube-v1", "PokeCube-v1")
+LEAN_CONTROL_MODES = ("pd_joint_delta_pos",)
+LEAN_MANISKILL_VERSION = "3.0.1"
+STEPPERS = ("lean", "maniskill")
+
+
+def lean_covers(task: str, control_mode: str | None) -> bool:
+    return task in LEAN_TASKS and control_mode in LEAN_CONTROL_MODES
+
+
 # Tasks the workers can build, with the replay families each supports.
 TASKS: dict[str, dict[str, Any]] = {
     "PointMass1D-v0": {
@@ -158,6 +171,16 @@ def task_info(task: str) -> dict[str, Any] | None:
     if task.startswith(MANISKILL_PREFIX) and len(task) > len(MANISKILL_PREFIX):
         return MANISKILL_OTHER_TASK
     return None
+
+
+# The actor's block width in a replay (workers/train.py NumpyPolicy.mean): min(episodes, this), so a replayed row's
+# float32 actions depend on its identity alone, not on how many slots step beside it. These are the widths every
+# replay ran at before the two were separated (ManiSkill: min(episodes, 4) slots; the toy and gym: up to 64).
+REPLAY_POLICY_WIDTH = {"maniskill": 4, "toy": 64, "gym": 64}
+
+
+def replay_policy_width(task: str, episodes: int) -> int:
+    return min(episodes, REPLAY_POLICY_WIDTH[task_info(task)["kind"]])
 
 
 STABLE_WINDOW = 5  # `stable_success`: the goal held over the final five steps (paper Sec. III)

@@ -22,9 +22,12 @@ from pgsim.schema.registry import (
     DEFAULT_DR,
     DEFAULT_VARIANTS,
     FAMILIES,
+    LEAN_CONTROL_MODES,
+    LEAN_TASKS,
     METHODS,
     TASKS,
     VISUAL_METHODS,
+    lean_covers,
     task_info,
 )
 from pgsim.schema.audit_spec import AuditConfig
@@ -432,6 +435,10 @@ class EnvConfig(_Strict):
     sim_backend: Literal["cpu"] | None = None
     """ManiSkill simulation: cpu, the only backend this worker drives (one CPU simulator per PPO slot, stepped in a
     loop); ManiSkill's GPU simulation batches envs inside one scene, which needs a different worker."""
+    stepper: Literal["lean", "maniskill"] | None = None
+    """What runs a ManiSkill control step: lean (pgsim's numpy path over the same SAPIEN scene, proven the same
+    simulator step for step; default where it covers the task and controller) or maniskill (its own env.step()).
+    Part of a cell's id when lean: an id without it was stepped by ManiSkill."""
 
     @field_validator("sim_backend", mode="before")
     @classmethod
@@ -442,10 +449,19 @@ class EnvConfig(_Strict):
                              "sim_backend cpu)")
         return value
 
-    def resolve(self, task_defaults: dict[str, Any]) -> dict[str, Any]:
-        """The env settings of one task: this config over the task's defaults, only keys the task knows."""
+    def resolve(self, task_defaults: dict[str, Any], task: str | None = None) -> dict[str, Any]:
+        """The env settings of one task: this config over the task's defaults, only keys the task knows; a ManiSkill
+        task's `stepper` is there only when it is lean (ids made before the lean stepper keep their meaning)."""
         keys = [k for k in ("max_episode_steps", "control_mode", "reward_mode", "sim_backend") if k in task_defaults]
-        return {key: getattr(self, key) if getattr(self, key) is not None else task_defaults[key] for key in keys}
+        resolved = {key: getattr(self, key) if getattr(self, key) is not None else task_defaults[key] for key in keys}
+        if task is not None and task_defaults.get("kind") == "maniskill" and self.stepper_for(task, resolved) == "lean":
+            resolved["stepper"] = "lean"
+        return resolved
+
+    def stepper_for(self, task: str, resolved: dict[str, Any]) -> str:
+        if self.stepper is not None:
+            return self.stepper
+        return "lean" if lean_covers(task, resolved.get("control_mode")) else "maniskill"
 
 
 class ResolvedEnv(_Strict):
@@ -456,6 +472,7 @@ class ResolvedEnv(_Strict):
     control_mode: str | None = None
     reward_mode: str | None = None
     sim_backend: Literal["cpu"] | None = None
+    stepper: Literal["lean", "maniskill"] = "maniskill"
 
 
 class KindResources(_Strict):
@@ -569,6 +586,15 @@ class StudySpec(_Strict):
     def _budgets(cls, value: list[int]) -> list[int]:
         return sorted(_non_empty_unique(value, "budget"))
 
+    def _check_stepper(self, task: str) -> None:
+        if self.env.stepper != "lean":
+            return
+        control = self.env.resolve(task_info(task)).get("control_mode")
+        if not lean_covers(task, control):
+            raise _FieldError("env.stepper", f"the lean stepper does not cover {task} under {control or 'its own step'}"
+                              f": it covers {', '.join(LEAN_TASKS)} under {', '.join(LEAN_CONTROL_MODES)}; set "
+                              "env.stepper: maniskill, or leave it out (lean where covered, ManiSkill elsewhere)")
+
     @model_validator(mode="after")
     def _cross_checks(self) -> StudySpec:
         self._check_custom_terms()  # first: every later check resolves the methods, which imports the terms
@@ -585,6 +611,7 @@ class StudySpec(_Strict):
         if repeated:
             raise _FieldError("methods", f"method names repeat: {', '.join(repeated)}; give each entry a distinct 'name'")
         for task in self.tasks:
+            self._check_stepper(task)
             if self.replay.trajectories and task_info(task)["kind"] == "gym":
                 raise _FieldError("replay.trajectories", f"trajectories are traced for the toy and ManiSkill tasks "
                                   f"only (their position is known); {task!r} is a gym task: set it to 0")

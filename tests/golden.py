@@ -31,21 +31,27 @@ GOLDEN_FILE = Path(__file__).with_name("golden_digests.json")
 
 TOY_PPO = {"num_envs": 4, "num_steps": 16, "num_minibatches": 2, "update_epochs": 2, "checkpoint_every": 128}
 MANISKILL_PPO = {"num_envs": 2, "num_steps": 8, "num_minibatches": 2, "update_epochs": 2, "checkpoint_every": 32}
+MANISKILL_GOLDEN = {"ppo": MANISKILL_PPO, "budgets": [64],
+                    "replay": {"families": {"nominal": None,
+                                            "true_friction": {"variants": [{"name": "friction_0.8",
+                                                                            "static_friction": 0.8,
+                                                                            "dynamic_friction": 0.8}]}},
+                               "episodes": 1}}
+# Each ManiSkill task twice: stepped by ManiSkill's env.step() (the digests recorded before the lean stepper
+# existed, unchanged: ids without `stepper` keep their meaning) and by the lean stepper ("<task>+lean", new ids).
 GOLDEN_SPECS = {
     "PointMass1D-v0": {"ppo": TOY_PPO, "budgets": [256], "replay": {"families": ["nominal"], "episodes": 3}},
-    **{task: {"ppo": MANISKILL_PPO, "budgets": [64],
-              "replay": {"families": {"nominal": None,
-                                      "true_friction": {"variants": [{"name": "friction_0.8",
-                                                                      "static_friction": 0.8,
-                                                                      "dynamic_friction": 0.8}]}},
-                         "episodes": 1}}
-       for task in ("PushCube-v1", "PullCube-v1", "PokeCube-v1")},
+    **{task: {**MANISKILL_GOLDEN, "env": {"stepper": "maniskill"}} for task in ("PushCube-v1", "PullCube-v1",
+                                                                                 "PokeCube-v1")},
+    **{f"{task}+lean": {**MANISKILL_GOLDEN, "env": {"stepper": "lean"}} for task in ("PushCube-v1", "PullCube-v1",
+                                                                                      "PokeCube-v1")},
 }
 
 
-def golden_spec(task: str):
+def golden_spec(name: str):
+    task = name.split("+")[0]
     return parse_spec({"study": f"golden-{task}", "tasks": [task], "methods": ["energy"], "seeds": [7],
-                       **GOLDEN_SPECS[task]})
+                       **GOLDEN_SPECS[name]})
 
 
 def _rows_digest(files: list[Path], table: str) -> str:
@@ -58,7 +64,7 @@ def _rows_digest(files: list[Path], table: str) -> str:
 
 
 def task_digests(task: str) -> dict[str, str]:
-    """Run the golden cells of one task into a fresh store; digests of what they committed."""
+    """Run the golden cells of one entry of GOLDEN_SPECS into a fresh store; digests of what they committed."""
     from pgsim.workers.run import run_cell
 
     cells, manifests = expand_cells(golden_spec(task)), {}

@@ -19,7 +19,7 @@ from typing import Any, Callable
 import numpy as np
 
 from pgsim.schema.cells import draw_id, run_id_of
-from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS, STABLE_WINDOW
+from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS, STABLE_WINDOW, replay_policy_width
 from pgsim.schema.spec import ResolvedMethod
 from pgsim.workers.costs import action_cost
 from pgsim.workers.envs import make_env
@@ -33,7 +33,7 @@ POLICY_NOISE_STREAM = 0x706F6C  # keeps an episode's action noise apart from any
 
 def rollout_episodes(agent: Agent, env, seeds: np.ndarray, render_steps: tuple[int, ...] = (),
                      trace: bool = False, policy_mode: str = "mean",
-                     stop_at_success: bool = False) -> dict[str, np.ndarray]:
+                     stop_at_success: bool = False, policy_width: int | None = None) -> dict[str, np.ndarray]:
     """Run len(seeds) episodes, env.num_envs side by side, each for the full horizon.
 
     Returns arrays of shape (episodes, steps, ...), and "frames" (episodes, len(render_steps), H, W, 3) when
@@ -42,7 +42,8 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray, render_steps: tuple[i
     on its own seed. `policy_mode` "sample" draws each action from N(mean, std), episode by episode from a
     generator seeded by (episode seed, POLICY_NOISE_STREAM). `stop_at_success`: a batch whose episodes have all
     succeeded stops stepping when nothing is rendered (what an episode does after its first success is not
-    used then; see `episode_lengths`; its arrays are padded back to the horizon).
+    used then; see `episode_lengths`; its arrays are padded back to the horizon). `policy_width`: the actor runs
+    in blocks of that many rows (NumpyPolicy.mean), so an episode's actions do not depend on env.num_envs.
     """
     slots = env.num_envs
     policy = agent.numpy_policy()  # the weights are frozen: one snapshot serves every batch
@@ -52,7 +53,7 @@ def rollout_episodes(agent: Agent, env, seeds: np.ndarray, render_steps: tuple[i
         padding = slots - len(chunk)
         chunk += [int(chunk[-1]) + 1 + i for i in range(padding)]
         batch = _rollout_batch(policy, env, np.array(chunk), render_steps, trace, policy_mode,
-                               stop_at_success and not render_steps)
+                               stop_at_success and not render_steps, policy_width)
         batches.append({key: value[:slots - padding] for key, value in batch.items()})
     # Batches that stopped early are padded back to the horizon, so an episode's sums run over arrays of one
     # length whatever its batchmates did (numpy's pairwise sums round by length).
@@ -73,7 +74,7 @@ def _pad_steps(batch: dict[str, np.ndarray], horizon: int) -> dict[str, np.ndarr
 
 def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, render_steps: tuple[int, ...],
                    trace: bool = False, policy_mode: str = "mean",
-                   stop_when_all_succeeded: bool = False) -> dict[str, np.ndarray]:
+                   stop_when_all_succeeded: bool = False, policy_width: int | None = None) -> dict[str, np.ndarray]:
     observation = env.reset(seeds)
     noise = None if policy_mode == "mean" else [np.random.default_rng([int(seed), POLICY_NOISE_STREAM])
                                                  for seed in seeds]
@@ -85,7 +86,7 @@ def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, render_steps: tu
     if rendered:
         record["frames"] = [env.render_frames()] if 0 in rendered else []
     for step in range(horizon):
-        mean = policy.mean(observation)
+        mean = policy.mean(observation, policy_width)
         if noise is not None:  # the float32 arithmetic of NumpyPolicy.sample, one generator per episode
             draws = np.stack([rng.standard_normal(mean.shape[1], dtype=np.float32) for rng in noise])
             mean = mean + policy.std * draws
@@ -175,7 +176,8 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     the first `trajectories` episodes of each variant are appended to `trajectory_rows`. An audited replay
     (identity["audit"]) also renders the reset frame and every `every`-th step of every episode, appends each
     encoder's `embeddings` rows to `embedding_rows`, and saves the PNG frames of the first `saved_episodes`
-    episodes of each nominal variant. Raises EncoderError (one line) before any episode runs when an encoder
+    episodes of each nominal variant. `max_slots` (how many episodes step side by side) is a speed choice only:
+    the actor runs in blocks of `replay_policy_width`, which the identity fixes. Raises EncoderError (one line) before any episode runs when an encoder
     cannot be loaded here."""
     from pgsim.workers.audit.encoders import audit_encoders
 
@@ -188,6 +190,7 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     method = ResolvedMethod.model_validate(train["method"])
     run_id = run_id_of(train)
     count = identity["episodes"]
+    width = replay_policy_width(train["task"], count)
     draws = draw_id(cell["cell_id"], identity)  # whose episodes: its own, or the default-settings replay's
     rows: list[dict[str, Any]] = []
     scene, base = None, None
@@ -210,7 +213,7 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
                             bias=variant.get("bias", 0.0))
         plan = RenderPlan.of(frames, audit, base.max_episode_steps)
         trajectory = rollout_episodes(agent, env, seeds, plan.steps, trace=bool(traced), policy_mode=policy_mode,
-                                      stop_at_success=stop_at_success)
+                                      stop_at_success=stop_at_success, policy_width=width)
         metrics = episode_metrics(trajectory, method.cost, base.plausible_speed, stop_at_success)
         where = (cell["cell_id"], identity, train, variant["name"])
         if plan.steps and frame_rows is not None:

@@ -21,11 +21,9 @@ from pgsim.schema.custom_term import TermError
 from pgsim.schema.registry import task_info
 from pgsim.store.files import ArtifactError, Store
 from pgsim.workers.envs.light_meshes import MeshError
+from pgsim.workers.errors import CellError
 
-
-class CellError(RuntimeError):
-    """A cell failure whose message is the whole story, on one line (which cell, what is wrong, what to do):
-    executors record the message alone, not a traceback through pgsim's code."""
+__all__ = ["CellError", "describe_failure", "run_cell", "worker_name"]
 
 
 def describe_failure(exc: BaseException) -> str:
@@ -191,8 +189,8 @@ def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> d
                         f"train cell {train_cell_id}")
     train_manifest = inputs.get(train_cell_id) or store.read_manifest(train_cell_id)
     if train_manifest is None:
-        raise RuntimeError(f"replay cell {payload['cell_id']}: train cell {train_cell_id} has no "
-                           f"committed manifest in {store.paths.root}")
+        raise CellError(f"replay cell {payload['cell_id']}: train cell {train_cell_id} has no committed manifest "
+                        f"in {store.paths.root}: run its study (pgsim run / resume) so the train cell commits first")
     digest = train_manifest["checkpoints"][str(identity["budget"])]
     agent = _frozen_policy(store, digest, payload["cell_id"], train_cell_id)
     # The toy steps episodes as numpy arrays, so wide batches are free; a ManiSkill slot is a whole simulator that

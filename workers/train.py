@@ -26,7 +26,7 @@ from torch import nn
 from pgsim.schema.spec import PPOConfig, ResolvedMethod
 from pgsim.workers.costs import step_cost
 from pgsim.workers.envs.action_channel import ActionChannel
-from pgsim.workers.envs.base import episode_seed
+from pgsim.workers.envs.base import BatchEnv, RewardTerm, episode_seed
 
 
 def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
@@ -91,8 +91,20 @@ class NumpyPolicy:
         weight, bias = net[-1]
         return x @ weight + bias
 
-    def mean(self, obs: np.ndarray) -> np.ndarray:
-        return self._forward(self.actor, np.asarray(obs, dtype=np.float32))
+    def mean(self, obs: np.ndarray, width: int | None = None) -> np.ndarray:
+        """The actor's mean action; `width`: evaluate in blocks of exactly that many rows (the last zero-padded).
+
+        OpenBLAS's sgemm rounds a row differently at batch widths 1, 2-3 and 4+ (a last-bit action difference that
+        contact-rich episodes grow to ~1e-3 of return), but within one width a row's result depends on that row
+        alone. A replay passes a width fixed by its identity, so its rows do not depend on how many slots step
+        beside them."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if width is None or len(obs) == width:
+            return self._forward(self.actor, obs)
+        missing = -len(obs) % width
+        padded = np.concatenate([obs, np.zeros((missing, obs.shape[1]), dtype=np.float32)]) if missing else obs
+        blocks = [self._forward(self.actor, padded[start:start + width]) for start in range(0, len(padded), width)]
+        return np.concatenate(blocks)[:len(obs)]
 
     def value(self, obs: np.ndarray) -> np.ndarray:
         return self._forward(self.critic, np.asarray(obs, dtype=np.float32))[:, 0]
@@ -190,9 +202,9 @@ class SegmentOutput:
     resume: bytes  # ResumeState.to_bytes(), for the next segment
 
 
-def train_segment(env, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_step: int,
+def train_segment(env: BatchEnv, ppo: PPOConfig, method: ResolvedMethod, seed: int, start_step: int,
                   resume: ResumeState | None, on_iteration: Callable[[dict[str, Any]], None],
-                  reward_term=None) -> SegmentOutput:
+                  reward_term: RewardTerm | None = None) -> SegmentOutput:
     """Train one segment of a run: from `start_step` (where `resume` left it; None at step 0) for
     `ppo.checkpoint_every` env steps. `env` must be fresh, built with base seed
     `env_base_seed(seed, start_step, ppo)`. A visual method needs `reward_term` (workers/visual_reward.py

@@ -94,7 +94,7 @@ def load_visual_inputs(method, payload: dict[str, Any], store, inputs: dict[str,
     from pgsim.store.files import ArtifactError
     from pgsim.workers.audit.encoders import EncoderError, audit_encoders
     from pgsim.workers.audit.manifold import Manifold
-    from pgsim.workers.run import CellError
+    from pgsim.workers.errors import CellError
 
     visual, cell_id = method.visual, payload["cell_id"]
     audit_id = visual.manifold_cell_id

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 from pgsim.schema.tables import STORED_TABLES
 from pgsim.store.files import Store
 from pgsim.workers.audit.manifold import Manifold, ManifoldError, episode_costs
-from pgsim.workers.run import CellError
+from pgsim.workers.errors import CellError
 
 _EPISODE_COLUMNS = ["cell_id", "train_cell_id", "method", "seed", "budget", "variant", "episode",
                     "success_once", "stable_success"]

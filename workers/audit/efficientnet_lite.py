@@ -126,13 +126,3 @@ def folded_for_inference(model: EfficientNetLite0) -> EfficientNetLite0:
             conv.bias = nn.Parameter(norm.bias - norm.running_mean * scale)
             setattr(owner, norm_name, nn.Identity())
     return folded.to(memory_format=torch.channels_last)
-
-
-def load_pretrained() -> EfficientNetLite0:
-    """Lite0 with the shipped ImageNet weights (every key must match: strict=True), in eval mode."""
-    from pgsim.workers.audit.encoders import shipped_weights_path
-
-    model = EfficientNetLite0()
-    state = torch.load(shipped_weights_path(), map_location="cpu", weights_only=True)
-    model.load_state_dict(state, strict=True)
-    return model.eval()

@@ -25,6 +25,8 @@ def make_env(task: str, env_settings: ResolvedEnv | dict[str, Any], *, num_envs:
     if kind == "maniskill":
         from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
+        if settings.stepper == "lean":  # the same scenes and resets, pgsim's per-step path (workers/envs/lean.py)
+            from pgsim.workers.envs.lean import LeanManiSkillBatchEnv as ManiSkillBatchEnv
         return ManiSkillBatchEnv(task.removeprefix(MANISKILL_PREFIX), num_envs, settings, base_seed=base_seed,
                                  autoreset=autoreset, physics=physics, render_size=render_size,
                                  render_meshes=render_meshes)

@@ -45,6 +45,17 @@ class BatchEnv(Protocol):
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]: ...
 
 
+class RewardTerm(Protocol):
+    """A training reward term computed from the env itself (workers/visual_reward.py VisualReward): reset after
+    env.reset(), one cost per slot after every env.step(), and its log fields per PPO iteration."""
+
+    def reset(self) -> None: ...
+
+    def step(self, done: np.ndarray) -> np.ndarray: ...
+
+    def log(self) -> dict[str, Any]: ...
+
+
 class SlotLoop:
     """For batch envs that hold one simulator per slot and step them in a loop (ManiSkill CPU, gymnasium):
     seeded resets, and same-step autoreset of a finished slot with the next seed of that slot.

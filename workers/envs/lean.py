@@ -1,0 +1,304 @@
+"""The lean stepper: ManiSkill's scenes, pgsim's per-step path (README, "ManiSkill3 tasks: the lean stepper").
+
+A ManiSkill CPU `env.step()` of PushCube spends ~80% of its time in torch bookkeeping for a batch of one (tensor
+conversions, `Pose` objects, the controller's indexing), not in PhysX. This env builds and resets every slot through
+ManiSkill exactly as `ManiSkillBatchEnv` does (same `gym.make`, same seeded reset, same scene, robot, materials
+and drives), and replaces only what one control step does:
+
+  1. the action: clipped to [-1, 1] and scaled to each sub-controller's range, in float32 with torch's operation
+     order (`gym_utils.clip_and_scale_action`: 0.5 (high + low) + (0.5 (high - low)) a);
+  2. the `pd_joint_delta_pos` drive targets: arm = its joints' qpos + the scaled delta; gripper = the scaled
+     position, its mimic joint = that target x multiplier + offset (ManiSkill's `PDJointPosMimicController`);
+  3. the substeps: `scene.px.step()` x sim_freq / control_freq (these tasks hook nothing around a substep);
+  4. the readout, for all slots at once in numpy over SAPIEN's float32 objects: the observation (qpos, qvel,
+     tcp pose, goal, object pose), the `normalized_dense` reward, success, termination (= success) and truncation
+     (elapsed >= max_episode_steps), with ManiSkill's float32 arithmetic and operation order.
+
+What is bit-identical and what is not (tests/test_lean_stepper.py checks each at every step):
+  * drive targets, the whole physics state, observations, success, termination and truncation: bit-identical.
+    The distances that success thresholds read are `torch.linalg.norm` over 2 and 3 components, which torch's CPU
+    kernel accumulates as a chain of fused multiply-adds; `_norm` computes exactly that (an FMA is exact in
+    float64 plus a tie correction).
+  * rewards: within 1 float32 ulp per tanh term (the bound the test checks is 1e-6): torch's float32 tanh is
+    SLEEF's vectorised `tanhf`, numpy's is its own SIMD one, and they round differently in ~25% of arguments by
+    one ulp (6e-8 at tanh ~ 1). Training on the lean stepper is therefore a different run from training on
+    ManiSkill's, which is why the stepper is part of every cell id (`env.stepper`).
+
+PokeCube-v1's readout (a grasp test over contact impulses, Euler angles through atan2, a quaternion product) is
+ManiSkill's own code, called on the env after the lean control and substeps: bit-identical by construction, and
+only the controller path is saved there. It mirrors mani-skill == LEAN_MANISKILL_VERSION's task and controller code,
+and refuses to run on any other version.
+"""
+
+from __future__ import annotations
+
+from importlib import metadata
+
+import numpy as np
+
+from pgsim.schema.registry import LEAN_CONTROL_MODES, LEAN_MANISKILL_VERSION, LEAN_TASKS
+from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
+
+F32 = np.float32
+
+
+class LeanStepperError(ValueError):
+    """The lean stepper cannot mirror this env (another ManiSkill version, task or controller): one line."""
+
+
+def check_version() -> None:
+    """Refuse any mani-skill other than the one whose task and controller code the lean stepper mirrors."""
+    found = metadata.version("mani-skill")
+    if found != LEAN_MANISKILL_VERSION:
+        raise LeanStepperError(f"the lean stepper mirrors mani-skill {LEAN_MANISKILL_VERSION}'s task and controller "
+                               f"code, but mani-skill {found} is installed: install mani-skill=="
+                               f"{LEAN_MANISKILL_VERSION}, or set env.stepper: maniskill")
+
+
+def _fma(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """float32 fused multiply-add, exactly: a*b is exact in float64 (24+24 bits), a*b + c rounds once in float64
+    (TwoSum keeps what it dropped), and the one case where rounding that to float32 is not the single rounding of
+    the exact value (a float64 result exactly halfway between two float32 values) is resolved by the residual."""
+    product = a.astype(np.float64) * b.astype(np.float64)
+    c64 = c.astype(np.float64)
+    total = product + c64
+    virtual = total - product
+    residual = (product - (total - virtual)) + (c64 - virtual)
+    rounded = total.astype(np.float32)
+    back = rounded.astype(np.float64)
+    # a tie in float32: total sits exactly between `rounded` and its neighbour on the side of total - back
+    neighbour = np.nextafter(rounded, np.where(total > back, np.inf, -np.inf).astype(np.float32))
+    tie = (back != total) & (np.abs(neighbour.astype(np.float64) - total) == np.abs(back - total)) & (residual != 0)
+    if tie.any():
+        toward = (residual > 0) == (neighbour.astype(np.float64) > back)
+        rounded = np.where(tie & toward, neighbour, rounded)
+    return rounded
+
+
+def _norm(vectors: np.ndarray) -> np.ndarray:
+    """torch.linalg.norm(x, axis=1) of float32 rows with 2 or 3 components, bit for bit: sqrt of
+    fma(x_k, x_k, ... fma(x_1, x_1, x_0 * x_0))."""
+    total = vectors[:, 0] * vectors[:, 0]
+    for k in range(1, vectors.shape[1]):
+        total = _fma(vectors[:, k], vectors[:, k], total)
+    return np.sqrt(total)
+
+
+def _one_minus_tanh(x: np.ndarray) -> np.ndarray:
+    return F32(1) - np.tanh(F32(5) * x)
+
+
+def _push_cube(reads: dict[str, np.ndarray], half: float, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """PushCubeEnv.evaluate and compute_normalized_dense_reward (mani-skill 3.0.1), float32 over slots."""
+    obj, goal, tcp = reads["obj_p"], reads["goal_p"], reads["tcp_p"]
+    success = (_norm(obj[:, :2] - goal[:, :2]) < F32(radius)) & (obj[:, 2] < F32(half + 5e-3))
+    to_push = (obj + np.array([-half - 0.005, 0, 0], dtype=F32)) - tcp
+    push_distance = _norm(to_push)
+    reward = _one_minus_tanh(push_distance)
+    reached = (push_distance < F32(0.01)).astype(F32)
+    place = _one_minus_tanh(_norm(obj[:, :2] - goal[:, :2]))
+    reward = reward + place * reached
+    z_reward = _one_minus_tanh(np.abs(obj[:, 2] - F32(half)))
+    reward = reward + place * z_reward * reached
+    reward[success] = 4
+    return reward / F32(4.0), success
+
+
+def _pull_cube(reads: dict[str, np.ndarray], half: float, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """PullCubeEnv.evaluate and compute_normalized_dense_reward (mani-skill 3.0.1), float32 over slots."""
+    obj, goal, tcp = reads["obj_p"], reads["goal_p"], reads["tcp_p"]
+    goal_distance = _norm(obj[:, :2] - goal[:, :2])
+    success = goal_distance < F32(radius)
+    to_pull = (obj + np.array([half + 2 * 0.005, 0, 0], dtype=F32)) - tcp
+    pull_distance = _norm(to_pull)
+    reward = _one_minus_tanh(pull_distance)
+    reached = (pull_distance < F32(0.01)).astype(F32)
+    reward = reward + _one_minus_tanh(goal_distance) * reached
+    reward[success] = 3
+    return reward / F32(3.0), success
+
+
+# task -> its numpy readout (None: ManiSkill's own get_info / get_obs / get_reward after the lean control)
+READOUTS = {"PushCube-v1": _push_cube, "PullCube-v1": _pull_cube, "PokeCube-v1": None}
+
+
+class _Drive:
+    """One slot's `pd_joint_delta_pos` controller as numpy: which action columns drive which joints, how."""
+
+    def __init__(self, env):
+        from mani_skill.agents.controllers.pd_joint_pos import PDJointPosController, PDJointPosMimicController
+
+        controller = env.agent.controller
+        self.parts = []
+        for uid, part in controller.controllers.items():
+            start, end = controller.action_mapping[uid]
+            config = part.config
+            if config.interpolate or config.use_target or not config.normalize_action:
+                raise LeanStepperError(f"controller {uid} of {env.spec.id} interpolates, keeps a target or takes "
+                                       "raw actions: the lean stepper mirrors pd_joint_delta_pos only")
+            low = part.action_space_low.numpy().astype(F32)
+            high = part.action_space_high.numpy().astype(F32)
+            joints = [joint._objs[0] for joint in part.joints]
+            indices = part.active_joint_indices.numpy().astype(np.int64)
+            if type(part) is PDJointPosMimicController and not config.use_delta:
+                mimic = (part.mimic_joint_indices.numpy().reshape(-1), part.mimic_control_joint_indices.numpy()
+                         .reshape(-1), part._multiplier.numpy().astype(F32), part._offset.numpy().astype(F32),
+                         part.control_joint_indices.numpy().reshape(-1))
+                self.parts.append(("mimic", start, end, F32(0.5) * (high + low), F32(0.5) * (high - low), joints,
+                                   indices, mimic))
+            elif type(part) is PDJointPosController and config.use_delta:
+                self.parts.append(("delta", start, end, F32(0.5) * (high + low), F32(0.5) * (high - low), joints,
+                                   indices, None))
+            else:
+                raise LeanStepperError(f"controller {uid} ({type(part).__name__}) of {env.spec.id} is not one the "
+                                       "lean stepper mirrors (pd_joint_delta_pos: a delta arm and a mimic gripper)")
+        self.joints = [joint for part in self.parts for joint in part[5]]
+
+    def targets(self, action: np.ndarray, qpos: np.ndarray) -> np.ndarray:
+        """The drive target of every driven joint (float32), in `self.joints` order."""
+        clipped = np.clip(action, F32(-1), F32(1))
+        out = []
+        for kind, start, end, center, half_range, _, indices, mimic in self.parts:
+            scaled = center + half_range * clipped[start:end]
+            if kind == "delta":
+                out.append(qpos[indices] + scaled)
+            else:
+                mimic_index, mimic_control, multiplier, offset, control = mimic
+                target = np.zeros(len(indices), dtype=F32)
+                target[control] = scaled
+                target[mimic_index] = target[mimic_control] * multiplier + offset
+                out.append(target)
+        return np.concatenate(out)
+
+
+class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
+    """`ManiSkillBatchEnv` with the lean per-step path; built, reset and rendered as ManiSkill does."""
+
+    def __init__(self, task: str, num_envs: int, settings, **kwargs):
+        check_version()
+        control_mode = settings.control_mode if hasattr(settings, "control_mode") else settings.get("control_mode")
+        if task not in LEAN_TASKS or control_mode not in LEAN_CONTROL_MODES:
+            raise LeanStepperError(f"the lean stepper covers {', '.join(LEAN_TASKS)} under "
+                                   f"{', '.join(LEAN_CONTROL_MODES)}, not {task} under {control_mode}: set "
+                                   "env.stepper: maniskill")
+        super().__init__(task, num_envs, settings, **kwargs)
+        self.readout = READOUTS[task]
+        self._drives: list[_Drive | None] = [None] * num_envs
+        self._elapsed = np.zeros(num_envs, dtype=np.int64)
+        first = self.envs[0].unwrapped
+        self.sim_steps = int(first._sim_steps_per_control)
+        from mani_skill.envs.sapien_env import BaseEnv
+
+        hooks = ("_before_control_step", "_after_control_step", "_before_simulation_step", "_after_simulation_step")
+        for hook in hooks:
+            if getattr(type(first), hook) is not getattr(BaseEnv, hook):
+                raise LeanStepperError(f"{task} overrides BaseEnv.{hook}, which the lean stepper does not call: "
+                                       "set env.stepper: maniskill")
+
+    def _reset_slot(self, index: int, seed: int) -> np.ndarray:
+        observation = super()._reset_slot(index, seed)
+        self._elapsed[index] = 0
+        if self._drives[index] is None:  # the controller's joints belong to the scene, which resets keep
+            self._drives[index] = _Drive(self.envs[index].unwrapped)
+        return observation
+
+    def _substeps(self, index: int, action: np.ndarray) -> np.ndarray:
+        """Set one slot's drive targets from its action and run the control step's substeps; its targets."""
+        articulation = self._sapien_handles(index)[0]
+        drive = self._drives[index]
+        targets = drive.targets(action, articulation.qpos)
+        for joint, target in zip(drive.joints, targets.tolist()):
+            joint.set_drive_target(target)
+        px = self.envs[index].unwrapped.scene.px
+        for _ in range(self.sim_steps):
+            px.step()
+        self._elapsed[index] += 1
+        return targets
+
+    def _maniskill_readout(self, index: int):
+        """ManiSkill's own info, observation and reward of a slot after the lean control step (PokeCube)."""
+        env = self.envs[index].unwrapped
+        env._elapsed_steps += 1
+        info = env.get_info()
+        observation = env.get_obs(info, unflattened=True)
+        reward = env.get_reward(obs=observation, action=None, info=info)
+        observation = env._flatten_raw_obs(observation)
+        return observation.numpy().reshape(-1), float(reward.item()), bool(info["success"].item())
+
+    def _reads(self) -> dict[str, np.ndarray]:
+        """Every slot's SAPIEN state the observation and reward read, as (num_envs, k) float32 arrays."""
+        keys = ("qpos", "qvel", "tcp_p", "tcp_q", "goal_p", "obj_p", "obj_q")
+        reads: dict[str, list] = {key: [] for key in keys}
+        for index in range(self.num_envs):
+            articulation, _, entity, _, goal = self._sapien_handles(index)
+            tcp = self._tcp(index).entity_pose
+            pose = entity.pose
+            for key, value in zip(keys, (articulation.qpos, articulation.qvel, tcp.p, tcp.q, goal.pose.p, pose.p,
+                                         pose.q)):
+                reads[key].append(value)
+        return {key: np.stack(values).astype(F32, copy=False) for key, values in reads.items()}
+
+    def _tcp(self, index: int):
+        env = self.envs[index].unwrapped
+        return env.agent.tcp._objs[0]
+
+    def step(self, actions: np.ndarray):
+        count = self.num_envs
+        actions = np.asarray(actions).astype(F32)
+        targets = np.stack([self._substeps(index, actions[index]) for index in range(count)])
+        if self.readout is None:
+            outputs = [self._maniskill_readout(index) for index in range(count)]
+            observations = np.stack([o for o, _, _ in outputs]).astype(np.float64)
+            rewards = np.array([r for _, r, _ in outputs])
+            success = np.array([s for _, _, s in outputs])
+        else:
+            reads = self._reads()
+            observations = np.concatenate([reads[key] for key in ("qpos", "qvel", "tcp_p", "tcp_q", "goal_p",
+                                                                   "obj_p", "obj_q")], axis=1).astype(np.float64)
+            first = self.envs[0].unwrapped
+            reward32, success = self.readout(reads, float(first.cube_half_size), float(first.goal_radius))
+            rewards = reward32.astype(np.float64)
+        terminated = success.copy()
+        truncated = self._elapsed >= self.max_episode_steps
+        info = {"success": success}
+        if self.record_effort:
+            self._effort(info, targets)
+        else:
+            info["speed"] = np.zeros(count)  # as ManiSkillBatchEnv: speeds are read only where effort is
+        finals: dict[int, np.ndarray] = {}
+        if self.autoreset:
+            for index in np.flatnonzero(terminated | truncated):
+                finals[int(index)] = observations[index].copy()
+                observations[index] = self._next_episode(int(index))
+        if finals:
+            info["final_obs"] = self._final_observations(observations, finals)
+        return observations, rewards, terminated, truncated, info
+
+    def _effort(self, info: dict, targets: np.ndarray) -> None:
+        """The effort diagnostics ManiSkillBatchEnv records, from the targets just set (the same float32 values a
+        drive reads back) and the state after the substeps."""
+        torque, joint_velocity, speed, distance = [], [], np.zeros(self.num_envs), np.full(self.num_envs, np.nan)
+        for index in range(self.num_envs):
+            articulation, joints, entity, body, goal = self._sapien_handles(index)
+            if self._drive_gains[index] is None:
+                self._drive_gains[index] = tuple(np.array([float(getattr(joint, name)) for joint in joints])
+                                                 for name in ("stiffness", "damping", "force_limit"))
+            stiffness, damping, limit = self._drive_gains[index]
+            qvel = articulation.qvel.astype(np.float64)
+            order = self._target_order(index, joints)
+            error = targets[index][order].astype(np.float64) - articulation.qpos
+            torque.append(np.clip(stiffness * error - damping * qvel, -limit, limit))
+            joint_velocity.append(qvel)
+            speed[index] = np.nan if body is None else float(np.linalg.norm(body.linear_velocity))
+            if entity is not None and goal is not None:
+                distance[index] = float(np.linalg.norm(entity.pose.p[:2] - goal.pose.p[:2]))
+        info["speed"], info["torque"], info["joint_velocity"] = speed, np.stack(torque), np.stack(joint_velocity)
+        info["position"], info["velocity"] = distance, speed
+
+    def _target_order(self, index: int, joints) -> np.ndarray:
+        """Where each active joint's target sits in the drive's joint order (the identity for the Panda)."""
+        drive = self._drives[index]
+        if not hasattr(drive, "order"):
+            position = {joint.name: k for k, joint in enumerate(drive.joints)}
+            drive.order = np.array([position[joint.name] for joint in joints])
+        return drive.order
