@@ -209,11 +209,14 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         targets = drive.targets(action, articulation.qpos)
         for joint, target in zip(drive.joints, targets.tolist()):
             joint.set_drive_target(target)
-        px = self.envs[index].unwrapped.scene.px
-        for _ in range(self.sim_steps):
-            px.step()
+        self._simulate(self.envs[index].unwrapped.scene.px)
         self._elapsed[index] += 1
         return targets
+
+    def _simulate(self, px) -> None:
+        """One control step's substeps (ManiSkill's loop, whose agent and task hooks do nothing here)."""
+        for _ in range(self.sim_steps):
+            px.step()
 
     def _maniskill_readout(self, index: int):
         """ManiSkill's own info, observation and reward of a slot after the lean control step (PokeCube)."""
