@@ -39,6 +39,8 @@ class Cell:
     # Where this machine keeps inputs the identity names by digest (e.g. the CLIP weights file): not hashed, since
     # the same bytes at another path give the same results; the worker checks the digest.
     locations: dict[str, str] | None = field(default=None, compare=False)
+    # How this cell's work is run, where that cannot change its results (ManiSkill's `stepper`): not hashed.
+    runtime: dict[str, str] | None = field(default=None, compare=False)
 
     @property
     def steps(self) -> int:
@@ -55,7 +57,7 @@ class Cell:
     def payload(self) -> dict[str, Any]:
         """What a worker receives: plain JSON-able data."""
         return {"cell_id": self.cell_id, "kind": self.kind, "identity": self.identity, "parent": self.parent,
-                "deps": list(self.deps), "locations": self.locations or {}}
+                "deps": list(self.deps), "locations": self.locations or {}, "runtime": self.runtime or {}}
 
 
 def canonical_json(value: Any) -> str:
@@ -151,7 +153,8 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
             train_id = hash_canonical(_object_from_fragments({**run_fragments, "budget": budget_json}))
             identity = {"kind": "train", "task": task, "method": method, "seed": seed, "budget": budget,
                         "ppo": ppo_dict, "env": env_dict, "version": WORKER_SEMANTICS_VERSION}
-            train_cells.append(Cell(train_id, "train", identity, previous + extra_deps, locations=train_locations))
+            train_cells.append(Cell(train_id, "train", identity, previous + extra_deps, locations=train_locations,
+                                    runtime=runtimes[task]))
             previous = (train_id,)
             if budget not in replayed:
                 continue
@@ -167,16 +170,19 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
                     "kind": "replay", "train_cell_id": train_id, "budget": budget, "family": family,
                     "variants": variants, "episodes": spec.replay.episodes,
                     "version": WORKER_SEMANTICS_VERSION, **replay_extras, **audit_extra}, (train_id,),
-                    identity, locations if audit_extra else None))
+                    identity, locations if audit_extra else None, runtimes[task]))
 
     def run_fragments(env: str, method_json: str, seed: int, task_json: str) -> dict[str, str]:
         return {"env": env, "kind": train_kind, "method": method_json, "ppo": ppo, "seed": json.dumps(seed),
                 "task": task_json, "version": version}
 
+    # what steps each task's simulator: how its cells run, not what they compute (so not in any id)
+    runtimes = {task: None if spec.env.stepper_for(task) is None else {"stepper": spec.env.stepper_for(task)}
+                for task in spec.tasks}
     train_cells: list[Cell] = []
     replay_cells: list[Cell] = []
     for task in spec.tasks:
-        env_dict = spec.env.resolve(task_info(task), task)
+        env_dict = spec.env.resolve(task_info(task))
         env = canonical_json(env_dict)
         task_json = json.dumps(task)
         for method, method_json in methods:
@@ -187,7 +193,7 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     visual_train: list[Cell] = []
     visual_replay: list[Cell] = []
     for task in spec.tasks:
-        env_dict = spec.env.resolve(task_info(task), task)
+        env_dict = spec.env.resolve(task_info(task))
         env = canonical_json(env_dict)
         task_json = json.dumps(task)
         for method in visual_methods:

@@ -129,8 +129,9 @@ MANISKILL_ENV_DEFAULTS: dict[str, Any] = {
 }
 
 # The lean stepper (workers/envs/lean.py): ManiSkill's scenes and resets, pgsim's per-step path, proven the same
-# simulator step for step (tests/test_lean_stepper.py) for these tasks under these controllers, at this mani-skill.
-# `env.stepper` defaults to it where it covers the task and controller, and to ManiSkill's own env.step() elsewhere.
+# simulator bit for bit (tests/test_lean_stepper.py) for these tasks under these controllers, at this mani-skill.
+# `env.stepper` defaults to it where it covers the task and controller, and to ManiSkill's own env.step() elsewhere;
+# which one ran is not part of a cell id (it changes how fast a cell runs, not what it computes).
 LEAN_TASKS = ("PushCube-v1", "PullCube-v1", "PokeCube-v1")
 LEAN_CONTROL_MODES = ("pd_joint_delta_pos",)
 LEAN_MANISKILL_VERSION = "3.0.1"
@@ -139,6 +140,10 @@ STEPPERS = ("lean", "maniskill")
 
 def lean_covers(task: str, control_mode: str | None) -> bool:
     return task in LEAN_TASKS and control_mode in LEAN_CONTROL_MODES
+
+
+def default_stepper(task: str, control_mode: str | None) -> str:
+    return "lean" if lean_covers(task, control_mode) else "maniskill"
 
 
 # Tasks the workers can build, with the replay families each supports.

@@ -27,6 +27,7 @@ from pgsim.schema.registry import (
     METHODS,
     TASKS,
     VISUAL_METHODS,
+    default_stepper,
     lean_covers,
     task_info,
 )
@@ -436,9 +437,9 @@ class EnvConfig(_Strict):
     """ManiSkill simulation: cpu, the only backend this worker drives (one CPU simulator per PPO slot, stepped in a
     loop); ManiSkill's GPU simulation batches envs inside one scene, which needs a different worker."""
     stepper: Literal["lean", "maniskill"] | None = None
-    """What runs a ManiSkill control step: lean (pgsim's numpy path over the same SAPIEN scene, proven the same
-    simulator step for step; default where it covers the task and controller) or maniskill (its own env.step()).
-    Part of a cell's id when lean: an id without it was stepped by ManiSkill."""
+    """What runs a ManiSkill control step: lean (pgsim's numpy path over the same SAPIEN scene; default where it
+    covers the task and controller) or maniskill (its own env.step()). Not part of any cell id: the two are proven
+    bit-identical in everything a cell stores (tests/test_lean_stepper.py), so it changes speed, never results."""
 
     @field_validator("sim_backend", mode="before")
     @classmethod
@@ -449,19 +450,18 @@ class EnvConfig(_Strict):
                              "sim_backend cpu)")
         return value
 
-    def resolve(self, task_defaults: dict[str, Any], task: str | None = None) -> dict[str, Any]:
-        """The env settings of one task: this config over the task's defaults, only keys the task knows; a ManiSkill
-        task's `stepper` is there only when it is lean (ids made before the lean stepper keep their meaning)."""
+    def resolve(self, task_defaults: dict[str, Any]) -> dict[str, Any]:
+        """The env settings of one task: this config over the task's defaults, only keys the task knows."""
         keys = [k for k in ("max_episode_steps", "control_mode", "reward_mode", "sim_backend") if k in task_defaults]
-        resolved = {key: getattr(self, key) if getattr(self, key) is not None else task_defaults[key] for key in keys}
-        if task is not None and task_defaults.get("kind") == "maniskill" and self.stepper_for(task, resolved) == "lean":
-            resolved["stepper"] = "lean"
-        return resolved
+        return {key: getattr(self, key) if getattr(self, key) is not None else task_defaults[key] for key in keys}
 
-    def stepper_for(self, task: str, resolved: dict[str, Any]) -> str:
-        if self.stepper is not None:
-            return self.stepper
-        return "lean" if lean_covers(task, resolved.get("control_mode")) else "maniskill"
+    def stepper_for(self, task: str) -> str | None:
+        """What steps a ManiSkill task's control steps (None for the toy and gym tasks): this config's stepper, or
+        lean where it covers the task and controller and ManiSkill's env.step() elsewhere."""
+        info = task_info(task) or {}
+        if info.get("kind") != "maniskill":
+            return None
+        return self.stepper or default_stepper(task, self.resolve(info).get("control_mode"))
 
 
 class ResolvedEnv(_Strict):
@@ -472,7 +472,6 @@ class ResolvedEnv(_Strict):
     control_mode: str | None = None
     reward_mode: str | None = None
     sim_backend: Literal["cpu"] | None = None
-    stepper: Literal["lean", "maniskill"] = "maniskill"
 
 
 class KindResources(_Strict):

@@ -37,8 +37,8 @@ MANISKILL_GOLDEN = {"ppo": MANISKILL_PPO, "budgets": [64],
                                                                             "static_friction": 0.8,
                                                                             "dynamic_friction": 0.8}]}},
                                "episodes": 1}}
-# Each ManiSkill task twice: stepped by ManiSkill's env.step() (the digests recorded before the lean stepper
-# existed, unchanged: ids without `stepper` keep their meaning) and by the lean stepper ("<task>+lean", new ids).
+# Each ManiSkill task twice: stepped by ManiSkill's env.step() (the digests recorded before the lean stepper existed)
+# and by the lean stepper ("<task>+lean"): the same ids, and test_golden checks the same digests.
 GOLDEN_SPECS = {
     "PointMass1D-v0": {"ppo": TOY_PPO, "budgets": [256], "replay": {"families": ["nominal"], "episodes": 3}},
     **{task: {**MANISKILL_GOLDEN, "env": {"stepper": "maniskill"}} for task in ("PushCube-v1", "PullCube-v1",

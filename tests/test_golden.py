@@ -88,3 +88,10 @@ def test_a_cell_refuses_to_run_on_unpinned_kernels(tmp_path):
     assert (f"numpy's OpenBLAS runs {own_core} kernels: numpy was loaded before pgsim set OPENBLAS_CORETYPE"
             in out.stdout), out.stdout + out.stderr
     assert not (tmp_path / "store").exists()
+
+
+def test_the_lean_stepper_records_the_digests_of_maniskills_step():
+    """Same ids, same checkpoint, resume state and rows: the stepper is not part of what a cell computes."""
+    for name, digests in RECORDED["digests"].items():
+        if name.endswith("+lean"):
+            assert digests == RECORDED["digests"][name.removesuffix("+lean")], name

@@ -3,8 +3,7 @@
 Two batch envs of one task are built and reset alike; one is stepped by ManiSkill, the other by the lean path, with
 the same actions (uniform random ones and a policy's smooth ones, resets from seeds). At every step: the drive
 targets and the whole physics state (every link's pose and velocity, every actor's pose and velocity, qpos, qvel)
-are bit-identical, observations are bit-identical, rewards within 1e-6, success, termination, truncation and the
-effort diagnostics identical.
+are bit-identical, and so are observations, rewards, success, termination, truncation and the effort diagnostics.
 """
 
 from __future__ import annotations
@@ -22,7 +21,6 @@ pytest.importorskip("mani_skill")
 
 SETTINGS = ResolvedEnv(max_episode_steps=50, control_mode="pd_joint_delta_pos", reward_mode="normalized_dense",
                        sim_backend="cpu")
-REWARD_BOUND = 1e-6
 
 
 def physics_state(env) -> np.ndarray:
@@ -85,7 +83,7 @@ def compare(task: str, steps: int, physics: dict | None = None, wrap=None, autor
         reference, lean = wrap(reference), wrap(lean)
     seeds = np.array([3, 4])
     assert np.array_equal(reference.reset(seeds), lean.reset(seeds))
-    worst, resets, successes = 0.0, 0, 0
+    resets, successes = 0, 0
     for step, actions in enumerate(action_stream(steps, 2, reference.act_dim)):
         if step % 40 == 20:
             teleport_into_goal(reference, 1)
@@ -93,8 +91,7 @@ def compare(task: str, steps: int, physics: dict | None = None, wrap=None, autor
         want, got = reference.step(actions), lean.step(actions)
         where = f"{task} step {step}"
         assert np.array_equal(want[0], got[0]), f"{where}: observations differ"
-        worst = max(worst, float(np.abs(want[1] - got[1]).max()))
-        assert worst <= REWARD_BOUND, f"{where}: reward {got[1]} vs {want[1]}"
+        assert np.array_equal(want[1], got[1]), f"{where}: reward {got[1]} vs {want[1]}"
         assert np.array_equal(want[2], got[2]) and np.array_equal(want[3], got[3]), f"{where}: termination"
         for key in want[4]:
             assert np.array_equal(want[4][key], got[4][key], equal_nan=True), f"{where}: info[{key!r}] differs"
@@ -105,7 +102,7 @@ def compare(task: str, steps: int, physics: dict | None = None, wrap=None, autor
         if not autoreset and (want[2] | want[3]).any():
             seeds = seeds + 2
             assert np.array_equal(reference.reset(seeds), lean.reset(seeds))
-    return {"worst_reward": worst, "resets": resets, "successes": successes}
+    return {"resets": resets, "successes": successes}
 
 
 @pytest.mark.parametrize("task", ["PushCube-v1", "PullCube-v1", "PokeCube-v1"])
@@ -199,22 +196,24 @@ def test_validate_refuses_a_lean_stepper_it_does_not_cover(tmp_path, env, messag
     assert len(lines) == 1 and message in lines[0] and str(spec) in lines[0], lines
 
 
-def test_the_stepper_is_in_a_cell_id_only_when_lean():
+def test_the_stepper_is_a_runtime_choice_outside_the_cell_id():
+    """Bit-identical results, so the same ids; the cells carry the stepper to the worker as runtime."""
     from pgsim.schema.cells import expand_cells
     from pgsim.schema.spec import parse_spec
 
-    def ids(env: dict, task: str = "PushCube-v1") -> list[str]:
-        spec = parse_spec({"study": "s", "tasks": [task], "methods": ["vanilla"], "seeds": [0], "budgets": [32768],
-                           "env": env, "replay": {"families": ["nominal"]}})
-        return [cell.cell_id for cell in expand_cells(spec)], [cell.identity.get("env") for cell in expand_cells(spec)]
+    def cells(env: dict, task: str = "PushCube-v1"):
+        return expand_cells(parse_spec({"study": "s", "tasks": [task], "methods": ["vanilla"], "seeds": [0],
+                                        "budgets": [32768], "env": env, "replay": {"families": ["nominal"]}}))
 
-    default, explicit_lean, maniskill = ids({}), ids({"stepper": "lean"}), ids({"stepper": "maniskill"})
-    assert default == explicit_lean  # lean is the default where it covers the task and controller
-    assert maniskill[0] != default[0] and "stepper" not in maniskill[1][0] and default[1][0]["stepper"] == "lean"
-    ee = ids({"control_mode": "pd_ee_delta_pos"})  # not covered: ManiSkill's step, nothing in the id
-    assert "stepper" not in ee[1][0]
-    other = ids({}, "maniskill:PickCube-v1")
-    assert "stepper" not in other[1][0]
+    default, lean, maniskill = cells({}), cells({"stepper": "lean"}), cells({"stepper": "maniskill"})
+    assert [c.cell_id for c in default] == [c.cell_id for c in lean] == [c.cell_id for c in maniskill]
+    assert all(c.payload()["runtime"] == {"stepper": "lean"} for c in default + lean)
+    assert all(c.payload()["runtime"] == {"stepper": "maniskill"} for c in maniskill)
+    assert all("stepper" not in c.identity.get("env", {}) for c in default)
+    ee = cells({"control_mode": "pd_ee_delta_pos"})  # not covered: ManiSkill's step by default
+    assert all(c.payload()["runtime"] == {"stepper": "maniskill"} for c in ee)
+    assert all(c.payload()["runtime"] == {"stepper": "maniskill"} for c in cells({}, "maniskill:PickCube-v1"))
+    assert all(c.payload()["runtime"] == {} for c in cells({}, "PointMass1D-v0"))
 
 
 def test_a_replay_row_does_not_depend_on_its_slot_count():

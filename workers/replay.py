@@ -206,7 +206,8 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
             scene = variant_scene
             base = make_env(train["task"], train["env"], num_envs=min(count, max_slots), autoreset=False,
                             physics=physics, render_size=render_size,
-                            render_meshes=audit.get("meshes") if audit else None)
+                            render_meshes=audit.get("meshes") if audit else None,
+                            stepper=(cell.get("runtime") or {}).get("stepper"))
         elif physics:
             base.set_physics(physics)
         env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),

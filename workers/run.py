@@ -83,9 +83,10 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
         from pgsim.workers.visual_reward import load_visual_inputs
         visual = load_visual_inputs(method, payload, store, inputs)
     step = 0 if resume is None else resume.step
+    stepper = (payload.get("runtime") or {}).get("stepper")
     while step < start:  # a lost or corrupt resume state: recompute the segments since the last good one
         output = _train_once(segment_identity(identity, step + ppo.checkpoint_every), ppo, method, resume,
-                             lambda row: None, visual)
+                             lambda row: None, visual, stepper)
         resume = ResumeState.from_bytes(output.resume)
         step = resume.step
         notes.extend(_repair(store, identity, step, output))
@@ -101,7 +102,7 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
         log_rows.append({"cell_id": cell_id, "run_id": run_id, "task": identity["task"],
                          "method": method.name, "seed": identity["seed"], **row})
 
-    output = _train_once(identity, ppo, method, resume, on_iteration, visual)
+    output = _train_once(identity, ppo, method, resume, on_iteration, visual, stepper)
     part = store.write_part("train_log", log_rows, cell_id)
     checkpoint, resume_digest = store.put_artifact(output.checkpoint), store.put_artifact(output.resume)
     manifest = {"checkpoints": {str(identity["budget"]): checkpoint}, "resume": resume_digest, "run_id": run_id,
@@ -113,9 +114,10 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
     return manifest
 
 
-def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration, visual=None):
+def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration, visual=None, stepper: str | None = None):
     """Train the segment whose train identity is `segment` (ending at its budget), in a fresh env; `visual`:
-    (encoder, manifold) of a visual method, whose env renders frames for its reward term."""
+    (encoder, manifold) of a visual method, whose env renders frames for its reward term; `stepper`: the cell's
+    runtime choice of ManiSkill stepper (make_env)."""
     from pgsim.workers.envs import make_env
     from pgsim.workers.train import env_base_seed, train_segment
 
@@ -123,7 +125,7 @@ def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration, visu
     render = {} if visual is None else {"render_size": method.visual.size, "render_meshes": method.visual.meshes}
     try:
         env = make_env(segment["task"], segment["env"], num_envs=ppo.num_envs,
-                       base_seed=env_base_seed(segment["seed"], start, ppo), **render)
+                       base_seed=env_base_seed(segment["seed"], start, ppo), stepper=stepper, **render)
         term = None
         if visual is not None:
             from pgsim.workers.visual_reward import VisualReward

@@ -14,20 +14,20 @@ and drives), and replaces only what one control step does:
      tcp pose, goal, object pose), the `normalized_dense` reward, success, termination (= success) and truncation
      (elapsed >= max_episode_steps), with ManiSkill's float32 arithmetic and operation order.
 
-What is bit-identical and what is not (tests/test_lean_stepper.py checks each at every step):
-  * drive targets, the whole physics state, observations, success, termination and truncation: bit-identical.
-    The distances that success thresholds read are `torch.linalg.norm` over 2 and 3 components, which torch's CPU
-    kernel accumulates as a chain of fused multiply-adds; `_norm` computes exactly that (an FMA is exact in
-    float64 plus a tie correction).
-  * rewards: within 1 float32 ulp per tanh term (the bound the test checks is 1e-6): torch's float32 tanh is
-    SLEEF's vectorised `tanhf`, numpy's is its own SIMD one, and they round differently in ~25% of arguments by
-    one ulp (6e-8 at tanh ~ 1). Training on the lean stepper is therefore a different run from training on
-    ManiSkill's, which is why the stepper is part of every cell id (`env.stepper`).
+Bit-identical, at every step (tests/test_lean_stepper.py checks each): the drive targets, the whole physics state,
+observations, rewards, success, termination, truncation and the effort diagnostics. Two of ManiSkill's float32
+operations are not plain IEEE arithmetic, and are reproduced exactly:
+  * `torch.linalg.norm` over 2 and 3 components, which torch's CPU kernel accumulates as a chain of fused
+    multiply-adds (`_norm`; the FMA is exact in float64 plus a tie correction);
+  * `torch.tanh`, SLEEF's vectorised tanhf, which numpy's float32 tanh differs from by one ulp on ~25% of
+    arguments: the rewards' tanh terms of all slots go through one torch.tanh call (an element's result does not
+    depend on the batch around it).
+So a cell computes the same bytes whichever stepper runs it, and the stepper is not part of any cell id.
 
 PokeCube-v1's readout (a grasp test over contact impulses, Euler angles through atan2, a quaternion product) is
 ManiSkill's own code, called on the env after the lean control and substeps: bit-identical by construction, and
-only the controller path is saved there. It mirrors mani-skill == LEAN_MANISKILL_VERSION's task and controller code,
-and refuses to run on any other version.
+only the controller path is saved there. The lean stepper mirrors mani-skill == LEAN_MANISKILL_VERSION's task and
+controller code, and refuses to run on any other version.
 """
 
 from __future__ import annotations
@@ -84,8 +84,14 @@ def _norm(vectors: np.ndarray) -> np.ndarray:
     return np.sqrt(total)
 
 
-def _one_minus_tanh(x: np.ndarray) -> np.ndarray:
-    return F32(1) - np.tanh(F32(5) * x)
+def _one_minus_tanh(*distances: np.ndarray) -> list[np.ndarray]:
+    """1 - tanh(5 d) for each array of distances, in float32. The tanh is torch's own kernel (SLEEF's vectorised
+    tanhf, as ManiSkill's reward calls it), all arguments in one call: numpy's float32 tanh rounds differently in
+    ~25% of arguments, and torch's result for an element does not depend on the batch around it (tested)."""
+    import torch
+
+    arguments = F32(5) * np.stack(distances)
+    return list(F32(1) - torch.tanh(torch.from_numpy(arguments)).numpy())
 
 
 def _push_cube(reads: dict[str, np.ndarray], half: float, radius: float) -> tuple[np.ndarray, np.ndarray]:
@@ -94,11 +100,10 @@ def _push_cube(reads: dict[str, np.ndarray], half: float, radius: float) -> tupl
     success = (_norm(obj[:, :2] - goal[:, :2]) < F32(radius)) & (obj[:, 2] < F32(half + 5e-3))
     to_push = (obj + np.array([-half - 0.005, 0, 0], dtype=F32)) - tcp
     push_distance = _norm(to_push)
-    reward = _one_minus_tanh(push_distance)
+    reaching, place, z_reward = _one_minus_tanh(push_distance, _norm(obj[:, :2] - goal[:, :2]),
+                                                np.abs(obj[:, 2] - F32(half)))
     reached = (push_distance < F32(0.01)).astype(F32)
-    place = _one_minus_tanh(_norm(obj[:, :2] - goal[:, :2]))
-    reward = reward + place * reached
-    z_reward = _one_minus_tanh(np.abs(obj[:, 2] - F32(half)))
+    reward = reaching + place * reached
     reward = reward + place * z_reward * reached
     reward[success] = 4
     return reward / F32(4.0), success
@@ -111,9 +116,9 @@ def _pull_cube(reads: dict[str, np.ndarray], half: float, radius: float) -> tupl
     success = goal_distance < F32(radius)
     to_pull = (obj + np.array([half + 2 * 0.005, 0, 0], dtype=F32)) - tcp
     pull_distance = _norm(to_pull)
-    reward = _one_minus_tanh(pull_distance)
+    reaching, place = _one_minus_tanh(pull_distance, goal_distance)
     reached = (pull_distance < F32(0.01)).astype(F32)
-    reward = reward + _one_minus_tanh(goal_distance) * reached
+    reward = reaching + place * reached
     reward[success] = 3
     return reward / F32(3.0), success
 
