@@ -24,10 +24,10 @@ operations are not plain IEEE arithmetic, and are reproduced exactly:
     depend on the batch around it).
 So a cell computes the same bytes whichever stepper runs it, and the stepper is not part of any cell id.
 
-PokeCube-v1's readout (a grasp test over contact impulses, Euler angles through atan2, a quaternion product) is
-ManiSkill's own code, called on the env after the lean control and substeps: bit-identical by construction, and
-only the controller path is saved there. The lean stepper mirrors mani-skill == LEAN_MANISKILL_VERSION's task and
-controller code, and refuses to run on any other version.
+PokeCube-v1's readout (a grasp test over contact impulses, Euler angles through atan2, a quaternion product) runs
+ManiSkill's own torch functions once over all slots' state (`_poke_cube`), rather than once per slot with its
+Pose and tensor bookkeeping. The lean stepper mirrors mani-skill == LEAN_MANISKILL_VERSION's task and controller
+code, and refuses to run on any other version.
 """
 
 from __future__ import annotations
@@ -123,8 +123,81 @@ def _pull_cube(reads: dict[str, np.ndarray], half: float, radius: float) -> tupl
     return reward / F32(3.0), success
 
 
-# task -> its numpy readout (None: ManiSkill's own get_info / get_obs / get_reward after the lean control)
-READOUTS = {"PushCube-v1": _push_cube, "PullCube-v1": _pull_cube, "PokeCube-v1": None}
+def _poke_cube(reads: dict[str, np.ndarray], env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PokeCubeEnv's observation extras, evaluate and compute_normalized_dense_reward (mani-skill 3.0.1) for all
+    slots at once: ManiSkill's own torch functions (quaternion product, quaternion_to_matrix,
+    matrix_to_euler_angles, compute_angle_between) over (num_envs, k) tensors, whose rows come out as each slot's
+    (1, k) call does (every op here is elementwise or reduces within a row; the test checks it at every step).
+    Returns (observation extras float32, normalized reward float32, success)."""
+    import torch
+    from mani_skill.utils import common
+    from mani_skill.utils.geometry.rotation_conversions import (
+        matrix_to_euler_angles,
+        quaternion_multiply,
+        quaternion_to_matrix,
+    )
+
+    t = {key: torch.from_numpy(np.ascontiguousarray(value)) for key, value in reads.items()}
+    count = t["qpos"].shape[0]
+    offsets = env.peg_head_offsets
+    tcp_p, cube_p, peg_p, goal_p = t["tcp_p"], t["obj_p"], t["peg_p"], t["goal_p"]
+    peg_head_pos = peg_p + offsets.p
+    extras = torch.cat([tcp_p, t["tcp_q"], cube_p, t["obj_q"], peg_p, t["peg_q"], peg_p, peg_p - tcp_p,
+                        cube_p - peg_p, goal_p - cube_p, peg_head_pos - cube_p], dim=1)
+    # evaluate()
+    is_cube_placed = torch.linalg.norm(cube_p[..., :2] - goal_p[..., :2], axis=1) < env.goal_radius
+    peg_head_q = quaternion_multiply(t["peg_q"], offsets.q.repeat(count, 1) if count > 1 else offsets.q)
+    peg_euler = matrix_to_euler_angles(quaternion_to_matrix(peg_head_q), "XYZ")
+    cube_euler = matrix_to_euler_angles(quaternion_to_matrix(t["obj_q"]), "XYZ")
+    angle_diff = torch.abs(peg_euler[:, 2] - cube_euler[:, 2])
+    head_to_cube_dist = torch.linalg.norm(peg_head_pos[..., :2] - cube_p[..., :2], axis=1)
+    is_peg_cube_fit = torch.logical_and(angle_diff < 0.05, head_to_cube_dist <= env.cube_half_size + 0.005)
+    timestep = env.scene.px.timestep
+    l_forces = common.to_tensor(reads["impulse_left"]) / timestep  # (get_pairwise_contact_forces)
+    r_forces = common.to_tensor(reads["impulse_right"]) / timestep
+    ldirection = quaternion_to_matrix(t["finger1_q"])[..., :3, 1]
+    rdirection = -quaternion_to_matrix(t["finger2_q"])[..., :3, 1]
+    lflag = _pushes_within(torch.linalg.norm(l_forces, axis=1) >= 0.5, ldirection, l_forces)
+    rflag = _pushes_within(torch.linalg.norm(r_forces, axis=1) >= 0.5, rdirection, r_forces)
+    is_peg_grasped = torch.logical_and(lflag, rflag)
+    qvel = t["qvel"]
+    is_robot_static = torch.max(torch.abs(qvel[..., :-2]), 1)[0] <= 0.2
+    success = is_cube_placed & is_robot_static
+    # compute_dense_reward()
+    tcp_to_peg_dist = torch.linalg.norm(tcp_p - peg_p, axis=1)
+    reached = tcp_to_peg_dist < 0.01
+    reward = 2 * (1 - torch.tanh(5.0 * tcp_to_peg_dist))
+    align_reward = 1 - torch.tanh(5.0 * angle_diff)
+    close_reward = 1 - torch.tanh(5.0 * head_to_cube_dist)
+    is_peg_grasped = is_peg_grasped * reached
+    reward[is_peg_grasped] = (4 + close_reward + align_reward)[is_peg_grasped]
+    place_reward = 1 - torch.tanh(5 * torch.linalg.norm(goal_p - cube_p, axis=1))
+    is_peg_cube_fit = is_peg_cube_fit * is_peg_grasped
+    reward[is_peg_cube_fit] = (7 + place_reward)[is_peg_cube_fit]
+    static_reward = 1 - torch.tanh(5 * torch.linalg.norm(qvel[..., :-2], axis=1))
+    reward[is_cube_placed] += static_reward[is_cube_placed]
+    reward[success] = 10
+    return extras.numpy(), (reward / 10.0).numpy(), success.numpy()
+
+
+def _pushes_within(strong, direction, forces, max_angle: float = 85):
+    """Panda.is_grasping's flag per finger: force >= min_force and the angle between the finger's opening direction
+    and the force <= max_angle. The angle is computed only where the force is strong enough (elsewhere the flag is
+    False whatever it is), one row at a time as ManiSkill computes it (`einsum` over a batch is not guaranteed to
+    round a row as over one)."""
+    import torch
+    from mani_skill.utils import common
+
+    flag = torch.zeros_like(strong)
+    for row in torch.nonzero(strong).reshape(-1).tolist():
+        angle = common.compute_angle_between(direction[row:row + 1], forces[row:row + 1])
+        flag[row] = bool(torch.rad2deg(angle)[0] <= max_angle)
+    return flag
+
+
+# task -> (reads, cube half size, goal radius) -> (normalized reward, success); PokeCube's (_poke_cube) also
+# builds the observation's extras
+READOUTS = {"PushCube-v1": _push_cube, "PullCube-v1": _pull_cube}
 
 
 class _Drive:
@@ -187,7 +260,7 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
                                    f"{', '.join(LEAN_CONTROL_MODES)}, not {task} under {control_mode}: set "
                                    "env.stepper: maniskill")
         super().__init__(task, num_envs, settings, **kwargs)
-        self.readout = READOUTS[task]
+        self.readout = READOUTS.get(task)
         self._drives: list[_Drive | None] = [None] * num_envs
         self._elapsed = np.zeros(num_envs, dtype=np.int64)
         first = self.envs[0].unwrapped
@@ -223,28 +296,36 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         for _ in range(self.sim_steps):
             px.step()
 
-    def _maniskill_readout(self, index: int):
-        """ManiSkill's own info, observation and reward of a slot after the lean control step (PokeCube)."""
-        env = self.envs[index].unwrapped
-        env._elapsed_steps += 1
-        info = env.get_info()
-        observation = env.get_obs(info, unflattened=True)
-        reward = env.get_reward(obs=observation, action=None, info=info)
-        observation = env._flatten_raw_obs(observation)
-        return observation.numpy().reshape(-1), float(reward.item()), bool(info["success"].item())
-
     def _reads(self) -> dict[str, np.ndarray]:
-        """Every slot's SAPIEN state the observation and reward read, as (num_envs, k) float32 arrays."""
-        keys = ("qpos", "qvel", "tcp_p", "tcp_q", "goal_p", "obj_p", "obj_q")
-        reads: dict[str, list] = {key: [] for key in keys}
+        """Every slot's SAPIEN state the observation and reward read, as (num_envs, k) arrays (float32 as SAPIEN
+        gives them; PokeCube's contact impulses float64, as ManiSkill sums them)."""
+        reads: dict[str, list] = {}
         for index in range(self.num_envs):
             articulation, _, entity, _, goal = self._sapien_handles(index)
-            tcp = self._tcp(index).entity_pose
-            pose = entity.pose
-            for key, value in zip(keys, (articulation.qpos, articulation.qvel, tcp.p, tcp.q, goal.pose.p, pose.p,
-                                         pose.q)):
-                reads[key].append(value)
-        return {key: np.stack(values).astype(F32, copy=False) for key, values in reads.items()}
+            tcp, pose = self._tcp(index).entity_pose, entity.pose
+            values = {"qpos": articulation.qpos, "qvel": articulation.qvel, "tcp_p": tcp.p, "tcp_q": tcp.q,
+                      "goal_p": goal.pose.p, "obj_p": pose.p, "obj_q": pose.q}
+            if self.task == "PokeCube-v1":
+                values.update(self._poke_reads(index))
+            for key, value in values.items():
+                reads.setdefault(key, []).append(value)
+        return {key: np.stack(values) for key, values in reads.items()}
+
+    def _poke_reads(self, index: int) -> dict[str, np.ndarray]:
+        """PokeCube's extra state: the peg's pose, the fingers' poses, and each finger's total contact impulse on
+        the peg (ManiSkill's sapien_utils.get_pairwise_contact_impulse, over one get_contacts() for both)."""
+        from mani_skill.utils import sapien_utils
+
+        env = self.envs[index].unwrapped
+        peg = env.peg._objs[0].pose
+        finger1, finger2 = env.agent.finger1_link, env.agent.finger2_link
+        contacts = env.scene.px.get_contacts()
+        peg_entity = env.peg._bodies[0].entity
+        impulses = [sapien_utils.get_pairwise_contact_impulse(contacts, finger._bodies[0].entity, peg_entity)
+                    for finger in (finger1, finger2)]
+        return {"peg_p": peg.p, "peg_q": peg.q, "finger1_q": finger1._objs[0].entity_pose.q,
+                "finger2_q": finger2._objs[0].entity_pose.q, "impulse_left": impulses[0],
+                "impulse_right": impulses[1]}
 
     def _tcp(self, index: int):
         env = self.envs[index].unwrapped
@@ -254,18 +335,16 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         count = self.num_envs
         actions = np.asarray(actions).astype(F32)
         targets = np.stack([self._substeps(index, actions[index]) for index in range(count)])
-        if self.readout is None:
-            outputs = [self._maniskill_readout(index) for index in range(count)]
-            observations = np.stack([o for o, _, _ in outputs]).astype(np.float64)
-            rewards = np.array([r for _, r, _ in outputs])
-            success = np.array([s for _, _, s in outputs])
+        reads = self._reads()
+        first = self.envs[0].unwrapped
+        if self.task == "PokeCube-v1":
+            extras, reward32, success = _poke_cube(reads, first)
+            observations = np.concatenate([reads["qpos"], reads["qvel"], extras], axis=1).astype(np.float64)
         else:
-            reads = self._reads()
             observations = np.concatenate([reads[key] for key in ("qpos", "qvel", "tcp_p", "tcp_q", "goal_p",
                                                                    "obj_p", "obj_q")], axis=1).astype(np.float64)
-            first = self.envs[0].unwrapped
             reward32, success = self.readout(reads, float(first.cube_half_size), float(first.goal_radius))
-            rewards = reward32.astype(np.float64)
+        rewards = reward32.astype(np.float64)
         terminated = success.copy()
         truncated = self._elapsed >= self.max_episode_steps
         info = {"success": success}
