@@ -232,21 +232,30 @@ class _Drive:
                                        "lean stepper mirrors (pd_joint_delta_pos: a delta arm and a mimic gripper)")
         self.joints = [joint for part in self.parts for joint in part[5]]
 
-    def targets(self, action: np.ndarray, qpos: np.ndarray) -> np.ndarray:
-        """The drive target of every driven joint (float32), in `self.joints` order."""
-        clipped = np.clip(action, F32(-1), F32(1))
+    def targets(self, actions: np.ndarray, qpos: np.ndarray) -> np.ndarray:
+        """The drive target of every driven joint (float32), in `self.joints` order, for (slots, act_dim) actions
+        and (slots, dof) joint positions: elementwise, so a slot's row is what it would be alone."""
+        clipped = np.clip(actions, F32(-1), F32(1))
         out = []
         for kind, start, end, center, half_range, _, indices, mimic in self.parts:
-            scaled = center + half_range * clipped[start:end]
+            scaled = center + half_range * clipped[:, start:end]
             if kind == "delta":
-                out.append(qpos[indices] + scaled)
+                out.append(qpos[:, indices] + scaled)
             else:
                 mimic_index, mimic_control, multiplier, offset, control = mimic
-                target = np.zeros(len(indices), dtype=F32)
-                target[control] = scaled
-                target[mimic_index] = target[mimic_control] * multiplier + offset
+                target = np.zeros((len(actions), len(indices)), dtype=F32)
+                target[:, control] = scaled
+                target[:, mimic_index] = target[:, mimic_control] * multiplier + offset
                 out.append(target)
-        return np.concatenate(out)
+        return np.concatenate(out, axis=1)
+
+    def same_law(self, other: _Drive) -> bool:
+        """Whether another slot's controller maps actions to targets exactly as this one (same ranges, joints)."""
+        def law(drive):
+            return [(kind, start, end, center.tobytes(), half.tobytes(), indices.tobytes(),
+                     None if mimic is None else tuple(part.tobytes() for part in mimic))
+                    for kind, start, end, center, half, _, indices, mimic in drive.parts]
+        return law(self) == law(other)
 
 
 class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
@@ -277,18 +286,22 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         observation = super()._reset_slot(index, seed)
         self._elapsed[index] = 0
         if self._drives[index] is None:  # the controller's joints belong to the scene, which resets keep
-            self._drives[index] = _Drive(self.envs[index].unwrapped)
+            drive = _Drive(self.envs[index].unwrapped)
+            if self._drives[0] is not None and not self._drives[0].same_law(drive):
+                raise LeanStepperError(f"slot {index} of {self.task} has another controller law than slot 0")
+            self._drives[index] = drive
         return observation
 
-    def _substeps(self, index: int, action: np.ndarray) -> np.ndarray:
-        """Set one slot's drive targets from its action and run the control step's substeps; its targets."""
-        articulation = self._sapien_handles(index)[0]
-        drive = self._drives[index]
-        targets = drive.targets(action, articulation.qpos)
-        for joint, target in zip(drive.joints, targets.tolist()):
-            joint.set_drive_target(target)
-        self._simulate(self.envs[index].unwrapped.scene.px)
-        self._elapsed[index] += 1
+    def _control(self, actions: np.ndarray) -> np.ndarray:
+        """Every slot's drive targets from its action (one batched computation: slots are independent scenes),
+        set on its joints, then each slot's substeps; the targets, (num_envs, dof)."""
+        qpos = np.stack([self._sapien_handles(index)[0].qpos for index in range(self.num_envs)])
+        targets = self._drives[0].targets(actions, qpos)
+        for index in range(self.num_envs):
+            for joint, target in zip(self._drives[index].joints, targets[index].tolist()):
+                joint.set_drive_target(target)
+            self._simulate(self.envs[index].unwrapped.scene.px)
+        self._elapsed += 1
         return targets
 
     def _simulate(self, px) -> None:
@@ -334,7 +347,7 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
     def step(self, actions: np.ndarray):
         count = self.num_envs
         actions = np.asarray(actions).astype(F32)
-        targets = np.stack([self._substeps(index, actions[index]) for index in range(count)])
+        targets = self._control(actions)
         reads = self._reads()
         first = self.envs[0].unwrapped
         if self.task == "PokeCube-v1":
