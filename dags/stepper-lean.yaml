@@ -1,8 +1,9 @@
-# The lean stepper's training-quality check (issue 18, item 4): PushCube vanilla and pg, seeds 0-4, 131k, nominal +
-# action-shift replay, stepped by the lean stepper.
-# dags/stepper-maniskill.yaml is the same grid under the other stepper.
-#   pgsim run dags/stepper-maniskill.yaml --store S && pgsim run dags/stepper-lean.yaml --store S
-#   pgsim tables --store S --study stepper-maniskill --only VII; pgsim tables --store S --study stepper-lean --only VII
+# The lean stepper's training check at scale (issue 18, item 4): PushCube vanilla and pg, seeds 0-4, 131k, nominal +
+# action-shift replay, stepped by the lean stepper. dags/stepper-maniskill.yaml is the same grid under the other
+# stepper: the same cell ids (the stepper is not part of an id), so run the two into two stores and compare what
+# they committed (checkpoint digests, rows):
+#   pgsim run dags/stepper-maniskill.yaml --store A && pgsim run dags/stepper-lean.yaml --store B
+#   python scripts/compare_stores.py A B
 study: stepper-lean
 tasks: [PushCube-v1]
 methods: [vanilla, pg]

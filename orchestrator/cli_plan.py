@@ -20,7 +20,7 @@ from rich.table import Table
 
 from pgsim.orchestrator.cli_common import app, console, fail, load
 from pgsim.orchestrator.plan import (DEFAULT_AUDIT_S_PER_REPLAY, DEFAULTS_MEASURED_AT, Cost, Measured, Plan,
-                                    StudyPlan, cpus_by_kind, median, plan_cells, task_label)
+                                    StudyPlan, cpus_by_kind, median, plan_cells)
 from pgsim.schema.cells import expand_cells
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
@@ -199,7 +199,7 @@ def print_plan(result: Plan, store_state: StoreState, conflicts: list[dict]) -> 
             f"cells (recorded from {conflict['recorded_from'] or 'an unrecorded spec'}: {conflict['recorded_cells']:,}"
             f" cells, {conflict['shared_cells']:,} of them in this spec's {conflict['given_cells']:,}); rename it")
     for rate in result.rates:
-        say(f"{rate.task} ({task_label(rate.task)}): train {number(rate.train_steps_per_s)} steps/s "
+        say(f"{rate.label}: train {number(rate.train_steps_per_s)} steps/s "
             f"({rate.train_source}) + {rate.train_start_s:g} s start-up per cell ({rate.train_start_source}); replay "
             f"{number(rate.replay_s_per_episode)} s per episode ({rate.replay_source})")
     if any("default" in (rate.train_source, rate.replay_source, rate.train_start_source) for rate in result.rates):

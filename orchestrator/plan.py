@@ -31,6 +31,12 @@ DEFAULT_TRAIN_STEPS_PER_S = {"PushCube-v1": 433.0, "PullCube-v1": 439.0, "PokeCu
                              "PointMass1D-v0": 53000.0}
 DEFAULT_REPLAY_S_PER_EPISODE = {"PushCube-v1": 0.117, "PullCube-v1": 0.139, "PokeCube-v1": 0.345,
                                 "PointMass1D-v0": 0.0003}
+# The lean stepper (workers/envs/lean.py, the default where it covers the task) over ManiSkill's env.step(): the
+# defaults above are ManiSkill-stepper rates, and a cell the lean stepper runs is planned at them times these
+# (train steps/s, replay episodes/s), from benchmarks/lean_stepper.py's side-by-side PPO and replay ratios.
+# PushCube's train ratio is the one measured in a study: dags/stepper-lean.yaml vs stepper-maniskill.yaml, median
+# per-iteration steps/s 1176 vs 312 (3.77x) on this 2-core machine.
+DEFAULT_LEAN_SPEEDUP = {"PushCube-v1": (3.77, 3.08), "PullCube-v1": (2.49, 3.56), "PokeCube-v1": (1.19, 1.11)}
 # What a train cell spends outside its PPO iterations (building the simulator, loading the resume state, writing
 # the checkpoint and parts): the cell's wall time in the ledger minus its iterations' time, same runs (the toy's
 # from a second segment in the same worker: the first cell of a worker process also pays its imports). No store
@@ -72,9 +78,16 @@ class TaskRate:
     replay_source: str
     train_start_s: float = 0.0
     train_start_source: str = "none"
+    stepper: str | None = None  # a ManiSkill task's stepper (its cells' runtime); None for the toy and gym
+
+    @property
+    def label(self) -> str:
+        """The task as the plan names it: "PushCube-v1 (ManiSkill CPU, lean stepper)"."""
+        return f"{self.task} ({task_label(self.task)}{'' if self.stepper is None else f', {self.stepper} stepper'})"
 
     def as_dict(self) -> dict:
-        return {"task": self.task, "train_steps_per_s": self.train_steps_per_s, "train_source": self.train_source,
+        return {"task": self.task, "stepper": self.stepper, "train_steps_per_s": self.train_steps_per_s,
+                "train_source": self.train_source,
                 "train_start_s": self.train_start_s, "train_start_source": self.train_start_source,
                 "replay_s_per_episode": self.replay_s_per_episode, "replay_source": self.replay_source}
 
@@ -171,6 +184,20 @@ def cell_task(cell: Cell) -> str:
     return identity["task"]
 
 
+def cell_stepper(cell: Cell) -> str | None:
+    """What steps a ManiSkill cell's simulator (its runtime, not its identity); None for the toy and gym tasks."""
+    return (cell.runtime or {}).get("stepper")
+
+
+def default_rates(task: str, stepper: str | None = None) -> tuple[float | None, float | None]:
+    """(train steps/s, replay s per episode) a task is planned at without a store's rates, for its stepper."""
+    train, replay = DEFAULT_TRAIN_STEPS_PER_S.get(task), DEFAULT_REPLAY_S_PER_EPISODE.get(task)
+    if stepper == "lean" and task in DEFAULT_LEAN_SPEEDUP:
+        faster_train, faster_replay = DEFAULT_LEAN_SPEEDUP[task]
+        train, replay = train * faster_train, replay / faster_replay
+    return train, replay
+
+
 def replay_episodes(cell: Cell) -> int:
     """Episodes a replay cell rolls out: every variant of its family, `episodes` each; 0 for the other kinds."""
     if cell.kind != "replay":
@@ -178,7 +205,7 @@ def replay_episodes(cell: Cell) -> int:
     return len(cell.identity["variants"]) * cell.identity["episodes"]
 
 
-def cell_seconds(cell: Cell, rate: TaskRate) -> float | None:
+def cell_seconds(cell: Cell, rate: TaskRate | None) -> float | None:
     """Seconds one cell computes on the rates of its task; None when the task has no rate for its kind."""
     if cell.kind == "train":
         return None if rate.train_steps_per_s is None else rate.train_start_s + cell.steps / rate.train_steps_per_s
@@ -190,16 +217,18 @@ def cell_seconds(cell: Cell, rate: TaskRate) -> float | None:
 
 
 # -- rates ---------------------------------------------------------------------------------------------------------
-def task_rate(task: str, train: Measured | None, replay: Measured | None) -> TaskRate:
-    """A task's rates: measured in the store where it has rows, else the task's default (or none)."""
+def task_rate(task: str, train: Measured | None, replay: Measured | None, stepper: str | None = None) -> TaskRate:
+    """A task's rates: measured in the store where it has rows (whichever stepper ran them), else the task's
+    default for its stepper (or none)."""
     label = task_label(task)
-    steps_per_s = train.value if train else DEFAULT_TRAIN_STEPS_PER_S.get(task)
+    default_train, default_replay = default_rates(task, stepper)
+    steps_per_s = train.value if train else default_train
     if train:
         train_source = train.describe("PPO iterations")
     else:
         train_source = "default" if steps_per_s is not None else f"no rate: no train_log rows in the store, and " \
                                                                  f"{label} tasks have no default"
-    seconds = replay.value if replay else DEFAULT_REPLAY_S_PER_EPISODE.get(task)
+    seconds = replay.value if replay else default_replay
     if replay:
         replay_source = replay.describe("episodes")
     else:
@@ -207,7 +236,7 @@ def task_rate(task: str, train: Measured | None, replay: Measured | None) -> Tas
                                                               "tasks have no default"
     start_s = DEFAULT_TRAIN_START_S.get(task, 0.0)
     start_source = "default" if task in DEFAULT_TRAIN_START_S else "none known, not counted"
-    return TaskRate(task, steps_per_s, train_source, seconds, replay_source, start_s, start_source)
+    return TaskRate(task, steps_per_s, train_source, seconds, replay_source, start_s, start_source, stepper)
 
 
 def task_label(task: str) -> str:
@@ -235,15 +264,18 @@ ESTIMATED_KINDS = ("train", "replay", "audit")
 
 def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str, float]], committed: set[str],
                measured_train: dict[str, Measured], measured_replay: dict[str, Measured]) -> Plan:
-    tasks = sorted({cell_task(cell) for cells in expanded for cell in cells if cell.kind in ("train", "replay")})
-    rates = {task: task_rate(task, measured_train.get(task), measured_replay.get(task)) for task in tasks}
+    keys = sorted({(cell_task(cell), cell_stepper(cell) or "") for cells in expanded for cell in cells
+                   if cell.kind in ("train", "replay")})
+    rates = {(task, stepper): task_rate(task, measured_train.get(task), measured_replay.get(task), stepper or None)
+             for task, stepper in keys}
     owners = studies_by_cell(expanded)
     distinct, separately, studies = Cost(), Cost(), []
     for index, (name, cells) in enumerate(zip(names, expanded)):
         cost, shared_with, shared, new = Cost(), {}, 0, 0
         for cell in cells:
             is_committed = cell.cell_id in committed
-            seconds = cell_seconds(cell, rates[cell_task(cell)]) if cell.kind in ESTIMATED_KINDS else 0.0
+            rate = rates.get((cell_task(cell), cell_stepper(cell) or ""))  # (an audit cell needs none)
+            seconds = cell_seconds(cell, rate) if cell.kind in ESTIMATED_KINDS else 0.0
             seconds = None if seconds is None else seconds * cpus[index].get(cell.kind, 1.0)
             cost.add(cell, is_committed, seconds)
             holders = owners[cell.cell_id]
@@ -257,7 +289,7 @@ def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str
                 distinct.add(cell, is_committed, seconds)
         separately += cost
         studies.append(StudyPlan(name, cost, shared, new, shared_with))
-    return Plan(studies, distinct, separately, [rates[task] for task in tasks])
+    return Plan(studies, distinct, separately, [rates[key] for key in keys])
 
 
 def studies_by_cell(expanded: list[list[Cell]]) -> dict[str, list[int]]:

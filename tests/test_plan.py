@@ -14,8 +14,8 @@ from conftest import write_spec
 from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
-from pgsim.orchestrator.plan import (DEFAULT_AUDIT_S_PER_REPLAY, DEFAULT_REPLAY_S_PER_EPISODE, DEFAULT_TRAIN_START_S,
-                                    DEFAULT_TRAIN_STEPS_PER_S, plan_studies)
+from pgsim.orchestrator.plan import (DEFAULT_AUDIT_S_PER_REPLAY, DEFAULT_LEAN_SPEEDUP, DEFAULT_TRAIN_START_S,
+                                    DEFAULT_TRAIN_STEPS_PER_S, default_rates, plan_studies)
 from pgsim.schema.cells import canonical_json, expand_cells
 from pgsim.schema.spec import load_spec
 
@@ -95,9 +95,9 @@ def test_plan_cli_on_the_paper_studies_text_and_json():
     assert (f"energy-sweep shares {sweep.shared:,} of its {sweep.cost.total:,} cells: "
             f"{sweep.shared_with['paper-131k']:,} with paper-131k, ") in text.stdout
     assert "no --store: planned as if nothing were committed" in text.stdout
-    push = DEFAULT_TRAIN_STEPS_PER_S["PushCube-v1"], DEFAULT_TRAIN_START_S["PushCube-v1"]
-    assert (f"PushCube-v1 (ManiSkill CPU): train {push[0]:,.0f} steps/s (default) + {push[1]:g} s start-up per cell "
-            f"(default); replay {DEFAULT_REPLAY_S_PER_EPISODE['PushCube-v1']:g} s per episode (default)") in text.stdout
+    (train, replay), start = default_rates("PushCube-v1", "lean"), DEFAULT_TRAIN_START_S["PushCube-v1"]
+    assert (f"PushCube-v1 (ManiSkill CPU, lean stepper): train {train:,.0f} steps/s (default) + {start:g} s start-up "
+            f"per cell (default); replay {replay:.3g} s per episode (default)") in text.stdout
     assert "defaults: measured once at main " in text.stdout
     document = json.loads(invoke(*paths, "--format", "json").stdout)
     assert [study["study"] for study in document["studies"]] == PAPER_STUDIES
@@ -117,13 +117,32 @@ def distinct_cells_of(specs):
 
 
 def cell_cost(cell) -> float:
+    stepper = (cell.runtime or {}).get("stepper")
     if cell.kind == "train":
         task = cell.identity["task"]
-        return DEFAULT_TRAIN_START_S[task] + cell.identity["ppo"]["checkpoint_every"] / DEFAULT_TRAIN_STEPS_PER_S[task]
+        return DEFAULT_TRAIN_START_S[task] + cell.identity["ppo"]["checkpoint_every"] / default_rates(task, stepper)[0]
     if cell.kind == "audit":
         return len(cell.identity["scored"]) * DEFAULT_AUDIT_S_PER_REPLAY
     episodes = len(cell.identity["variants"]) * cell.identity["episodes"]
-    return episodes * DEFAULT_REPLAY_S_PER_EPISODE[cell.parent["task"]]
+    return episodes * default_rates(cell.parent["task"], stepper)[1]
+
+
+def test_plan_rates_follow_the_stepper():
+    """The same cells (the stepper is not in an id), planned at the lean stepper's rates or ManiSkill's."""
+    def plan(stepper: str | None):
+        spec = paper_specs()[0]
+        if stepper:
+            spec = spec.model_copy(update={"env": spec.env.model_copy(update={"stepper": stepper})})
+        return plan_studies([spec], set())
+
+    lean, maniskill, default = plan("lean"), plan("maniskill"), plan(None)
+    assert lean.distinct.total == maniskill.distinct.total and default.distinct.core_seconds == lean.distinct.core_seconds
+    assert lean.distinct.core_seconds < maniskill.distinct.core_seconds / 1.5
+    push = {rate.stepper: rate for rate in lean.rates + maniskill.rates if rate.task == "PushCube-v1"}
+    assert push["maniskill"].train_steps_per_s == DEFAULT_TRAIN_STEPS_PER_S["PushCube-v1"]
+    assert push["lean"].train_steps_per_s == pytest.approx(DEFAULT_TRAIN_STEPS_PER_S["PushCube-v1"]
+                                                           * DEFAULT_LEAN_SPEEDUP["PushCube-v1"][0])
+    assert push["lean"].label == "PushCube-v1 (ManiSkill CPU, lean stepper)"
 
 
 # -- against a store -----------------------------------------------------------------------------------------------
