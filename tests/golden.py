@@ -37,21 +37,17 @@ MANISKILL_GOLDEN = {"ppo": MANISKILL_PPO, "budgets": [64],
                                                                             "static_friction": 0.8,
                                                                             "dynamic_friction": 0.8}]}},
                                "episodes": 1}}
-# Each ManiSkill task twice: stepped by ManiSkill's env.step() (the digests recorded before the lean stepper existed)
-# and by the lean stepper ("<task>+lean"): the same ids, and test_golden checks the same digests.
+# The ManiSkill goldens run on the default stepper (lean) against digests recorded under ManiSkill's own env.step()
+# before the lean stepper existed: the same ids and the same bytes (the stepper is not part of an id).
 GOLDEN_SPECS = {
     "PointMass1D-v0": {"ppo": TOY_PPO, "budgets": [256], "replay": {"families": ["nominal"], "episodes": 3}},
-    **{task: {**MANISKILL_GOLDEN, "env": {"stepper": "maniskill"}} for task in ("PushCube-v1", "PullCube-v1",
-                                                                                 "PokeCube-v1")},
-    **{f"{task}+lean": {**MANISKILL_GOLDEN, "env": {"stepper": "lean"}} for task in ("PushCube-v1", "PullCube-v1",
-                                                                                      "PokeCube-v1")},
+    **{task: MANISKILL_GOLDEN for task in ("PushCube-v1", "PullCube-v1", "PokeCube-v1")},
 }
 
 
-def golden_spec(name: str):
-    task = name.split("+")[0]
+def golden_spec(task: str):
     return parse_spec({"study": f"golden-{task}", "tasks": [task], "methods": ["energy"], "seeds": [7],
-                       **GOLDEN_SPECS[name]})
+                       **GOLDEN_SPECS[task]})
 
 
 def _rows_digest(files: list[Path], table: str) -> str:
@@ -64,7 +60,7 @@ def _rows_digest(files: list[Path], table: str) -> str:
 
 
 def task_digests(task: str) -> dict[str, str]:
-    """Run the golden cells of one entry of GOLDEN_SPECS into a fresh store; digests of what they committed."""
+    """Run the golden cells of one task into a fresh store; digests of what they committed."""
     from pgsim.workers.run import run_cell
 
     cells, manifests = expand_cells(golden_spec(task)), {}

@@ -90,8 +90,12 @@ def test_a_cell_refuses_to_run_on_unpinned_kernels(tmp_path):
     assert not (tmp_path / "store").exists()
 
 
-def test_the_lean_stepper_records_the_digests_of_maniskills_step():
-    """Same ids, same checkpoint, resume state and rows: the stepper is not part of what a cell computes."""
-    for name, digests in RECORDED["digests"].items():
-        if name.endswith("+lean"):
-            assert digests == RECORDED["digests"][name.removesuffix("+lean")], name
+
+def test_the_maniskill_goldens_run_on_the_lean_stepper():
+    """So test_golden_cell_gives_recorded_digests checks that the lean stepper gives the bytes recorded under
+    ManiSkill's own env.step() (tests/golden_digests.json predates the lean stepper)."""
+    from golden import golden_spec
+    from pgsim.schema.cells import expand_cells
+
+    for task in ("PushCube-v1", "PullCube-v1", "PokeCube-v1"):
+        assert {str(cell.payload()["runtime"]) for cell in expand_cells(golden_spec(task))} == {"{'stepper': 'lean'}"}

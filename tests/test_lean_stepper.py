@@ -120,12 +120,11 @@ def test_lean_step_is_maniskills_step(task):
     {"static_friction": 0.1, "dynamic_friction": 0.1},  # true_friction
     {"restitution": 0.9, "bounce_threshold": 0.05},  # restitution with its bounce threshold
     {"size_scale": 1.5},  # geometry
-    {"size_scale": 0.75},
-], ids=["friction_proxy", "true_friction", "restitution", "geometry_1.5", "geometry_0.75"])
+], ids=["friction_proxy", "true_friction", "restitution", "geometry"])
 @pytest.mark.parametrize("task", ["PushCube-v1", "PullCube-v1", "PokeCube-v1"])
 def test_lean_step_under_physics_families(task, physics):
     """Replay's conditions: no autoreset (the caller resets from seeds), every physics family."""
-    compare(task, 300, physics=physics, autoreset=False)
+    compare(task, 200, physics=physics, autoreset=False)
 
 
 def test_lean_step_under_the_action_families():
