@@ -36,7 +36,7 @@ DEFAULT_REPLAY_S_PER_EPISODE = {"PushCube-v1": 0.117, "PullCube-v1": 0.139, "Pok
 # (train steps/s, replay episodes/s), from benchmarks/lean_stepper.py's side-by-side PPO and replay ratios.
 # PushCube's train ratio is the one measured in a study: dags/stepper-lean.yaml vs stepper-maniskill.yaml, median
 # per-iteration steps/s 1176 vs 312 (3.77x) on this 2-core machine.
-DEFAULT_LEAN_SPEEDUP = {"PushCube-v1": (3.77, 3.08), "PullCube-v1": (2.49, 3.56), "PokeCube-v1": (1.19, 1.11)}
+DEFAULT_LEAN_SPEEDUP = {"PushCube-v1": (3.77, 2.93), "PullCube-v1": (2.61, 3.08), "PokeCube-v1": (4.60, 3.92)}
 # What a train cell spends outside its PPO iterations (building the simulator, loading the resume state, writing
 # the checkpoint and parts): the cell's wall time in the ledger minus its iterations' time, same runs (the toy's
 # from a second segment in the same worker: the first cell of a worker process also pays its imports). No store

@@ -155,10 +155,8 @@ def _poke_cube(reads: dict[str, np.ndarray], env) -> tuple[np.ndarray, np.ndarra
     timestep = env.scene.px.timestep
     l_forces = common.to_tensor(reads["impulse_left"]) / timestep  # (get_pairwise_contact_forces)
     r_forces = common.to_tensor(reads["impulse_right"]) / timestep
-    ldirection = quaternion_to_matrix(t["finger1_q"])[..., :3, 1]
-    rdirection = -quaternion_to_matrix(t["finger2_q"])[..., :3, 1]
-    lflag = _pushes_within(torch.linalg.norm(l_forces, axis=1) >= 0.5, ldirection, l_forces)
-    rflag = _pushes_within(torch.linalg.norm(r_forces, axis=1) >= 0.5, rdirection, r_forces)
+    lflag = _pushes_within(torch.linalg.norm(l_forces, axis=1) >= 0.5, t["finger1_q"], l_forces, 1.0)
+    rflag = _pushes_within(torch.linalg.norm(r_forces, axis=1) >= 0.5, t["finger2_q"], r_forces, -1.0)
     is_peg_grasped = torch.logical_and(lflag, rflag)
     qvel = t["qvel"]
     is_robot_static = torch.max(torch.abs(qvel[..., :-2]), 1)[0] <= 0.2
@@ -180,17 +178,20 @@ def _poke_cube(reads: dict[str, np.ndarray], env) -> tuple[np.ndarray, np.ndarra
     return extras.numpy(), (reward / 10.0).numpy(), success.numpy()
 
 
-def _pushes_within(strong, direction, forces, max_angle: float = 85):
+def _pushes_within(strong, finger_q, forces, sign: float, max_angle: float = 85):
     """Panda.is_grasping's flag per finger: force >= min_force and the angle between the finger's opening direction
-    and the force <= max_angle. The angle is computed only where the force is strong enough (elsewhere the flag is
-    False whatever it is), one row at a time as ManiSkill computes it (`einsum` over a batch is not guaranteed to
-    round a row as over one)."""
+    (sign x the second column of its rotation matrix) and the force <= max_angle. The angle is computed only where
+    the force is strong enough (elsewhere the flag is False whatever it is), one row at a time as ManiSkill computes
+    it (`einsum` over a batch is not guaranteed to round a row as over one)."""
     import torch
     from mani_skill.utils import common
+    from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
     flag = torch.zeros_like(strong)
     for row in torch.nonzero(strong).reshape(-1).tolist():
-        angle = common.compute_angle_between(direction[row:row + 1], forces[row:row + 1])
+        direction = quaternion_to_matrix(finger_q[row:row + 1])[..., :3, 1]
+        direction = direction if sign > 0 else -direction
+        angle = common.compute_angle_between(direction, forces[row:row + 1])
         flag[row] = bool(torch.rad2deg(angle)[0] <= max_angle)
     return flag
 
