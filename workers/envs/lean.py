@@ -123,59 +123,69 @@ def _pull_cube(reads: dict[str, np.ndarray], half: float, radius: float) -> tupl
     return reward / F32(3.0), success
 
 
+def _yaw(q: np.ndarray):
+    """matrix_to_euler_angles(quaternion_to_matrix(q), "XYZ")[:, 2] (mani-skill 3.0.1), bit for bit: the two matrix
+    entries it reads, with quaternion_to_matrix's float32 arithmetic, then torch's atan2 over strided columns, as
+    ManiSkill indexes them out of the matrix (torch's strided atan2 is the scalar libm one, not its vectorised
+    SLEEF kernel, which rounds differently)."""
+    import torch
+
+    r, i, j, k = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    squares = q * q
+    two_s = F32(2) / (((squares[:, 0] + squares[:, 1]) + squares[:, 2]) + squares[:, 3])
+    row = torch.from_numpy(np.stack([F32(1) - two_s * (j * j + k * k), two_s * (i * j - k * r)], axis=1))
+    return torch.atan2(-row[..., 1], row[..., 0]).numpy()
+
+
 def _poke_cube(reads: dict[str, np.ndarray], env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """PokeCubeEnv's observation extras, evaluate and compute_normalized_dense_reward (mani-skill 3.0.1) for all
-    slots at once: ManiSkill's own torch functions (quaternion product, quaternion_to_matrix,
-    matrix_to_euler_angles, compute_angle_between) over (num_envs, k) tensors, whose rows come out as each slot's
-    (1, k) call does (every op here is elementwise or reduces within a row; the test checks it at every step).
-    Returns (observation extras float32, normalized reward float32, success)."""
+    slots at once, in float32 with ManiSkill's operation order: the quaternion product with the peg-head offset,
+    the yaw of the peg head and the cube (`_yaw`), the grasp test over the fingers' contact impulses (its angle only
+    where a finger pushes hard enough to count), and the rewards' tanh terms in one torch call. The 7-joint speed
+    norm is torch's own kernel over the same strided view ManiSkill takes of qvel. Returns (observation extras,
+    normalized reward, success)."""
     import torch
-    from mani_skill.utils import common
-    from mani_skill.utils.geometry.rotation_conversions import (
-        matrix_to_euler_angles,
-        quaternion_multiply,
-        quaternion_to_matrix,
-    )
 
-    t = {key: torch.from_numpy(np.ascontiguousarray(value)) for key, value in reads.items()}
-    count = t["qpos"].shape[0]
-    offsets = env.peg_head_offsets
-    tcp_p, cube_p, peg_p, goal_p = t["tcp_p"], t["obj_p"], t["peg_p"], t["goal_p"]
-    peg_head_pos = peg_p + offsets.p
-    extras = torch.cat([tcp_p, t["tcp_q"], cube_p, t["obj_q"], peg_p, t["peg_q"], peg_p, peg_p - tcp_p,
-                        cube_p - peg_p, goal_p - cube_p, peg_head_pos - cube_p], dim=1)
-    # evaluate()
-    is_cube_placed = torch.linalg.norm(cube_p[..., :2] - goal_p[..., :2], axis=1) < env.goal_radius
-    peg_head_q = quaternion_multiply(t["peg_q"], offsets.q.repeat(count, 1) if count > 1 else offsets.q)
-    peg_euler = matrix_to_euler_angles(quaternion_to_matrix(peg_head_q), "XYZ")
-    cube_euler = matrix_to_euler_angles(quaternion_to_matrix(t["obj_q"]), "XYZ")
-    angle_diff = torch.abs(peg_euler[:, 2] - cube_euler[:, 2])
-    head_to_cube_dist = torch.linalg.norm(peg_head_pos[..., :2] - cube_p[..., :2], axis=1)
-    is_peg_cube_fit = torch.logical_and(angle_diff < 0.05, head_to_cube_dist <= env.cube_half_size + 0.005)
-    timestep = env.scene.px.timestep
-    l_forces = common.to_tensor(reads["impulse_left"]) / timestep  # (get_pairwise_contact_forces)
-    r_forces = common.to_tensor(reads["impulse_right"]) / timestep
-    lflag = _pushes_within(torch.linalg.norm(l_forces, axis=1) >= 0.5, t["finger1_q"], l_forces, 1.0)
-    rflag = _pushes_within(torch.linalg.norm(r_forces, axis=1) >= 0.5, t["finger2_q"], r_forces, -1.0)
-    is_peg_grasped = torch.logical_and(lflag, rflag)
-    qvel = t["qvel"]
-    is_robot_static = torch.max(torch.abs(qvel[..., :-2]), 1)[0] <= 0.2
+    qvel = reads["qvel"]
+    tcp_p, cube_p, peg_p, goal_p = reads["tcp_p"], reads["obj_p"], reads["peg_p"], reads["goal_p"]
+    peg_q = reads["peg_q"]
+    offsets_p = env.peg_head_offsets.p.numpy().reshape(1, 3)
+    offsets_q = env.peg_head_offsets.q.numpy().reshape(4)
+    peg_head_pos = peg_p + offsets_p
+    extras = np.concatenate([tcp_p, reads["tcp_q"], cube_p, reads["obj_q"], peg_p, peg_q, peg_p, peg_p - tcp_p,
+                             cube_p - peg_p, goal_p - cube_p, peg_head_pos - cube_p], axis=1)
+    is_cube_placed = _norm(cube_p[:, :2] - goal_p[:, :2]) < F32(env.goal_radius)
+    aw, ax, ay, az = peg_q[:, 0], peg_q[:, 1], peg_q[:, 2], peg_q[:, 3]
+    bw, bx, by, bz = offsets_q
+    head_q = np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                       aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=1)
+    head_q = np.where(head_q[:, :1] < 0, -head_q, head_q)
+    angle_diff = np.abs(_yaw(head_q) - _yaw(reads["obj_q"]))
+    head_to_cube_dist = _norm(peg_head_pos[:, :2] - cube_p[:, :2])
+    is_peg_cube_fit = (angle_diff < F32(0.05)) & (head_to_cube_dist <= F32(env.cube_half_size + 0.005))
+    timestep = F32(env.scene.px.timestep)
+    l_forces = reads["impulse_left"].astype(F32) / timestep
+    r_forces = reads["impulse_right"].astype(F32) / timestep
+    lflag = _pushes_within(torch.from_numpy(_norm(l_forces) >= F32(0.5)), torch.from_numpy(reads["finger1_q"]),
+                           torch.from_numpy(l_forces), 1.0).numpy()
+    rflag = _pushes_within(torch.from_numpy(_norm(r_forces) >= F32(0.5)), torch.from_numpy(reads["finger2_q"]),
+                           torch.from_numpy(r_forces), -1.0).numpy()
+    is_robot_static = np.abs(qvel[:, :-2]).max(axis=1) <= F32(0.2)
     success = is_cube_placed & is_robot_static
-    # compute_dense_reward()
-    tcp_to_peg_dist = torch.linalg.norm(tcp_p - peg_p, axis=1)
-    reached = tcp_to_peg_dist < 0.01
-    reward = 2 * (1 - torch.tanh(5.0 * tcp_to_peg_dist))
-    align_reward = 1 - torch.tanh(5.0 * angle_diff)
-    close_reward = 1 - torch.tanh(5.0 * head_to_cube_dist)
-    is_peg_grasped = is_peg_grasped * reached
-    reward[is_peg_grasped] = (4 + close_reward + align_reward)[is_peg_grasped]
-    place_reward = 1 - torch.tanh(5 * torch.linalg.norm(goal_p - cube_p, axis=1))
-    is_peg_cube_fit = is_peg_cube_fit * is_peg_grasped
-    reward[is_peg_cube_fit] = (7 + place_reward)[is_peg_cube_fit]
-    static_reward = 1 - torch.tanh(5 * torch.linalg.norm(qvel[..., :-2], axis=1))
-    reward[is_cube_placed] += static_reward[is_cube_placed]
+    tcp_to_peg_dist = _norm(tcp_p - peg_p)
+    reached = tcp_to_peg_dist < F32(0.01)
+    joint_speed = torch.linalg.norm(torch.from_numpy(qvel)[..., :-2], axis=1).numpy()
+    arguments = F32(5) * np.stack([tcp_to_peg_dist, angle_diff, head_to_cube_dist, _norm(goal_p - cube_p),
+                                   joint_speed])
+    reaching, align, close, place, static = F32(1) - torch.tanh(torch.from_numpy(arguments)).numpy()
+    reward = F32(2) * reaching
+    is_peg_grasped = lflag & rflag & reached
+    reward[is_peg_grasped] = ((F32(4) + close) + align)[is_peg_grasped]
+    is_peg_cube_fit = is_peg_cube_fit & is_peg_grasped
+    reward[is_peg_cube_fit] = (F32(7) + place)[is_peg_cube_fit]
+    reward[is_cube_placed] += static[is_cube_placed]
     reward[success] = 10
-    return extras.numpy(), (reward / 10.0).numpy(), success.numpy()
+    return extras, reward / F32(10), success
 
 
 def _pushes_within(strong, finger_q, forces, sign: float, max_angle: float = 85):
