@@ -24,9 +24,10 @@ operations are not plain IEEE arithmetic, and are reproduced exactly:
     depend on the batch around it).
 So a cell computes the same bytes whichever stepper runs it, and the stepper is not part of any cell id.
 
-PokeCube-v1's readout (a grasp test over contact impulses, Euler angles through atan2, a quaternion product) runs
-ManiSkill's own torch functions once over all slots' state (`_poke_cube`), rather than once per slot with its
-Pose and tensor bookkeeping. The lean stepper mirrors mani-skill == LEAN_MANISKILL_VERSION's task and controller
+PokeCube-v1's readout (a grasp test over contact impulses, Euler angles through atan2, a quaternion product) is
+`_poke_cube`: the same float32 arithmetic in numpy over all slots, with torch's own kernels where its results are
+not plain IEEE arithmetic (atan2 as ManiSkill's strided indexing reaches it, tanh, a 7-joint norm), and ManiSkill's
+own functions, row by row, for the rare grasp-angle test. The lean stepper mirrors mani-skill == LEAN_MANISKILL_VERSION's task and controller
 code, and refuses to run on any other version.
 """
 
