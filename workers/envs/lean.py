@@ -27,8 +27,10 @@ So a cell computes the same bytes whichever stepper runs it, and the stepper is 
 PokeCube-v1's readout (a grasp test over contact impulses, Euler angles through atan2, a quaternion product) is
 `_poke_cube`: the same float32 arithmetic in numpy over all slots, with torch's own kernels where its results are
 not plain IEEE arithmetic (atan2 as ManiSkill's strided indexing reaches it, tanh, a 7-joint norm), and ManiSkill's
-own functions, row by row, for the rare grasp-angle test. The lean stepper mirrors mani-skill == LEAN_MANISKILL_VERSION's task and controller
-code, and refuses to run on any other version.
+own functions, row by row, for the rare grasp-angle test.
+
+The lean stepper mirrors mani-skill == LEAN_MANISKILL_VERSION's task and controller code, and refuses to run on any
+other version.
 """
 
 from __future__ import annotations
