@@ -285,6 +285,9 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         super().__init__(task, num_envs, settings, **kwargs)
         self.readout = READOUTS.get(task)
         self._drives: list[_Drive | None] = [None] * num_envs
+        # Steps of each slot's episode (truncation). Lean steps leave ManiSkill's own step counter and controller
+        # fields as the last reset set them: nothing reads those before the next reset (or a ManiSkill step) sets
+        # them again.
         self._elapsed = np.zeros(num_envs, dtype=np.int64)
         first = self.envs[0].unwrapped
         self.sim_steps = int(first._sim_steps_per_control)
