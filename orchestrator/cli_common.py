@@ -3,6 +3,7 @@ and a ledger with errors a user can act on."""
 
 from __future__ import annotations
 
+import os
 from importlib import resources
 from pathlib import Path
 
@@ -88,7 +89,8 @@ def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) 
         path = store.paths.ledger_path
         if must_exist and not path.exists():
             fail(f"no ledger in {store.paths.root} (pass --ledger URL if the run used another database)")
-        return Ledger(sqlite_url(path))
+        # a store nothing can write here (a read-only mount, a published copy): its ledger is read as it is
+        return Ledger(sqlite_url(path), read_only=not os.access(path.parent, os.W_OK))
     except (LedgerError, StoreError) as exc:
         fail(str(exc))
 

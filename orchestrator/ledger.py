@@ -113,12 +113,19 @@ def _resolve_url(url: str | URL) -> URL:
 
 
 class Ledger:
-    def __init__(self, url: str | URL, connect_timeout_s: int = CONNECT_TIMEOUT_S):
+    def __init__(self, url: str | URL, connect_timeout_s: int = CONNECT_TIMEOUT_S, read_only: bool = False):
+        """`read_only`: a SQLite file on a medium nothing can write (a published store, a read-only mount), opened
+        as immutable (no locks, no WAL files to create); only the reading methods work then."""
         self.url = _resolve_url(url)
         self.shown_url = self.url.render_as_string(hide_password=True)
         self._claims_lock = threading.Lock()  # a driver's heartbeat thread and its loop never lock rows together
         backend = self.url.get_backend_name()
-        if backend == "sqlite" and self.url.database not in (None, "", ":memory:"):
+        read_only = read_only and backend == "sqlite" and self.url.database not in (None, "", ":memory:")
+        if read_only:
+            # SQLite's URI form: the file as it is, read-only and immutable (pysqlite takes it with uri=true)
+            self.url = self.url.set(database=f"file:{Path(self.url.database).resolve()}?mode=ro&immutable=1",
+                                    query={"uri": "true"})
+        elif backend == "sqlite" and self.url.database not in (None, "", ":memory:"):
             Path(self.url.database).parent.mkdir(parents=True, exist_ok=True)
         options: dict[str, Any] = {}
         if backend == "postgresql":
@@ -130,7 +137,7 @@ class Ledger:
         except (ArgumentError, NoSuchModuleError, ImportError) as exc:
             raise LedgerError(f"--ledger {self.shown_url!r}: cannot use this database ({self._scrub(exc)}); "
                               "expected e.g. sqlite:///path/ledger.sqlite or postgresql://user@host/db") from None
-        if backend == "sqlite":
+        if backend == "sqlite" and not read_only:
             @event.listens_for(self.engine, "connect")
             def _sqlite_pragmas(connection, _record):
                 cursor = connection.cursor()
@@ -141,7 +148,11 @@ class Ledger:
                 cursor.execute("PRAGMA synchronous=NORMAL")
                 cursor.close()
         try:
-            self._create_tables()
+            if read_only:
+                with self.engine.connect() as connection:  # opens it now, so a bad file fails here in one line
+                    connection.execute(text("SELECT 1"))
+            else:
+                self._create_tables()
         except DBAPIError as exc:
             raise LedgerError(f"cannot open the ledger {self.shown_url}: {self._first_line(exc)}; check that its "
                               "server runs and accepts this URL's host, port, user, password and database, or "
