@@ -69,4 +69,11 @@ def verdict_tables(con: duckdb.DuckDBPyConnection, study: str | None = None, bud
                             ["Task", "Evidence", "Present", "Detail"],
                             [[task.task, row.item, "yes" if row.present else "MISSING", row.detail]
                              for task in verdict.tasks for row in task.checklist])
-    return [lines, checklist]
+    strict = TableResult(f"Strict replay families behind the verdict for {method} on {metric} (Tables III / IX "
+                         "counting: per family the higher mean over seeds wins, equal means tie; beside the gate, "
+                         "not in it)",
+                         ["Task", "Baseline", "Families", "Won", "Tied", "Lost"],
+                         [[task.task, wins.baseline, len(wins.families), ", ".join(wins.won) or "-",
+                           ", ".join(wins.tied) or "-", ", ".join(wins.lost) or "-"]
+                          for task in verdict.tasks for wins in task.strict_wins])
+    return [lines, checklist, strict]

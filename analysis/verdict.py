@@ -27,12 +27,13 @@ from dataclasses import dataclass
 import duckdb
 import numpy as np
 
+from pgsim.analysis.aggregates import TIE_TOLERANCE
 from pgsim.analysis.audit_tables import audit_signal
 from pgsim.analysis.formatting import pct
 from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds, paired_bootstrap
 from pgsim.analysis.verdict_stability import (GATE_RESAMPLES, STABILITY_RESAMPLES, STABLE_SHARE, PairedSeries,
                                              Stability, assess)
-from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, STRICT_SHIFT_FAMILIES
+from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, STRICT_FAMILIES, STRICT_SHIFT_FAMILIES
 from pgsim.schema.registry import STABLE_WINDOW, task_info
 
 DEFAULT_BASELINES = CHEAP_CONTROL_BASELINES
@@ -74,6 +75,33 @@ WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
 GROUP BY study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id
 ORDER BY task, method, budget, seed
 """
+
+
+# Mean over seeds of each strict family's rate (Tables III and IX), per task, method and budget.
+STRICT_SQL = """
+SELECT task, method, budget, family, 100 * avg(rate)
+FROM (SELECT task, method, budget, family, seed, study, avg({rate}) AS rate FROM variant_success
+      WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
+        AND list_contains($families, family)
+      GROUP BY task, method, budget, family, seed, study)
+GROUP BY task, method, budget, family
+"""
+
+
+@dataclass(frozen=True)
+class StrictWins:
+    """M against one baseline over the strict replay families both have, counted as Tables III and IX count: per
+    family, the higher mean over seeds wins, means within TIE_TOLERANCE tie. Shown beside the gate, not in it."""
+    baseline: str
+    families: tuple[str, ...]
+    won: tuple[str, ...]
+    tied: tuple[str, ...]
+    lost: tuple[str, ...]
+
+    @property
+    def text(self) -> str:
+        return (f"vs {self.baseline}: won {len(self.won)}, tied {len(self.tied)}, lost {len(self.lost)} of "
+                f"{len(self.families)}" + (f" (won {', '.join(self.won)})" if self.won else ""))
 
 
 @dataclass(frozen=True)
@@ -132,6 +160,8 @@ class TaskVerdict:
     flags: tuple[str, ...]
     stability: Stability | None = None
     metric: str = DEFAULT_METRIC
+    strict_wins: tuple[StrictWins, ...] = ()
+    """M against each compared baseline over the strict replay families (Tables III / IX counting)"""
 
     @property
     def line(self) -> str:
@@ -257,6 +287,12 @@ def judge(con: duckdb.DuckDBPyConnection, method: str, baselines: list[str] | No
         tasks.append(_judge_task(task, chosen, method, requested, evidence, per_seed, seed_studies, seed,
                                  n_resamples, confidence, metric))
     tasks = [_with_audit_signal(con, study, task) for task in tasks]
+    strict: dict[tuple, dict[str, float]] = {}
+    for task, name, run_budget, family, rate in con.execute(
+            STRICT_SQL.format(rate=METRICS[metric][0]),
+            {"study": study, "methods": names, "families": list(STRICT_FAMILIES)}).fetchall():
+        strict.setdefault((task, name, run_budget), {})[family] = rate
+    tasks = [dataclasses.replace(task, strict_wins=_strict_wins(task, method, strict)) for task in tasks]
     if not tasks:
         all_budgets = sorted({b for _, name, b in evidence if name == method})
         raise VerdictError(f"method {method!r} has no episodes at budget {budget}{where}; its budgets: "
@@ -277,6 +313,19 @@ def _with_audit_signal(con: duckdb.DuckDBPyConnection, study: str | None, task: 
     rows = tuple(dataclasses.replace(row, detail=f"{row.detail}; {signal}") if row.item == AUDIT_ROW else row
                  for row in task.checklist)
     return dataclasses.replace(task, checklist=rows)
+
+
+def _strict_wins(task: TaskVerdict, method: str, strict: dict[tuple, dict[str, float]]) -> tuple[StrictWins, ...]:
+    mine = strict.get((task.task, method, task.budget), {})
+    out = []
+    for comparison in task.comparisons:
+        theirs = strict.get((task.task, comparison.baseline, task.budget), {})
+        families = tuple(f for f in STRICT_FAMILIES if f in mine and f in theirs)
+        won = tuple(f for f in families if mine[f] > theirs[f] + TIE_TOLERANCE)
+        lost = tuple(f for f in families if theirs[f] > mine[f] + TIE_TOLERANCE)
+        tied = tuple(f for f in families if f not in won and f not in lost)
+        out.append(StrictWins(comparison.baseline, families, won, tied, lost))
+    return tuple(out)
 
 
 def _values(seeds: dict[int, SeedValues], field: str) -> dict[int, float]:
@@ -449,6 +498,12 @@ def render_text(verdict: Verdict) -> str:
                 lines.append(f"| {c.baseline} | {','.join(map(str, c.seeds)) or 'none'} | {base} | "
                              f"{_interval(c.shift) if c.shift else 'n/a'} | {_interval(c.worst) if c.worst else 'n/a'}"
                              f" | {verdict_cell} |")
+            lines.append("")
+        if task.strict_wins:
+            lines.append(f"Strict replay families, Tables III / IX counting (mean {words} over seeds per family; "
+                         "shown beside the gate, not in it):")
+            lines += [f"- {wins.text}" if wins.families else f"- vs {wins.baseline}: no strict family both have"
+                      for wins in task.strict_wins]
             lines.append("")
         lines.append("Checklist (Table IV):")
         lines += [f"- [{'x' if row.present else ' '}] {row.item}: {'present' if row.present else 'MISSING'} — "

@@ -358,6 +358,10 @@ def test_the_verdict_judges_pg_and_every_method_outside_the_cheap_controls(synth
                    f"{stability.agreement:.0%} of 400 seed resamples repeat it;" in text
             for row in task.checklist:
                 assert f"<td>{row.item}</td><td>{'yes' if row.present else 'MISSING'}</td>" in text
+            assert task.strict_wins  # the synthetic store has every strict family
+            for wins in task.strict_wins:
+                assert (f"<td>{task.task}</td><td>{wins.baseline}</td><td class=\"num\">{len(wins.families)}</td>"
+                        f"<td>{', '.join(wins.won) or '-'}</td>") in text
 
 
 def test_a_store_of_cheap_controls_judges_each_but_vanilla_and_method_picks_one(tmp_path):

@@ -648,3 +648,30 @@ def test_toy_store_through_the_installed_cli(toy_store):
     assert out.returncode == expected.exit_code, out.stderr
     verdict_lines = [line for line in out.stdout.splitlines() if line.startswith("VERDICT")]
     assert verdict_lines == [expected.tasks[0].line]
+
+
+def test_strict_replay_win_counts_beside_the_gate(tmp_path):
+    """Per task, M against each baseline over the strict families, counted as Tables III / IX count (higher mean
+    over seeds wins, equal means tie); shown in the text, JSON and report, and not part of the gate."""
+    strict = ("action_ood", "friction_proxy", "true_friction", "restitution", "geometry")
+    root = tmp_path / "store"
+    for seed in range(3):
+        write_method(root, "energy", seed, level_counts(15), nominal=15, extra_families=strict)
+        write_method(root, "vanilla", seed, level_counts(10), nominal=10, extra_families=strict)
+        write_method(root, "l1", seed, level_counts(15), nominal=15, extra_families=strict[:2])
+        write_method(root, "smooth", seed, level_counts(5), nominal=18 if seed else 15, extra_families=strict[:1])
+    con = connect(Store(str(root)))
+    result = judge(con, "energy", ["vanilla", "l1", "smooth"])
+    wins = {w.baseline: w for w in result.tasks[0].strict_wins}
+    assert wins["vanilla"].won == ("nominal", *strict) and not wins["vanilla"].tied and not wins["vanilla"].lost
+    # l1 has three of the strict families, at energy's level: ties; smooth two, above it on the mean over seeds
+    assert wins["l1"].families == ("nominal", "action_ood", "friction_proxy") and wins["l1"].tied == wins["l1"].families
+    assert wins["smooth"].lost == ("nominal", "action_ood") and not wins["smooth"].won
+    text = render_text(result)
+    assert "- vs vanilla: won 6, tied 0, lost 0 of 6" in text and "- vs l1: won 0, tied 3, lost 0 of 3" in text
+    assert "- vs smooth: won 0, tied 0, lost 2 of 2" in text
+    assert result.to_dict()["tasks"][0]["strict_wins"][0]["won"] == ["nominal", *strict]
+    # the gate is the paired shift CI alone: l1's tie on shift leaves energy not credited, although smooth, which
+    # wins every strict family it has, is ruled out on shift
+    task = result.tasks[0]
+    assert not task.credited and "l1" in task.explained_by and "smooth" not in task.explained_by
