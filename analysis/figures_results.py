@@ -71,9 +71,12 @@ def _surface_bars(axis, names: list[str], mean: np.ndarray, sd: np.ndarray, hatc
 # -- Fig. 7 ------------------------------------------------------------------------------------------------------
 def same_budget_comparison(con: duckdb.DuckDBPyConnection, study: str | None = None,
                            budget: int | None = None) -> FigureResult:
-    """Fig. 7: every method's source, shift average and worst shift at one budget (Table VII's numbers as bars).
+    """Fig. 7: every method's source, shift average and worst shift at one budget (Table VII's numbers as bars),
+    and, where the study has the same methods at a smaller budget too (the paper's 131k beside its 262k), a second
+    row: each method's shift average at every budget the study has, side by side.
 
-    data[task] = {"methods", "seeds" (count per method), "mean", "sd"}: arrays (methods, 3), percent.
+    data[task] = {"methods", "seeds" (count per method), "mean", "sd"}: arrays (methods, 3), percent; with
+    "budgets" ({budget: {"methods", "mean", "sd"}} of shift avg., percent) when there is a second budget.
     """
     study, budget = _selection(con, study, budget)
     data = {}
@@ -85,13 +88,64 @@ def same_budget_comparison(con: duckdb.DuckDBPyConnection, study: str | None = N
     if not data:
         raise MissingEvidence(f"Fig. 7 needs nominal and action_shift episodes of the same checkpoints"
                               f"{of_study(study)}{at_budget(budget)}; the store has none — run dags/budget-262k.yaml")
-    figure, axes = _panels(len(data), width=max(4.6, 0.75 * max(len(p["methods"]) for p in data.values())))
-    for axis, (task, panel) in zip(axes[0], data.items()):
-        _surface_bars(axis, [short_label(m) for m in panel["methods"]], panel["mean"], panel["sd"],
+    earlier = [b for b in _study_budgets(con, study) if budget is not None and b < budget]
+    for other in earlier:
+        for task, found in _seed_triples(shift_rows(con, study, other)).items():
+            if task in data:
+                shared = [m for m in data[task]["methods"] if found.get(m)]
+                if shared:
+                    budgets = data[task].setdefault("budgets", {})
+                    budgets[other] = {"methods": shared, **_shift_stats([found[m] for m in shared])}
+    for task, panel in data.items():
+        if "budgets" in panel:  # the shown budget last, beside the earlier ones
+            panel["budgets"][budget] = {"methods": panel["methods"],
+                                        "mean": panel["mean"][:, 1], "sd": panel["sd"][:, 1]}
+    rows = 2 if any("budgets" in panel for panel in data.values()) else 1
+    figure, axes = _panels(len(data), width=max(4.6, 0.75 * max(len(p["methods"]) for p in data.values())),
+                           rows=rows)
+    for index, (task, panel) in enumerate(data.items()):
+        _surface_bars(axes[0][index], [short_label(m) for m in panel["methods"]], panel["mean"], panel["sd"],
                       [False] * len(panel["methods"]))
-        axis.set_title(task, fontsize=10)
-    return _labelled(FigureResult("fig7_same_budget", "Fig. 7. Same-budget comparison: source, shift avg. and "
-                                  "worst shift per method (mean ± sd over seeds)", figure, data), study, budget)
+        axes[0][index].set_title(task, fontsize=10)
+        if rows == 2:
+            _budget_bars(axes[1][index], task, panel)
+    title = "Fig. 7. Same-budget comparison: source, shift avg. and worst shift per method (mean ± sd over seeds)"
+    if rows == 2:
+        title += "; below, each method's shift avg. at every budget of the study"
+    return _labelled(FigureResult("fig7_same_budget", title, figure, data), study, budget)
+
+
+def _study_budgets(con: duckdb.DuckDBPyConnection, study: str | None) -> list[int]:
+    """The budgets the study has action_shift episodes at, ascending."""
+    rows = con.execute("SELECT DISTINCT budget FROM variant_success WHERE ($study IS NULL OR study = $study) "
+                       "AND family = 'action_shift' ORDER BY budget", {"study": study}).fetchall()
+    return [budget for (budget,) in rows]
+
+
+def _shift_stats(per_method: list[dict]) -> dict[str, np.ndarray]:
+    stats = [_mean_sd(seeds) for seeds in per_method]
+    return {"mean": np.array([s[0][1] for s in stats]), "sd": np.array([s[1][1] for s in stats])}
+
+
+def _budget_bars(axis, task: str, panel: dict) -> None:
+    """Shift avg. per method, one bar per budget (the earliest lightest), over the methods of the shown budget."""
+    budgets = panel.get("budgets")
+    if not budgets:
+        axis.set_axis_off()
+        axis.set_title(f"{task}: one budget only", fontsize=9)
+        return
+    methods = panel["methods"]
+    x, width = np.arange(len(methods)), 0.8 / len(budgets)
+    shades = np.linspace(0.75, 0.25, len(budgets))
+    for index, (budget, values) in enumerate(sorted(budgets.items())):
+        position = {m: i for i, m in enumerate(values["methods"])}
+        mean = np.array([values["mean"][position[m]] if m in position else np.nan for m in methods])
+        sd = np.array([values["sd"][position[m]] if m in position else np.nan for m in methods])
+        axis.bar(x + (index - (len(budgets) - 1) / 2) * width, mean, width, yerr=np.nan_to_num(sd), capsize=2,
+                 color=str(shades[index]), label=f"{budget:,}")
+    axis.set_xticks(x, [short_label(m) for m in methods], rotation=25, ha="right", fontsize=8)
+    axis.set(ylabel="shift avg. % (± sd)", ylim=(0, 105))
+    axis.legend(fontsize=7, loc="upper right", title="budget", title_fontsize=7)
 
 
 # -- Fig. 12 -----------------------------------------------------------------------------------------------------

@@ -129,3 +129,24 @@ def test_a_dashboard_of_one_method_has_no_rank_agreement(tmp_path):
                                                                                             "Worst shift"]
     assert np.isnan(panel["rho"]).all() and panel["rho"].shape == (2,)
     FIGURES["6"](connect(Store(str(root))), STUDY).png()  # draws: n/a bars, no crash
+
+
+def test_same_budget_comparison_adds_the_earlier_budget_panel(tmp_path):
+    """With the study's methods at 131k and 262k, Fig. 7 shows the 262k bars and, below, each method's shift avg.
+    at both budgets, each equal to a recomputation from the rows; with one budget there is no second row."""
+    root = tmp_path / "store"
+    write_synthetic_store(str(root), tasks=("PushCube-v1",), methods=methods_named("vanilla", "pg", "energy"),
+                          seeds=range(3), budgets=(131072, 262144), episodes=4, rng=np.random.default_rng(5))
+    rows = ds.dataset(root / "episodes", format="parquet", partitioning="hive").to_table().to_pylist()
+    result = same_budget_comparison(connect(Store(str(root))), STUDY)
+    panel = result.data["PushCube-v1"]
+    assert sorted(panel["budgets"]) == [131072, 262144] and "every budget of the study" in result.title
+    for budget in (131072, 262144):
+        at = [r for r in rows if r["budget"] == budget]
+        for i, method in enumerate(panel["budgets"][budget]["methods"]):
+            expected = triples(at, "PushCube-v1", method)[:, 1]
+            assert panel["budgets"][budget]["mean"][i] == pytest.approx(expected.mean())
+            assert panel["budgets"][budget]["sd"][i] == pytest.approx(expected.std(ddof=1))
+    assert len(result.figure.axes) == 2
+    single = same_budget_comparison(connect(Store(str(root))), STUDY, budget=131072)
+    assert "budgets" not in single.data["PushCube-v1"] and len(single.figure.axes) == 1
