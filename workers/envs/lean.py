@@ -379,7 +379,7 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         truncated = self._elapsed >= self.max_episode_steps
         info = {"success": success}
         if self.record_effort:
-            self._effort(info, targets)
+            self._effort(info, targets, reads)
         else:
             info["speed"] = np.zeros(count)  # as ManiSkillBatchEnv: speeds are read only where effort is
         finals: dict[int, np.ndarray] = {}
@@ -391,26 +391,27 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
             info["final_obs"] = self._final_observations(observations, finals)
         return observations, rewards, terminated, truncated, info
 
-    def _effort(self, info: dict, targets: np.ndarray) -> None:
+    def _effort(self, info: dict, targets: np.ndarray, reads: dict[str, np.ndarray]) -> None:
         """The effort diagnostics ManiSkillBatchEnv records, from the targets just set (the same float32 values a
-        drive reads back) and the state after the substeps."""
-        torque, joint_velocity, speed, distance = [], [], np.zeros(self.num_envs), np.full(self.num_envs, np.nan)
+        drive reads back) and the state the readout read after the substeps: the same arithmetic, all slots at
+        once where it is elementwise (torque), slot by slot where ManiSkillBatchEnv takes a numpy norm."""
         for index in range(self.num_envs):
-            articulation, joints, entity, body, goal = self._sapien_handles(index)
             if self._drive_gains[index] is None:
+                joints = self._sapien_handles(index)[1]
                 self._drive_gains[index] = tuple(np.array([float(getattr(joint, name)) for joint in joints])
                                                  for name in ("stiffness", "damping", "force_limit"))
-            stiffness, damping, limit = self._drive_gains[index]
-            qvel = articulation.qvel.astype(np.float64)
-            order = self._target_order(index, joints)
-            error = targets[index][order].astype(np.float64) - articulation.qpos
-            torque.append(np.clip(stiffness * error - damping * qvel, -limit, limit))
-            joint_velocity.append(qvel)
+        stiffness, damping, limit = (np.stack(gains) for gains in zip(*self._drive_gains))
+        qvel = reads["qvel"].astype(np.float64)
+        order = self._target_order(0, self._sapien_handles(0)[1])
+        error = targets[:, order].astype(np.float64) - reads["qpos"]
+        speed, distance = np.zeros(self.num_envs), np.full(self.num_envs, np.nan)
+        for index in range(self.num_envs):
+            _, _, entity, body, goal = self._sapien_handles(index)
             speed[index] = np.nan if body is None else float(np.linalg.norm(body.linear_velocity))
             if entity is not None and goal is not None:
-                distance[index] = float(np.linalg.norm(entity.pose.p[:2] - goal.pose.p[:2]))
-        info["speed"], info["torque"], info["joint_velocity"] = speed, np.stack(torque), np.stack(joint_velocity)
-        info["position"], info["velocity"] = distance, speed
+                distance[index] = float(np.linalg.norm(reads["obj_p"][index, :2] - reads["goal_p"][index, :2]))
+        info["speed"], info["torque"] = speed, np.clip(stiffness * error - damping * qvel, -limit, limit)
+        info["joint_velocity"], info["position"], info["velocity"] = qvel, distance, speed
 
     def _target_order(self, index: int, joints) -> np.ndarray:
         """Where each active joint's target sits in the drive's joint order (the identity for the Panda)."""
