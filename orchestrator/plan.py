@@ -33,10 +33,9 @@ DEFAULT_REPLAY_S_PER_EPISODE = {"PushCube-v1": 0.117, "PullCube-v1": 0.139, "Pok
                                 "PointMass1D-v0": 0.0003}
 # The lean stepper (workers/envs/lean.py, the default where it covers the task) over ManiSkill's env.step(): the
 # defaults above are ManiSkill-stepper rates, and a cell the lean stepper runs is planned at them times these
-# (train steps/s, replay episodes/s), from benchmarks/lean_stepper.py's side-by-side PPO and replay ratios.
-# PushCube's train ratio is the one measured in a study: dags/stepper-lean.yaml vs stepper-maniskill.yaml, median
-# per-iteration steps/s 1176 vs 312 (3.77x) on this 2-core machine.
-DEFAULT_LEAN_SPEEDUP = {"PushCube-v1": (3.77, 2.93), "PullCube-v1": (2.61, 3.08), "PokeCube-v1": (4.60, 3.92)}
+# (train steps/s, replay episodes/s): benchmarks/lean_stepper.py's side-by-side PPO and replay ratios, measured on
+# this 2-core machine with one niced study beside it.
+DEFAULT_LEAN_SPEEDUP = {"PushCube-v1": (2.92, 3.03), "PullCube-v1": (2.57, 2.88), "PokeCube-v1": (4.42, 4.76)}
 # What a train cell spends outside its PPO iterations (building the simulator, loading the resume state, writing
 # the checkpoint and parts): the cell's wall time in the ledger minus its iterations' time, same runs (the toy's
 # from a second segment in the same worker: the first cell of a worker process also pays its imports). No store
