@@ -177,8 +177,8 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
                 "task": task_json, "version": version}
 
     # what steps each task's simulator: how its cells run, not what they compute (so not in any id)
-    runtimes = {task: None if spec.env.stepper_for(task) is None else {"stepper": spec.env.stepper_for(task)}
-                for task in spec.tasks}
+    steppers = {task: spec.env.stepper_for(task) for task in spec.tasks}
+    runtimes = {task: None if stepper is None else {"stepper": stepper} for task, stepper in steppers.items()}
     train_cells: list[Cell] = []
     replay_cells: list[Cell] = []
     for task in spec.tasks:

@@ -135,7 +135,6 @@ MANISKILL_ENV_DEFAULTS: dict[str, Any] = {
 LEAN_TASKS = ("PushCube-v1", "PullCube-v1", "PokeCube-v1")
 LEAN_CONTROL_MODES = ("pd_joint_delta_pos",)
 LEAN_MANISKILL_VERSION = "3.0.1"
-STEPPERS = ("lean", "maniskill")
 
 
 def lean_covers(task: str, control_mode: str | None) -> bool:

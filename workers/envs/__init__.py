@@ -29,7 +29,7 @@ def make_env(task: str, env_settings: ResolvedEnv | dict[str, Any], *, num_envs:
         name = task.removeprefix(MANISKILL_PREFIX)
         if (stepper or default_stepper(name, settings.control_mode)) == "lean":  # workers/envs/lean.py
             from pgsim.workers.envs.lean import LeanManiSkillBatchEnv as ManiSkillBatchEnv
-        return ManiSkillBatchEnv(task.removeprefix(MANISKILL_PREFIX), num_envs, settings, base_seed=base_seed,
+        return ManiSkillBatchEnv(name, num_envs, settings, base_seed=base_seed,
                                  autoreset=autoreset, physics=physics, render_size=render_size,
                                  render_meshes=render_meshes)
     if kind == "gym":

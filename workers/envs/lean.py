@@ -39,7 +39,8 @@ from importlib import metadata
 
 import numpy as np
 
-from pgsim.schema.registry import LEAN_CONTROL_MODES, LEAN_MANISKILL_VERSION, LEAN_TASKS
+from pgsim.schema.registry import LEAN_CONTROL_MODES, LEAN_MANISKILL_VERSION, LEAN_TASKS, lean_covers
+from pgsim.schema.spec import ResolvedEnv
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
 F32 = np.float32
@@ -277,14 +278,15 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
 
     def __init__(self, task: str, num_envs: int, settings, **kwargs):
         check_version()
-        control_mode = settings.control_mode if hasattr(settings, "control_mode") else settings.get("control_mode")
-        if task not in LEAN_TASKS or control_mode not in LEAN_CONTROL_MODES:
+        settings = settings if isinstance(settings, ResolvedEnv) else ResolvedEnv.model_validate(settings)
+        if not lean_covers(task, settings.control_mode):
             raise LeanStepperError(f"the lean stepper covers {', '.join(LEAN_TASKS)} under "
-                                   f"{', '.join(LEAN_CONTROL_MODES)}, not {task} under {control_mode}: set "
+                                   f"{', '.join(LEAN_CONTROL_MODES)}, not {task} under {settings.control_mode}: set "
                                    "env.stepper: maniskill")
         super().__init__(task, num_envs, settings, **kwargs)
         self.readout = READOUTS.get(task)
         self._drives: list[_Drive | None] = [None] * num_envs
+        self._effort_law: tuple[np.ndarray, ...] | None = None  # stiffness, damping, force limit, target order
         # Steps of each slot's episode (truncation). Lean steps leave ManiSkill's own step counter and controller
         # fields as the last reset set them: nothing reads those before the next reset (or a ManiSkill step) sets
         # them again.
@@ -395,14 +397,13 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         """The effort diagnostics ManiSkillBatchEnv records, from the targets just set (the same float32 values a
         drive reads back) and the state the readout read after the substeps: the same arithmetic, all slots at
         once where it is elementwise (torque), slot by slot where ManiSkillBatchEnv takes a numpy norm."""
-        for index in range(self.num_envs):
-            if self._drive_gains[index] is None:
-                joints = self._sapien_handles(index)[1]
-                self._drive_gains[index] = tuple(np.array([float(getattr(joint, name)) for joint in joints])
-                                                 for name in ("stiffness", "damping", "force_limit"))
-        stiffness, damping, limit = (np.stack(gains) for gains in zip(*self._drive_gains))
+        if self._effort_law is None:  # every slot was reset (built) before its first step
+            gains = zip(*(self._drive_torque_gains(index) for index in range(self.num_envs)))
+            position = {joint.name: k for k, joint in enumerate(self._drives[0].joints)}
+            order = np.array([position[joint.name] for joint in self._sapien_handles(0)[1]])  # identity for Panda
+            self._effort_law = (*(np.stack(columns) for columns in gains), order)
+        stiffness, damping, limit, order = self._effort_law
         qvel = reads["qvel"].astype(np.float64)
-        order = self._target_order(0, self._sapien_handles(0)[1])
         error = targets[:, order].astype(np.float64) - reads["qpos"]
         speed, distance = np.zeros(self.num_envs), np.full(self.num_envs, np.nan)
         for index in range(self.num_envs):
@@ -412,11 +413,3 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
                 distance[index] = float(np.linalg.norm(reads["obj_p"][index, :2] - reads["goal_p"][index, :2]))
         info["speed"], info["torque"] = speed, np.clip(stiffness * error - damping * qvel, -limit, limit)
         info["joint_velocity"], info["position"], info["velocity"] = qvel, distance, speed
-
-    def _target_order(self, index: int, joints) -> np.ndarray:
-        """Where each active joint's target sits in the drive's joint order (the identity for the Panda)."""
-        drive = self._drives[index]
-        if not hasattr(drive, "order"):
-            position = {joint.name: k for k, joint in enumerate(drive.joints)}
-            drive.order = np.array([position[joint.name] for joint in joints])
-        return drive.order

@@ -173,16 +173,21 @@ class ManiSkillBatchEnv(SlotLoop):
                                     None if goal is None else goal._objs[0])
         return self._handles[index]
 
+    def _drive_torque_gains(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A slot's (stiffness, damping, force limit) per active joint, read from its drives once."""
+        if self._drive_gains[index] is None:
+            joints = self._sapien_handles(index)[1]
+            self._drive_gains[index] = tuple(np.array([float(getattr(joint, name)) for joint in joints])
+                                             for name in ("stiffness", "damping", "force_limit"))
+        return self._drive_gains[index]
+
     def _drive_torque(self, index: int, articulation, joints, qvel: np.ndarray) -> np.ndarray:
         """Joint torques the PD drives apply: clip(K (q_target - q) - D qdot, +-force_limit).
 
         The articulation's own `qf` stays zero under drive control in SAPIEN, so the effort proxies |tau| and
         |tau * qdot| are computed from the drive law with each joint's stiffness, damping and force limit.
         """
-        if self._drive_gains[index] is None:
-            self._drive_gains[index] = tuple(np.array([float(getattr(joint, name)) for joint in joints])
-                                             for name in ("stiffness", "damping", "force_limit"))
-        stiffness, damping, limit = self._drive_gains[index]
+        stiffness, damping, limit = self._drive_torque_gains(index)
         targets = np.array([joint.drive_target[0] for joint in joints], dtype=np.float64)
         error = targets - articulation.qpos
         return np.clip(stiffness * error - damping * qvel, -limit, limit)
