@@ -5,6 +5,8 @@ Per checkpoint (one method and seed), all rates 0-1 and means over its episodes:
   source        nominal success_once rate (the mean over the nominal variants)
   target F      success_once rate over strict family F's variants, for every strict family the store has
   target stable nominal stable_success rate (the goal held over the final 5 steps)
+  held out      the nominal_heldout replay's success_once and stable_success rates: the same conditions on other
+                episode draws, where the nominal and stable targets are scored apart from the source signal
   visual cost   mean episodes.visual_cost of its nominal episodes: the study's primary encoder (audit.encoder)
   shift         the action_shift average (Figs. 9, 11)
 
@@ -25,11 +27,17 @@ from pgsim.schema.audit_spec import AuditConfig, SelectionConfig
 from pgsim.store.files import Store
 
 STABLE_TARGET = "stable"
+HELD_OUT_FAMILY = "nominal_heldout"
+HELD_OUT_TARGETS = ("nominal", STABLE_TARGET)
+"""The targets a held-out nominal replay scores: the nominal conditions, on draws the source signal did not see."""
 SELECTOR_HEADINGS = {"source": "Source", "combined": "Combined", "visual": "Visual-cost"}
 AUDIT_HINT = "run a study with an audit: section (e.g. dags/selection-65k.yaml)"
 
 
-def target_label(target: str) -> str:
+def target_label(target: str, held_out: bool = False) -> str:
+    """A selection target's name; `held_out`: scored on the nominal_heldout replay (the nominal and stable ones)."""
+    if held_out and target in HELD_OUT_TARGETS:
+        return "Stable (held-out nominal)" if target == STABLE_TARGET else "Nominal (held-out draws)"
     return "Stable (nominal)" if target == STABLE_TARGET else FAMILY_LABELS.get(target, target)
 
 
@@ -156,6 +164,8 @@ class Checkpoint:
     episodes: int = 0
     shift: float | None = None
     """the action_shift average (Figs. 9, 11), None without action_shift replays"""
+    held_out: dict[str, float] = field(default_factory=dict)
+    """'nominal' and 'stable' rates of the nominal_heldout replay (empty without one)"""
 
 
 def checkpoints(con: duckdb.DuckDBPyConnection, study: str | None,
@@ -174,6 +184,8 @@ def checkpoints(con: duckdb.DuckDBPyConnection, study: str | None,
             point.targets[row["family"]] = row["success"]
         if row["family"] == "nominal":
             point.source, point.targets[STABLE_TARGET] = row["success"], row["stable_success"]
+        if row["family"] == HELD_OUT_FAMILY:
+            point.held_out = {"nominal": row["success"], STABLE_TARGET: row["stable_success"]}
     for row in query_rows(con, NOMINAL_COST_SQL, params):
         point = slot(row)
         point.cost, point.scored, point.episodes = row["cost"], row["scored"], row["episodes"]

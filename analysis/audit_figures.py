@@ -130,6 +130,7 @@ def bootstrap_diagnostic(con: duckdb.DuckDBPyConnection, study: str | None = Non
     for cell, target, result in bootstrap_cells(cells):
         panel = data.setdefault(cell.slot.task, {"targets": [], "deltas": [], "mean": [], "low": [], "high": []})
         panel["targets"].append(target)
+        panel["held_out"] = cell.held_out
         panel["deltas"].append(result.deltas)
         panel["mean"].append(result.delta_mean)
         panel["low"].append(result.low)
@@ -143,7 +144,7 @@ def bootstrap_diagnostic(con: duckdb.DuckDBPyConnection, study: str | None = Non
         axis.boxplot(panel["deltas"], positions=positions, widths=0.5, whis=(2.5, 97.5), showfliers=False)
         axis.plot(positions, panel["mean"], "D", color="#d62728", markersize=5, label="mean Δ")
         axis.axhline(0.0, color="#444444", linewidth=0.8, linestyle="--")
-        axis.set_xticks(positions, [target_label(t) for t in panel["targets"]], rotation=20, fontsize=8)
+        axis.set_xticks(positions, [target_label(t, panel["held_out"]) for t in panel["targets"]], rotation=20, fontsize=8)
         axis.set(title=task, ylabel="Δ regret pp (> 0: combined better)")
         axis.legend(fontsize=7)
     encoders = join_and(sorted({encoder_label(cell.settings.encoder) for cell in cells}))

@@ -5,7 +5,10 @@ functions of `pgsim.analysis.selection`.
 Per (study, budget, task) the candidates are the methods of the study spec's audit.selection.pool (None: every
 method), one checkpoint per seed. A method's score is the mean over the seeds every candidate has (paired seeds);
 a method without a visual cost is no candidate (a note says so), so every selector chooses from the same methods.
-Tables XVIII and XIX select at the study's smallest budget unless given one (the paper's early-budget 65k).
+Tables XVIII and XIX select at the study's smallest budget unless given one (the paper's early-budget 65k). The
+selectors see the nominal replay; the nominal and stable targets are scored on the nominal_heldout replay (other
+episode draws of the same conditions) where every candidate has one, else on the selectors' own episodes (a note
+says which: then source-only's nominal regret is 0 by construction).
 
 Table XX scores clips: the audited nominal episodes (visual_costs rows), each encoder's cost against an exploit
 label: episodes.exploit where the task measures it (the toy), else a source success that did not hold the goal.
@@ -21,8 +24,8 @@ import duckdb
 import numpy as np
 
 from pgsim.analysis.aggregates import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, grid_scope, query_rows
-from pgsim.analysis.audit_data import (AUDIT_HINT, MAIN_COSTS_SQL, SELECTOR_HEADINGS, STABLE_TARGET, AuditSettings,
-                                       Checkpoint, attach_audit_settings, audit_settings, checkpoints, selection_budget,
+from pgsim.analysis.audit_data import (AUDIT_HINT, HELD_OUT_FAMILY, HELD_OUT_TARGETS, MAIN_COSTS_SQL,
+                                       SELECTOR_HEADINGS, STABLE_TARGET, AuditSettings, Checkpoint, attach_audit_settings, audit_settings, checkpoints, selection_budget,
                                        target_label)
 from pgsim.analysis.evidence import Evidence, GridTask, MissingEvidence
 from pgsim.analysis.formatting import at_budget, join_and, of_study, seed_ranges
@@ -47,6 +50,8 @@ class SelectionCell:
     costs: np.ndarray
     targets: dict[str, np.ndarray]
     """target name -> rates, in STRICT_FAMILIES order, then 'stable'"""
+    held_out: bool = False
+    """the nominal and stable targets come from the nominal_heldout replay (else from the source draws)"""
 
     def means(self, values: np.ndarray) -> np.ndarray:
         """Per-method means over the seeds, summed in seed order (as the bootstrap sums its resamples)."""
@@ -102,14 +107,41 @@ def _candidates(slot: GridTask, audit: AuditSettings, points: dict[tuple[str, in
     def grid(value) -> np.ndarray:
         return np.array([[value(points[(m, s)]) for s in shared] for m in methods], dtype=np.float64)
 
+    # The nominal and stable targets are scored on the held-out nominal replay when every candidate has one, so
+    # that they are not the source signal's own episodes (source-only's regret would be 0 there by construction).
+    held_out = all(points[(m, s)].held_out for m in methods for s in shared)
+    if not held_out and any(p.held_out for p in points.values()):
+        lacking = [m for m in methods if any(not points[(m, s)].held_out for s in shared)]
+        evidence.note(slot, f"{where}: no {HELD_OUT_FAMILY} replay of {join_and(lacking)}; the nominal and stable "
+                            "targets are scored on the source draws")
+
+    def rate(point: Checkpoint, target: str) -> float:
+        return point.held_out[target] if held_out and target in HELD_OUT_TARGETS else point.targets[target]
+
     targets = {}
     for target in [f for f in STRICT_FAMILIES if any(f in p.targets for p in points.values())] + [STABLE_TARGET]:
         lacking = [m for m in methods if any(target not in points[(m, s)].targets for s in shared)]
         if lacking:
             evidence.note(slot, f"{where}: no {target} episodes of {join_and(lacking)}; not a target")
             continue
-        targets[target] = grid(lambda p: p.targets[target])
-    return SelectionCell(slot, audit, methods, shared, grid(lambda p: p.source), grid(lambda p: p.cost), targets)
+        targets[target] = grid(lambda p: rate(p, target))
+    return SelectionCell(slot, audit, methods, shared, grid(lambda p: p.source), grid(lambda p: p.cost), targets,
+                         held_out)
+
+
+def target_draws_note(cells: list[SelectionCell]) -> str:
+    """Which episodes the nominal and stable targets are scored on, for a table's notes."""
+    held = [c.slot.task for c in cells if c.held_out]
+    source = [c.slot.task for c in cells if not c.held_out]
+    own = (f"nominal and stable targets from the held-out nominal replay ({HELD_OUT_FAMILY}: the nominal conditions "
+           "on episode draws the source signal did not see)")
+    same = ("the nominal target is the source criterion's own episodes, so source-only's nominal regret is 0 unless "
+            f"tied (add the {HELD_OUT_FAMILY} family to score it on separate draws)")
+    if not source:
+        return own
+    if not held:
+        return same
+    return f"{join_and(held)}: {own}; {join_and(source)}: {same}"
 
 
 def _one_setting(cells: list[SelectionCell]) -> str:
@@ -136,7 +168,7 @@ def table_xviii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget
         for target, values in cell.targets.items():
             chosen = select(source, costs, cell.means(values), cell.settings.alpha)
             tied |= any(chosen.tied.values())
-            row = [cell.slot.task, target_label(target)]
+            row = [cell.slot.task, target_label(target, cell.held_out)]
             for name in SELECTORS:
                 row += [_pick_text(cell.methods[chosen.picks[name]], chosen.tied[name]),
                         _signed_pp(chosen.regrets[name])]
@@ -144,8 +176,7 @@ def table_xviii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget
     notes = [f"source = nominal success_once; combined = source − α × the within-task min-max normalized mean "
              f"visual cost; visual-cost = the lowest mean cost; regret = oracle − picked target, pp; means over "
              f"seeds {join_and(sorted({seed_ranges(c.seeds) for c in cells}))}",
-             "the nominal target is the source criterion itself: source-only's nominal regret is 0 unless tied; "
-             "stable = nominal stable_success (the goal held over the final 5 steps)"]
+             target_draws_note(cells) + "; stable = nominal stable_success (the goal held over the final 5 steps)"]
     if tied:
         notes.append("(tie): two or more candidates share the top score; the first in method order is taken")
     return evidence.result(
@@ -170,7 +201,7 @@ def bootstrap_cells(cells: list[SelectionCell]):
 def table_xix(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:
     """Table XIX: paired-seed bootstrap of source-only vs combined selection per task and non-stable target."""
     evidence, cells = selection_cells(con, "XIX", study, budget)
-    body = [(cell.slot, [cell.slot.task, target_label(target), f"{b.p_source_oracle:.2f}",
+    body = [(cell.slot, [cell.slot.task, target_label(target, cell.held_out), f"{b.p_source_oracle:.2f}",
                          f"{b.p_combined_oracle:.2f}",
                          f"{_signed_pp(b.delta_mean)} [{_signed_pp(b.low)}, {_signed_pp(b.high)}]",
                          f"{b.p_combined_better:.2f}"])
@@ -179,7 +210,8 @@ def table_xix(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: 
     notes = [f"each resample draws seeds with replacement, the same draw for every method "
              f"({BOOTSTRAP_RESAMPLES:,} resamples); P(· = or.): share of resamples whose pick has zero regret; "
              "Δ regret = source-only − combined regret, pp, mean over resamples [95% percentile interval] "
-             "(positive: combined better); P(comb > src): share where combined's regret is lower"]
+             "(positive: combined better); P(comb > src): share where combined's regret is lower",
+             target_draws_note(cells)]
     if single:
         notes.append(f"{join_and(single)}: one paired seed, so every resample is the sample itself")
     return evidence.result(

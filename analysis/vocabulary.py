@@ -67,7 +67,8 @@ replay; Fig. 4 needs one of them besides nominal to be more than the source colu
 TRUE_DYNAMICS_FAMILIES = ("true_friction", "restitution", "geometry")
 """The families that change explicit physics properties (Table XI, Fig. 5)."""
 
-FAMILY_LABELS = {"nominal": "Nominal replay", "action_shift": "Action shift", "action_ood": "Action-OOD",
+FAMILY_LABELS = {"nominal": "Nominal replay", "nominal_heldout": "Nominal (held-out draws)",
+                 "action_shift": "Action shift", "action_ood": "Action-OOD",
                  "friction_proxy": "Friction proxy", "true_friction": "True friction",
                  "restitution": "Contact restitution", "geometry": "Dynamic geometry"}
 """A family's name in headings, columns and figure axes: Table IX's "Target" names (the paper's)."""

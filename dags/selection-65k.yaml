@@ -6,7 +6,7 @@ methods: [vanilla, smooth, dr, pg, pg+dr, l1, energy]
 seeds: [0, 1, 2, 3, 4]
 budgets: [65536]
 replay:
-  families: [nominal, action_ood, friction_proxy]
+  families: [nominal, nominal_heldout, action_ood, friction_proxy]   # nominal_heldout: the nominal target on its own draws
   episodes: 32                        # per variant: the 1/160 granularity of Tables VII and XXI over five seeds
 # The visual audit (Sec. III): every nominal frame at 128 px, every 10th step, embedded by the frozen encoder and
 # scored against the manifold of the successful nominal episodes of all seven methods' 65k checkpoints.

@@ -65,12 +65,15 @@ CUSTOM_METHODS: dict[str, dict[str, Any]] = {
 
 # Replay families and their default variants. Action variants perturb the executed action:
 # a_exec = scale * a + bias + noise * N(0, 1), clipped to the action bounds.
-ACTION_FAMILIES = ("nominal", "action_shift", "action_ood")
+ACTION_FAMILIES = ("nominal", "nominal_heldout", "action_shift", "action_ood")
 PHYSICS_FAMILIES = ("friction_proxy", "true_friction", "restitution", "geometry")
 FAMILIES = ACTION_FAMILIES + PHYSICS_FAMILIES
 
 DEFAULT_VARIANTS: dict[str, list[dict[str, Any]]] = {
     "nominal": [{"name": "nominal"}],
+    # The nominal conditions again on separate episode draws (a replay's seeds come from its cell id): a target
+    # scored apart from the source signal, as checkpoint selection needs (Tables XVIII-XIX).
+    "nominal_heldout": [{"name": "nominal_heldout"}],
     # The ordinary evaluator: five off-nominal action-scale and action-noise variants.
     "action_shift": [
         {"name": "scale_0.8", "scale": 0.8},

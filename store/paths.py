@@ -96,6 +96,13 @@ class StorePaths:
     def join(self, *parts: str) -> str:
         return "/".join([self.root, *parts])
 
+    def inside(self, path: str) -> str:
+        """A path under the root as the store names it wherever it lives ('episodes/task=.../part-....parquet')."""
+        prefix = self.root.rstrip("/") + "/"
+        if not path.startswith(prefix):
+            raise ValueError(f"{path} is not inside the store {self.root}")
+        return path[len(prefix):]
+
     def part(self, table: str, partitions: dict[str, str], cell_id: str) -> str:
         folders = [f"{key}={value}" for key, value in partitions.items()]
         return self.join(table, *folders, f"part-{cell_id}.parquet")

@@ -40,7 +40,8 @@ SYNTHETIC_METHODS: tuple[dict[str, Any], ...] = (
     {"name": "energy@0.02", "cost": "energy", "lambda": 0.02, "dr": None},
     {"name": "energy@0.1", "cost": "energy", "lambda": 0.10, "dr": None},
 )
-SYNTHETIC_FAMILIES = tuple(DEFAULT_VARIANTS)
+SYNTHETIC_FAMILIES = tuple(family for family in DEFAULT_VARIANTS if family != "nominal_heldout")
+"""Every family but the held-out nominal replay, which a caller asks for (`families=`) where selection needs it."""
 
 # Mean skill per method (logit scale): roughly the paper's ordering on PushCube, to make tables look alive.
 _SKILL = {"vanilla": -2.0, "smooth": -1.5, "dr": -2.2, "pg": -0.8, "pg+dr": -2.5, "l1": -0.2, "energy": 0.6,
@@ -54,7 +55,7 @@ def _digest(*parts: Any) -> str:
 
 
 def _variant_penalty(family: str, index: int) -> float:
-    return 0.0 if family == "nominal" else 0.25 + 0.2 * index + (0.4 if family in ("action_ood", "geometry") else 0)
+    return 0.0 if family in ("nominal", "nominal_heldout") else 0.25 + 0.2 * index + (0.4 if family in ("action_ood", "geometry") else 0)
 
 
 def write_synthetic_store(root: str, *, study: str = "synthetic", tasks: Sequence[str] = SYNTHETIC_TASKS,
@@ -285,6 +286,8 @@ class KnownCheckpoint:
     """family -> success_once rate of each of its variants (nominal is the source)"""
     stable: float = 0.0
     """share of the nominal episodes that hold the goal (the first ones; at most the nominal success rate)"""
+    held_out_stable: float = 0.0
+    """the same for the nominal_heldout episodes (when `success` names that family)"""
     cost: float | dict[str, float] | None = None
     """every nominal episode's visual cost, per encoder (a number: the same for every encoder; None: no cost)"""
     episode_costs: dict[str, Sequence[float | None]] | None = None
@@ -305,9 +308,10 @@ def _known_rows(point: KnownCheckpoint, family: str, study: str, episodes: int) 
     method = METHODS.get(point.method, {"cost": "none", "lambda": 0.0, "dr": None})
     train_cell = _digest(study, point.task, point.method, point.seed, point.budget)[:20]
     successes = _first(point.success[family], episodes, f"{point.method} seed {point.seed} {family}")
-    stable = _first(point.stable, episodes, f"{point.method} seed {point.seed} stable") if family == "nominal" else 0
+    held = {"nominal": point.stable, "nominal_heldout": point.held_out_stable}
+    stable = _first(held[family], episodes, f"{point.method} seed {point.seed} {family} stable") if family in held else 0
     if stable > successes:
-        raise ValueError(f"{point.method} seed {point.seed}: stable rate above the nominal success rate")
+        raise ValueError(f"{point.method} seed {point.seed}: {family} stable rate above its success rate")
     rows = []
     for variant in DEFAULT_VARIANTS[family]:
         for episode in range(episodes):

@@ -3,6 +3,8 @@ the rates and costs of every checkpoint are given, so every pick, regret and pro
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -55,6 +57,49 @@ def test_table_xviii_known_picks_and_regrets(tmp_path):
     for text in ("65,536 steps", "EfficientNet-Lite0", "pool: Vanilla, Smooth, PG", "α = 0.2", "known"):
         assert text in result.title
     assert not any("(tie)" in note for note in result.notes)
+
+
+# Per method, per seed: (held-out nominal success, held-out stable). Means: vanilla 50 / 10, smooth 40 / 0, pg 60 / 0.
+HELD_OUT = {"vanilla": [(0.4, 0.1), (0.6, 0.1)], "smooth": [(0.4, 0.0), (0.4, 0.0)], "pg": [(0.6, 0.0), (0.6, 0.0)],
+            "energy": [(0.9, 0.0), (0.9, 0.0)]}
+
+
+def held_out_points(lacking: str | None = None) -> list[KnownCheckpoint]:
+    points = []
+    for point in grid_points():
+        if point.method != lacking:
+            success, stable = HELD_OUT[point.method][point.seed]
+            point = dataclasses.replace(point, success={**point.success, "nominal_heldout": success},
+                                        held_out_stable=stable)
+        points.append(point)
+    return points
+
+
+def test_held_out_nominal_replay_scores_the_nominal_and_stable_targets(tmp_path):
+    write_known_store(str(tmp_path), held_out_points(), study="known", audit=POOL_AUDIT)
+    con = open_store(tmp_path)
+    result = table_xviii(con)
+    # picks as without it (source smooth, combined pg, cost vanilla: the selectors see the nominal replay), but
+    # scored on the held-out draws: oracle pg 60 on nominal, so source-only's nominal regret is no longer 0
+    assert result.rows == [
+        [PUSH, "Nominal (held-out draws)", "Smooth", "+20.0", "PG", "+0.0", "Vanilla", "+10.0", "60.0"],
+        [PUSH, "Action-OOD", "Smooth", "+20.0", "PG", "+10.0", "Vanilla", "+0.0", "30.0"],
+        [PUSH, "Stable (held-out nominal)", "Smooth", "+10.0", "PG", "+10.0", "Vanilla", "+0.0", "10.0"],
+    ]
+    assert any("held-out nominal replay (nominal_heldout" in note for note in result.notes)
+    _, (cell,) = selection_cells(con, "XIX", None, None)
+    assert cell.held_out
+    assert cell.targets["nominal"] == pytest.approx(np.array([[0.4, 0.6], [0.4, 0.4], [0.6, 0.6]]))
+    assert cell.source == pytest.approx(np.array([[0.4, 0.6], [0.7, 0.7], [0.5, 0.7]]))  # still the nominal replay
+    assert table_xix(con).rows[0][1] == "Nominal (held-out draws)"
+
+
+def test_a_candidate_without_the_held_out_replay_is_named(tmp_path):
+    write_known_store(str(tmp_path), held_out_points(lacking="smooth"), study="known", audit=POOL_AUDIT)
+    result = table_xviii(open_store(tmp_path))
+    assert result.rows[0][:4] == [PUSH, "Nominal replay", "Smooth", "+0.0"]  # the source draws, regret 0
+    notes = " ".join(result.notes)
+    assert "no nominal_heldout replay of smooth" in notes and "0 unless tied" in notes
 
 
 def test_without_a_pool_every_method_is_a_candidate(tmp_path):

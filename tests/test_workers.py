@@ -210,3 +210,20 @@ def test_trajectories_trace_the_first_episodes_of_every_variant(tmp_path):
         assert max(abs(row["velocity"]) for row in mine) == pytest.approx(episodes[episode]["peak_speed"])
     shift = pq.read_table(next((tmp_path / "store" / "trajectories").rglob("*action_shift*/*.parquet")))
     assert shift.num_rows == 5 * 2 * 50
+
+
+def test_held_out_nominal_replay_is_the_nominal_conditions_on_other_draws(tmp_path):
+    spec_path = write_spec(tmp_path, methods="[vanilla]", seeds="[0]", budgets="[512]")
+    spec_path.write_text(spec_path.read_text().replace("[nominal, action_shift]", "[nominal, nominal_heldout]"))
+    cells, _ = run_study_in_process(spec_path, tmp_path / "store")
+    replays = {c.identity["family"]: c for c in cells if c.kind == "replay"}
+    assert set(replays) == {"nominal", "nominal_heldout"}
+    episodes = [dict(row) for row in result_rows(tmp_path / "store", "episodes")]
+    rows = {family: [r for r in episodes if r["cell_id"] == cell.cell_id] for family, cell in replays.items()}
+    nominal, held_out = rows["nominal"], rows["nominal_heldout"]
+    assert len(nominal) == len(held_out) == 4 and {r["variant"] for r in held_out} == {"nominal_heldout"}
+    # the same checkpoint, no action or physics shift, but episode seeds of its own
+    assert {r["train_cell_id"] for r in nominal} == {r["train_cell_id"] for r in held_out}
+    assert all(r["shift_scale"] == 1.0 and r["shift_noise"] == 0.0 and r["shift_bias"] == 0.0 and
+               r["shift_params"] is None for r in held_out)
+    assert {r["episode_seed"] for r in nominal}.isdisjoint({r["episode_seed"] for r in held_out})

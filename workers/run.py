@@ -59,6 +59,8 @@ def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] |
     else:
         raise ValueError(f"cell {payload['cell_id']}: unknown kind {kind!r}")
     finished_at = time.time()
+    if "parts" in outputs:  # named inside the store, so a manifest stays true when the store moves
+        outputs["parts"] = [store.paths.inside(path) for path in outputs["parts"]]
     manifest = {"cell_id": payload["cell_id"], "kind": kind, "worker": worker_name(), "started_at": started_at,
                 "finished_at": finished_at, "kernels": kernel_pins(), "numeric_env": numeric_environment(), **outputs}
     if kind != "noop":
