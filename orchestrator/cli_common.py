@@ -71,13 +71,18 @@ def checked_store(store_dir: str, must_exist: bool = False, writable: bool | Non
 
 def select_study(store: Store, requested: str | None) -> str | None:
     """The study a reading command shows (store.duck.resolve_study: --study, else the only one), or exit 2 with
-    one line; None when the store records no study yet."""
+    one line; None when the store records no study yet. A study recorded by other worker semantics is read with a
+    one-line note on stderr."""
     from pgsim.store.duck import resolve_study
 
     try:
-        return resolve_study(store, requested)
+        selected = resolve_study(store, requested)
+        note = None if selected is None else store.semantics_note(selected)
     except (StoreError, OSError) as exc:
         fail(str(exc).splitlines()[0])
+    if note:
+        errors.print(f"note: {note}", markup=False, highlight=False)
+    return selected
 
 
 def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) -> Ledger:

@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from pyarrow import fs as pafs
 
+from pgsim.schema.registry import WORKER_SEMANTICS_VERSION
 from pgsim.schema.tables import STORED_TABLES
 from pgsim.store.paths import CREDENTIALS_HINT, OPTIONS_HINT, STORE_FORMAT, StoreError, StorePaths
 
@@ -211,8 +212,9 @@ class Store:
             self.add_study_cells(name, cells)
         ids = [cell.cell_id for cell in cells]
         self.write_bytes(self.paths.study_spec(name), spec_text.encode())
-        self.write_bytes(self.paths.study_record(name), json.dumps({"source": source, "cells": len(set(ids)),
-                                                                    "digest": cell_ids_digest(ids)}).encode())
+        self.write_bytes(self.paths.study_record(name), json.dumps({
+            "source": source, "cells": len(set(ids)), "digest": cell_ids_digest(ids),
+            "worker_semantics_version": WORKER_SEMANTICS_VERSION}).encode())
 
     def add_study_cells(self, name: str, cells: Iterable[StudyCell]) -> str:
         """Add cells to study `name`'s selection with no check (synthetic and hand-built stores; record_study
@@ -250,6 +252,22 @@ class Store:
         """The path of the spec study `name` was last recorded from, if the store has it."""
         path = self.paths.study_record(name)
         return json.loads(self.read_bytes(path)).get("source") if self.exists(path) else None
+
+    def study_semantics(self, name: str) -> int | None:
+        """The WORKER_SEMANTICS_VERSION of the pgsim that last recorded study `name` (None: not recorded, a record
+        from before the field existed)."""
+        path = self.paths.study_record(name)
+        return json.loads(self.read_bytes(path)).get("worker_semantics_version") if self.exists(path) else None
+
+    def semantics_note(self, name: str) -> str | None:
+        """One line for a reader when study `name` was recorded by a pgsim of other worker semantics (its rows are
+        read as stored; this pgsim would compute other cells for its spec); None when they agree or it is unknown."""
+        version = self.study_semantics(name)
+        if version is None or version == WORKER_SEMANTICS_VERSION:
+            return None
+        return (f"study {name!r} in store {self.paths.root} was recorded by a pgsim of worker semantics v{version}; "
+                f"this pgsim is v{WORKER_SEMANTICS_VERSION}: its rows are read as stored, but running its spec here "
+                "would compute other cells (README, \"Studies share cells\")")
 
     def study_spec(self, name: str) -> tuple[str, str] | None:
         """(spec text, source path) study `name` was last recorded with, or None."""

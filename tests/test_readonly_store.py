@@ -43,3 +43,27 @@ def test_reading_commands_work_on_a_read_only_store(tmp_path, can_mount, command
     done = read_only(tmp_path, command.format(ro=tmp_path / "ro"))
     assert done.returncode == 0, done.stdout + done.stderr
     assert expect in done.stdout
+
+
+def test_a_study_of_other_worker_semantics_is_read_with_a_note(tmp_path):
+    """A reader whose WORKER_SEMANTICS_VERSION is not the one that recorded the study says so in one line (which
+    version made it, which this is) and still reads it; the committed store says nothing (it is this version's)."""
+    import json
+
+    from pgsim.schema.registry import WORKER_SEMANTICS_VERSION
+
+    plain = subprocess.run([PGSIM, "tables", "--store", str(STORE), "--study", "stepper-lean", "--only", "VII"],
+                           capture_output=True, text=True, timeout=300)
+    assert plain.returncode == 0 and "worker semantics" not in plain.stderr, plain.stderr
+    copy = tmp_path / "older"
+    shutil.copytree(STORE, copy, ignore=shutil.ignore_patterns("artifacts", "ledger.sqlite*"))
+    record = copy / "studies" / "stepper-lean.json"
+    data = json.loads(record.read_text())
+    assert data["worker_semantics_version"] == WORKER_SEMANTICS_VERSION
+    record.write_text(json.dumps({**data, "worker_semantics_version": WORKER_SEMANTICS_VERSION - 1}))
+    done = subprocess.run([PGSIM, "tables", "--store", str(copy), "--study", "stepper-lean", "--only", "VII"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "86.9 ± 11.4" in done.stdout, done.stdout + done.stderr
+    notes = [line for line in done.stderr.splitlines() if "worker semantics" in line]
+    assert len(notes) == 1 and f"v{WORKER_SEMANTICS_VERSION - 1}" in notes[0], done.stderr
+    assert f"this pgsim is v{WORKER_SEMANTICS_VERSION}" in notes[0]

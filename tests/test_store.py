@@ -8,6 +8,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pgsim.schema.cells import Cell
+from pgsim.schema.registry import WORKER_SEMANTICS_VERSION
 from pgsim.schema.tables import EPISODES
 from pgsim.schema.views import empty_view_sql, parquet_view_sql, sql_string_literal, study_selection_sql
 from pgsim.store.duck import QueryRefused, connect, resolve_study, run_query
@@ -158,6 +159,7 @@ def test_record_study_is_idempotent_and_refuses_other_cells_under_its_name(tmp_p
     store.record_study("grid", "# again\nstudy: grid\n", "elsewhere/grid.yaml", cells_of("c", "b", "a"))
     assert [f for f in (tmp_path / "study_cells" / "study=grid").iterdir()] == part
     assert store.study_spec("grid") == ("# again\nstudy: grid\n", "elsewhere/grid.yaml")
+    assert store.study_semantics("grid") == WORKER_SEMANTICS_VERSION and store.semantics_note("grid") is None
     with pytest.raises(StoreError) as caught:
         store.record_study("grid", "study: grid\nseeds: [0, 1]\n", "new/grid.yaml", cells_of("a", "b", "d"))
     message = str(caught.value)
