@@ -1,0 +1,92 @@
+#!/usr/bin/env python
+"""Keep the command output quoted in the docs equal to what the commands print.
+
+A doc marks a quoted output with an HTML comment naming the command (run from the repository root):
+
+    <!-- output: pgsim tables --store results/paper --study stepper-lean --only VII --format md -->
+    ...what the command printed...
+    <!-- /output -->
+
+`output:` quotes stdout as a fenced block headed by `$ COMMAND`; `output md:` inserts stdout as it is (markdown
+tables). The docs are README.md and results/README.md.
+
+    python scripts/readme_outputs.py --check   # exit 1 naming each quoted output that differs (tests run this)
+    python scripts/readme_outputs.py --write   # rerun every command and rewrite what the docs quote
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ("README.md", "results/README.md")
+BLOCK = re.compile(r"<!-- output(?P<raw> md)?: (?P<command>.+?) -->\n(?P<body>.*?)<!-- /output -->\n", re.DOTALL)
+WIDTH = "120"  # rich draws its tables to the terminal's width: a fixed one, so the quote is reproducible
+TIMEOUT_S = 300
+
+
+@dataclass(frozen=True)
+class Quote:
+    doc: str
+    line: int
+    command: str
+    raw: bool
+    body: str
+
+
+def quotes(doc: str) -> list[Quote]:
+    text = (ROOT / doc).read_text()
+    return [Quote(doc, text.count("\n", 0, m.start()) + 1, m["command"], bool(m["raw"]), m["body"])
+            for m in BLOCK.finditer(text)]
+
+
+def render(quote: Quote) -> str:
+    """What the doc should hold between the markers: the command's stdout (fenced, after `$ COMMAND`, unless
+    raw). The command runs with the venv's pgsim first on PATH, from the repository root."""
+    argv = shlex.split(quote.command)
+    env = {**os.environ, "COLUMNS": WIDTH, "NO_COLOR": "1", "TERM": "dumb",
+           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=TIMEOUT_S, env=env)
+    if done.returncode not in (0, 1):  # 1: a verdict that does not credit; the output is still the evidence
+        raise SystemExit(f"{quote.doc}:{quote.line}: `{quote.command}` exited {done.returncode}: "
+                         f"{(done.stderr.strip().splitlines() or [''])[-1]}")
+    output = "\n".join(line.rstrip() for line in done.stdout.rstrip("\n").splitlines()) + "\n"
+    return output if quote.raw else f"```\n$ {quote.command}\n{output}```\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    mode = parser.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--check", action="store_true")
+    mode.add_argument("--write", action="store_true")
+    args = parser.parse_args(argv)
+    stale = []
+    for doc in DOCS:
+        text = (ROOT / doc).read_text()
+        for quote in quotes(doc):
+            want = render(quote)
+            if want != quote.body:
+                stale.append(f"{doc}:{quote.line}: the quoted output of `{quote.command}` is not what it prints now")
+                text = text.replace(BLOCK.search(text, text.find(f"<!-- output{' md' if quote.raw else ''}: "
+                                                                  f"{quote.command} -->")).group(0),
+                                    f"<!-- output{' md' if quote.raw else ''}: {quote.command} -->\n{want}"
+                                    "<!-- /output -->\n", 1)
+        if args.write:
+            (ROOT / doc).write_text(text)
+    for line in stale:
+        print(line)
+    if args.check and stale:
+        print("rewrite them with `python scripts/readme_outputs.py --write` (and say in the commit why they changed)")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
