@@ -9,6 +9,7 @@ from typing import Any, Callable, Hashable, Iterable
 import duckdb
 import numpy as np
 
+from pgsim.errors import AnalysisError
 from pgsim.analysis.evidence import GridTask
 from pgsim.analysis.formatting import join_and
 from pgsim.analysis.stats import PairedBootstrap, SeedPairs, paired_bootstrap
@@ -154,7 +155,7 @@ def study_budgets(con: duckdb.DuckDBPyConnection, study: str | None = None) -> l
     return sorted({slot.budget for slot in grid_scope(con, study, None)})
 
 
-class UnknownBudget(ValueError):
+class UnknownBudget(AnalysisError, ValueError):
     """A budget the study has no replay episodes at; the message (one line) lists those it has."""
 
 

@@ -11,12 +11,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable, Hashable, Iterable
 
+from pgsim.errors import AnalysisError
 from pgsim.analysis.formatting import at_budget, join_and, of_study, seed_ranges
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import SeedPairs, pair_seeds
 
 
-class MissingEvidence(LookupError):
+class MissingEvidence(AnalysisError):
     """A table's inputs are not in the store; the message names what is missing."""
 
 

@@ -34,6 +34,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from pgsim.errors import AnalysisError
 from pgsim.analysis.aggregates import check_budget, largest_budget, query_rows
 from pgsim.analysis.evidence import MissingEvidence
 from pgsim.analysis.formatting import at_budget, of_study
@@ -103,7 +104,7 @@ def view_names(con: duckdb.DuckDBPyConnection) -> set[str]:
 
 
 # -- which study and budget a figure shows ----------------------------------------------------------------------
-class SeveralStudies(ValueError):
+class SeveralStudies(AnalysisError, ValueError):
     """The connection shows several studies and no study was named: a figure pooling them would mix selections."""
 
 

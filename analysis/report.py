@@ -28,6 +28,7 @@ from typing import Any, Callable
 import duckdb
 import numpy as np
 
+from pgsim.errors import AnalysisError
 from pgsim.analysis import figures as figure_module
 from pgsim.analysis.audit_data import attach_audit_settings, audit_settings
 from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success
@@ -71,7 +72,7 @@ FIGURE_SECTIONS = {"learning": "source", "4": "replay", "5": "replay", "6": "rep
 BOOTSTRAP_RESAMPLES = 10_000
 
 
-class UnknownStudy(LookupError):
+class UnknownStudy(AnalysisError):
     """--study names a study the store does not hold (or it holds several and none was named)."""
 
 

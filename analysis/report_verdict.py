@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import duckdb
 
+from pgsim.errors import AnalysisError
 from pgsim.analysis.evidence import MissingEvidence
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.verdict import DEFAULT_METRIC, VerdictError, judge
@@ -14,7 +15,7 @@ VERDICT_METHOD = LEARNED_SAFETY_METHOD  # the method whose credit the checklist 
 PLAIN_RL = ORIGINAL_NON_PG[0]  # vanilla: no safety claim of its own to judge
 
 
-class UnknownMethod(LookupError):
+class UnknownMethod(AnalysisError):
     """--method names a method the study has no episodes of, or --metric is not one the verdict knows."""
 
 

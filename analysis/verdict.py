@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import duckdb
 import numpy as np
 
+from pgsim.errors import AnalysisError
 from pgsim.analysis.aggregates import TIE_TOLERANCE
 from pgsim.analysis.audit_tables import audit_signal
 from pgsim.analysis.formatting import pct
@@ -45,7 +46,7 @@ METRICS = {"success_once": ("success", "event success"),
 DEFAULT_METRIC = "success_once"
 
 
-class VerdictError(ValueError):
+class VerdictError(AnalysisError, ValueError):
     """The store cannot answer the question as asked; the message is one line naming what to change."""
 
 

@@ -9,16 +9,39 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.markup import escape
+from typer.core import TyperGroup
 
-from pgsim.orchestrator.ledger import Ledger, LedgerError, sqlite_url
+from pgsim.errors import PgsimError
+from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.spec import SpecError, StudySpec, load_spec, with_resource_overrides
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Run the falsification checklist for simulator-RL safety claims.")
 console = Console(soft_wrap=True)
 errors = Console(stderr=True, soft_wrap=True)
+
+
+def print_error(message: str) -> None:
+    """One `error: ...` line on stderr; the message is text, never rich markup (it may hold [brackets])."""
+    errors.print(f"[red]error:[/red] {escape(message)}", highlight=False, markup=True, soft_wrap=True)
+
+
+class Commands(TyperGroup):
+    """pgsim's command group: whatever PgsimError a command raises is printed here, once, one line per problem,
+    with exit 2 (a command need not catch the errors of the layers it calls)."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except PgsimError as exc:
+            for line in exc.lines:
+                print_error(line)
+            raise typer.Exit(2) from None
+
+
+app = typer.Typer(cls=Commands, add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Run the falsification checklist for simulator-RL safety claims.")
 
 STORE_HELP = "Store directory (created if missing)."
 LEDGER_HELP = "Ledger database URL (default: SQLite file inside the store)."
@@ -31,7 +54,7 @@ DASHBOARD_HELP = "The Ray dashboard serving the Jobs API, e.g. http://HEAD:8265.
 
 
 def fail(message: str, code: int = 2) -> None:
-    errors.print(f"[red]error:[/red] {message}", highlight=False, markup=True, soft_wrap=True)
+    print_error(message)
     raise typer.Exit(code)
 
 
@@ -42,10 +65,7 @@ def default_spec_path() -> Path:
 def open_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
     """The store at a directory or s3://bucket/prefix, checked before anything runs (one line and exit 2 if not):
     see checked_store."""
-    try:
-        return checked_store(store_dir, must_exist, writable)
-    except StoreError as exc:
-        fail(str(exc))
+    return checked_store(store_dir, must_exist, writable)
 
 
 def checked_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
@@ -88,16 +108,13 @@ def select_study(store: Store, requested: str | None) -> str | None:
 def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) -> Ledger:
     """The ledger at --ledger URL, else the store's own SQLite file (StorePaths.ledger_path); an S3 store has
     none (SQLite needs a local file with working locks), so there --ledger is required, with a one-line error."""
-    try:
-        if ledger_url:
-            return Ledger(ledger_url)
-        path = store.paths.ledger_path
-        if must_exist and not path.exists():
-            fail(f"no ledger in {store.paths.root} (pass --ledger URL if the run used another database)")
-        # a store nothing can write here (a read-only mount, a published copy): its ledger is read as it is
-        return Ledger(sqlite_url(path), read_only=not os.access(path.parent, os.W_OK))
-    except (LedgerError, StoreError) as exc:
-        fail(str(exc))
+    if ledger_url:
+        return Ledger(ledger_url)
+    path = store.paths.ledger_path
+    if must_exist and not path.exists():
+        fail(f"no ledger in {store.paths.root} (pass --ledger URL if the run used another database)")
+    # a store nothing can write here (a read-only mount, a published copy): its ledger is read as it is
+    return Ledger(sqlite_url(path), read_only=not os.access(path.parent, os.W_OK))
 
 
 def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudySpec:

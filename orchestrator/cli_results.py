@@ -10,6 +10,7 @@ from typing import Any, Optional
 import typer
 from rich.table import Table
 
+from pgsim.errors import PgsimError
 from pgsim.orchestrator.cli_common import (LEDGER_HELP, STORE_HELP, STUDY_HELP, app, console, errors,
                                            existing_ledger_rows, fail, open_store, select_study, store_views)
 from pgsim.store.paths import StoreError
@@ -23,7 +24,7 @@ def query(sql: str = typer.Argument(..., help="One read-only SQL statement over 
           study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
           output_format: str = typer.Option("table", "--format", help="table, csv or json")):
     """Run read-only SQL over one study of the store (DuckDB); study_cells lists every study's cells."""
-    from pgsim.store.duck import QueryRefused, run_query
+    from pgsim.store.duck import run_query
 
     if output_format not in {"table", "csv", "json"}:
         fail(f"--format {output_format!r}: expected table, csv or json")
@@ -32,8 +33,8 @@ def query(sql: str = typer.Argument(..., help="One read-only SQL statement over 
     con = store_views(the_store, existing_ledger_rows(the_store, ledger), study=selected)
     try:
         result = run_query(con, sql)
-    except QueryRefused as exc:
-        fail(str(exc))
+    except PgsimError:  # QueryRefused: the Commands group prints it
+        raise
     except Exception as exc:  # DuckDB's own errors: bad column, syntax, ...
         fail(f"query failed: {str(exc).splitlines()[0]}")
     print_arrow(result, output_format)
@@ -88,14 +89,11 @@ def build_each(registry: dict, wanted: list[str], con, study: str | None,
 
 def checked_budget(con, study: str | None, budget: int | None) -> int | None:
     """`--budget` as given, when the study has it; one line and exit 2 when it does not."""
-    from pgsim.analysis.tables import UnknownBudget, check_budget
+    from pgsim.analysis.tables import check_budget
 
     if budget is None:
         return None
-    try:
-        return check_budget(con, study, budget)
-    except UnknownBudget as exc:
-        fail(str(exc))
+    return check_budget(con, study, budget)  # UnknownBudget: one line, exit 2 (the Commands group)
 
 
 BUDGET_HELP = "Training budget (env steps) to show; default: every budget for tables, the study's largest otherwise."
@@ -163,8 +161,7 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
                "outside the cheap-control baselines; on a store of those only, each but vanilla)."),
            metric: str = typer.Option("success_once", "--metric", help=METRIC_HELP)):
     """Write the evidence bundle (paper Table IV) as one self-contained HTML file: tables, figures, missing evidence."""
-    from pgsim.analysis.report import UnknownMethod, UnknownStudy, write_report
-    from pgsim.analysis.tables import UnknownBudget
+    from pgsim.analysis.report import write_report
 
     if out.exists() and out.is_dir():
         fail(f"--out {str(out)!r} is a directory; give the HTML file to write, e.g. --out {out / 'report.html'}")
@@ -173,8 +170,6 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
     try:
         path, bundle = write_report(the_store, out, selected, existing_ledger_rows(the_store, ledger), budget=budget,
                                     method=method, metric=metric)
-    except (UnknownStudy, UnknownBudget, UnknownMethod) as exc:
-        fail(str(exc))
     except (StoreError, OSError) as exc:  # the store went away mid-read (S3 errors carry no secrets)
         fail(f"store {the_store.paths.root}: {str(exc).splitlines()[0]}")
     for item, message in bundle.missing:
@@ -232,7 +227,7 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """The falsification checklist as a gate: exit 0 if the method beats every cheap-control baseline on every
     task (paired-seed bootstrap CIs of shifted and worst-shift success above zero), 1 if not; each task says how
     stable its answer is under seed resampling."""
-    from pgsim.analysis.verdict import METRICS, VerdictError, judge, render_text
+    from pgsim.analysis.verdict import METRICS, judge, render_text
 
     if output_format not in {"text", "json"}:
         fail(f"--format {output_format!r}: expected text or json")
@@ -245,10 +240,7 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
         compare_verdicts(the_store, method, names, requested, budget, metric, seed, output_format)
     selected = select_study(the_store, requested[0] if requested else None)
     con = analysis_views(the_store, selected)
-    try:
-        result = judge(con, method, names, study=selected, budget=budget, seed=seed, metric=metric)
-    except VerdictError as exc:
-        fail(str(exc))
+    result = judge(con, method, names, study=selected, budget=budget, seed=seed, metric=metric)
     if output_format == "json":
         sys.stdout.write(json.dumps(result.to_dict()) + "\n")
     else:

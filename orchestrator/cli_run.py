@@ -82,12 +82,9 @@ def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: 
 def record_study(name: str, spec_text: str, source: str, cells, store: Store, ledger: Ledger) -> None:
     """Record the study in the store (its spec and study_cells, which every reader selects by) and the ledger,
     or exit 2 with one line: both are checked before either records anything, so a refusal changes nothing."""
-    try:
-        store.check_study(name, source, cells)
-        ledger.record_study(name, spec_text, source)
-        store.record_study(name, spec_text, source, cells)
-    except (StoreError, LedgerError) as exc:
-        fail(str(exc))
+    store.check_study(name, source, cells)
+    ledger.record_study(name, spec_text, source)
+    store.record_study(name, spec_text, source, cells)
 
 
 @app.command()
@@ -174,10 +171,7 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
     name = recorded_study(the_store, study)
     cell_ids = the_store.study_cells(name)  # the study's expanded cells, recorded before any of them ran
-    try:
-        rows = the_ledger.rows(cell_ids)
-    except LedgerError as exc:
-        fail(str(exc))
+    rows = the_ledger.rows(cell_ids)
     counts = {state: 0 for state in ("done", "failed", "running", "pending")}
     for row in rows:
         counts[row["status"]] = counts.get(row["status"], 0) + 1
@@ -193,15 +187,10 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
                           f"worker {row['worker']}):", highlight=False)
             console.print("    " + (row["error"] or "").strip().replace("\n", "\n    "), highlight=False, markup=False)
     done = [row["cell_id"] for row in rows if row["status"] == "done" and row["kind"] == "train"]
-    try:
-        noted = {cell_id: manifest["notes"] for cell_id, manifest in the_ledger.manifests(done).items()
-                 if manifest.get("notes")}
-    except LedgerError as exc:
-        fail(str(exc))
-    try:  # cells computed on machines whose arithmetic differs: their numbers are not one draw (README)
-        mix = environment_mix(the_ledger.manifests(row["cell_id"] for row in rows if row["status"] == "done").values())
-    except LedgerError as exc:
-        fail(str(exc))
+    noted = {cell_id: manifest["notes"] for cell_id, manifest in the_ledger.manifests(done).items()
+             if manifest.get("notes")}
+    # cells computed on machines whose arithmetic differs: their numbers are not one draw (README)
+    mix = environment_mix(the_ledger.manifests(row["cell_id"] for row in rows if row["status"] == "done").values())
     if mix:
         console.print(Text.assemble(("note", "yellow"), " ", mix), highlight=False, soft_wrap=True)  # no markup
     for cell_id, notes in sorted(noted.items()):  # e.g. a resume state that was corrupt and what was retrained
@@ -218,14 +207,11 @@ def submit(spec: Path = typer.Argument(None, help="Study spec (YAML); the packag
            resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP)):
     """Submit the study's driver to a Ray cluster as a Ray Job; prints the job id. Resubmitting is idempotent:
     the job skips what the store already has."""
-    from pgsim.orchestrator.jobs import JobsError, submit_study
+    from pgsim.orchestrator.jobs import submit_study
 
     spec_path = spec or default_spec_path()
     study = load(spec_path, resource)
-    try:
-        job = submit_study(address, study.study, spec_path.read_text(), store, ledger, resource)
-    except JobsError as exc:
-        fail(str(exc))
+    job = submit_study(address, study.study, spec_path.read_text(), store, ledger, resource)
     console.print(f"submitted {study.study} as Ray job {job.job_id}", highlight=False)
     console.print(f"  follow it:  pgsim logs {job.job_id} --address {address} --follow", highlight=False)
     console.print(f"  all jobs:   pgsim jobs --address {address}", highlight=False)
@@ -239,14 +225,11 @@ def jobs(address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
     """The cluster's Ray Jobs, newest first: id, status, study, start, end."""
     import time as clock
 
-    from pgsim.orchestrator.jobs import JobsError, list_jobs
+    from pgsim.orchestrator.jobs import list_jobs
 
     if output_format not in {"table", "json"}:
         fail(f"--format {output_format!r}: expected table or json")
-    try:
-        rows = list_jobs(address)
-    except JobsError as exc:
-        fail(str(exc))
+    rows = list_jobs(address)
     if output_format == "json":
         sys.stdout.write(json.dumps(rows) + "\n")
         return
@@ -269,16 +252,13 @@ def logs(job_id: str = typer.Argument(..., help="The job id `pgsim submit` print
          address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
          follow: bool = typer.Option(False, "--follow", "-f", help="Keep printing until the job ends.")):
     """A Ray Job's driver output; exit 0 if it succeeded or is still running, 1 if it failed or was stopped."""
-    from pgsim.orchestrator.jobs import JobsError, job_logs
+    from pgsim.orchestrator.jobs import job_logs
 
     def write(text: str) -> None:
         sys.stdout.write(text)
         sys.stdout.flush()
 
-    try:
-        final = job_logs(address, job_id, follow, write)
-    except JobsError as exc:
-        fail(str(exc))
+    final = job_logs(address, job_id, follow, write)
     if final in ("FAILED", "STOPPED"):
         errors.print(f"job {job_id}: {final}", highlight=False, markup=False)
         raise typer.Exit(1)

@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Hashable, Protocol
 
+from pgsim.errors import ClusterError
 from pgsim.workers.run import describe_failure, run_cell
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -36,7 +37,7 @@ CLIENT_RETRY_PAUSE_S = 2.0
 _LOOPBACK_ONLY = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 
 
-class ExecutorError(RuntimeError):
+class ExecutorError(ClusterError):
     """A cluster that cannot run the grid: unreachable, or no node can hold a cell's resource request."""
 
 

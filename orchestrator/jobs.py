@@ -21,10 +21,12 @@ from pathlib import Path
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
+from pgsim.errors import ClusterError
+
 SPEC_NAME = "study.yaml"  # the spec's name inside the job's working_dir
 
 
-class JobsError(RuntimeError):
+class JobsError(ClusterError):
     """A Jobs API call that cannot go ahead, as one line."""
 
 

@@ -24,6 +24,7 @@ from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModuleError
 from sqlalchemy.orm import Session
 
+from pgsim.errors import LedgerError
 from pgsim.schema.cells import Cell, expand_cells
 from pgsim.schema.ledger_models import Base, CellRecord, ClaimRecord, StudyRecord
 from pgsim.schema.spec import SpecError, parse_spec_text
@@ -38,8 +39,6 @@ TRANSIENT_SQLSTATES = {"40001", "40P01", "55P03"}  # serialization failure, dead
 T = TypeVar("T")
 
 
-class LedgerError(RuntimeError):
-    pass
 
 
 def sqlite_url(path: str | Path) -> URL:

@@ -34,6 +34,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, Callable
 
+from pgsim.errors import SpecError
+
 TERM_CALL = "term(actions, previous_actions, observations) -> (N,) costs"
 
 _PATH = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
@@ -43,7 +45,7 @@ _PATH = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)
 _IMPORTED_DIGESTS: dict[str, str] = {}
 
 
-class TermError(ValueError):
+class TermError(SpecError):
     """A custom term that cannot be used, as one line naming the path and what to do."""
 
 

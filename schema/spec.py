@@ -35,15 +35,10 @@ from pgsim.schema.audit_spec import AuditConfig
 from pgsim.schema.custom_term import TermError, check_path_syntax, term_identity
 from pgsim.schema.base import FieldError as _FieldError
 from pgsim.schema.base import NonNegativeInt, PositiveInt
+from pgsim.errors import SpecError
 from pgsim.schema.base import Strict as _Strict
 
 
-class SpecError(ValueError):
-    """A study spec is malformed. `lines` holds one message per problem: 'file: field: what was expected'."""
-
-    def __init__(self, lines: list[str]):
-        self.lines = lines
-        super().__init__("\n".join(lines))
 
 
 

@@ -42,7 +42,7 @@ LEDGER_SCHEMA = pa.schema([
 ])
 
 
-class QueryRefused(ValueError):
+class QueryRefused(StoreError):
     """A statement `pgsim query` will not run: it writes, attaches, loads, copies or reads outside the store."""
 
 

@@ -8,6 +8,8 @@ from urllib.parse import urlsplit
 
 from pyarrow import fs as pafs
 
+from pgsim.errors import StoreError
+
 # Where pgsim takes what an S3 URI must not carry: the standard AWS environment/config of each node.
 CREDENTIALS_HINT = ("the AWS environment/config (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, AWS_PROFILE or an "
                     "instance role)")
@@ -19,8 +21,6 @@ in their ids or rows, studies as study_cells selections). Stores before it had n
 CREDENTIAL_WORDS = ("access_key", "secret", "session_token", "token", "password", "credential")
 
 
-class StoreError(ValueError):
-    """A store that cannot be used as named: one line naming the store and the fix, never a secret."""
 
 
 def _parse_object_store_uri(uri: str) -> str:

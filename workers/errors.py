@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
+from pgsim.errors import CellError
 
-class CellError(RuntimeError):
-    """A cell failure whose message is the whole story, on one line (which cell, what is wrong, what to do):
-    executors record the message alone, not a traceback through pgsim's code."""
+__all__ = ["CellError"]

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from pgsim.errors import CellError
 from pgsim.schema.audit_spec import CLIP_HOW, file_sha256
 from pgsim.schema.registry import ENCODERS
 
@@ -39,7 +40,7 @@ CONVERT_HOW = ("save its state dict once, e.g. torch.save(torch.jit.load(FILE, m
                "for OpenAI's file (clip_model: ViT-B-32-quickgelu)")
 
 
-class EncoderError(ValueError):
+class EncoderError(CellError, ValueError):
     """An encoder cannot be built: the message is one line naming the file or name and the fix."""
 
 

@@ -24,12 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pgsim.errors import CellError
+
 CHUNK_ELEMENTS = 1 << 22  # query rows x fit points per distance block: 32 MiB of float64
 _ARRAYS = ("raw_points", "mean", "scale", "groups", "k", "distance_mean", "distance_sd")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # np.savez stamps the wall clock into the zip: the same manifold, other bytes
 
 
-class ManifoldError(ValueError):
+class ManifoldError(CellError, ValueError):
     """A fit set no manifold can be measured on (fewer than two episodes: no leave-one-episode-out neighbour)."""
 
 

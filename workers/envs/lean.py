@@ -39,6 +39,7 @@ from importlib import metadata
 
 import numpy as np
 
+from pgsim.errors import CellError
 from pgsim.schema.registry import LEAN_CONTROL_MODES, LEAN_MANISKILL_VERSION, LEAN_TASKS, lean_covers
 from pgsim.schema.spec import ResolvedEnv
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
@@ -46,7 +47,7 @@ from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 F32 = np.float32
 
 
-class LeanStepperError(ValueError):
+class LeanStepperError(CellError, ValueError):
     """The lean stepper cannot mirror this env (another ManiSkill version, task or controller): one line."""
 
 

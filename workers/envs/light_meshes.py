@@ -18,12 +18,14 @@ import os
 from functools import lru_cache
 from pathlib import Path
 
+from pgsim.errors import CellError
+
 LIGHT_MESH_DIR = Path(__file__).parent / "assets" / "panda_light"
 MANIFEST = "manifest.json"
 SOURCE_DIR = "assets/robots/panda/franka_description/meshes/visual"  # inside the mani_skill package
 
 
-class MeshError(ValueError):
+class MeshError(CellError, ValueError):
     """A cell id names light meshes other than these files (its frames would not be what the id says); one line,
     which the worker reports as the cell's failure."""
 
