@@ -5,14 +5,10 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 STORE ?= runs/toy
 
-# The tests that need no simulator (ManiSkill), Ray cluster, database or object-store server, or browser: spec,
-# cells, statistics, views on synthetic stores, the store, planning, the toy's PPO in-process,
-# packaging and the docker files: ~45 s on 2 idle cores, ~90 s while other work loads them. test_tables,
-# test_verdict and test_figures need none of those either but add ~30 s, ~20 s and ~26 s (idle), which on a loaded
-# machine takes it past 2 minutes; `make test` runs them with everything else.
-CHECK_TESTS := tests/test_spec.py tests/test_stats.py tests/test_views.py tests/test_store.py tests/test_plan.py \
-	tests/test_workers.py tests/test_packaging.py tests/test_docker.py tests/test_evidence.py tests/test_manifold.py \
-	tests/test_selection.py
+# `make check`: the tests that need no simulator, Ray cluster, database or object-store server or browser and are
+# quick (the pytest markers sim, cluster, server, browser, slow in pyproject.toml; tests/conftest.py also marks a
+# test by the cluster and server fixtures it uses). `make test`: every test, once.
+CHECK_MARKS := not (sim or cluster or server or browser or slow)
 
 .PHONY: install demo check lint test bench clean
 
@@ -44,7 +40,7 @@ lint: install
 	$(BIN)/ruff check .
 
 check: lint
-	$(BIN)/python -m pytest -q $(CHECK_TESTS)
+	$(BIN)/python -m pytest -q -m "$(CHECK_MARKS)"
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -74,6 +74,17 @@ def run_in_process(spec, store_root) -> tuple[list, dict[str, dict]]:
     return cells, manifests
 
 
+# A test that uses one of these fixtures needs what the marker names, whatever its module says.
+FIXTURE_MARKS = {"ray_cluster": "cluster", "ray_nodes_cluster": "cluster",
+                 "postgres_server": "server", "s3_server": "server"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        for fixture in set(item.fixturenames) & set(FIXTURE_MARKS):
+            item.add_marker(FIXTURE_MARKS[fixture])
+
+
 @pytest.fixture(scope="session")
 def ray_cluster():
     import ray

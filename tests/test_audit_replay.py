@@ -19,6 +19,8 @@ from pgsim.workers.audit.encoders import EncoderError
 from pgsim.workers.replay import replay_checkpoint
 from pgsim.workers.train import Agent
 
+pytestmark = [pytest.mark.cluster, pytest.mark.slow]
+
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 HORIZON = 50  # the toy's episode length
 

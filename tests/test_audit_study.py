@@ -18,6 +18,8 @@ from pgsim.store.files import Store
 from pgsim.workers.audit.manifold import Manifold
 from pgsim.workers.run import CellError, run_cell
 
+pytestmark = [pytest.mark.cluster]
+
 TASK, BUDGET = "PointMass1D-v0", 512
 
 

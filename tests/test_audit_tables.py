@@ -15,6 +15,8 @@ from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import KnownCheckpoint, SyntheticAudit, write_known_store, write_synthetic_store
 
+pytestmark = [pytest.mark.slow]
+
 PUSH, TOY = "PushCube-v1", "PointMass1D-v0"
 # Per method, per seed: (source, visual cost, action_ood, nominal stable, action_shift average).
 # Means: vanilla source 50 cost 1.0, smooth 70 / 2.0, pg 60 / 1.2 -> normalized cost 0, 1, 0.2; at alpha 0.2 the

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = [pytest.mark.slow]
+
 ROOT = Path(__file__).resolve().parents[1]
 PGSIM = str(Path(sys.executable).with_name("pgsim"))
 PAPER = str(ROOT / "results" / "paper")

@@ -8,6 +8,9 @@ import sys
 import time
 
 from conftest import result_rows, write_spec
+import pytest
+
+pytestmark = [pytest.mark.cluster]
 
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 

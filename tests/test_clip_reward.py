@@ -17,6 +17,8 @@ from pgsim.schema.spec import ResolvedMethod, load_spec
 from pgsim.workers.run import CellError
 from pgsim.workers.visual_reward import load_visual_inputs
 
+pytestmark = [pytest.mark.slow]
+
 MANIFOLD = "manifold: {method: vanilla, budget: 512}"
 METHODS = (f"[vanilla, {{method: clip_reward, name: cr, lambda: 0.5, stride: 5, {MANIFOLD}}}, "
            f"{{method: clip_reward, name: cr-off, lambda: 0, stride: 5, {MANIFOLD}}}]")

@@ -12,6 +12,8 @@ import pytest
 from conftest import write_spec
 from processes import free_port
 
+pytestmark = [pytest.mark.cluster]
+
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 
 

@@ -33,6 +33,8 @@ from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
 
+pytestmark = [pytest.mark.cluster, pytest.mark.server]
+
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 # 6 runs of two 16384-step segments: 12 train cells (~2 s each: long enough to be killed mid-run, and to outlast
 # a worker whose raylet died; each segment resumes from the one before it) and 24 replay cells.

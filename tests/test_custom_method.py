@@ -19,6 +19,8 @@ from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.workers.run import CellError, run_cell
 
+pytestmark = [pytest.mark.slow]
+
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "plausibility_terms.py"
 EXAMPLE_TERM = "examples.plausibility_terms:plausibility"

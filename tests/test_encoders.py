@@ -17,6 +17,8 @@ from pgsim.workers.audit.encoders import FrameDiffEncoder, check_encoder, load_e
 from pgsim.workers.audit.efficientnet_lite import EfficientNetLite0
 from pgsim.workers.envs.point_mass import render_scene
 
+pytestmark = [pytest.mark.slow]
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing here may reach a model hub (pretrained=None throughout)
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 

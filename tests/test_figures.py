@@ -20,6 +20,8 @@ from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, SyntheticAudit, write_synthetic_store
 
+pytestmark = [pytest.mark.slow]
+
 STUDY = "synthetic"
 TASKS = ("PushCube-v1", "PullCube-v1")
 BUDGET = 131072  # the synthetic store's default budget

@@ -15,6 +15,8 @@ from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
 
+pytestmark = [pytest.mark.slow]
+
 STUDY = "synthetic"
 WIDE_DR = {"scale": [0.6, 1.4], "noise": 0.1}
 DEFAULT_DR_NAME = "Domain rand.(0.8-1.2,n=0.05)"

@@ -17,6 +17,8 @@ from ray_nodes import ray_nodes
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
 
+pytestmark = [pytest.mark.cluster, pytest.mark.server]
+
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 GRID = {"methods": "[vanilla, pg]", "seeds": "[0]", "budgets": "[512, 1024]"}  # 2 runs x 2 segments + 8 replays
 

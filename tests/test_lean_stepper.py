@@ -17,6 +17,8 @@ import pytest
 import pgsim  # noqa: F401 - the kernel pins first
 from pgsim.schema.spec import ResolvedEnv
 
+pytestmark = [pytest.mark.sim]
+
 pytest.importorskip("mani_skill")
 
 SETTINGS = ResolvedEnv(max_episode_steps=50, control_mode="pd_joint_delta_pos", reward_mode="normalized_dense",

@@ -15,6 +15,8 @@ from pgsim.schema.registry import LIGHT_MESH_DIGEST, mesh_identity
 from pgsim.workers.envs.light_meshes import (LIGHT_MESH_DIR, MANIFEST, SOURCE_DIR, light_mesh_digest,
                                               wants_light_meshes)
 
+pytestmark = [pytest.mark.sim]
+
 
 def test_committed_light_meshes_are_the_registry_digest_and_copies_of_the_installed_meshes():
     import mani_skill

@@ -14,6 +14,8 @@ from pgsim.workers.train import Agent
 
 from conftest import result_rows, run_in_process
 
+pytestmark = [pytest.mark.sim]
+
 SETTINGS = dict(MANISKILL_ENV_DEFAULTS)
 
 

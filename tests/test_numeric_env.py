@@ -13,6 +13,9 @@ from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
 
 from conftest import run_in_process, write_spec
+import pytest
+
+pytestmark = [pytest.mark.slow]
 
 HERE = {"machine": "x86_64", "cpu": "Intel(R) Xeon(R) Platinum 8480+", "cpu_flags": ["avx2", "fma", "avx512f"],
         "blas": "scipy-openblas 0.3.31", "blas_core": "Haswell", "torch_cpu_capability": "AVX2", "torch_mkl": True,

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = [pytest.mark.slow]
+
 STORE = Path(__file__).resolve().parents[1] / "results" / "paper"
 PGSIM = str(Path(sys.executable).with_name("pgsim"))
 

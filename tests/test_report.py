@@ -26,6 +26,8 @@ from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
 from test_figures import episode_trace, toy_positions, write_trajectories
 from test_tables import run_recorded
 
+pytestmark = [pytest.mark.browser]
+
 CHROMIUM = "/usr/bin/chromium"
 INSTALL_HINT = ("run scripts/ensure_chromium.sh as root (it runs `apt-get update && apt-get install -y "
                 "--no-install-recommends chromium`)")

@@ -17,6 +17,9 @@ from conftest import result_rows, write_spec
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
+import pytest
+
+pytestmark = [pytest.mark.cluster]
 
 
 def pgsim(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:

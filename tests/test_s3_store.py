@@ -27,6 +27,8 @@ from pgsim.store.duck import QueryRefused, connect, run_query
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError, StorePaths
 
+pytestmark = [pytest.mark.server]
+
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 
 

@@ -11,6 +11,9 @@ import time
 from pathlib import Path
 
 import yaml
+import pytest
+
+pytestmark = [pytest.mark.sim, pytest.mark.cluster]
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -34,6 +34,8 @@ from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
 
 from conftest import run_in_process, write_spec
 
+pytestmark = [pytest.mark.slow]
+
 METHOD = {m["name"]: m for m in SYNTHETIC_METHODS}
 ONE_DECIMAL = 0.05 + 1e-6  # a printed .1f value is within this of the exact one
 TWO_DECIMALS = 0.005 + 1e-6

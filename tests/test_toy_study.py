@@ -13,6 +13,9 @@ import duckdb
 from pgsim.analysis.tables import table_vi
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
+import pytest
+
+pytestmark = [pytest.mark.cluster]
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -32,6 +32,8 @@ from conftest import write_spec
 from test_stats import resample_seeds
 from test_tables import run_recorded
 
+pytestmark = [pytest.mark.slow]
+
 TASK = "PushCube-v1"
 EPISODES = 20
 BUDGET = 131072
