@@ -13,7 +13,7 @@ aggregate views as the tables (analysis/aggregates.py: `seed_summary` for source
       by its dr column as the table does, next to vanilla and the best action-cost form for reference
                                                                                                  (seed_summary)
 
-The paper prints only these captions; the panels are pgsim's reading of them (README "Choices the paper leaves
+The paper prints only these captions; the panels are pgsim's reading of them (docs/spec.md, "Choices the paper leaves
 open").
 """
 

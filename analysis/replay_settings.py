@@ -1,7 +1,7 @@
 """Which replay settings (`replay.policy`, `replay.horizon`) a study's tables were computed under, from its stored
 spec: the report's header names them, since sampled actions or episodes stopped at their first success change
-every success rate it shows (README, "Replay settings"); and whether its cells were computed in more than one
-numeric environment (README, "Numeric environment")."""
+every success rate it shows (docs/spec.md, "Replay settings"); and whether its cells were computed in more than one
+numeric environment (docs/spec.md, "Numeric environment")."""
 
 from __future__ import annotations
 

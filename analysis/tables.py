@@ -60,7 +60,7 @@ class TableEntry:
     build: Callable[..., TableResult]
     """(connection, study=None, budget=None) -> TableResult; MissingEvidence (one line) when it cannot be shown"""
     reads: str
-    """the view(s) it reads (README "Tables")"""
+    """the view(s) it reads (docs/usage.md, "Tables")"""
     section: str
     """the evidence bundle's section (report.SECTIONS: Table IV's rows) it belongs to"""
 

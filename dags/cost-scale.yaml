@@ -1,4 +1,4 @@
-# What eq. (1)'s cost scale does (README, "Cost scale"): energy and l1 at lambda 0.05 under cost_scale step (pgsim's
+# What eq. (1)'s cost scale does (docs/spec.md, "Cost scale"): energy and l1 at lambda 0.05 under cost_scale step (pgsim's
 # default, lambda * c(a_t) every step, what reproduces the paper's PushCube numbers) and episode_mean (eq. (1) read
 # literally, lambda * T^-1 sum_t c(a_t) per episode, delivered as lambda * c(a_t) / T every step: a 50x weaker
 # per-step cost at T = 50), with vanilla as the no-cost reference. The tables name the episode_mean runs

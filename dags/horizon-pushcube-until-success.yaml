@@ -1,5 +1,5 @@
 # The until_success half of dags/horizon-pushcube.yaml: the same train cells, replays that stop each episode at its
-# first success (README, "Replay settings").
+# first success (docs/spec.md, "Replay settings").
 study: horizon-pushcube-until-success
 tasks: [PushCube-v1]
 methods: [vanilla, pg]

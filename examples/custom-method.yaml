@@ -1,4 +1,4 @@
-# Your own safety method in the paper's grid (README, "Your own method"): the plausibility cost of
+# Your own safety method in the paper's grid (docs/spec.md, "Your own method"): the plausibility cost of
 # examples/plausibility_terms.py against vanilla and the cheap controls pg, l1 and energy on PushCube, 5 seeds, 131k.
 # The term is named by import path, so run from the repository root (or put it on PYTHONPATH):
 #

@@ -4,7 +4,7 @@
       - {method: custom, name: plausibility, term: "examples.plausibility_terms:plausibility", lambda: 0.05}
 
 pgsim trains that method on r_t - lambda * plausibility(a_t, a_{t-1}, o_t) at every step, and puts the sha256 of
-this file in its cell ids: edit the file and the method's cells are new cells (README, "Your own method").
+this file in its cell ids: edit the file and the method's cells are new cells (docs/spec.md, "Your own method").
 
 The term asks for commands a real arm could follow: inside a comfort band of the action range, and without jumps
 from one step to the next. Both are cheap proxies of what a simulator forgives and hardware does not (saturated

@@ -189,7 +189,7 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
     done = [row["cell_id"] for row in rows if row["status"] == "done" and row["kind"] == "train"]
     noted = {cell_id: manifest["notes"] for cell_id, manifest in the_ledger.manifests(done).items()
              if manifest.get("notes")}
-    # cells computed on machines whose arithmetic differs: their numbers are not one draw (README)
+    # cells computed on machines whose arithmetic differs: their numbers are not one draw (docs/spec.md, "Numeric environment")
     mix = environment_mix(the_ledger.manifests(row["cell_id"] for row in rows if row["status"] == "done").values())
     if mix:
         console.print(Text.assemble(("note", "yellow"), " ", mix), highlight=False, soft_wrap=True)  # no markup

@@ -3,7 +3,7 @@
 numpy's matrix product (OpenBLAS) and torch's (MKL, with its tanh/exp and the QR of the orthogonal init) pick a
 kernel by the CPU they find: an AVX-512 Intel, an AVX2-only Intel and an AMD machine round differently in the last
 bit, and PPO turns a last-bit difference into a different policy within a few iterations (the ManiSkill issue's
-PushCube numbers of one cell id on two machines: see README, "Determinism"). These variables choose one kernel for
+PushCube numbers of one cell id on two machines: see docs/architecture.md, "Determinism"). These variables choose one kernel for
 all of them. They must be set before numpy and torch load their libraries: `import pgsim` (which every entry point
 does first) sets them, and a Ray worker, local or on a joined cluster, imports pgsim when it unpickles its first
 cell, before anything has loaded numpy or torch there. A process that loaded them first is refused by run_cell in
@@ -99,7 +99,7 @@ def kernel_problem() -> str | None:
     return None
 
 
-# -- the numeric environment a manifest records (README, "Numeric environment") --------------------------------
+# -- the numeric environment a manifest records (docs/spec.md, "Numeric environment") --------------------------------
 # Flags that decide which kernels OpenBLAS, MKL and ATen pick; the rest of /proc/cpuinfo's list does not.
 KERNEL_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw", "avx512vl",
                 "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16")
@@ -136,7 +136,7 @@ def _library_versions() -> dict[str, str | None]:
 def numeric_environment() -> dict:
     """What decides this process's floating-point bits, recorded in every manifest: the CPU (model and the
     kernel-relevant flags), the kernels numpy's OpenBLAS and torch actually run, and the library versions.
-    Two machines that differ here may give different numbers for one cell id (README, "Determinism")."""
+    Two machines that differ here may give different numbers for one cell id (docs/architecture.md, "Determinism")."""
     import numpy
     import torch
 
@@ -174,4 +174,4 @@ def environment_mix(manifests) -> str | None:
         return None
     listed = "; ".join(f"{label} ({count} cells)" for label, count in sorted(counts.items(), key=lambda kv: -kv[1]))
     return (f"the store mixes {len(counts)} numeric environments, whose bits differ for one cell id: {listed} "
-            "(README, \"Numeric environment\")")
+            "(docs/spec.md, \"Numeric environment\")")

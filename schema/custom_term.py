@@ -1,7 +1,7 @@
 """A user's own cost term: a Python callable the spec names by import path, and the digest that says which code it is.
 
 `{method: custom, name: plausibility, term: "examples.plausibility_terms:plausibility", lambda: 0.05}` trains on
-r_t - lambda * term(actions, previous_actions, observations) per step (README, "Your own method"):
+r_t - lambda * term(actions, previous_actions, observations) per step (docs/spec.md, "Your own method"):
 
     term(actions: (N, A) float64, previous_actions: (N, A) float64, observations: (N, O) float64) -> (N,) costs
 
@@ -70,7 +70,7 @@ def load_term(identity: dict[str, Any]) -> Callable:
     here, named = _code_identity(module), {key: value for key, value in identity.items() if key != "path"}
     if here != named:
         raise TermError(f"term {path!r}: the code here ({_describe(here)} in {_where(module)}) is not the code the "
-                        f"cell id names ({_describe(named)}); give every worker the same file (README, \"Your own "
+                        f"cell id names ({_describe(named)}); give every worker the same file (docs/spec.md, \"Your own "
                         "method\"), or validate and run the spec again where the new code is")
     return resolve_callable(path, module)
 

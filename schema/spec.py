@@ -303,7 +303,7 @@ class ReplayConfig(_Strict):
     identity only when not the default."""
     horizon: str = "full"
     """`full`: every episode runs the whole horizon (terminations ignored; the default); `until_success`: each
-    episode stops at its first success (README, "Replay settings"). In the replay identity only when not the
+    episode stops at its first success (docs/spec.md, "Replay settings"). In the replay identity only when not the
     default."""
 
     POLICIES: ClassVar[tuple[str, ...]] = ("mean", "sample")
@@ -397,7 +397,7 @@ class PPOConfig(_Strict):
     checkpoint_every: PositiveInt = 32768
     """Env steps between checkpoint boundaries of a run: every budget is a multiple of it, each train cell trains
     one such segment, and a killed or extended run continues from its last boundary. At a boundary every env is
-    truncated and reseeded, so no simulator state crosses it (see README, "Runs are prefixes"). 32768 steps are a
+    truncated and reseeded, so no simulator state crosses it (see docs/architecture.md, "Runs are prefixes"). 32768 steps are a
     few minutes of ManiSkill CPU training, against ~7 s to build a cell's 16 scenes."""
 
     @property

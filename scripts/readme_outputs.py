@@ -8,7 +8,7 @@ A doc marks a quoted output with an HTML comment naming the command (run from th
     <!-- /output -->
 
 `output:` quotes stdout as a fenced block headed by `$ COMMAND`; `output md:` inserts stdout as it is (markdown
-tables). The docs are README.md and results/README.md.
+tables). The docs are README.md, results/README.md and docs/*.md.
 
     python scripts/readme_outputs.py --check   # exit 1 naming each quoted output that differs (tests run this)
     python scripts/readme_outputs.py --write   # rerun every command and rewrite what the docs quote
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCS = ("README.md", "results/README.md")
+DOCS = ("README.md", "results/README.md", *sorted(f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md")))
 BLOCK = re.compile(r"<!-- output(?P<raw> md)?: (?P<command>.+?) -->\n(?P<body>.*?)<!-- /output -->\n", re.DOTALL)
 WIDTH = "120"  # rich draws its tables to the terminal's width: a fixed one, so the quote is reproducible
 TIMEOUT_S = 300

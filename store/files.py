@@ -267,7 +267,7 @@ class Store:
             return None
         return (f"study {name!r} in store {self.paths.root} was recorded by a pgsim of worker semantics v{version}; "
                 f"this pgsim is v{WORKER_SEMANTICS_VERSION}: its rows are read as stored, but running its spec here "
-                "would compute other cells (README, \"Studies share cells\")")
+                "would compute other cells (docs/usage.md, \"Studies share cells\")")
 
     def study_spec(self, name: str) -> tuple[str, str] | None:
         """(spec text, source path) study `name` was last recorded with, or None."""

@@ -1,4 +1,4 @@
-"""`cost_scale: step | episode_mean`: how lambda * c(a_t) reaches PPO's per-step reward (README, "Cost scale").
+"""`cost_scale: step | episode_mean`: how lambda * c(a_t) reaches PPO's per-step reward (docs/spec.md, "Cost scale").
 
 Toy task, one 512-step segment per run. With a 32-step horizon (a power of two) lambda * (c / 32) and (lambda / 32) * c
 round identically, so episode_mean at lambda 1.6 must train the very bits of step at lambda 0.05: that pins the
@@ -16,6 +16,8 @@ from typer.testing import CliRunner
 from pgsim.orchestrator.cli import app
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import ResolvedMethod, load_spec
+
+pytestmark = [pytest.mark.slow]
 
 HORIZON_32 = "env:\n  max_episode_steps: 32\n"
 

@@ -16,6 +16,8 @@ from pgsim.schema.registry import WORKER_SEMANTICS_VERSION
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 from arith_fingerprint import fingerprint  # noqa: E402
 
+pytestmark = [pytest.mark.sim]
+
 RECORDED = json.loads(GOLDEN_FILE.read_text())
 
 
@@ -36,7 +38,7 @@ def test_golden_cell_gives_recorded_digests(task):
     mine, theirs = fingerprint(), RECORDED["arithmetic_fingerprint"]
     where = ("" if mine == theirs else
              f" (this machine's arithmetic fingerprint {mine} differs from the one the goldens were written "
-             f"under, {theirs}: see README, Determinism)")
+             f"under, {theirs}: see docs/architecture.md, Determinism)")
     changed = [key for key in ("checkpoint", "resume", "train_log", "episodes") if got[key] != want[key]]
     assert not changed, (
         f"{task}: same cell ids, different {', '.join(changed)}{where}: a change altered results without a "
@@ -45,7 +47,7 @@ def test_golden_cell_gives_recorded_digests(task):
 
 
 def test_kernel_pins_are_in_effect_here_and_in_ray_workers(ray_cluster):
-    """The pins must be set before numpy/torch load, in the driver and in every worker (README, Determinism)."""
+    """The pins must be set before numpy/torch load, in the driver and in every worker (docs/architecture.md, Determinism)."""
     from pgsim.arithmetic import applicable_pins, in_effect, kernel_problem, openblas_core
 
     pins = applicable_pins()

@@ -1,4 +1,4 @@
-"""`replay.policy: mean | sample` and `replay.horizon: full | until_success` (README, "Replay settings")."""
+"""`replay.policy: mean | sample` and `replay.horizon: full | until_success` (docs/spec.md, "Replay settings")."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ from pgsim.workers.replay import episode_lengths, episode_metrics, rollout_episo
 from pgsim.workers.train import Agent
 
 from conftest import result_rows, run_in_process, write_spec
+
+pytestmark = [pytest.mark.slow]
 
 
 def spec_with(tmp_path, replay_lines: str = "", name: str = "tiny"):
@@ -60,7 +62,7 @@ def test_an_unknown_replay_setting_is_one_line_naming_the_allowed_values_and_exi
 
 def constant_push(force: float, log_std: float = 0.0) -> Agent:
     """A policy whose mean action is `force` whatever it sees (the toy's full push crosses the goal and
-    overshoots it, README, "The toy")."""
+    overshoots it, docs/results.md, "The toy")."""
     agent = Agent(3, 1, init_log_std=log_std)
     with torch.no_grad():
         agent.actor_mean[-1].weight.zero_()

@@ -6,7 +6,7 @@ source criterion (`success_once`), the final-state criterion (`success_at_end`) 
 held over the final STABLE_WINDOW steps) are all read off the same trajectory. `policy: sample` draws actions
 from the policy's Gaussian (each episode's noise from a generator seeded by its episode seed, so an outcome still
 depends on its own seed alone); `horizon: until_success` ends each episode at its first success and computes its
-metrics over the steps it ran (README, "Replay settings").
+metrics over the steps it ran (docs/spec.md, "Replay settings").
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible
     steps, `success_at_end` is read at step L, and `stable_success` is the goal held over the last STABLE_WINDOW of
     the L steps (all of them when L is shorter). The success at step L is the first, so the steps before it missed
     the goal: stable holds only where the window is that one step, which at STABLE_WINDOW 5 means an episode that
-    succeeds on its very first step (README, "Replay settings"). Over the full horizon nothing is masked, so those
+    succeeds on its very first step (docs/spec.md, "Replay settings"). Over the full horizon nothing is masked, so those
     metrics are numpy's plain sums and means of the arrays as recorded.
     """
     actions = trajectory["action"]  # (E, T, A)
@@ -250,7 +250,7 @@ class RenderPlan:
     """Which steps a replay renders (0: the reset frame), for whom: `frames` (replay.frames: PNGs of every
     episode) and `audited` (the audit: the reset frame, then every `every`-th step, embedded). The reset frame is
     only frame_diff's reference, so it is rendered only when frame_diff embeds: a ManiSkill frame costs as much
-    CPU as ~20 simulated steps (README, Visual audit), and the networks never look at it."""
+    CPU as ~20 simulated steps (docs/usage.md, Visual audit), and the networks never look at it."""
 
     steps: tuple[int, ...]
     frames: tuple[int, ...]

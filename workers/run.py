@@ -42,7 +42,7 @@ def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] |
     problem = kernel_problem()
     if problem is not None and payload["kind"] != "noop":
         raise CellError(f"cell {payload['cell_id']} not run on {worker_name()}: {problem}; its results would "
-                        "not be the bits its id stands for (see README, Determinism)")
+                        "not be the bits its id stands for (see docs/architecture.md, Determinism)")
     store = Store(store_root)
     started_at = time.time()
     store.record_attempt(payload["cell_id"], {"worker": worker_name(), "pid": os.getpid(), "started_at": started_at})
@@ -177,7 +177,7 @@ def _repair(store: Store, identity: dict[str, Any], step: int, output) -> list[s
     if digest != manifest["resume"]:
         return [f"recomputed step {step}, but its resume state sha256 {digest[:12]}... differs from the "
                 f"{manifest['resume'][:12]}... train cell {previous_id} committed: training is not bit-reproducible "
-                "here (see README, Determinism)"]
+                "here (see docs/architecture.md, Determinism)"]
     store.write_bytes(store.paths.artifact(digest), output.resume)
     return [f"recomputed step {step} and restored the resume state of train cell {previous_id}"]
 

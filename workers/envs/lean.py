@@ -1,4 +1,4 @@
-"""The lean stepper: ManiSkill's scenes, pgsim's per-step path (README, "ManiSkill3 tasks: the lean stepper").
+"""The lean stepper: ManiSkill's scenes, pgsim's per-step path (docs/results.md, "ManiSkill3 tasks: the lean stepper").
 
 A ManiSkill CPU `env.step()` of PushCube spends ~80% of its time in torch bookkeeping for a batch of one (tensor
 conversions, `Pose` objects, the controller's indexing), not in PhysX. This env builds and resets every slot through

@@ -1,0 +1,86 @@
+"""The docs stay true to the code: every module is on the architecture page, and every `pgsim` command the docs
+quote (in code blocks and inline code) parses against the live CLI: its command exists, its options exist and
+take the values given."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+import typer
+from typer import _click as click  # typer's own click, whose exceptions its commands raise
+from typer._click import exceptions as errors
+from typer.main import get_command
+
+from pgsim.orchestrator.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = [ROOT / "README.md", ROOT / "results" / "README.md", ROOT / "docker" / "README.md",
+        *sorted((ROOT / "docs").glob("*.md"))]
+PACKAGE_FOLDERS = ("pgsim", "schema", "store", "workers", "analysis", "orchestrator")
+FENCE = re.compile(r"```[a-z]*\n(.*?)```", re.DOTALL)
+INLINE = re.compile(r"(?<!`)`(pgsim [^`]+)`(?!`)")
+
+
+def quoted_commands() -> list[tuple[str, str]]:
+    """(where, command) of every pgsim command in the docs: code-block lines (after an optional `$ `, up to a
+    `#` comment) and inline code; optional parts written as [--flag ...] are left out."""
+    found = []
+    for doc in DOCS:
+        text = doc.read_text()
+        name = doc.relative_to(ROOT)
+        for block in FENCE.findall(text):
+            prompted = any(line.startswith("$ ") for line in block.splitlines())  # then the rest is output
+            for line in block.splitlines():
+                if prompted and not line.startswith("$ "):
+                    continue
+                line = line.removeprefix("$ ").strip()
+                if line.startswith("pgsim "):
+                    found.append((f"{name}", line))
+        found += [(f"{name} (inline)", span) for span in INLINE.findall(FENCE.sub("", text))
+                  if " / " not in span]  # `pgsim validate / run / resume`: a list of commands, not a command line
+    return found
+
+
+def parses(command: str) -> None:
+    line = re.sub(r"\s#\s.*$", "", command)
+    line = re.sub(r"\[[^\]]*\]", "", line).replace("...", "")
+    args = shlex.split(line)[1:]
+    group = get_command(app)
+    ctx = click.Context(group, info_name="pgsim")
+    sub = group.get_command(ctx, args[0])
+    if sub is None:
+        raise errors.UsageError(f"no command {args[0]!r}")
+    sub.make_context(args[0], args[1:], parent=ctx)
+
+
+def test_the_docs_quote_many_commands():
+    commands = quoted_commands()
+    assert len(commands) > 40
+    assert {c.split()[1] for _, c in commands} >= {"run", "resume", "status", "query", "tables", "verdict",
+                                                    "report", "figures", "plan", "submit", "jobs", "logs"}
+
+
+@pytest.mark.parametrize("where, command", quoted_commands())
+def test_a_quoted_command_parses_against_the_cli(where, command):
+    """A code-block line must be a whole command line; inline code may leave out required values (prose names
+    `pgsim tables --only VII` without its store), but not name a command or option the CLI lacks."""
+    try:
+        parses(command)
+    except typer.Exit:  # --help
+        pass
+    except (errors.MissingParameter, errors.BadOptionUsage) as exc:  # a value left out
+        if not where.endswith("(inline)"):
+            pytest.fail(f"{where}: `{command}` does not parse: {exc.format_message()}")
+    except errors.ClickException as exc:
+        pytest.fail(f"{where}: `{command}` does not parse: {exc.format_message()}")
+
+
+def test_every_module_is_on_the_architecture_page():
+    page = (ROOT / "docs" / "architecture.md").read_text()
+    modules = [str(p.relative_to(ROOT)) for folder in PACKAGE_FOLDERS for p in sorted((ROOT / folder).rglob("*.py"))
+               if p.name not in ("__init__.py", "__main__.py") and "__pycache__" not in p.parts]
+    missing = [m for m in modules if f"`{m}`" not in page]
+    assert not missing, f"docs/architecture.md does not list {', '.join(missing)}"
