@@ -32,3 +32,11 @@ def test_the_docs_quote_the_committed_store_and_a_changed_number_is_caught():
     assert "| PushCube-v1 | PG-SimRL | 131072 | 0,1,2,3,4 | 86.9 ± 11.4 |" in table.body
     drifted = dataclasses.replace(table, body=table.body.replace("86.9 ± 11.4", "86.8 ± 11.4"))
     assert readme_outputs.render(drifted) == table.body != drifted.body
+
+
+def test_store_compute_counts_the_committed_cells():
+    import store_compute
+
+    found = store_compute.compute(ROOT / "results" / "paper", "stepper-lean")["stepper-lean"]
+    assert len(found["train"]) == 40 and len(found["replay"]) == 20  # 2 methods x 5 seeds x 4 segments; 2 families
+    assert all(seconds > 0 for kind in found.values() for seconds in kind)
