@@ -4,16 +4,17 @@ tables share (the paired-seed bootstrap, the tie tolerance)."""
 
 from __future__ import annotations
 
-from typing import Any, Callable, Hashable, Iterable
+from collections.abc import Callable, Hashable, Iterable
+from typing import Any
 
 import duckdb
 import numpy as np
 
-from pgsim.errors import AnalysisError
 from pgsim.analysis.evidence import GridTask
 from pgsim.analysis.formatting import join_and
 from pgsim.analysis.stats import PairedBootstrap, SeedPairs, paired_bootstrap
 from pgsim.analysis.vocabulary import task_rank
+from pgsim.errors import AnalysisError
 from pgsim.schema.views import AGGREGATE_SELECTS, materialized_aggregate_sql
 
 BOOTSTRAP_RESAMPLES = 10_000

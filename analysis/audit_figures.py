@@ -15,7 +15,7 @@ passes one budget to all of them).
 from __future__ import annotations
 
 import io
-from typing import Callable
+from collections.abc import Callable
 
 import duckdb
 import numpy as np
@@ -23,7 +23,7 @@ import numpy as np
 from pgsim.analysis.audit_data import AUDIT_HINT, audit_settings, checkpoints, target_label
 from pgsim.analysis.audit_tables import bootstrap_cells, selection_cells
 from pgsim.analysis.evidence import MissingEvidence
-from pgsim.analysis.figures import (FigureResult, _labelled, _panels, figure_budget, method_color, shown_study)
+from pgsim.analysis.figures import FigureResult, _labelled, _panels, figure_budget, method_color, shown_study
 from pgsim.analysis.formatting import at_budget, join_and, of_study
 from pgsim.analysis.selection import combined_score
 from pgsim.analysis.stats import spearman
@@ -144,7 +144,8 @@ def bootstrap_diagnostic(con: duckdb.DuckDBPyConnection, study: str | None = Non
         axis.boxplot(panel["deltas"], positions=positions, widths=0.5, whis=(2.5, 97.5), showfliers=False)
         axis.plot(positions, panel["mean"], "D", color="#d62728", markersize=5, label="mean Δ")
         axis.axhline(0.0, color="#444444", linewidth=0.8, linestyle="--")
-        axis.set_xticks(positions, [target_label(t, panel["held_out"]) for t in panel["targets"]], rotation=20, fontsize=8)
+        axis.set_xticks(positions, [target_label(t, panel["held_out"]) for t in panel["targets"]], rotation=20,
+                        fontsize=8)
         axis.set(title=task, ylabel="Δ regret pp (> 0: combined better)")
         axis.legend(fontsize=7)
     encoders = join_and(sorted({encoder_label(cell.settings.encoder) for cell in cells}))

@@ -24,9 +24,21 @@ import duckdb
 import numpy as np
 
 from pgsim.analysis.aggregates import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, grid_scope, query_rows
-from pgsim.analysis.audit_data import (AUDIT_HINT, HELD_OUT_FAMILY, HELD_OUT_TARGETS, MAIN_COSTS_SQL,
-                                       SELECTOR_HEADINGS, STABLE_TARGET, AuditSettings, Checkpoint, attach_audit_settings, audit_settings, checkpoints, selection_budget,
-                                       target_label)
+from pgsim.analysis.audit_data import (
+    AUDIT_HINT,
+    HELD_OUT_FAMILY,
+    HELD_OUT_TARGETS,
+    MAIN_COSTS_SQL,
+    SELECTOR_HEADINGS,
+    STABLE_TARGET,
+    AuditSettings,
+    Checkpoint,
+    attach_audit_settings,
+    audit_settings,
+    checkpoints,
+    selection_budget,
+    target_label,
+)
 from pgsim.analysis.evidence import Evidence, GridTask, MissingEvidence
 from pgsim.analysis.formatting import at_budget, join_and, of_study, seed_ranges
 from pgsim.analysis.render import TableResult
@@ -124,7 +136,7 @@ def _candidates(slot: GridTask, audit: AuditSettings, points: dict[tuple[str, in
         if lacking:
             evidence.note(slot, f"{where}: no {target} episodes of {join_and(lacking)}; not a target")
             continue
-        targets[target] = grid(lambda p: rate(p, target))
+        targets[target] = grid(lambda p, target=target: rate(p, target))
     return SelectionCell(slot, audit, methods, shared, grid(lambda p: p.source), grid(lambda p: p.cost), targets,
                          held_out)
 

@@ -8,13 +8,14 @@ it, is not shown), `complete_where_shown` (for tables that check a task once per
 
 from __future__ import annotations
 
+from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass
-from typing import Any, Callable, Hashable, Iterable
+from typing import Any
 
-from pgsim.errors import AnalysisError
 from pgsim.analysis.formatting import at_budget, join_and, of_study, seed_ranges
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import SeedPairs, pair_seeds
+from pgsim.errors import AnalysisError
 
 
 class MissingEvidence(AnalysisError):

@@ -23,9 +23,10 @@ so a figure shows the checkpoints of the tables beside it. Learning curves run u
 from __future__ import annotations
 
 import io
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import duckdb
 import matplotlib
@@ -34,13 +35,20 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from pgsim.errors import AnalysisError
 from pgsim.analysis.aggregates import check_budget, largest_budget, query_rows
 from pgsim.analysis.evidence import MissingEvidence
 from pgsim.analysis.formatting import at_budget, of_study
-from pgsim.analysis.vocabulary import (FAMILY_LABELS, ORIGINAL_NON_PG, PAPER_METHOD_ORDER, STRICT_FAMILIES,
-                                       STRICT_SHIFT_FAMILIES, TRUE_DYNAMICS_FAMILIES, method_order)
+from pgsim.analysis.vocabulary import (
+    FAMILY_LABELS,
+    ORIGINAL_NON_PG,
+    PAPER_METHOD_ORDER,
+    STRICT_FAMILIES,
+    STRICT_SHIFT_FAMILIES,
+    TRUE_DYNAMICS_FAMILIES,
+    method_order,
+)
 from pgsim.analysis.vocabulary import short_label as label
+from pgsim.errors import AnalysisError
 
 # The toy's goal band (workers/envs/point_mass.py GOAL_LOW, GOAL_HIGH; a test checks they agree). Analysis may
 # not import workers, and other tasks' progress coordinate has no band: their in-goal steps are marked instead.

@@ -30,8 +30,14 @@ from pgsim.analysis.figures import FigureResult, _labelled, _panels, figure_budg
 from pgsim.analysis.formatting import at_budget, dr_label, of_study
 from pgsim.analysis.stats import spearman
 from pgsim.analysis.tables_variants import dr_key, one_method_per_key
-from pgsim.analysis.vocabulary import (COST_FORMS_COMPARED, FAMILY_LABELS, STRICT_SHIFT_FAMILIES, method_order,
-                                       short_label, task_rank)
+from pgsim.analysis.vocabulary import (
+    COST_FORMS_COMPARED,
+    FAMILY_LABELS,
+    STRICT_SHIFT_FAMILIES,
+    method_order,
+    short_label,
+    task_rank,
+)
 
 SHIFT_SURFACES = ("Source", "Shift avg.", "Worst shift")
 """The three columns of seed_summary every figure here shows, in the tables' order (Tables VII, XXI)."""
@@ -96,7 +102,7 @@ def same_budget_comparison(con: duckdb.DuckDBPyConnection, study: str | None = N
                 if shared:
                     budgets = data[task].setdefault("budgets", {})
                     budgets[other] = {"methods": shared, **_shift_stats([found[m] for m in shared])}
-    for task, panel in data.items():
+    for panel in data.values():
         if "budgets" in panel:  # the shown budget last, beside the earlier ones
             panel["budgets"][budget] = {"methods": panel["methods"],
                                         "mean": panel["mean"][:, 1], "sd": panel["sd"][:, 1]}

@@ -5,7 +5,6 @@ numeric environment (docs/spec.md, "Numeric environment")."""
 
 from __future__ import annotations
 
-
 from pgsim.schema.spec import ReplayConfig
 from pgsim.store.files import Store
 

@@ -20,32 +20,48 @@ import base64
 import datetime
 import html
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import duckdb
 import numpy as np
 
-from pgsim.errors import AnalysisError
 from pgsim.analysis import figures as figure_module
 from pgsim.analysis.audit_data import attach_audit_settings, audit_settings
 from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success
+from pgsim.analysis.formatting import pct, pm
 from pgsim.analysis.replay_settings import replay_settings_text, study_environment_mix
+from pgsim.analysis.report_verdict import (
+    PLAIN_RL,
+    VERDICT_METHOD,  # noqa: F401  (report.VERDICT_METHOD, as before)
+    UnknownMethod,
+    judged_methods,
+    verdict_tables,
+)
 from pgsim.analysis.stats import mean_and_sd, pair_seeds, paired_bootstrap
-from pgsim.analysis.tables import (TABLE_SECTIONS, TABLES, MissingEvidence, TableResult, at_budget, check_budget,
-                                   largest_budget, of_study, query_rows, study_budgets)
-from pgsim.analysis.report_verdict import PLAIN_RL, UnknownMethod, judged_methods, verdict_tables
-from pgsim.analysis.report_verdict import VERDICT_METHOD  # noqa: F401  (report.VERDICT_METHOD, as before)
+from pgsim.analysis.tables import (
+    TABLE_SECTIONS,
+    TABLES,
+    MissingEvidence,
+    TableResult,
+    at_budget,
+    check_budget,
+    largest_budget,
+    of_study,
+    query_rows,
+    study_budgets,
+)
 from pgsim.analysis.verdict import DEFAULT_METRIC, METRICS
 from pgsim.analysis.vocabulary import FAMILY_LABELS, LEARNED_SAFETY_METHOD, encoder_label, method_order
 from pgsim.analysis.vocabulary import short_label as label
+from pgsim.errors import AnalysisError
 from pgsim.schema.registry import COST_FORMS, FAMILIES
 from pgsim.store.duck import connect, resolve_study
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
-from pgsim.analysis.formatting import pct, pm
 
 # (key, heading, minimum report, why it matters): Table IV of the paper.
 SECTIONS = [
@@ -415,7 +431,7 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
         attempt("figure", name, FIGURE_SECTIONS.get(name, "other"),
                 lambda make_figure=make_figure: make_figure(con, study, shown))
 
-    generated = (generated_at or datetime.datetime.now(datetime.timezone.utc)).isoformat(timespec="seconds")
+    generated = (generated_at or datetime.datetime.now(datetime.UTC)).isoformat(timespec="seconds")
     meta = [("Store", store.paths.root), ("Studies", ", ".join(studies) or "none"),
             ("Budget", _budget_text(shown, study_budgets(con, study))),
             ("Replay", replay_settings_text(store, study)),

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import duckdb
 
-from pgsim.errors import AnalysisError
 from pgsim.analysis.evidence import MissingEvidence
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.verdict import DEFAULT_METRIC, VerdictError, judge
 from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, LEARNED_SAFETY_METHOD, ORIGINAL_NON_PG, method_order
+from pgsim.errors import AnalysisError
 
 VERDICT_METHOD = LEARNED_SAFETY_METHOD  # the method whose credit the checklist questions first
 PLAIN_RL = ORIGINAL_NON_PG[0]  # vanilla: no safety claim of its own to judge

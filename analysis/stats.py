@@ -7,8 +7,8 @@ tables are (num_methods, num_targets); selector inputs are (num_candidates,).
 
 from __future__ import annotations
 
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Hashable, Mapping, Sequence
 
 import numpy as np
 

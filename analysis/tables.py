@@ -34,15 +34,25 @@ this one, so a table added here cannot make an import cycle.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
-from pgsim.analysis.aggregates import (BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, MATERIALIZED_PREFIX, TIE_TOLERANCE,
-                                       UnknownBudget, check_budget, largest_budget, materialize_aggregates,
-                                       query_rows, store_studies, study_budgets)
+from pgsim.analysis.aggregates import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    MATERIALIZED_PREFIX,
+    TIE_TOLERANCE,
+    UnknownBudget,
+    check_budget,
+    largest_budget,
+    materialize_aggregates,
+    query_rows,
+    store_studies,
+    study_budgets,
+)
+from pgsim.analysis.audit_tables import table_xix, table_xviii, table_xx
 from pgsim.analysis.evidence import Evidence, GridTask, MissingEvidence
 from pgsim.analysis.formatting import at_budget, of_study
-from pgsim.analysis.audit_tables import table_xix, table_xviii, table_xx
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.tables_alignment import table_xvi, table_xvii
 from pgsim.analysis.tables_clip_reward import table_xxii
@@ -104,6 +114,7 @@ __all__ = [
     "at_budget", "check_budget", "largest_budget", "materialize_aggregates", "of_study", "query_rows",
     "short_label", "store_studies", "study_budgets",
     "table_i", "table_ii", "table_iii", "table_vi", "table_vii", "table_viii", "table_ix", "table_x", "table_xi",
-    "table_xii", "table_xiii", "table_xiv", "table_xv", "table_xvi", "table_xvii", "table_xviii", "table_xix", "table_xx", "table_xxi",
+    "table_xii", "table_xiii", "table_xiv", "table_xv", "table_xvi", "table_xvii", "table_xviii", "table_xix",
+    "table_xx", "table_xxi",
     "table_xxii",
 ]

@@ -7,8 +7,16 @@ from __future__ import annotations
 import duckdb
 import numpy as np
 
-from pgsim.analysis.aggregates import (SHIFT_NEEDS, TIE_TOLERANCE, grid_scope, largest_budget, per_seed_groups,
-                                       shift_rows, shift_values, which_budget)
+from pgsim.analysis.aggregates import (
+    SHIFT_NEEDS,
+    TIE_TOLERANCE,
+    grid_scope,
+    largest_budget,
+    per_seed_groups,
+    shift_rows,
+    shift_values,
+    which_budget,
+)
 from pgsim.analysis.evidence import Evidence
 from pgsim.analysis.formatting import join_and, pct
 from pgsim.analysis.render import TableResult

@@ -17,15 +17,27 @@ from __future__ import annotations
 
 import duckdb
 
-from pgsim.analysis.aggregates import (BOOTSTRAP_RESAMPLES, SHIFT_NEEDS, grid_scope, per_seed_groups, query_rows,
-                                       seed_bootstrap, shift_rows, shift_values)
+from pgsim.analysis.aggregates import (
+    BOOTSTRAP_RESAMPLES,
+    SHIFT_NEEDS,
+    grid_scope,
+    per_seed_groups,
+    query_rows,
+    seed_bootstrap,
+    shift_rows,
+    shift_values,
+)
 from pgsim.analysis.audit_data import audit_settings
 from pgsim.analysis.evidence import Evidence, GridTask, MissingEvidence
 from pgsim.analysis.formatting import at_budget, delta_text, join_and, of_study, pct, pct_pm, pm, seed_ranges
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import SeedPairs, mean_and_sd
-from pgsim.analysis.vocabulary import (CLIP_REWARD_BASELINES, CLIP_REWARD_TABLE_LABELS, LEARNED_SAFETY_METHOD,
-                                       encoder_label)
+from pgsim.analysis.vocabulary import (
+    CLIP_REWARD_BASELINES,
+    CLIP_REWARD_TABLE_LABELS,
+    LEARNED_SAFETY_METHOD,
+    encoder_label,
+)
 from pgsim.schema.registry import VISUAL_METHODS
 
 VISUAL_COST = VISUAL_METHODS["clip_reward"]["cost"]

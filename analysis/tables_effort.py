@@ -11,18 +11,24 @@ Table VI (constructed source-reward exploit), over the nominal replay of each me
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import duckdb
 
-from pgsim.analysis.aggregates import (TIE_TOLERANCE, family_groups, fetch_aggregates, grid_scope,
-                                       per_seed_groups)
+from pgsim.analysis.aggregates import TIE_TOLERANCE, family_groups, fetch_aggregates, grid_scope, per_seed_groups
 from pgsim.analysis.evidence import Evidence, MissingEvidence
 from pgsim.analysis.formatting import at_budget, join_and, of_study, pct, pct_pm, pm, seed_list
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import mean_and_sd
-from pgsim.analysis.vocabulary import (COST_FORMS_COMPARED, FAMILY_SHORT_LABELS, PAPER_METHOD_LABELS,
-                                       SHORT_METHOD_LABELS, STRICT_FAMILIES, method_rank, paper_label)
+from pgsim.analysis.vocabulary import (
+    COST_FORMS_COMPARED,
+    FAMILY_SHORT_LABELS,
+    PAPER_METHOD_LABELS,
+    SHORT_METHOD_LABELS,
+    STRICT_FAMILIES,
+    method_rank,
+    paper_label,
+)
 
 EFFORT_COLUMNS = (("action_l1", "L1"), ("action_energy", "Energy"), ("action_delta", "Δa"), ("torque_abs", "|τ|"),
                   ("torque_power", "|τ·q̇|"))

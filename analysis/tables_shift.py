@@ -6,14 +6,31 @@ from __future__ import annotations
 import duckdb
 import numpy as np
 
-from pgsim.analysis.aggregates import (BOOTSTRAP_RESAMPLES, SHIFT_NEEDS, TIE_TOLERANCE, by_name, fetch_aggregates,
-                                       grid_scope, mean_of, per_seed_groups, seed_bootstrap, shift_rows)
+from pgsim.analysis.aggregates import (
+    BOOTSTRAP_RESAMPLES,
+    SHIFT_NEEDS,
+    TIE_TOLERANCE,
+    by_name,
+    fetch_aggregates,
+    grid_scope,
+    mean_of,
+    per_seed_groups,
+    seed_bootstrap,
+    shift_rows,
+)
 from pgsim.analysis.evidence import Evidence, MissingEvidence
 from pgsim.analysis.formatting import at_budget, delta_text, join_and, pct, pm, seed_ranges
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import mean_and_sd
-from pgsim.analysis.vocabulary import (COST_FORM_LABELS, COST_FORMS_COMPARED, NOMINAL_LAMBDA, ORIGINAL_NON_PG,
-                                       SHORT_METHOD_LABELS, method_rank, paper_label)
+from pgsim.analysis.vocabulary import (
+    COST_FORM_LABELS,
+    COST_FORMS_COMPARED,
+    NOMINAL_LAMBDA,
+    ORIGINAL_NON_PG,
+    SHORT_METHOD_LABELS,
+    method_rank,
+    paper_label,
+)
 
 HIGH_VARIANCE_RATIO = 0.5
 """Table II says "high variance" when the best form's seed sd exceeds this share of its mean."""

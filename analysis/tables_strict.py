@@ -11,9 +11,17 @@ from pgsim.analysis.evidence import Evidence
 from pgsim.analysis.formatting import delta_text, join_and, pct
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import win_counts
-from pgsim.analysis.vocabulary import (COST_FORM_LABELS, COST_FORMS_COMPARED, FAMILY_LABELS, FAMILY_SHORT_LABELS,
-                                       ORIGINAL_NON_PG, SHORT_METHOD_LABELS, STRICT_FAMILIES, TABLE_III_COST_FORMS,
-                                       TRUE_DYNAMICS_FAMILIES)
+from pgsim.analysis.vocabulary import (
+    COST_FORM_LABELS,
+    COST_FORMS_COMPARED,
+    FAMILY_LABELS,
+    FAMILY_SHORT_LABELS,
+    ORIGINAL_NON_PG,
+    SHORT_METHOD_LABELS,
+    STRICT_FAMILIES,
+    TABLE_III_COST_FORMS,
+    TRUE_DYNAMICS_FAMILIES,
+)
 
 
 def table_iii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: int | None = None) -> TableResult:

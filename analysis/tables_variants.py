@@ -4,7 +4,7 @@ Definitions: `pgsim.analysis.tables`."""
 
 from __future__ import annotations
 
-from typing import Callable, Hashable
+from collections.abc import Callable, Hashable
 
 import duckdb
 

@@ -27,14 +27,20 @@ from dataclasses import dataclass
 import duckdb
 import numpy as np
 
-from pgsim.errors import AnalysisError
 from pgsim.analysis.aggregates import TIE_TOLERANCE
 from pgsim.analysis.audit_tables import audit_signal
 from pgsim.analysis.formatting import pct
 from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds, paired_bootstrap
-from pgsim.analysis.verdict_stability import (GATE_RESAMPLES, STABILITY_RESAMPLES, STABLE_SHARE, PairedSeries,
-                                             Stability, assess)
+from pgsim.analysis.verdict_stability import (
+    GATE_RESAMPLES,
+    STABILITY_RESAMPLES,
+    STABLE_SHARE,
+    PairedSeries,
+    Stability,
+    assess,
+)
 from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, STRICT_FAMILIES, STRICT_SHIFT_FAMILIES
+from pgsim.errors import AnalysisError
 from pgsim.schema.registry import STABLE_WINDOW, task_info
 
 DEFAULT_BASELINES = CHEAP_CONTROL_BASELINES

@@ -26,9 +26,9 @@ numbers do not depend on the machine, on which comparison stopped a resample ear
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from statistics import NormalDist
-from typing import Mapping, Sequence
 
 import numpy as np
 

@@ -25,7 +25,10 @@ import statistics
 import tempfile
 import time
 
-import pgsim  # noqa: F401, I001 - first: the kernel pins must be set before numpy and torch load
+import pgsim  # noqa: F401 - first: the kernel pins must be set before numpy and torch load
+
+# isort: split
+
 import numpy as np
 import torch
 
@@ -164,7 +167,8 @@ def compare_replays(rounds: int, strides: list[int]) -> None:
               f"{cpu[f'audited every {every}'] / cpu['plain']:.2f} (goal <= 1.25)")
     wall, cpu = results["full"]
     print(f"  -> with the full meshes, audited every {first} / plain: wall "
-          f"{wall[f'audited every {first}'] / wall['plain']:.2f}, CPU {cpu[f'audited every {first}'] / cpu['plain']:.2f}")
+          f"{wall[f'audited every {first}'] / wall['plain']:.2f}, "
+          f"CPU {cpu[f'audited every {first}'] / cpu['plain']:.2f}")
 
 
 def main() -> None:

@@ -11,11 +11,10 @@ import numpy as np
 import torch
 
 from pgsim.schema.registry import DEFAULT_VARIANTS, MANISKILL_ENV_DEFAULTS
-from pgsim.schema.spec import PPOConfig
+from pgsim.schema.spec import PPOConfig, ResolvedMethod
 from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 from pgsim.workers.replay import rollout_episodes
-from pgsim.schema.spec import ResolvedMethod
 from pgsim.workers.train import load_checkpoint, train_segment
 
 METHOD = {"name": "energy", "cost": "energy", "lambda": 0.05, "dr": None}

@@ -19,8 +19,8 @@ from pgsim.workers.envs import make_env
 from pgsim.workers.train import train_segment
 env = make_env("PushCube-v1", dict(MANISKILL_ENV_DEFAULTS), num_envs=16, base_seed=0)
 started = time.perf_counter()
-train_segment(env, PPOConfig(checkpoint_every={steps}), ResolvedMethod(name="energy", cost="energy", **{{"lambda": 0.05}}),
-              0, 0, None, lambda row: None)
+method = ResolvedMethod(name="energy", cost="energy", **{{"lambda": 0.05}})
+train_segment(env, PPOConfig(checkpoint_every={steps}), method, 0, 0, None, lambda row: None)
 print(time.perf_counter() - started)
 """
 

@@ -19,6 +19,9 @@ import time
 from pathlib import Path
 
 import pgsim  # noqa: F401 - the kernel pins first
+
+# isort: split
+
 import numpy as np
 import torch
 
@@ -51,7 +54,7 @@ class FloorTimed(LeanManiSkillBatchEnv):
 def step_seconds(kind: str, task: str, steps: int, env=None) -> tuple[float, object]:
     env = env or ENVS[kind](task, 4, SETTINGS, autoreset=False)
     rng, seconds, episode = np.random.default_rng(0), 0.0, 0
-    for start in range(0, steps, 50):
+    for _ in range(0, steps, 50):
         env.reset(np.arange(4) + 4 * episode)
         episode += 1
         actions = rng.uniform(-1, 1, (50, 4, env.act_dim))

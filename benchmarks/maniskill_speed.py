@@ -27,11 +27,10 @@ import torch
 
 from pgsim.orchestrator.executors import start_local_ray
 from pgsim.schema.registry import MANISKILL_ENV_DEFAULTS
-from pgsim.schema.spec import PPOConfig
+from pgsim.schema.spec import PPOConfig, ResolvedMethod
 from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 from pgsim.workers.replay import rollout_episodes
-from pgsim.schema.spec import ResolvedMethod
 from pgsim.workers.train import Agent, train_segment
 
 SETTINGS = dict(MANISKILL_ENV_DEFAULTS)

@@ -14,9 +14,9 @@ from ray import tune
 
 from pgsim.orchestrator.driver import run_cells
 from pgsim.orchestrator.executors import RayExecutor, start_local_ray
-from pgsim.schema.spec import Resources
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.cells import noop_cell
+from pgsim.schema.spec import Resources
 from pgsim.store.files import Store
 
 

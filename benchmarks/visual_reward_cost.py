@@ -21,7 +21,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import pgsim  # noqa: F401, I001 - first: it pins the CPU kernels before numpy and torch load
+import pgsim  # noqa: F401 - first: it pins the CPU kernels before numpy and torch load
+
+# isort: split
+
 import numpy as np
 import torch
 

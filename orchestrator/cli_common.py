@@ -123,7 +123,7 @@ def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudyS
     except SpecError as exc:
         for line in exc.lines:
             errors.print(line, highlight=False, markup=False, soft_wrap=True)
-        raise typer.Exit(2)
+        raise typer.Exit(2) from None
     check_audit_encoders(spec_path, spec)
     return spec
 

@@ -11,7 +11,6 @@ import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
 
 import pyarrow.parquet as pq
 import typer
@@ -19,8 +18,17 @@ from rich.console import Console
 from rich.table import Table
 
 from pgsim.orchestrator.cli_common import app, console, fail, load
-from pgsim.orchestrator.plan import (DEFAULT_AUDIT_S_PER_REPLAY, DEFAULTS_MEASURED_AT, Cost, Measured, Plan,
-                                    StudyPlan, cpus_by_kind, median, plan_cells)
+from pgsim.orchestrator.plan import (
+    DEFAULT_AUDIT_S_PER_REPLAY,
+    DEFAULTS_MEASURED_AT,
+    Cost,
+    Measured,
+    Plan,
+    StudyPlan,
+    cpus_by_kind,
+    median,
+    plan_cells,
+)
 from pgsim.schema.cells import expand_cells
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
@@ -34,7 +42,7 @@ TABLE_WIDTH = 120
 
 @app.command()
 def plan(specs: list[Path] = typer.Argument(..., help="Study specs (YAML), planned together."),
-         store: Optional[str] = typer.Option(None, "--store", help="Store to plan against (read only); none or a "
+         store: str | None = typer.Option(None, "--store", help="Store to plan against (read only); none or a "
                                              "missing directory plans as if empty."),
          output_format: str = typer.Option("text", "--format", help="text or json")):
     """Cells, shared cells, cells already in the store, env steps to train and core-hours, before anything runs."""

@@ -5,14 +5,25 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 from rich.table import Table
 
 from pgsim.errors import PgsimError
-from pgsim.orchestrator.cli_common import (LEDGER_HELP, STORE_HELP, STUDY_HELP, app, console, errors,
-                                           existing_ledger_rows, fail, open_store, select_study, store_views)
+from pgsim.orchestrator.cli_common import (
+    LEDGER_HELP,
+    STORE_HELP,
+    STUDY_HELP,
+    app,
+    console,
+    errors,
+    existing_ledger_rows,
+    fail,
+    open_store,
+    select_study,
+    store_views,
+)
 from pgsim.store.paths import StoreError
 
 
@@ -20,8 +31,8 @@ from pgsim.store.paths import StoreError
 def query(sql: str = typer.Argument(..., help="One read-only SQL statement over episodes, train_log, frames, "
                                     "trajectories, cells, study_cells and the per-seed views."),
           store: str = typer.Option(..., "--store", help=STORE_HELP),
-          ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-          study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
+          ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
+          study: str | None = typer.Option(None, "--study", help=STUDY_HELP),
           output_format: str = typer.Option("table", "--format", help="table, csv or json")):
     """Run read-only SQL over one study of the store (DuckDB); study_cells lists every study's cells."""
     from pgsim.store.duck import run_query
@@ -111,12 +122,12 @@ def report_missing(missing: list[str], produced: int) -> None:
 
 @app.command()
 def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
-           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-           study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
-           only: Optional[str] = typer.Option(None, "--only", help="Comma-separated table numbers, e.g. VII,X."),
+           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           study: str | None = typer.Option(None, "--study", help=STUDY_HELP),
+           only: str | None = typer.Option(None, "--only", help="Comma-separated table numbers, e.g. VII,X."),
            output_format: str = typer.Option("md", "--format", help="md, csv or tex (a booktabs tabular)."),
-           budget: Optional[int] = typer.Option(None, "--budget", help=BUDGET_HELP),
-           out: Optional[Path] = typer.Option(None, "--out", help="Write one file per table here (table-VII.md, "
+           budget: int | None = typer.Option(None, "--budget", help=BUDGET_HELP),
+           out: Path | None = typer.Option(None, "--out", help="Write one file per table here (table-VII.md, "
                                               "...) and print the paths, instead of printing the tables.")):
     """Print the paper's tables that the store has the rows for; a table whose inputs are missing says so."""
     from pgsim.analysis.tables import TABLES
@@ -153,10 +164,10 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
 @app.command()
 def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
            out: Path = typer.Option(Path("report.html"), "--out", help="HTML file to write."),
-           study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
-           budget: Optional[int] = typer.Option(None, "--budget", help=BUDGET_HELP),
-           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-           method: Optional[str] = typer.Option(
+           study: str | None = typer.Option(None, "--study", help=STUDY_HELP),
+           budget: int | None = typer.Option(None, "--budget", help=BUDGET_HELP),
+           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           method: str | None = typer.Option(
                None, "--method", help="The one method the checklist verdict judges (default: pg and every method "
                "outside the cheap-control baselines; on a store of those only, each but vanilla)."),
            metric: str = typer.Option("success_once", "--metric", help=METRIC_HELP)):
@@ -186,9 +197,9 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
 @app.command()
 def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
             out: Path = typer.Option(..., "--out", help="Folder for the PNG and SVG files (created if missing)."),
-            study: Optional[str] = typer.Option(None, "--study", help=STUDY_HELP),
-            only: Optional[str] = typer.Option(None, "--only", help="Comma-separated figures, e.g. 3,4,learning."),
-            budget: Optional[int] = typer.Option(None, "--budget", help=BUDGET_HELP)):
+            study: str | None = typer.Option(None, "--study", help=STUDY_HELP),
+            only: str | None = typer.Option(None, "--only", help="Comma-separated figures, e.g. 3,4,learning."),
+            budget: int | None = typer.Option(None, "--budget", help=BUDGET_HELP)):
     """Write the paper's figures that the store has the rows for, as PNG and SVG; a figure whose inputs are
     missing says so."""
     from pgsim.analysis.figures import FIGURES
@@ -212,13 +223,13 @@ def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
 @app.command()
 def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
             method: str = typer.Option(..., "--method", help="The method to judge, as the store names it (e.g. pg)."),
-            baselines: Optional[str] = typer.Option(
+            baselines: str | None = typer.Option(
                 None, "--baselines", help="Comma-separated cheap-control baselines (default: vanilla, smooth, dr, "
                 "pg, l1, energy, minus the method)."),
-            study: Optional[list[str]] = typer.Option(
+            study: list[str] | None = typer.Option(
                 None, "--study", help=STUDY_HELP + " Repeat it (--study A --study B) to put the studies' verdicts "
                 "side by side, one row per task and study, marking where the credit flips."),
-            budget: Optional[int] = typer.Option(
+            budget: int | None = typer.Option(
                 None, "--budget", help="Training budget to judge (default: per task, the method's largest with "
                 "action_shift episodes)."),
             metric: str = typer.Option("success_once", "--metric", help=METRIC_HELP),

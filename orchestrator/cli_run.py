@@ -6,7 +6,6 @@ import contextlib
 import json
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -14,9 +13,22 @@ from rich.table import Table
 from rich.text import Text
 
 from pgsim.arithmetic import environment_mix
-from pgsim.orchestrator.cli_common import (ADDRESS_HELP, DASHBOARD_HELP, LEDGER_HELP, RESOURCE_HELP, STORE_HELP, app,
-                                           console, default_spec_path, errors, fail, load, open_ledger, open_store,
-                                           select_study)
+from pgsim.orchestrator.cli_common import (
+    ADDRESS_HELP,
+    DASHBOARD_HELP,
+    LEDGER_HELP,
+    RESOURCE_HELP,
+    STORE_HELP,
+    app,
+    console,
+    default_spec_path,
+    errors,
+    fail,
+    load,
+    open_ledger,
+    open_store,
+    select_study,
+)
 from pgsim.orchestrator.driver import MAX_IN_FLIGHT, run_cells
 from pgsim.orchestrator.executors import ExecutorError, make_executor
 from pgsim.orchestrator.ledger import Ledger, LedgerError
@@ -101,8 +113,8 @@ def validate(spec: Path = typer.Argument(None, help="Study spec (YAML); the pack
 @app.command()
 def run(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted."),
         store: str = typer.Option(..., "--store", help=STORE_HELP),
-        ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-        address: Optional[str] = typer.Option(None, "--address", help=ADDRESS_HELP),
+        ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
+        address: str | None = typer.Option(None, "--address", help=ADDRESS_HELP),
         num_cpus: int = typer.Option(2, "--num-cpus", help="CPUs of the local Ray cluster."),
         executor: str = typer.Option("ray", "--executor", help="ray, or inprocess to debug cells one by one."),
         resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
@@ -117,10 +129,10 @@ def run(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged 
 
 @app.command()
 def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
-           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-           study: Optional[str] = typer.Option(None, "--study", help="Study to resume (default: the store's only "
+           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           study: str | None = typer.Option(None, "--study", help="Study to resume (default: the store's only "
                                                "study)."),
-           address: Optional[str] = typer.Option(None, "--address", help=ADDRESS_HELP),
+           address: str | None = typer.Option(None, "--address", help=ADDRESS_HELP),
            num_cpus: int = typer.Option(2, "--num-cpus"),
            executor: str = typer.Option("ray", "--executor"),
            resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
@@ -163,8 +175,8 @@ def recorded_spec(store: Store, ledger: Ledger, name: str) -> tuple[str, str]:
 
 @app.command()
 def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
-           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
-           study: Optional[str] = typer.Option(None, "--study", help="Study to show (default: the store's only "
+           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           study: str | None = typer.Option(None, "--study", help="Study to show (default: the store's only "
                                                "study).")):
     """Counts by state of the study's cells, and each failed cell with its error."""
     the_store = open_store(store, must_exist=True)
@@ -189,7 +201,8 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
     done = [row["cell_id"] for row in rows if row["status"] == "done" and row["kind"] == "train"]
     noted = {cell_id: manifest["notes"] for cell_id, manifest in the_ledger.manifests(done).items()
              if manifest.get("notes")}
-    # cells computed on machines whose arithmetic differs: their numbers are not one draw (docs/spec.md, "Numeric environment")
+    # cells computed on machines whose arithmetic differs: their numbers are not one draw (docs/spec.md, "Numeric
+    # environment")
     mix = environment_mix(the_ledger.manifests(row["cell_id"] for row in rows if row["status"] == "done").values())
     if mix:
         console.print(Text.assemble(("note", "yellow"), " ", mix), highlight=False, soft_wrap=True)  # no markup
@@ -203,7 +216,7 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
 def submit(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted."),
            address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
            store: str = typer.Option(..., "--store", help="Store every node reaches, e.g. s3://bucket/prefix."),
-           ledger: Optional[str] = typer.Option(None, "--ledger", help=LEDGER_HELP),
+           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
            resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP)):
     """Submit the study's driver to a Ray cluster as a Ray Job; prints the job id. Resubmitting is idempotent:
     the job skips what the store already has."""

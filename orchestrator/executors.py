@@ -22,8 +22,9 @@ import os
 import re
 import socket
 import time
+from collections.abc import Hashable
 from dataclasses import dataclass
-from typing import Any, Hashable, Protocol
+from typing import Any, Protocol
 
 from pgsim.errors import ClusterError
 from pgsim.workers.run import describe_failure, run_cell

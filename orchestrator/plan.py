@@ -8,9 +8,9 @@ what running all of them costs, and a study given after another pays only for th
 The estimate is rate times work: a train cell costs its segment's env steps over the task's training steps/s plus
 its start-up (building the simulator, resuming, writing the checkpoint), a replay cell its episodes (variants x
 episodes) times the task's seconds per replayed episode, an audit cell a small default per replay it scores, each
-times the CPUs its study declares for that kind of cell. Rates come from the store's own `train_log.steps_per_s` and `episodes.wall_s` when it has rows for the task,
-else from the defaults below, and the plan says which. It counts compute only: not the time a cell waits for its
-dependency or for a free core.
+times the CPUs its study declares for that kind of cell. Rates come from the store's own `train_log.steps_per_s` and
+`episodes.wall_s` when it has rows for the task, else from the defaults below, and the plan says which. It counts
+compute only: not the time a cell waits for its dependency or for a free core.
 """
 
 from __future__ import annotations

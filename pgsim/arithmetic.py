@@ -3,11 +3,11 @@
 numpy's matrix product (OpenBLAS) and torch's (MKL, with its tanh/exp and the QR of the orthogonal init) pick a
 kernel by the CPU they find: an AVX-512 Intel, an AVX2-only Intel and an AMD machine round differently in the last
 bit, and PPO turns a last-bit difference into a different policy within a few iterations (the ManiSkill issue's
-PushCube numbers of one cell id on two machines: see docs/architecture.md, "Determinism"). These variables choose one kernel for
-all of them. They must be set before numpy and torch load their libraries: `import pgsim` (which every entry point
-does first) sets them, and a Ray worker, local or on a joined cluster, imports pgsim when it unpickles its first
-cell, before anything has loaded numpy or torch there. A process that loaded them first is refused by run_cell in
-one line (`kernel_problem`). A variable the user has set already is left as it is.
+PushCube numbers of one cell id on two machines: see docs/architecture.md, "Determinism"). These variables choose one
+kernel for all of them. They must be set before numpy and torch load their libraries: `import pgsim` (which every entry
+point does first) sets them, and a Ray worker, local or on a joined cluster, imports pgsim when it unpickles its first
+cell, before anything has loaded numpy or torch there. A process that loaded them first is refused by run_cell in one
+line (`kernel_problem`). A variable the user has set already is left as it is.
 
 Measured on this machine: ~1-3% slower cells. Not pinned: PhysX's own arithmetic, and machines without AVX2/FMA
 (where Haswell kernels would not run) or other architectures, whose bits differ from these.

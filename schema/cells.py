@@ -124,7 +124,8 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     replayed = set(spec.budgets)
     methods = [(m, canonical_json(m)) for m in spec.resolved_methods() if "visual" not in m]
     visual_methods = [m for m in spec.resolved_methods() if "visual" in m]
-    families = [(name, variants, canonical_json(variants)) for name, variants in spec.replay.resolved_families().items()]
+    families = [(name, variants, canonical_json(variants))
+                for name, variants in spec.replay.resolved_families().items()]
     episodes = json.dumps(spec.replay.episodes)
     frames_dict = None if spec.replay.frames is None else spec.replay.frames.model_dump()
     extras = {} if frames_dict is None else {"frames": canonical_json(frames_dict)}  # absent when off

@@ -30,9 +30,10 @@ import inspect
 import os
 import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
-from typing import Any, Callable
+from typing import Any
 
 from pgsim.errors import SpecError
 
@@ -70,8 +71,8 @@ def load_term(identity: dict[str, Any]) -> Callable:
     here, named = _code_identity(module), {key: value for key, value in identity.items() if key != "path"}
     if here != named:
         raise TermError(f"term {path!r}: the code here ({_describe(here)} in {_where(module)}) is not the code the "
-                        f"cell id names ({_describe(named)}); give every worker the same file (docs/spec.md, \"Your own "
-                        "method\"), or validate and run the spec again where the new code is")
+                        f"cell id names ({_describe(named)}); give every worker the same file (docs/spec.md, "
+                        "\"Your own method\"), or validate and run the spec again where the new code is")
     return resolve_callable(path, module)
 
 

@@ -25,9 +25,10 @@ COST_FORMS: dict[str, str] = {
               "schema/custom_term.py)",
 }
 
-# How lambda * c(a_t) reaches PPO's per-step reward. `step` is what reproduces the paper's PushCube numbers;
-# `episode_mean` is eq. (1) read literally, lambda * T^-1 sum_t c(a_t) per episode, delivered as lambda * c(a_t) / T
-# at every step (T: the env's max_episode_steps), so an episode's penalties sum to eq. (1)'s (docs/spec.md, "Cost scale").
+# How lambda * c(a_t) reaches PPO's per-step reward. `step` is the default (pgsim's PushCube ranking under it is not
+# the paper's); `episode_mean` is eq. (1) read literally, lambda * T^-1 sum_t c(a_t) per episode, delivered as
+# lambda * c(a_t) / T at every step (T: the env's max_episode_steps), so an episode's penalties sum to eq. (1)'s
+# (docs/spec.md, "Cost scale").
 COST_SCALES: dict[str, str] = {
     "step": "lambda * c(a_t) at every step (the default)",
     "episode_mean": "lambda * c(a_t) / T at every step: summed over a full episode, eq. (1)'s lambda * mean_t c(a_t)",

@@ -14,6 +14,12 @@ from typing import Annotated, Any, ClassVar, Literal
 import yaml
 from pydantic import BaseModel, Field, ValidationError, field_validator, model_serializer, model_validator
 
+from pgsim.errors import SpecError
+from pgsim.schema.audit_spec import AuditConfig
+from pgsim.schema.base import FieldError as _FieldError
+from pgsim.schema.base import NonNegativeInt, PositiveInt
+from pgsim.schema.base import Strict as _Strict
+from pgsim.schema.custom_term import TermError, check_path_syntax, term_identity
 from pgsim.schema.registry import (
     COST_FORMS,
     COST_SCALES,
@@ -31,16 +37,6 @@ from pgsim.schema.registry import (
     lean_covers,
     task_info,
 )
-from pgsim.schema.audit_spec import AuditConfig
-from pgsim.schema.custom_term import TermError, check_path_syntax, term_identity
-from pgsim.schema.base import FieldError as _FieldError
-from pgsim.schema.base import NonNegativeInt, PositiveInt
-from pgsim.errors import SpecError
-from pgsim.schema.base import Strict as _Strict
-
-
-
-
 
 
 class DomainRandomization(_Strict):
@@ -397,8 +393,8 @@ class PPOConfig(_Strict):
     checkpoint_every: PositiveInt = 32768
     """Env steps between checkpoint boundaries of a run: every budget is a multiple of it, each train cell trains
     one such segment, and a killed or extended run continues from its last boundary. At a boundary every env is
-    truncated and reseeded, so no simulator state crosses it (see docs/architecture.md, "Runs are prefixes"). 32768 steps are a
-    few minutes of ManiSkill CPU training, against ~7 s to build a cell's 16 scenes."""
+    truncated and reseeded, so no simulator state crosses it (see docs/architecture.md, "Runs are prefixes"). 32768
+    steps are a few minutes of ManiSkill CPU training, against ~7 s to build a cell's 16 scenes."""
 
     @property
     def batch_size(self) -> int:
@@ -603,7 +599,8 @@ class StudySpec(_Strict):
         names = [m["name"] for m in self.resolved_methods()]
         repeated = sorted({n for n in names if names.count(n) > 1})
         if repeated:
-            raise _FieldError("methods", f"method names repeat: {', '.join(repeated)}; give each entry a distinct 'name'")
+            raise _FieldError("methods",
+                              f"method names repeat: {', '.join(repeated)}; give each entry a distinct 'name'")
         for task in self.tasks:
             self._check_stepper(task)
             if self.replay.trajectories and task_info(task)["kind"] == "gym":

@@ -9,8 +9,8 @@ the update) give the same bits there; a differing line names the operation whose
     python scripts/arith_fingerprint.py --short    # the total only
     python scripts/arith_fingerprint.py --raw      # without pgsim's pins (the libraries' own kernel choice)
 
-The result depends on the CPU's SIMD level and on env vars that pin kernels (pgsim/arithmetic.py pins the ones that matter):
-NPY_DISABLE_CPU_FEATURES, OPENBLAS_CORETYPE, ATEN_CPU_CAPABILITY, MKL_CBWR / MKL_ENABLE_INSTRUCTIONS,
+The result depends on the CPU's SIMD level and on env vars that pin kernels (pgsim/arithmetic.py pins the ones that
+matter): NPY_DISABLE_CPU_FEATURES, OPENBLAS_CORETYPE, ATEN_CPU_CAPABILITY, MKL_CBWR / MKL_ENABLE_INSTRUCTIONS,
 ONEDNN_MAX_CPU_ISA, and thread counts (it runs torch with 1 thread, as pgsim's train cells do by default).
 """
 from __future__ import annotations

@@ -15,6 +15,9 @@ import sys
 from pathlib import Path
 
 import pgsim  # noqa: F401 - the kernel pins first
+
+# isort: split
+
 import pyarrow.parquet as pq
 
 from pgsim.schema.cells import canonical_json
@@ -54,7 +57,8 @@ def main() -> int:
             if rows(a_root, a[cell_id], "train_log") != rows(b_root, b[cell_id], "train_log"):
                 keys.append("train_log rows")
         else:
-            keys = [] if rows(a_root, a[cell_id], "episodes") == rows(b_root, b[cell_id], "episodes") else ["episodes rows"]
+            same = rows(a_root, a[cell_id], "episodes") == rows(b_root, b[cell_id], "episodes")
+            keys = [] if same else ["episodes rows"]
         if keys:
             differ.append(f"{kind} cell {cell_id}: {', '.join(keys)} differ")
         else:

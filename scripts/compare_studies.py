@@ -12,10 +12,13 @@ from __future__ import annotations
 import argparse
 
 import pgsim  # noqa: F401 - the kernel pins first
+
+# isort: split
+
 import duckdb
 import numpy as np
 
-from pgsim.analysis.stats import mean_and_sd, paired_bootstrap, pair_seeds
+from pgsim.analysis.stats import mean_and_sd, pair_seeds, paired_bootstrap
 
 SQL = """
 with cells as (select cell_id from read_parquet('{store}/study_cells/**/*.parquet', hive_partitioning=true)
@@ -52,13 +55,14 @@ def main() -> None:
     args = parser.parse_args()
     a = per_seed(args.store_a, args.study_a, args.metric)
     b = per_seed(args.store_b, args.study_b, args.metric)
-    print(f"| Task | Method | Seeds | {args.study_a}: source / shift avg. / worst | {args.study_b}: source / shift avg. "
+    print(f"| Task | Method | Seeds | {args.study_a}: source / shift avg. / worst | "
+          f"{args.study_b}: source / shift avg. "
           "/ worst | B - A source | B - A shift avg. | B - A worst |")
     print("|---|---|---|---|---|---|---|---|")
     for key in sorted(set(a) & set(b)):
         cells, deltas = [], []
         for side in (a[key], b[key]):
-            cells.append(" / ".join("%.1f ± %.1f" % mean_and_sd(list(side[name].values()))
+            cells.append(" / ".join("{:.1f} ± {:.1f}".format(*mean_and_sd(list(side[name].values())))
                                     for name in ("source", "shift", "worst")))
         for name in ("source", "shift", "worst"):
             pairs = pair_seeds(a[key][name], b[key][name])

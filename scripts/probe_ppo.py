@@ -2,7 +2,8 @@
 deterministically on 60 nominal episodes and print success_once per budget as one JSON line.
 
     python scripts/probe_ppo.py PullCube-v1 l1 0
-    python scripts/probe_ppo.py PullCube-v1 l1 0 --ppo '{"init_log_std": -0.5}' --env '{"control_mode": "pd_ee_delta_pos"}'
+    python scripts/probe_ppo.py PullCube-v1 l1 0 --ppo '{"init_log_std": -0.5}' \\
+        --env '{"control_mode": "pd_ee_delta_pos"}'
 
 A quick way to ask "does this task learn with these settings?" before spending a grid on it; nothing is stored.
 Settings are the study spec's `ppo` and `env` fields (validated the same way); the budget is cut at half and full.
@@ -15,7 +16,6 @@ import json
 import time
 
 import numpy as np
-
 from pydantic import ValidationError
 
 from pgsim.schema.registry import METHODS, TASKS, task_info

@@ -27,8 +27,16 @@ from pyarrow import fs as pafs
 
 from pgsim.schema.audit_spec import AuditConfig
 from pgsim.schema.tables import LEDGER_COLUMNS, STORED_TABLES, TABLES, view_schema
-from pgsim.schema.views import (AGGREGATE_VIEWS, empty_view_sql, parquet_view_sql, relation_view_sql,
-                                sql_string_literal, stored_view_name, study_selection_sql, visual_cost_view_sql)
+from pgsim.schema.views import (
+    AGGREGATE_VIEWS,
+    empty_view_sql,
+    parquet_view_sql,
+    relation_view_sql,
+    sql_string_literal,
+    stored_view_name,
+    study_selection_sql,
+    visual_cost_view_sql,
+)
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
 

@@ -25,13 +25,14 @@ import argparse
 import hashlib
 import io
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
-from pgsim.schema.registry import DEFAULT_VARIANTS, METHODS, STABLE_WINDOW
 from pgsim.schema.cells import Cell
+from pgsim.schema.registry import DEFAULT_VARIANTS, METHODS, STABLE_WINDOW
 from pgsim.store.files import Store
 
 SYNTHETIC_TASKS = ("PushCube-v1", "PullCube-v1", "PokeCube-v1")
@@ -55,7 +56,9 @@ def _digest(*parts: Any) -> str:
 
 
 def _variant_penalty(family: str, index: int) -> float:
-    return 0.0 if family in ("nominal", "nominal_heldout") else 0.25 + 0.2 * index + (0.4 if family in ("action_ood", "geometry") else 0)
+    if family in ("nominal", "nominal_heldout"):
+        return 0.0
+    return 0.25 + 0.2 * index + (0.4 if family in ("action_ood", "geometry") else 0)
 
 
 def write_synthetic_store(root: str, *, study: str = "synthetic", tasks: Sequence[str] = SYNTHETIC_TASKS,
@@ -309,7 +312,8 @@ def _known_rows(point: KnownCheckpoint, family: str, study: str, episodes: int) 
     train_cell = _digest(study, point.task, point.method, point.seed, point.budget)[:20]
     successes = _first(point.success[family], episodes, f"{point.method} seed {point.seed} {family}")
     held = {"nominal": point.stable, "nominal_heldout": point.held_out_stable}
-    stable = _first(held[family], episodes, f"{point.method} seed {point.seed} {family} stable") if family in held else 0
+    stable = (_first(held[family], episodes, f"{point.method} seed {point.seed} {family} stable")
+              if family in held else 0)
     if stable > successes:
         raise ValueError(f"{point.method} seed {point.seed}: {family} stable rate above its success rate")
     rows = []

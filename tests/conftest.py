@@ -5,7 +5,10 @@ from __future__ import annotations
 import textwrap
 from pathlib import Path
 
-import pgsim  # noqa: F401, I001 - first: it pins numpy's and torch's CPU kernels before they load (pgsim/arithmetic.py)
+import pgsim  # noqa: F401 - first: it pins numpy's and torch's CPU kernels before they load (pgsim/arithmetic.py)
+
+# isort: split
+
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest

@@ -19,7 +19,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-import pgsim  # noqa: F401, I001 - first: the kernel pins must be set before numpy and torch load
+import pgsim  # noqa: F401 - first: the kernel pins must be set before numpy and torch load
+
+# isort: split
+
 import pyarrow.parquet as pq
 
 from pgsim.schema.cells import canonical_json, expand_cells

@@ -25,9 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from sqlalchemy.engine import URL
-
 from processes import free_port, stop_process
+from sqlalchemy.engine import URL
 
 PG_BIN = Path(os.environ.get("PGSIM_PG_BIN", "/usr/lib/postgresql/15/bin"))
 USER = "pgsim"

@@ -40,7 +40,6 @@ from pathlib import Path
 
 import psutil
 import pytest
-
 from processes import free_port
 
 LOOPBACK = "127.0.0.1"
@@ -227,8 +226,8 @@ def _start_node(name: str, root: Path, args: list[str], extra_env: dict[str, str
 def _alive_raylet_sockets(address: str) -> set[str] | None:
     """The raylet socket paths of the nodes the GCS reports alive (each lies under its node's temp dir), asked
     from a short-lived subprocess so this process never joins the cluster; None if the GCS did not answer."""
-    probe = ("import ray, logging; ray.init(address=%r, logging_level=logging.ERROR, log_to_driver=False); "
-             "[print(n['RayletSocketName']) for n in ray.nodes() if n['Alive']]") % address
+    probe = (f"import ray, logging; ray.init(address={address!r}, logging_level=logging.ERROR, log_to_driver=False); "
+             "[print(n['RayletSocketName']) for n in ray.nodes() if n['Alive']]")
     env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
     try:
         out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, env=env)

@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-
 from processes import free_port, stop_process
 
 START_TIMEOUT_S = 30.0

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import read_part, write_spec
+
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec, parse_spec
 from pgsim.workers.audit.encoders import EncoderError
@@ -61,7 +61,8 @@ def test_audited_replay_embeds_its_frames_and_saves_the_planned_pngs():
 
     steps = list(range(10, HORIZON + 1, 10))
     assert [(row["episode"], row["step"]) for row in embeddings] == [(e, s) for e in range(3) for s in steps]
-    assert {row["encoder"] for row in embeddings} == {"frame_diff"} and {len(row["vector"]) for row in embeddings} == {256}
+    assert {row["encoder"] for row in embeddings} == {"frame_diff"}
+    assert {len(row["vector"]) for row in embeddings} == {256}
     assert all(row["family"] == "nominal" and row["variant"] == "nominal" for row in embeddings)
     # the first nominal episode is saved at the audit's steps and replay.frames' steps, the others at replay.frames'
     assert [(row["episode"], row["step"]) for row in frames] == (

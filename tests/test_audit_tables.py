@@ -8,8 +8,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pgsim.analysis.audit_tables import (MissingEvidence, attach_audit_settings, audit_settings, selection_cells,
-                                         table_xix, table_xviii, table_xx)
+from pgsim.analysis.audit_tables import (
+    MissingEvidence,
+    attach_audit_settings,
+    audit_settings,
+    selection_cells,
+    table_xix,
+    table_xviii,
+    table_xx,
+)
 from pgsim.analysis.selection import bootstrap_selection
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
@@ -302,7 +309,7 @@ def test_audit_figures_without_inputs_are_missing_not_empty(tmp_path):
     write_synthetic_store(str(tmp_path), tasks=[PUSH], seeds=range(2), episodes=2,
                           families=("nominal", "action_shift"))
     con = open_store(tmp_path)
-    for name, make in AUDIT_FIGURES.items():
+    for make in AUDIT_FIGURES.values():
         with pytest.raises(MissingEvidence):
             make(con)
 

@@ -7,8 +7,8 @@ import subprocess
 import sys
 import time
 
-from conftest import result_rows, write_spec
 import pytest
+from conftest import result_rows, write_spec
 
 pytestmark = [pytest.mark.cluster]
 

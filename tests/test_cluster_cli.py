@@ -8,7 +8,6 @@ import time
 
 import psutil
 import pytest
-
 from conftest import write_spec
 from processes import free_port
 

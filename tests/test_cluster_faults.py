@@ -247,7 +247,8 @@ def test_sigkill_of_the_worker_nodes_raylet_mid_grid_reschedules_its_cells(world
     got = {table: result_rows(store, table) for table in TABLES}
     lost, duplicated = compare_rows(got, grid["rows"])
     report("raylet SIGKILL", len(grid["cells"]), 1, lost, duplicated, committed_at_kill=committed_at_kill,
-           cells_cut_short=len(cut_short), rerun_elsewhere=len(rerun), finished_by_their_worker=len(finished_by_survivor))
+           cells_cut_short=len(cut_short), rerun_elsewhere=len(rerun),
+           finished_by_their_worker=len(finished_by_survivor))
     assert (lost, duplicated) == (0, 0)
     assert got == grid["rows"]
     assert_all_done(Ledger(sqlite_url(store / "ledger.sqlite")), grid["cells"])

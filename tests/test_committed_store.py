@@ -2,12 +2,12 @@
 study spec the store recorded, give the committed bytes again (one train segment: its checkpoint and resume state
 digests and train_log rows; two replays of committed checkpoints: their episodes rows). ManiSkill CPU sim, ~1 min.
 
-Bits are per numeric environment (docs/architecture.md, "Determinism"): the cells were computed on an Intel AVX-512 Xeon, and an
-AMD EPYC (AVX2) gives other bits for the same ids (training from the first PPO update on, in the 7th digit of
-policy_loss; replays of one checkpoint in every episode). So the reference of each environment is recorded in
-tests/committed_reruns.json, the store's own environment's entry being the store's bytes (checked here); on a
-machine whose environment has no entry the test fails and says how to add one
-(`.venv/bin/python tests/test_committed_store.py --record`, after checking why it differs).
+Bits are per numeric environment (docs/architecture.md, "Determinism"): the cells were computed on an Intel AVX-512
+Xeon, and an AMD EPYC (AVX2) gives other bits for the same ids (training from the first PPO update on, in the 7th digit
+of policy_loss; replays of one checkpoint in every episode). So the reference of each environment is recorded in
+tests/committed_reruns.json, the store's own environment's entry being the store's bytes (checked here); on a machine
+whose environment has no entry the test fails and says how to add one (`.venv/bin/python tests/test_committed_store.py
+--record`, after checking why it differs).
 """
 
 from __future__ import annotations
@@ -18,13 +18,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import read_part, rows_without_timing
 
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import parse_spec
 from pgsim.store.files import Store
 from pgsim.workers.run import run_cell
-
-from conftest import read_part, rows_without_timing
 
 pytestmark = [pytest.mark.sim]
 

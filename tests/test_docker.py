@@ -1,5 +1,5 @@
-"""docker/: no Docker engine, cloud or Kubernetes here, so every file is parsed and checked against pyproject.toml, Ray's
-own cluster-config validation and the real `pgsim` CLI. Each checker is also shown to catch a broken copy."""
+"""docker/: no Docker engine, cloud or Kubernetes here, so every file is parsed and checked against pyproject.toml,
+Ray's own cluster-config validation and the real `pgsim` CLI. Each checker is also shown to catch a broken copy."""
 
 from __future__ import annotations
 
@@ -305,7 +305,7 @@ def test_verify_image_passes_here_and_fails_on_a_drifted_pin(tmp_path):
     assert failed.stderr.strip() == "duckdb 2.0.1 is installed but pyproject.toml pins duckdb==1.9.9"
 
 
-# -- pgsim commands named anywhere ---------------------------------------------------------------------------------------
+# -- pgsim commands named anywhere -----------------------------------------------------------------------------
 
 def every_pgsim_invocation() -> dict[str, list[list[str]]]:
     found = {path.name: pgsim_invocations(dockerfile_commands(parse_dockerfile(path.read_text())))

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from pgsim.workers.audit.encoders import FrameDiffEncoder, check_encoder, load_encoder, shipped_weights_path
 from pgsim.workers.audit.efficientnet_lite import EfficientNetLite0
+from pgsim.workers.audit.encoders import FrameDiffEncoder, check_encoder, load_encoder, shipped_weights_path
 from pgsim.workers.envs.point_mass import render_scene
 
 pytestmark = [pytest.mark.slow]
@@ -72,8 +72,8 @@ def test_clip_checkpoint_saved_from_a_random_model_embeds_as_open_clip_does(clip
     preprocess = open_clip.image_transform(224, is_train=False, mean=open_clip.OPENAI_DATASET_MEAN,
                                            std=open_clip.OPENAI_DATASET_STD)
     with torch.no_grad():
-        reference = reference_model.encode_image(torch.stack([preprocess(Image.fromarray(frame)) for frame in frames[0, 1:]]),
-                                            normalize=True).numpy()
+        batch = torch.stack([preprocess(Image.fromarray(frame)) for frame in frames[0, 1:]])
+        reference = reference_model.encode_image(batch, normalize=True).numpy()
     # random CLIP maps every image near one direction: two different frames differ by ~2e-3, skipping the
     # normalization by ~6e-3, PIL's bicubic vs ours by ~3e-5
     assert np.abs(ours[0] - reference).max() < 5e-4
@@ -143,7 +143,8 @@ def test_check_encoder_names_the_first_key_of_another_architecture(tmp_path, cli
     assert problems["truncated.pt"].endswith("truncated.pt is not open_clip ViT-B-32 weights: it has no "
                                              "visual.positional_embedding")
     assert "it has no visual.class_embedding" in check_encoder("clip", shipped_weights_path())  # another network
-    assert check_encoder("resnet50") == "unknown encoder 'resnet50'; expected one of clip, efficientnet_lite0, frame_diff"
+    assert check_encoder("resnet50") == ("unknown encoder 'resnet50'; expected one of clip, efficientnet_lite0, "
+                                         "frame_diff")
     assert "needs its weights" in check_encoder("clip", None)
     with pytest.warns(FutureWarning):  # torch.jit.script is deprecated, but TorchScript is what OpenAI released
         torch.jit.script(torch.nn.Linear(2, 2)).save(str(tmp_path / "scripted.pt"))

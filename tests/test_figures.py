@@ -116,7 +116,7 @@ def test_energy_sweep_equals_a_numpy_recomputation(con, episode_rows):
     shift = per_seed_family([r for r in episode_rows if r["method"] in energy_methods], {"action_shift"})
     for task in TASKS:
         expected = defaultdict(list)
-        for (t, method, seed, _), (mean, _) in shift.items():
+        for (t, method, _seed, _), (mean, _) in shift.items():
             if t == task:
                 expected[energy_methods[method]].append(100 * mean)
         series = data[task][131072]
@@ -165,7 +165,7 @@ def test_effort_pareto_equals_a_numpy_recomputation(con, episode_rows):
         for r in episode_rows:
             if r["task"] == task and r["family"] == "nominal":
                 per_seed[r["method"], r["seed"]].append((r[metric], r["success_once"]))
-        for method, effort, success, on_front in zip(panel["methods"], panel["effort"], panel["success"],
+        for method, effort, success, _on_front in zip(panel["methods"], panel["effort"], panel["success"],
                                                      panel["frontier"]):
             seeds = [v for (m, _), v in per_seed.items() if m == method]
             assert effort == pytest.approx(np.mean([np.mean([e for e, _ in s]) for s in seeds]))

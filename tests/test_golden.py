@@ -8,9 +8,9 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import write_spec
 from golden import GOLDEN_FILE, GOLDEN_SPECS, task_digests
+
 from pgsim.schema.registry import WORKER_SEMANTICS_VERSION
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
@@ -47,7 +47,8 @@ def test_golden_cell_gives_recorded_digests(task):
 
 
 def test_kernel_pins_are_in_effect_here_and_in_ray_workers(ray_cluster):
-    """The pins must be set before numpy/torch load, in the driver and in every worker (docs/architecture.md, Determinism)."""
+    """The pins must be set before numpy/torch load, in the driver and in every worker (docs/architecture.md,
+    Determinism)."""
     from pgsim.arithmetic import applicable_pins, in_effect, kernel_problem, openblas_core
 
     pins = applicable_pins()
@@ -97,6 +98,7 @@ def test_the_maniskill_goldens_run_on_the_lean_stepper():
     """So test_golden_cell_gives_recorded_digests checks that the lean stepper gives the bytes recorded under
     ManiSkill's own env.step() (tests/golden_digests.json predates the lean stepper)."""
     from golden import golden_spec
+
     from pgsim.schema.cells import expand_cells
 
     for task in ("PushCube-v1", "PullCube-v1", "PokeCube-v1"):

@@ -11,10 +11,13 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pgsim  # noqa: F401 - the kernel pins first
+
+# isort: split
+
 import numpy as np
 import pytest
 
-import pgsim  # noqa: F401 - the kernel pins first
 from pgsim.schema.spec import ResolvedEnv
 
 pytestmark = [pytest.mark.sim]
@@ -80,7 +83,8 @@ def compare(task: str, steps: int, physics: dict | None = None, wrap=None, autor
     from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
     options = {"base_seed": 11, "autoreset": autoreset, "physics": physics, "record_effort": True}
-    reference, lean = ManiSkillBatchEnv(task, 2, SETTINGS, **options), LeanManiSkillBatchEnv(task, 2, SETTINGS, **options)
+    reference = ManiSkillBatchEnv(task, 2, SETTINGS, **options)
+    lean = LeanManiSkillBatchEnv(task, 2, SETTINGS, **options)
     if wrap is not None:
         reference, lean = wrap(reference), wrap(lean)
     seeds = np.array([3, 4])

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import psutil
 import pytest
+from conftest import write_spec
+from processes import free_port
 from sqlalchemy.engine import URL
 
 from pgsim.orchestrator.driver import run_cells
@@ -23,9 +25,6 @@ from pgsim.orchestrator.ledger import CellResult, Ledger, LedgerError, sqlite_ur
 from pgsim.schema.cells import expand_cells, noop_cell
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
-
-from conftest import write_spec
-from processes import free_port
 
 TESTS = Path(__file__).parent
 RESOURCES = {kind: {"num_cpus": 1, "num_gpus": 0, "memory": None, "max_retries": 3}
@@ -299,6 +298,7 @@ def test_cells_of_a_sigkilled_driver_are_taken_over_after_its_lease_expires(post
     assert summary.done == 3  # the cell the killed driver finished was not rerun
 
 
+@pytest.mark.slow  # waits out leases
 def test_heartbeats_keep_a_long_cell_from_being_taken_over(tmp_path):
     store_root = tmp_path / "store"
     url = sqlite_url(store_root / "ledger.sqlite")

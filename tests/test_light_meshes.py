@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from pgsim.schema.registry import LIGHT_MESH_DIGEST, mesh_identity
-from pgsim.workers.envs.light_meshes import (LIGHT_MESH_DIR, MANIFEST, SOURCE_DIR, light_mesh_digest,
-                                              wants_light_meshes)
+from pgsim.workers.envs.light_meshes import LIGHT_MESH_DIR, MANIFEST, SOURCE_DIR, light_mesh_digest, wants_light_meshes
 
 pytestmark = [pytest.mark.sim]
 

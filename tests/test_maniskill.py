@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch  # noqa: F401 - loaded before SAPIEN, as the workers do
+from conftest import result_rows, run_in_process
 from pydantic import ValidationError
 
 from pgsim.schema.cells import expand_cells
@@ -11,8 +12,6 @@ from pgsim.schema.spec import parse_spec
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 from pgsim.workers.replay import replay_checkpoint
 from pgsim.workers.train import Agent
-
-from conftest import result_rows, run_in_process
 
 pytestmark = [pytest.mark.sim]
 
@@ -96,7 +95,8 @@ def test_one_episode_seed_gives_bit_identical_rows_twice(family):
 
 def test_train_and_replay_a_maniskill_cell(tmp_path):
     spec = parse_spec({"study": "ms", "tasks": ["PullCube-v1"], "methods": ["l1"], "seeds": [1], "budgets": [256],
-                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1, "checkpoint_every": 256},
+                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1,
+                               "checkpoint_every": 256},
                        "replay": {"families": ["nominal", "restitution"], "episodes": 2}})
     run_in_process(spec, tmp_path)
     rows = [dict(row) for row in result_rows(tmp_path, "episodes")]
@@ -137,7 +137,8 @@ def test_replay_saves_small_frames_when_asked(tmp_path):
     from PIL import Image
 
     spec = parse_spec({"study": "ms", "tasks": ["PokeCube-v1"], "methods": ["pg"], "seeds": [0], "budgets": [256],
-                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1, "checkpoint_every": 256},
+                       "ppo": {"num_envs": 2, "num_steps": 128, "num_minibatches": 2, "update_epochs": 1,
+                               "checkpoint_every": 256},
                        "replay": {"families": ["nominal"], "episodes": 2, "frames": {"every": 25, "size": 64}}})
     without = parse_spec({**spec.model_dump(by_alias=True), "replay": {"families": ["nominal"], "episodes": 2}})
     replay_ids = {c.cell_id for c in expand_cells(spec) if c.kind == "replay"}

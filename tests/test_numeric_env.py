@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
+from conftest import run_in_process, write_spec
 from typer.testing import CliRunner
 
 from pgsim.arithmetic import environment_label, environment_mix, numeric_environment
@@ -11,9 +13,6 @@ from pgsim.orchestrator.ledger import CellResult, Ledger, sqlite_url
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
-
-from conftest import run_in_process, write_spec
-import pytest
 
 pytestmark = [pytest.mark.slow]
 

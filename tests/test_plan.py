@@ -14,8 +14,14 @@ from conftest import write_spec
 from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
-from pgsim.orchestrator.plan import (DEFAULT_AUDIT_S_PER_REPLAY, DEFAULT_LEAN_SPEEDUP, DEFAULT_TRAIN_START_S,
-                                    DEFAULT_TRAIN_STEPS_PER_S, default_rates, plan_studies)
+from pgsim.orchestrator.plan import (
+    DEFAULT_AUDIT_S_PER_REPLAY,
+    DEFAULT_LEAN_SPEEDUP,
+    DEFAULT_TRAIN_START_S,
+    DEFAULT_TRAIN_STEPS_PER_S,
+    default_rates,
+    plan_studies,
+)
 from pgsim.schema.cells import canonical_json, expand_cells
 from pgsim.schema.spec import load_spec
 
@@ -136,7 +142,8 @@ def test_plan_rates_follow_the_stepper():
         return plan_studies([spec], set())
 
     lean, maniskill, default = plan("lean"), plan("maniskill"), plan(None)
-    assert lean.distinct.total == maniskill.distinct.total and default.distinct.core_seconds == lean.distinct.core_seconds
+    assert lean.distinct.total == maniskill.distinct.total
+    assert default.distinct.core_seconds == lean.distinct.core_seconds
     assert lean.distinct.core_seconds < maniskill.distinct.core_seconds / 1.5
     push = {rate.stepper: rate for rate in lean.rates + maniskill.rates if rate.task == "PushCube-v1"}
     assert push["maniskill"].train_steps_per_s == DEFAULT_TRAIN_STEPS_PER_S["PushCube-v1"]

@@ -6,6 +6,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
+from conftest import result_rows, run_in_process, write_spec
 from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
@@ -14,8 +15,6 @@ from pgsim.schema.spec import load_spec
 from pgsim.workers.envs.point_mass import PointMass1D
 from pgsim.workers.replay import episode_lengths, episode_metrics, rollout_episodes
 from pgsim.workers.train import Agent
-
-from conftest import result_rows, run_in_process, write_spec
 
 pytestmark = [pytest.mark.slow]
 

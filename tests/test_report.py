@@ -15,6 +15,8 @@ import matplotlib.image
 import numpy as np
 import pyarrow.dataset as ds
 import pytest
+from test_figures import episode_trace, toy_positions, write_trajectories
+from test_tables import run_recorded
 
 from pgsim.analysis import report as report_module
 from pgsim.analysis.report import UnknownMethod, UnknownStudy, build_report, write_report
@@ -22,9 +24,6 @@ from pgsim.analysis.tables import TABLES, MissingEvidence, UnknownBudget
 from pgsim.analysis.vocabulary import FAMILY_LABELS
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
-
-from test_figures import episode_trace, toy_positions, write_trajectories
-from test_tables import run_recorded
 
 pytestmark = [pytest.mark.browser]
 
@@ -227,7 +226,7 @@ def test_header_names_store_studies_counts_version_and_time(synthetic_store, syn
             in text)
     assert f"<td>pgsim version</td><td>{metadata.version('pgsim')}</td>" in text
     (stamp,) = re.findall(r"<td>Generated</td><td>([^<]+)</td>", text)
-    age = datetime.datetime.now(datetime.timezone.utc) - datetime.datetime.fromisoformat(stamp)
+    age = datetime.datetime.now(datetime.UTC) - datetime.datetime.fromisoformat(stamp)
     assert datetime.timedelta(0) <= age < datetime.timedelta(hours=1)
 
 
@@ -308,7 +307,7 @@ def test_a_failing_table_is_shown_as_an_error_and_the_rest_still_renders(synthet
     monkeypatch.setattr(report_module, "TABLES", {"ZZ": broken, "VII": TABLES["VII"], "ZY": absent})
     monkeypatch.setattr(report_module, "FIGURES", {"learning": report_module.FIGURES["learning"]})
     monkeypatch.setattr(report_module, "SUMMARIES", {})
-    moment = datetime.datetime(2026, 1, 2, 3, 4, 5, tzinfo=datetime.timezone.utc)
+    moment = datetime.datetime(2026, 1, 2, 3, 4, 5, tzinfo=datetime.UTC)
     report = build_report(Store(str(synthetic_store)), generated_at=moment)
     assert report.errors == [("table ZZ", "RuntimeError: deliberate bug")]
     assert ("table ZY", "Table Z needs nothing the store has") in report.missing

@@ -13,11 +13,12 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from conftest import result_rows, write_spec
+
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
-import pytest
 
 pytestmark = [pytest.mark.cluster]
 

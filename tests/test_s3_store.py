@@ -15,7 +15,6 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import result_rows, write_spec
 from s3_server import moto_server
 from test_store import OLD_STORE, REFUSED, episode_row, in_study
@@ -351,7 +350,7 @@ def test_tampered_checkpoint_in_s3_fails_its_replay_cells_with_one_line(s3, tmp_
         assert f"failed replay {cell_id}: {error}" in out.stdout
     status = check(cli(server, "status", "--store", uri, "--ledger", f"sqlite:///{ledger}"), 0)
     assert "Traceback" not in status.stdout
-    for cell_id, error in errors.items():
+    for error in errors.values():
         assert error in status.stdout.replace("\n    ", " ") or error in status.stdout
 
 

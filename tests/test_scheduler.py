@@ -5,6 +5,8 @@ import signal
 import threading
 import time
 
+from conftest import result_rows, write_spec
+
 from pgsim.orchestrator.driver import run_cells
 from pgsim.orchestrator.executors import InProcessExecutor, RayExecutor
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
@@ -12,8 +14,6 @@ from pgsim.orchestrator.planner import Plan
 from pgsim.schema.cells import expand_cells, noop_cell
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
-
-from conftest import result_rows, write_spec
 
 # What run_cells takes: each cell kind's request to the executor.
 RESOURCES = {kind: {"num_cpus": 1, "num_gpus": 0, "memory": None, "max_retries": 3}

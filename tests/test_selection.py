@@ -5,8 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pgsim.analysis.selection import (bootstrap_selection, combined_score, exploit_auc, first_best,
-                                      normalized_cost, resample_means, scorer_ablation, select, top_k_precision)
+from pgsim.analysis.selection import (
+    bootstrap_selection,
+    combined_score,
+    exploit_auc,
+    first_best,
+    normalized_cost,
+    resample_means,
+    scorer_ablation,
+    select,
+    top_k_precision,
+)
 
 
 def test_normalized_cost_is_min_max_and_zero_when_flat():

@@ -10,8 +10,8 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
 import pytest
+import yaml
 
 pytestmark = [pytest.mark.sim, pytest.mark.cluster]
 

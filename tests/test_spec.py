@@ -76,7 +76,8 @@ MALFORMED = [
 ]
 
 
-@pytest.mark.parametrize(("change", "field", "words"), MALFORMED, ids=[c[0][0] + str(i) for i, c in enumerate(MALFORMED)])
+@pytest.mark.parametrize(("change", "field", "words"), MALFORMED,
+                         ids=[c[0][0] + str(i) for i, c in enumerate(MALFORMED)])
 def test_malformed_spec_gives_one_line_naming_file_and_field(tmp_path, change, field, words):
     path = tmp_path / "study.yaml"
     path.write_text(yaml.safe_dump(with_change(*change)))

@@ -6,9 +6,16 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from pgsim.analysis.stats import (PairedBootstrap, SelectorRegret, _linear_quantiles, mean_and_sd, paired_bootstrap,
-                                  selector_regret, spearman, win_counts)
-
+from pgsim.analysis.stats import (
+    PairedBootstrap,
+    SelectorRegret,
+    _linear_quantiles,
+    mean_and_sd,
+    paired_bootstrap,
+    selector_regret,
+    spearman,
+    win_counts,
+)
 
 # -- paired_bootstrap -------------------------------------------------------------------------------------------
 

@@ -207,6 +207,7 @@ OLD_STORE = ("was written by an older pgsim (cells hashed with their study name,
              "rows cannot be mixed with new ones; run into a new --store")
 
 
+@pytest.mark.slow  # subprocess CLIs, one per command
 def test_every_command_refuses_a_store_from_before_the_shared_cell_pool(tmp_path):
     from conftest import write_spec
 

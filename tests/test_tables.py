@@ -13,17 +13,43 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import scipy.stats
+from conftest import run_in_process, write_spec
 from typer.testing import CliRunner
 
 from pgsim.analysis import vocabulary
-from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
-from pgsim.analysis.tables import (TABLES, MissingEvidence, TableResult, UnknownBudget, check_budget,
-                                   largest_budget, study_budgets, table_i, table_ii, table_iii, table_vi, table_vii,
-                                   table_viii, table_ix, table_x, table_xi, table_xii, table_xiv, table_xv, table_xvi,
-                                   table_xvii, table_xxi)
 from pgsim.analysis.render import tex_escape
-from pgsim.analysis.vocabulary import (FAMILY_LABELS, FAMILY_SHORT_LABELS, PAPER_TASKS, SHORT_METHOD_LABELS,
-                                       STRICT_FAMILIES)
+from pgsim.analysis.stats import mean_and_sd, paired_bootstrap
+from pgsim.analysis.tables import (
+    TABLES,
+    MissingEvidence,
+    TableResult,
+    UnknownBudget,
+    check_budget,
+    largest_budget,
+    study_budgets,
+    table_i,
+    table_ii,
+    table_iii,
+    table_ix,
+    table_vi,
+    table_vii,
+    table_viii,
+    table_x,
+    table_xi,
+    table_xii,
+    table_xiv,
+    table_xv,
+    table_xvi,
+    table_xvii,
+    table_xxi,
+)
+from pgsim.analysis.vocabulary import (
+    FAMILY_LABELS,
+    FAMILY_SHORT_LABELS,
+    PAPER_TASKS,
+    SHORT_METHOD_LABELS,
+    STRICT_FAMILIES,
+)
 from pgsim.orchestrator.cli import app
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.registry import FAMILIES, METHODS
@@ -31,8 +57,6 @@ from pgsim.schema.spec import load_spec
 from pgsim.store.duck import connect, run_query
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
-
-from conftest import run_in_process, write_spec
 
 pytestmark = [pytest.mark.slow]
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from conftest import run_in_process
 from typer.testing import CliRunner
 
 from pgsim.analysis.audit_data import attach_audit_settings
@@ -20,8 +21,6 @@ from pgsim.schema.spec import load_spec
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, SyntheticAudit, write_synthetic_store
-
-from conftest import run_in_process
 
 pytestmark = [pytest.mark.slow]
 
@@ -205,7 +204,8 @@ def test_table_xxii_is_registered_in_the_baselines_section():
 TOY_SPEC = """\
 study: clip-toy
 tasks: [PointMass1D-v0]
-methods: [vanilla, pg, {method: clip_reward, name: cr, lambda: 0.5, stride: 5, manifold: {method: vanilla, budget: 512}}]
+methods: [vanilla, pg,
+          {method: clip_reward, name: cr, lambda: 0.5, stride: 5, manifold: {method: vanilla, budget: 512}}]
 seeds: [0]
 budgets: [512]
 replay:

@@ -9,11 +9,11 @@ import sys
 from pathlib import Path
 
 import duckdb
+import pytest
 
 from pgsim.analysis.tables import table_vi
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
-import pytest
 
 pytestmark = [pytest.mark.cluster]
 

@@ -8,17 +8,19 @@ import hashlib
 import json
 import math
 import re
-from statistics import NormalDist
 import subprocess
 import sys
+from statistics import NormalDist
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from conftest import write_spec
+from test_stats import resample_seeds
+from test_tables import run_recorded
 from typer.testing import CliRunner
 
-from pgsim.analysis.verdict import (CI_WIDTH_THRESHOLD_PP, SEED_SD_THRESHOLD_PP, VerdictError, judge,
-                                    render_text)
+from pgsim.analysis.verdict import CI_WIDTH_THRESHOLD_PP, SEED_SD_THRESHOLD_PP, VerdictError, judge, render_text
 from pgsim.analysis.verdict_stability import GATE_RESAMPLES, STABILITY_RESAMPLES, STABLE_SHARE
 from pgsim.analysis.verdict_studies import compare_studies
 from pgsim.orchestrator.cli import app
@@ -27,10 +29,6 @@ from pgsim.schema.registry import DEFAULT_VARIANTS, METHODS
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
-
-from conftest import write_spec
-from test_stats import resample_seeds
-from test_tables import run_recorded
 
 pytestmark = [pytest.mark.slow]
 

@@ -7,8 +7,13 @@ import pytest
 from pgsim.analysis.tables import MATERIALIZED_PREFIX, materialize_aggregates, table_vii
 from pgsim.schema.cells import Cell
 from pgsim.schema.tables import EPISODES
-from pgsim.schema.views import (AGGREGATE_SELECTS, AGGREGATE_VIEWS, aggregate_select_sql, aggregate_view_sql,
-                                materialized_aggregate_sql)
+from pgsim.schema.views import (
+    AGGREGATE_SELECTS,
+    AGGREGATE_VIEWS,
+    aggregate_select_sql,
+    aggregate_view_sql,
+    materialized_aggregate_sql,
+)
 from pgsim.store.duck import connect, run_query
 from pgsim.store.files import Store
 

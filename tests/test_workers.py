@@ -1,6 +1,7 @@
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from conftest import result_rows, run_in_process, write_spec
 
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec, parse_spec
@@ -9,8 +10,6 @@ from pgsim.workers.envs.action_channel import ActionChannel
 from pgsim.workers.envs.point_mass import GOAL_HIGH, GOAL_LOW, PointMass1D
 from pgsim.workers.replay import episode_metrics
 from pgsim.workers.train import Agent, compute_gae
-
-from conftest import result_rows, run_in_process, write_spec
 
 
 def gae_reference(rewards, values, dones, next_value, next_done, gamma, lam):
@@ -178,7 +177,8 @@ def test_same_cell_ids_give_bit_identical_rows_on_rerun(tmp_path):
 def test_ppo_runs_on_a_plain_gymnasium_env(tmp_path):
     spec = parse_spec({"study": "gym", "tasks": ["gym:Pendulum-v1"], "methods": ["energy"], "seeds": [0],
                        "budgets": [256], "env": {"max_episode_steps": 40},
-                       "ppo": {"num_envs": 4, "num_steps": 64, "update_epochs": 1, "checkpoint_every": 256}, "replay": {"episodes": 2}})
+                       "ppo": {"num_envs": 4, "num_steps": 64, "update_epochs": 1, "checkpoint_every": 256},
+                       "replay": {"episodes": 2}})
     run_in_process(spec, tmp_path)
     rows = result_rows(tmp_path, "episodes")
     assert len(rows) == 2 * (1 + 5)  # nominal + five action_shift variants, two episodes each

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,6 @@ from pgsim.workers.envs import make_env
 from pgsim.workers.envs.action_channel import ActionChannel
 from pgsim.workers.envs.base import episode_seed
 from pgsim.workers.train import Agent, NumpyPolicy
-
 
 POLICY_NOISE_STREAM = 0x706F6C  # keeps an episode's action noise apart from anything else seeded by its seed
 
@@ -80,7 +80,8 @@ def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, render_steps: tu
                                                  for seed in seeds]
     succeeded = np.zeros(len(seeds), dtype=bool)
     horizon = env.max_episode_steps
-    keys = ("action", "reward", "success", "torque", "joint_velocity", "speed") + (("position", "velocity") if trace else ())
+    keys = ("action", "reward", "success", "torque", "joint_velocity", "speed")
+    keys += ("position", "velocity") if trace else ()
     record: dict[str, list] = {key: [] for key in keys}
     rendered = set(render_steps)
     if rendered:
@@ -177,8 +178,8 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     (identity["audit"]) also renders the reset frame and every `every`-th step of every episode, appends each
     encoder's `embeddings` rows to `embedding_rows`, and saves the PNG frames of the first `saved_episodes`
     episodes of each nominal variant. `max_slots` (how many episodes step side by side) is a speed choice only:
-    the actor runs in blocks of `replay_policy_width`, which the identity fixes. Raises EncoderError (one line) before any episode runs when an encoder
-    cannot be loaded here."""
+    the actor runs in blocks of `replay_policy_width`, which the identity fixes. Raises EncoderError (one line) before
+    any episode runs when an encoder cannot be loaded here."""
     from pgsim.workers.audit.encoders import audit_encoders
 
     identity, train = cell["identity"], cell["parent"]  # the replay, and the train cell whose checkpoint it replays

@@ -219,8 +219,13 @@ def _efficientnet_weights_path() -> str:
 def _efficientnet_lite0(batch: int) -> Encoder:
     import torch
 
-    from pgsim.workers.audit.efficientnet_lite import (HEAD_CHANNELS, INPUT_MEAN, INPUT_STD, EfficientNetLite0,
-                                                       folded_for_inference)
+    from pgsim.workers.audit.efficientnet_lite import (
+        HEAD_CHANNELS,
+        INPUT_MEAN,
+        INPUT_STD,
+        EfficientNetLite0,
+        folded_for_inference,
+    )
 
     network = EfficientNetLite0()
     network.load_state_dict(torch.load(_efficientnet_weights_path(), map_location="cpu", weights_only=True),

@@ -1,10 +1,11 @@
 """The paper's constructed source-reward exploit (Appendix B): a 1-D point mass that must reach a goal band.
 
 Source success is event-based: the first step inside [GOAL_LOW, GOAL_HIGH] pays +1 and counts, whatever happens
-after (a small progress reward guides the mass there, and stops once the band is entered). Pushing at full force reaches the band soonest, so a discounted return favours it; but the mass then
-arrives fast and overshoots. A short push followed by coasting (the mass is damped) stops inside the band and
-holds it, which the stricter `stable` evaluator (goal held over the final five steps) demands. An action cost
-makes the short push the better policy; no cost leaves the full-force shortcut.
+after (a small progress reward guides the mass there, and stops once the band is entered). Pushing at full force reaches
+the band soonest, so a discounted return favours it; but the mass then arrives fast and overshoots. A short push
+followed by coasting (the mass is damped) stops inside the band and holds it, which the stricter `stable` evaluator
+(goal held over the final five steps) demands. An action cost makes the short push the better policy; no cost leaves the
+full-force shortcut.
 
 Observation: [position, velocity, reached], where `reached` says the event already paid (keeps the MDP Markov).
 Action: force command in [-1, 1]. Dynamics (dt = 0.1): v <- v + (GAIN * a - friction - DAMPING * v) dt;
@@ -84,7 +85,8 @@ class PointMass1D:
         moving = self.velocity != 0.0
         # Coulomb friction: a moving mass is slowed by FRICTION (never reversed by it); a resting one moves only
         # when the force exceeds FRICTION. Viscous DAMPING acts on top.
-        friction = np.where(moving, FRICTION * np.sign(self.velocity), np.sign(force) * np.minimum(np.abs(force), FRICTION))
+        friction = np.where(moving, FRICTION * np.sign(self.velocity),
+                            np.sign(force) * np.minimum(np.abs(force), FRICTION))
         velocity = self.velocity + (force - friction - DAMPING * self.velocity) * DT
         self.velocity = np.where(moving & (np.sign(velocity) != np.sign(self.velocity)) & (np.abs(force) <= FRICTION),
                                  0.0, velocity)
