@@ -34,7 +34,7 @@ from pgsim.orchestrator.executors import ExecutorError, make_executor
 from pgsim.orchestrator.ledger import Ledger, LedgerError
 from pgsim.schema.cells import count_by_kind, expand_cells
 from pgsim.schema.spec import SpecError, StudySpec, parse_spec_text, with_resource_overrides
-from pgsim.store.files import Store
+from pgsim.store.files import Store, cell_ids_digest
 from pgsim.store.paths import StoreError
 
 
@@ -95,7 +95,7 @@ def record_study(name: str, spec_text: str, source: str, cells, store: Store, le
     """Record the study in the store (its spec and study_cells, which every reader selects by) and the ledger,
     or exit 2 with one line: both are checked before either records anything, so a refusal changes nothing."""
     store.check_study(name, source, cells)
-    ledger.record_study(name, spec_text, source)
+    ledger.record_study(name, spec_text, source, cell_ids_digest(cell.cell_id for cell in cells))
     store.record_study(name, spec_text, source, cells)
 
 

@@ -93,9 +93,27 @@ class Claimed:
 
 
 def study_digest(spec_text: str, source: str) -> str:
-    """What makes two specs the same study: the ids of their cells (comments, key order and resources do not
-    count; anything that changes results does)."""
+    """The digest of a spec's cell ids, by expanding it: only for a study recorded before the ledger kept its
+    digest (StudyRecord.cells_digest), once, when that study is recorded again."""
     return cell_ids_digest(cell.cell_id for cell in expand_cells(parse_spec_text(spec_text, source)))
+
+
+def _legacy_digest(record: StudyRecord) -> str | None:
+    """The cells digest of a study recorded before the ledger kept one, by expanding its recorded spec; None when
+    that spec no longer validates (it cannot be resumed, so the spec recorded now replaces it)."""
+    try:
+        return study_digest(record.spec_text, record.spec_source)
+    except SpecError:
+        return None
+
+
+def _add_missing_columns(connection) -> None:
+    """Columns added to a table after ledgers were written with it: added to an existing table (nullable)."""
+    from sqlalchemy import inspect
+
+    present = {column["name"] for column in inspect(connection).get_columns(StudyRecord.__tablename__)}
+    if "cells_digest" not in present:
+        connection.execute(text(f"ALTER TABLE {StudyRecord.__tablename__} ADD COLUMN cells_digest VARCHAR(64)"))
 
 
 def _resolve_url(url: str | URL) -> URL:
@@ -166,6 +184,7 @@ class Ledger:
                     if self.engine.dialect.name == "postgresql":  # held until commit; other drivers wait here
                         connection.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": SCHEMA_LOCK_KEY})
                     Base.metadata.create_all(connection)
+                    _add_missing_columns(connection)
                 return
             except DBAPIError as exc:
                 # SQLite has no such lock: the loser of the race finds the tables made, or (its read of the schema
@@ -219,28 +238,24 @@ class Ledger:
                 pass
 
     # -- studies ---------------------------------------------------------------------------------------------
-    def record_study(self, name: str, spec_text: str, source: str) -> None:
-        """Record (or re-record) the spec of a study; refuse a different spec under a name the ledger has."""
+    def record_study(self, name: str, spec_text: str, source: str, cells_digest: str) -> None:
+        """Record (or re-record) the spec of a study; refuse a different spec under a name the ledger has. Two
+        specs are one study when their cells are (`cells_digest`, store.files.cell_ids_digest of the cell ids:
+        comments, key order and resources do not count, anything that changes results does)."""
         def work(session: Session) -> None:
             self._insert_missing(session, StudyRecord, [{"name": name, "spec_text": spec_text, "spec_source": source,
-                                                         "updated_at": time.time()}])
+                                                         "updated_at": time.time(), "cells_digest": cells_digest}])
             record = session.scalars(select(StudyRecord).where(StudyRecord.name == name).with_for_update()).one()
-            if record.spec_text != spec_text and not self._same_study(record, spec_text, source):
+            recorded = record.cells_digest or _legacy_digest(record)
+            if recorded is not None and recorded != cells_digest:
                 raise LedgerError(
                     f"study {name!r} is already in the ledger {self.shown_url} with a different spec (recorded "
                     f"from {record.spec_source}); its cells would mix with this spec's: rename the study (the "
                     f"`study:` field of {source}) or pass another --ledger")
             record.spec_text, record.spec_source, record.updated_at = spec_text, source, time.time()
+            record.cells_digest = cells_digest
 
         self._transaction(work)
-
-    @staticmethod
-    def _same_study(record: StudyRecord, spec_text: str, source: str) -> bool:
-        try:
-            recorded = study_digest(record.spec_text, record.spec_source)
-        except SpecError:
-            return True  # the recorded spec no longer validates, so it cannot be resumed: the new one replaces it
-        return recorded == study_digest(spec_text, source)
 
     def study(self, name: str | None) -> StudyRecord:
         def work(session: Session) -> StudyRecord | None:

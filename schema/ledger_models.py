@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from sqlalchemy import Float, Integer, String, Text
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.orm import DeclarativeBase, Mapped, deferred, mapped_column
 
 STATES = ("pending", "running", "done", "failed")
 
@@ -20,6 +20,10 @@ class StudyRecord(Base):
     """The YAML a run was given, so `pgsim resume` needs nothing but the store."""
     spec_source: Mapped[str] = mapped_column(Text)
     updated_at: Mapped[float] = mapped_column(Float)
+    cells_digest: Mapped[str | None] = deferred(mapped_column(String(64), nullable=True))
+    """The digest of the study's cell ids when first recorded (store.files.cell_ids_digest): what makes another
+    spec the same study, compared without expanding the recorded spec again. Null in ledgers written before it
+    existed; deferred, so a reader of such a ledger on a read-only medium never selects it."""
 
 
 class CellRecord(Base):

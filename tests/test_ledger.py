@@ -24,7 +24,7 @@ from pgsim.orchestrator.executors import InProcessExecutor, RayExecutor
 from pgsim.orchestrator.ledger import CellResult, Ledger, LedgerError, sqlite_url
 from pgsim.schema.cells import expand_cells, noop_cell
 from pgsim.schema.spec import load_spec
-from pgsim.store.files import Store
+from pgsim.store.files import Store, cell_ids_digest
 
 TESTS = Path(__file__).parent
 RESOURCES = {kind: {"num_cpus": 1, "num_gpus": 0, "memory": None, "max_retries": 3}
@@ -107,23 +107,67 @@ def test_not_a_url_is_one_line():
 
 
 # -- studies ---------------------------------------------------------------------------------------------------
+def digest_of(spec_path) -> str:
+    return cell_ids_digest(cell.cell_id for cell in expand_cells(load_spec(spec_path)))
+
+
 def test_same_study_name_with_another_spec_is_refused(ledger_url, tmp_path):
     ledger = Ledger(ledger_url)
     spec_path = write_spec(tmp_path, study="shared", seeds="[0]")
-    ledger.record_study("shared", spec_path.read_text(), str(spec_path))
+    ledger.record_study("shared", spec_path.read_text(), str(spec_path), digest_of(spec_path))
     # Same cells, other text (a comment, other resources): the same study, resubmitting it is fine.
     cosmetic = "# resubmitted with more CPUs\n" + spec_path.read_text() + "resources:\n  num_cpus: 2\n"
-    ledger.record_study("shared", cosmetic, "again.yaml")
+    ledger.record_study("shared", cosmetic, "again.yaml", digest_of(spec_path))
     other = write_spec(tmp_path / "..", study="shared", seeds="[0, 1]")
-    message = one_line_error(lambda: ledger.record_study("shared", other.read_text(), str(other)))
+    message = one_line_error(lambda: ledger.record_study("shared", other.read_text(), str(other), digest_of(other)))
     assert "'shared'" in message and "rename the study" in message and "another --ledger" in message
     assert ledger.study("shared").spec_source == "again.yaml"  # the refused spec changed nothing
+
+
+def test_studies_are_compared_by_their_recorded_cells_digest_not_by_expanding_specs(ledger_url, tmp_path):
+    """A recorded spec that no longer validates (a renamed method, a removed option) does not make every other
+    spec 'the same study': the digest recorded with it decides."""
+    from sqlalchemy import update
+
+    from pgsim.schema.ledger_models import StudyRecord
+
+    ledger = Ledger(ledger_url)
+    first = write_spec(tmp_path, study="kept", seeds="[0]")
+    ledger.record_study("kept", first.read_text(), str(first), digest_of(first))
+    with ledger.engine.begin() as connection:  # as if this pgsim could no longer read the recorded spec
+        connection.execute(update(StudyRecord).values(spec_text="study: kept\nmethods: [a_method_since_removed]\n"))
+    other = write_spec(tmp_path / "..", study="kept", seeds="[0, 1]")
+    message = one_line_error(lambda: ledger.record_study("kept", other.read_text(), str(other), digest_of(other)))
+    assert "'kept'" in message and "rename the study" in message
+    ledger.record_study("kept", first.read_text(), "back.yaml", digest_of(first))  # its own cells: the same study
+
+
+def test_a_ledger_from_before_the_digest_is_migrated_and_compared_once_by_its_spec(tmp_path):
+    import sqlite3
+
+    url = sqlite_url(tmp_path / "ledger.sqlite")
+    spec_path = write_spec(tmp_path, study="old", seeds="[0]")
+    Ledger(url).record_study("old", spec_path.read_text(), str(spec_path), digest_of(spec_path))
+    with sqlite3.connect(tmp_path / "ledger.sqlite") as db:  # the studies table as ledgers wrote it before
+        db.execute("ALTER TABLE studies DROP COLUMN cells_digest")
+    with sqlite3.connect(tmp_path / "ledger.sqlite") as db:  # as a published ledger is: no WAL left beside it
+        db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    assert Ledger(url, read_only=True).study("old").spec_source == str(spec_path)  # a reader: no column needed
+    ledger = Ledger(url)  # a writer adds the column
+    with sqlite3.connect(tmp_path / "ledger.sqlite") as db:
+        assert "cells_digest" in {row[1] for row in db.execute("PRAGMA table_info(studies)")}
+    other = write_spec(tmp_path / "..", study="old", seeds="[0, 1]")
+    assert "rename the study" in one_line_error(
+        lambda: ledger.record_study("old", other.read_text(), str(other), digest_of(other)))
+    ledger.record_study("old", spec_path.read_text(), str(spec_path), digest_of(spec_path))
+    with sqlite3.connect(tmp_path / "ledger.sqlite") as db:  # recorded now: later comparisons need no expansion
+        assert db.execute("SELECT cells_digest FROM studies").fetchone()[0] == digest_of(spec_path)
 
 
 def test_cli_refuses_another_spec_under_a_recorded_study_name_with_exit_2(postgres_server, tmp_path):
     url = postgres_server.new_database()
     first = write_spec(tmp_path, study="named", seeds="[0]")
-    Ledger(url).record_study("named", first.read_text(), str(first))
+    Ledger(url).record_study("named", first.read_text(), str(first), digest_of(first))
     other = write_spec(tmp_path / "..", study="named", seeds="[0, 1]")
     pgsim = Path(sys.executable).with_name("pgsim")
     result = subprocess.run([str(pgsim), "run", str(other), "--store", str(tmp_path / "store"), "--ledger",
