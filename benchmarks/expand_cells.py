@@ -15,7 +15,7 @@ SPEC = {
     "tasks": ["PointMass1D-v0"],
     "methods": ["vanilla", "smooth", "dr", "pg", "pg+dr", "l1", "energy", {"method": "energy", "lambda": 0.02},
                 {"method": "energy", "lambda": 0.1}, {"method": "l1", "lambda": 0.1}],
-    "seeds": list(range(2500)),
+    "seeds": list(range(2000)),  # x 10 methods x (2 train segments of 32768 + 3 replays) = 100,000 cells
     "budgets": [65536],
     "replay": {"families": ["nominal", "action_shift", "action_ood"]},
 }
