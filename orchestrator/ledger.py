@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 from sqlalchemy import create_engine, delete, event, func, insert, select, text, update
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
@@ -45,12 +45,16 @@ def sqlite_url(path: str | Path) -> URL:
     return URL.create("sqlite", database=str(path))
 
 
+CellStatus = Literal["done", "failed"]
+"""How a cell ended, as a driver records it (a ledger row is also pending or running before that: STATES)."""
+
+
 @dataclass(frozen=True)
 class CellResult:
     """What the driver records about one cell that finished, failed, or cannot run."""
 
     cell_id: str
-    status: str  # "done" | "failed"
+    status: CellStatus
     attempts: int
     error: str | None = None
     worker: str | None = None

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pgsim.schema.registry import WORKER_SEMANTICS_VERSION, mesh_identity, task_info
-from pgsim.schema.spec import ReplayConfig, StudySpec
+from pgsim.schema.spec import CellKind, ReplayConfig, StudySpec
 
 ID_LENGTH = 20  # hex characters of sha256: 80 bits, collision-free for any grid a person can run
 
@@ -32,7 +32,7 @@ class Cell:
     evaluates (its id is in the replay's identity, so the parent's content is too; the worker checks the hash)."""
 
     cell_id: str
-    kind: str  # "train" | "replay" | "audit" | "noop"
+    kind: CellKind
     identity: dict[str, Any]
     deps: tuple[str, ...] = ()
     parent: dict[str, Any] | None = field(default=None, compare=False)

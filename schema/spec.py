@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, Field, ValidationError, field_validator, model_serializer, model_validator
@@ -476,7 +476,9 @@ class KindResources(_Strict):
     """Memory reserved per cell of this kind, in GiB (Ray's `memory` resource); unset reserves nothing."""
 
 
-CELL_KINDS = ("train", "replay", "audit", "noop")
+CellKind = Literal["train", "replay", "audit", "noop"]
+"""What a cell does: train a segment of a run, replay a checkpoint, fit and score an audit, or nothing (tests)."""
+CELL_KINDS: tuple[CellKind, ...] = get_args(CellKind)
 
 
 class Resources(_Strict):
