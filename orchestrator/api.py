@@ -25,9 +25,8 @@ import duckdb
 import pyarrow as pa
 
 from pgsim.analysis.render import TableResult
-from pgsim.orchestrator.cli_common import checked_store
+from pgsim.orchestrator.service import checked_store, ledger_rows, resolve_study
 from pgsim.store.files import Store
-from pgsim.store.paths import StoreError
 
 __all__ = ["PgsimStore", "open_store"]
 
@@ -37,28 +36,7 @@ def open_store(uri: str, study: str | None = None, *, ledger: str | None = None)
     showing `study` (default: its only one). `ledger`: a SQLAlchemy URL whose rows fill the `cells` view (default:
     the store's own SQLite ledger, when a local store has one)."""
     store = checked_store(str(uri), must_exist=True)
-    return PgsimStore(store, _selected_study(store, study), _ledger_rows(store, ledger))
-
-
-def _selected_study(store: Store, study: str | None) -> str | None:
-    """store.duck.resolve_study's rule (the one asked for, else the only one), worded for a Python caller."""
-    studies = store.studies()
-    held = ", ".join(studies) or "no study yet"
-    if study is not None and study not in studies:
-        raise StoreError(f"study={study!r}: store {store.paths.root} has no study of that name; it holds {held}")
-    if study is None and len(studies) > 1:
-        raise StoreError(f"store {store.paths.root} holds several studies ({held}): open_store(uri, study=NAME)")
-    return study if study is not None else (studies[0] if studies else None)
-
-
-def _ledger_rows(store: Store, url: str | None) -> list[dict]:
-    from pgsim.orchestrator.ledger import Ledger, sqlite_url
-
-    if url:
-        return Ledger(url).rows()
-    if store.paths.is_local and store.paths.ledger_path.exists():
-        return Ledger(sqlite_url(store.paths.ledger_path)).rows()
-    return []
+    return PgsimStore(store, resolve_study(store, study, flag="study="), ledger_rows(store, ledger))
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,6 @@ and a ledger with errors a user can act on."""
 
 from __future__ import annotations
 
-import os
 from importlib import resources
 from pathlib import Path
 
@@ -13,7 +12,9 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from pgsim.errors import PgsimError
-from pgsim.orchestrator.ledger import Ledger, sqlite_url
+from pgsim.orchestrator.ledger import Ledger
+from pgsim.orchestrator.service import checked_store, ledger_rows
+from pgsim.orchestrator.service import open_ledger as _open_ledger
 from pgsim.schema.spec import SpecError, StudySpec, load_spec, with_resource_overrides
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
@@ -63,30 +64,9 @@ def default_spec_path() -> Path:
 
 
 def open_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
-    """The store at a directory or s3://bucket/prefix, checked before anything runs (one line and exit 2 if not):
-    see checked_store."""
+    """The store at a directory or s3://bucket/prefix, checked before anything runs (service.checked_store: a
+    StoreError is one line and exit 2)."""
     return checked_store(store_dir, must_exist, writable)
-
-
-def checked_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
-    """The store at a directory or s3://bucket/prefix, or a one-line StoreError naming the fix (the CLI's
-    open_store and the Python API share it): reading needs it to exist (`must_exist`); `writable` (default: when it
-    need not exist yet, as for `run`) also checks that cells can write to it (Store.check_access(write=True): one
-    probe object on S3)."""
-    writable = not must_exist if writable is None else writable
-    try:
-        the_store = Store(store_dir)
-        root = the_store.paths.root
-        if the_store.paths.is_local and must_exist and not Path(root).is_dir():
-            raise StoreError(f"store {store_dir!r} does not exist; run `pgsim run SPEC --store {store_dir}` first")
-        the_store.check_access(write=writable)
-        if must_exist and not the_store.paths.is_local and the_store.is_empty():
-            raise StoreError(f"store {root} holds nothing yet; run `pgsim run SPEC --store {root} --ledger URL` "
-                             "first")
-        the_store.check_format()  # a store from before the shared cell pool: refused by every command
-    except OSError as exc:  # listing or reading the marker failed after access was granted (S3 errors carry no secret)
-        raise StoreError(f"store {store_dir}: {str(exc).splitlines()[0]}") from None
-    return the_store
 
 
 def select_study(store: Store, requested: str | None) -> str | None:
@@ -103,18 +83,6 @@ def select_study(store: Store, requested: str | None) -> str | None:
     if note:
         errors.print(f"note: {note}", markup=False, highlight=False)
     return selected
-
-
-def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) -> Ledger:
-    """The ledger at --ledger URL, else the store's own SQLite file (StorePaths.ledger_path); an S3 store has
-    none (SQLite needs a local file with working locks), so there --ledger is required, with a one-line error."""
-    if ledger_url:
-        return Ledger(ledger_url)
-    path = store.paths.ledger_path
-    if must_exist and not path.exists():
-        fail(f"no ledger in {store.paths.root} (pass --ledger URL if the run used another database)")
-    # a store nothing can write here (a read-only mount, a published copy): its ledger is read as it is
-    return Ledger(sqlite_url(path), read_only=not os.access(path.parent, os.W_OK))
 
 
 def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudySpec:
@@ -143,14 +111,14 @@ def check_audit_encoders(spec_path: Path, spec: StudySpec) -> None:
             raise typer.Exit(2)
 
 
+def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) -> Ledger:
+    """service.open_ledger (a LedgerError is one line and exit 2)."""
+    return _open_ledger(store, ledger_url, must_exist)
+
+
 def existing_ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
-    """The ledger's rows when there is a ledger; a reading command (query, report) never creates one. Without
-    --ledger an S3 store reads as having no ledger (its `cells` view is empty), as a local store without one does."""
-    if ledger_url:
-        return open_ledger(store, ledger_url).rows()
-    if store.paths.is_local and store.paths.ledger_path.exists():
-        return open_ledger(store, None).rows()
-    return []
+    """service.ledger_rows: a reading command (query, report) never creates a ledger."""
+    return ledger_rows(store, ledger_url)
 
 
 def store_views(store: Store, ledger_rows: list[dict] | None = None, *, study: str | None = None,
