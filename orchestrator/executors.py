@@ -128,10 +128,27 @@ def check_reachable(address: str, what: str = "--address") -> None:
                             "`ray start --head` or check the host and port") from None
 
 
+def loopback_switch():
+    """Ray's private module whose ENABLE_RAY_CLUSTER constant (read from _LOOPBACK_ONLY at import) keeps a local
+    cluster on 127.0.0.1: the one private Ray name pgsim uses, checked here so that a Ray release that renames it
+    fails in one line instead of quietly binding to the outside address (tests/test_scheduler.py checks it too)."""
+    from ray._private import ray_constants
+
+    if (getattr(ray_constants, "ENABLE_RAY_CLUSTERS_ENV_VAR", None) != _LOOPBACK_ONLY
+            or not isinstance(getattr(ray_constants, "ENABLE_RAY_CLUSTER", None), bool)):
+        import ray
+
+        raise ExecutorError(f"ray {ray.__version__} no longer has ray._private.ray_constants.ENABLE_RAY_CLUSTER read "
+                            f"from {_LOOPBACK_ONLY}, which keeps pgsim's local cluster on 127.0.0.1: install the "
+                            "ray pyproject.toml pins, or find that switch in this release")
+    return ray_constants
+
+
 def start_local_ray(num_cpus: int | None) -> None:
     """A private Ray cluster for this process, every port on 127.0.0.1, no dashboard."""
     import ray
-    from ray._private import ray_constants
+
+    ray_constants = loopback_switch()
 
     # Set only while the cluster starts: gcs_server and raylet inherit it (and the raylet passes it to every worker
     # it spawns), while processes this one starts later, such as `ray start` nodes of another cluster, do not.

@@ -92,3 +92,24 @@ def test_other_ledger_url_and_inprocess_executor_agree_with_ray(ray_cluster, tmp
                      RESOURCES).ok
     for table in ("episodes", "train_log"):
         assert result_rows(ray_root, table) == result_rows(local_root, table)
+
+
+def test_the_private_ray_switch_that_keeps_the_local_cluster_on_loopback_is_there():
+    """pgsim's one use of a private Ray name (executors.loopback_switch): a Ray release that renames it must
+    fail here and in one line at start-up, not quietly bind the local cluster to the outside address."""
+    from ray._private import ray_constants
+
+    from pgsim.orchestrator.executors import ExecutorError, loopback_switch
+
+    assert loopback_switch() is ray_constants
+    saved = ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR
+    try:
+        ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR = "SOMETHING_ELSE"  # as a release that renamed it would have it
+        try:
+            loopback_switch()
+        except ExecutorError as exc:
+            assert "127.0.0.1" in str(exc) and "\n" not in str(exc)
+        else:
+            raise AssertionError("a renamed switch was not noticed")
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR = saved
