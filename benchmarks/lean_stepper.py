@@ -25,7 +25,7 @@ import pgsim  # noqa: F401 - the kernel pins first
 import numpy as np
 import torch
 
-from pgsim.orchestrator.plan import Measured, plan_studies
+from pgsim.orchestrator.estimate import Measured, plan_studies
 from pgsim.schema.spec import PPOConfig, ResolvedEnv, ResolvedMethod, load_spec
 from pgsim.workers.envs.lean import LeanManiSkillBatchEnv
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv

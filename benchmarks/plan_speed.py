@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from pgsim.orchestrator.cli_plan import read_store
-from pgsim.orchestrator.plan import plan_studies
+from pgsim.orchestrator.estimate import plan_studies
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store

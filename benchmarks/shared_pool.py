@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pgsim.orchestrator.plan import plan_studies
+from pgsim.orchestrator.estimate import plan_studies
 from pgsim.schema.spec import load_spec
 
 DAGS = Path(__file__).resolve().parents[1] / "dags"

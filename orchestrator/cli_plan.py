@@ -1,7 +1,7 @@
 """`pgsim plan`: what the given studies cost together before any cell runs, against what a store already holds.
 
 The store is read in one listing of its manifests (a cell is committed when `manifests/<cell_id>.json` exists) and a
-sample of its train_log and episodes parts (the measured rates); the arithmetic is orchestrator/plan.py's.
+sample of its train_log and episodes parts (the measured rates); the arithmetic is orchestrator/estimate.py's.
 """
 
 from __future__ import annotations
@@ -18,13 +18,13 @@ from rich.console import Console
 from rich.table import Table
 
 from pgsim.orchestrator.cli_common import app, console, fail, load
-from pgsim.orchestrator.plan import (
+from pgsim.orchestrator.estimate import (
     DEFAULT_AUDIT_S_PER_REPLAY,
     DEFAULTS_MEASURED_AT,
     Cost,
+    Estimate,
     Measured,
-    Plan,
-    StudyPlan,
+    StudyEstimate,
     cpus_by_kind,
     median,
     plan_cells,
@@ -175,7 +175,7 @@ def evenly_spaced(items: list[str], count: int) -> list[str]:
 
 
 # -- printing ------------------------------------------------------------------------------------------------------
-def print_plan(result: Plan, store_state: StoreState, conflicts: list[dict]) -> None:
+def print_plan(result: Estimate, store_state: StoreState, conflicts: list[dict]) -> None:
     table = Table(title="pgsim plan", title_justify="left")
     for header in ("study", "train", "replay", "audit", "cells", "shared", "new", "in store", "env steps to train",
                    "core-hours"):
@@ -223,12 +223,12 @@ def cost_cells(cost: Cost) -> tuple[str, ...]:
     return (*(f"{cost.cells.get(kind, 0):,}" for kind in ("train", "replay", "audit")), f"{cost.total:,}")
 
 
-def shared_list(study: StudyPlan) -> str:
+def shared_list(study: StudyEstimate) -> str:
     ordered = sorted(study.shared_with.items(), key=lambda item: -item[1])
     return ", ".join(f"{count:,} with {name}" for name, count in ordered)
 
 
-def store_line(result: Plan, store_state: StoreState) -> str:
+def store_line(result: Estimate, store_state: StoreState) -> str:
     if store_state.root is None:
         return "no --store: planned as if nothing were committed"
     if not store_state.exists:

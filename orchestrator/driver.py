@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from pgsim.orchestrator.ledger import CellResult, Claimed, Ledger, LedgerError
-from pgsim.orchestrator.planner import Plan
+from pgsim.orchestrator.planner import CellDag
 from pgsim.schema.cells import Cell
 from pgsim.store.files import Store
 
@@ -125,7 +125,7 @@ def _committed(store: Store, cell: Cell) -> CellResult | None:
 class _Run:
     """One driver's walk over the plan: what it runs, what other drivers hold, what it has recorded."""
 
-    plan: Plan
+    plan: CellDag
     store: Store
     ledger: Ledger
     executor: Executor
@@ -258,7 +258,7 @@ def run_cells(cells: list[Cell], store: Store, ledger: Ledger, executor: Executo
     summary.adopted = len(adopted)
 
     needed = {dep for cell in cells if cell.cell_id not in done for dep in cell.deps if dep in done}
-    run = _Run(plan=Plan.build(cells, done), store=store, ledger=ledger, executor=executor, resources=resources,
+    run = _Run(plan=CellDag.build(cells, done), store=store, ledger=ledger, executor=executor, resources=resources,
                driver=driver or new_driver_id(), ttl_s=lease_ttl(lease_ttl_s), max_in_flight=max_in_flight,
                failed_before={cell_id: record.finished_at for cell_id, record in records.items()
                               if record.status == "failed"},

@@ -9,7 +9,7 @@ from pgsim.schema.cells import Cell
 
 
 @dataclass
-class Plan:
+class CellDag:
     """Cells still to run, with their dependency bookkeeping; `done` holds ids already committed."""
 
     cells: dict[str, Cell]
@@ -19,7 +19,7 @@ class Plan:
     ready: deque = field(default_factory=deque)
 
     @classmethod
-    def build(cls, cells: list[Cell], done: set[str]) -> Plan:
+    def build(cls, cells: list[Cell], done: set[str]) -> CellDag:
         plan = cls({cell.cell_id: cell for cell in cells}, set(done))
         for cell in cells:
             if cell.cell_id in plan.done:

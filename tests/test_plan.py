@@ -14,7 +14,7 @@ from conftest import write_spec
 from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
-from pgsim.orchestrator.plan import (
+from pgsim.orchestrator.estimate import (
     DEFAULT_AUDIT_S_PER_REPLAY,
     DEFAULT_LEAN_SPEEDUP,
     DEFAULT_TRAIN_START_S,

@@ -10,7 +10,7 @@ from conftest import result_rows, write_spec
 from pgsim.orchestrator.driver import run_cells
 from pgsim.orchestrator.executors import InProcessExecutor, RayExecutor
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
-from pgsim.orchestrator.planner import Plan
+from pgsim.orchestrator.planner import CellDag
 from pgsim.schema.cells import expand_cells, noop_cell
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
@@ -43,7 +43,7 @@ def test_a_cell_that_raises_is_failed_with_traceback_and_the_rest_finish(ray_clu
 def test_failed_train_cell_blocks_only_its_replays(tmp_path):
     spec = load_spec(write_spec(tmp_path, seeds="[0]", budgets="[512]"))
     cells = expand_cells(spec)
-    plan = Plan.build(cells, done=set())
+    plan = CellDag.build(cells, done=set())
     trains = [c for c in cells if c.kind == "train"]
     assert [c.cell_id for c in plan.take_ready(10)] == [c.cell_id for c in trains]
     blocked = plan.failed(trains[0].cell_id)

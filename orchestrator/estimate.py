@@ -48,7 +48,7 @@ DEFAULT_TRAIN_START_S = {"PushCube-v1": 8.0, "PullCube-v1": 12.0, "PokeCube-v1":
 DEFAULT_AUDIT_S_PER_REPLAY = 0.05
 KIND_LABELS = {"maniskill": "ManiSkill CPU", "toy": "the toy", "gym": "gymnasium"}
 DEFAULTS_MEASURED_AT = ("measured once at main a667ade on a 2-core machine with other work running "
-                        "(orchestrator/plan.py)")
+                        "(orchestrator/estimate.py)")
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,7 @@ class Cost:
 
 
 @dataclass
-class StudyPlan:
+class StudyEstimate:
     """One study's cost run on its own against the store, and what it shares with the other given studies."""
 
     study: str
@@ -154,8 +154,8 @@ class StudyPlan:
 
 
 @dataclass
-class Plan:
-    studies: list[StudyPlan]
+class Estimate:
+    studies: list[StudyEstimate]
     distinct: Cost  # every cell of the given studies once: what running them all costs
     separately: Cost  # the sum over the studies, each as if no other existed
     rates: list[TaskRate]
@@ -246,9 +246,9 @@ def task_label(task: str) -> str:
 
 # -- the plan ------------------------------------------------------------------------------------------------------
 def plan_studies(specs: list[StudySpec], committed: set[str], measured_train: dict[str, Measured] | None = None,
-                 measured_replay: dict[str, Measured] | None = None) -> Plan:
+                 measured_replay: dict[str, Measured] | None = None) -> Estimate:
     """The plan of `specs` together against a store holding the `committed` cell ids and the measured rates
-    (task -> Measured; none: an empty store). Specs are taken in the given order for `StudyPlan.new`."""
+    (task -> Measured; none: an empty store). Specs are taken in the given order for `StudyEstimate.new`."""
     expanded = [expand_cells(spec) for spec in specs]
     return plan_cells([spec.study for spec in specs], expanded, [cpus_by_kind(spec) for spec in specs], committed,
                       measured_train or {}, measured_replay or {})
@@ -262,7 +262,7 @@ ESTIMATED_KINDS = ("train", "replay", "audit")
 
 
 def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str, float]], committed: set[str],
-               measured_train: dict[str, Measured], measured_replay: dict[str, Measured]) -> Plan:
+               measured_train: dict[str, Measured], measured_replay: dict[str, Measured]) -> Estimate:
     keys = sorted({(cell_task(cell), cell_stepper(cell) or "") for cells in expanded for cell in cells
                    if cell.kind in ("train", "replay")})
     rates = {(task, stepper): task_rate(task, measured_train.get(task), measured_replay.get(task), stepper or None)
@@ -287,8 +287,8 @@ def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str
                 new += 1
                 distinct.add(cell, is_committed, seconds)
         separately += cost
-        studies.append(StudyPlan(name, cost, shared, new, shared_with))
-    return Plan(studies, distinct, separately, [rates[key] for key in keys])
+        studies.append(StudyEstimate(name, cost, shared, new, shared_with))
+    return Estimate(studies, distinct, separately, [rates[key] for key in keys])
 
 
 def studies_by_cell(expanded: list[list[Cell]]) -> dict[str, list[int]]:
