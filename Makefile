@@ -38,6 +38,7 @@ demo: install
 
 lint: install
 	$(BIN)/ruff check .
+	$(BIN)/python -m mypy
 
 check: lint
 	$(BIN)/python -m pytest -q -m "$(CHECK_MARKS)"

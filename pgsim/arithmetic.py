@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import os
 import platform
+from typing import Any
 
 PINS = {
     "OPENBLAS_CORETYPE": "Haswell",  # numpy's OpenBLAS: the AVX2+FMA sgemm kernel, whatever the core
@@ -45,7 +46,7 @@ def applicable_pins() -> dict[str, str]:
     return dict(PINS)
 
 
-def pin_kernels() -> dict[str, str]:
+def pin_kernels() -> dict[str, str | None]:
     """Set the pins in this process's environment (a value already set wins); returns what is in effect."""
     for key, value in applicable_pins().items():
         os.environ.setdefault(key, value)
@@ -107,7 +108,8 @@ LIBRARIES = ("numpy", "torch", "sapien", "mani_skill")
 
 
 def _cpu_model_and_flags() -> tuple[str | None, list[str]]:
-    model, flags = None, set()
+    model: str | None = None
+    flags: set[str] = set()
     try:
         with open("/proc/cpuinfo") as cpuinfo:
             for line in cpuinfo:
@@ -123,7 +125,7 @@ def _cpu_model_and_flags() -> tuple[str | None, list[str]]:
 def _library_versions() -> dict[str, str | None]:
     from importlib import metadata
 
-    versions = {}
+    versions: dict[str, str | None] = {}
     for name in LIBRARIES:
         try:
             versions[name] = metadata.version(name.replace("_", "-"))
@@ -141,8 +143,9 @@ def numeric_environment() -> dict:
     import torch
 
     model, flags = _cpu_model_and_flags()
+    blas: dict[str, Any]
     try:  # numpy >= 1.26 describes its build as data
-        blas = numpy.show_config(mode="dicts").get("Build Dependencies", {}).get("blas", {})
+        blas = dict(numpy.show_config(mode="dicts").get("Build Dependencies", {}).get("blas", {}))
     except TypeError:
         blas = {}
     return {"machine": platform.machine(), "cpu": model, "cpu_flags": flags,

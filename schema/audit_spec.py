@@ -11,6 +11,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
+from pgsim.errors import SpecError
 from pgsim.schema.base import FieldError, NonNegativeInt, PositiveInt, Strict
 from pgsim.schema.registry import ACTION_FAMILIES, CLIP_CHECKPOINT_VARIABLE, ENCODERS, FAMILIES
 
@@ -113,8 +114,15 @@ class AuditConfig(Strict):
     def weights(self) -> dict[str, str | None]:
         """Per encoder, "architecture:sha256" of its weights file when a user supplies one (clip), else None (the
         other encoders' weights are pinned by the package versions): part of the replay and audit identities."""
-        return {name: (f"{self.clip_model}:{file_sha256(self.clip_path())}" if name == "clip" else None)
+        return {name: (f"{self.clip_model}:{file_sha256(self._clip_file())}" if name == "clip" else None)
                 for name in self.encoders}
+
+    def _clip_file(self) -> str:
+        path = self.clip_path()
+        if path is None:  # the validator asks for one first
+            raise SpecError(f"audit.clip_checkpoint: the clip encoder needs a weights file (or "
+                            f"${CLIP_CHECKPOINT_VARIABLE})")
+        return path
 
     def audited_families(self, replay_families: list[str]) -> list[str]:
         return [family for family in replay_families if family in self.families]

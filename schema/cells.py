@@ -43,6 +43,15 @@ class Cell:
     runtime: dict[str, str] | None = field(default=None, compare=False)
 
     @property
+    def train(self) -> dict[str, Any]:
+        """The identity of the train cell this replay evaluates (its `parent`); a train cell's own identity."""
+        if self.kind == "train":
+            return self.identity
+        if self.parent is None:
+            raise LookupError(f"{self.kind} cell {self.cell_id} has no train cell")
+        return self.parent
+
+    @property
     def steps(self) -> int:
         """Env steps this cell trains (a train cell's segment); 0 for the others."""
         if self.kind != "train":
@@ -224,7 +233,7 @@ def _manifold_cell(audit, task: str, source: dict[str, Any], replay_cells: list[
     `source` method's checkpoints of `task` at the source budget, with the primary encoder."""
     nominal = sorted(cell.cell_id for cell in replay_cells
                      if cell.identity["family"] == "nominal" and cell.identity["budget"] == source["budget"]
-                     and cell.parent["task"] == task and cell.parent["method"]["name"] == source["method"])
+                     and cell.train["task"] == task and cell.train["method"]["name"] == source["method"])
     return audit_cell(audit, task, source["budget"], audit.encoder, nominal, nominal)
 
 
@@ -245,11 +254,11 @@ def expand_audit_cells(spec: StudySpec, replay_cells: list[Cell]) -> list[Cell]:
     for cell in replay_cells:
         if "audit" not in cell.identity:
             continue
-        key = (cell.parent["task"], cell.identity["budget"])
+        key = (cell.train["task"], cell.identity["budget"])
         group = groups.setdefault(key, {"scored": [], "fit": []})
         group["scored"].append(cell.cell_id)
         if cell.identity["family"] == "nominal" and (fit_methods is None
-                                                    or cell.parent["method"]["name"] in fit_methods):
+                                                    or cell.train["method"]["name"] in fit_methods):
             group["fit"].append(cell.cell_id)
     return [audit_cell(audit, task, budget, encoder, group["fit"], group["scored"])
             for (task, budget), group in groups.items() for encoder in audit.encoders]

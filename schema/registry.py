@@ -187,8 +187,16 @@ def task_info(task: str) -> dict[str, Any] | None:
 REPLAY_POLICY_WIDTH = {"maniskill": 4, "toy": 64, "gym": 64}
 
 
+def known_task(task: str) -> dict[str, Any]:
+    """task_info of a task the spec has validated: a LookupError naming the task for one it has not."""
+    info = task_info(task)
+    if info is None:
+        raise LookupError(f"unknown task {task!r}: a spec naming it does not validate")
+    return info
+
+
 def replay_policy_width(task: str, episodes: int) -> int:
-    return min(episodes, REPLAY_POLICY_WIDTH[task_info(task)["kind"]])
+    return min(episodes, REPLAY_POLICY_WIDTH[known_task(task)["kind"]])
 
 
 STABLE_WINDOW = 5  # `stable_success`: the goal held over the final five steps (paper Sec. III)

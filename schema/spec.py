@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, get_args
 
@@ -164,7 +165,7 @@ class MethodEntry(_Strict):
         dr = None if dr is None else {"scale": [float(v) for v in dr["scale"]], "noise": float(dr["noise"])}
         name = self.name
         if name is None:
-            name = self.method
+            name = str(self.method)  # unnamed: a built-in method (_names_what_it_is)
             if self.lambda_ is not None and lam != base["lambda"]:
                 name = f"{self.method}@{lam:g}"
             if self.dr is not None and dr != base["dr"]:
@@ -183,6 +184,8 @@ class MethodEntry(_Strict):
             stride = self.stride or base.get("stride") or VISUAL_METHODS["clip_reward"]["stride"]
             if self.name is None and stride != base.get("stride"):
                 resolved["name"] = f"{name}(stride={stride})"
+            if self.manifold is None:  # the validator asks for one first
+                raise SpecError(f"method {name!r}: a visual cost needs manifold: {{method: M, budget: B}}")
             resolved["visual"] = {"stride": stride, "manifold": self.manifold.model_dump()}
         return resolved
 
@@ -685,7 +688,7 @@ def _non_empty_unique(value: list, what: str) -> list:
 _UNION_BRANCH_TYPES = {"string_type", "bool_type", "list_type", "dict_type", "model_type"}
 
 
-def _field_path(loc: tuple) -> str:
+def _field_path(loc: Any) -> str:
     path = ""
     for part in loc:
         if isinstance(part, int):
@@ -699,7 +702,7 @@ def _field_path(loc: tuple) -> str:
     return path or "(top level)"
 
 
-def _describe(error: dict, model_fields: dict[str, list[str]]) -> str:
+def _describe(error: Mapping[str, Any], model_fields: dict[str, list[str]]) -> str:
     kind = error["type"]
     if kind == "extra_forbidden":
         parent = error["loc"][:-1]

@@ -350,8 +350,8 @@ def access_error(paths: StorePaths, exc: OSError, write: bool) -> StoreError:
     """One line for an S3 failure: denied, unreachable or else; AWS messages carry no secret, but only their
     error code and first clause are kept."""
     message = str(exc)
-    code = AWS_ERROR.search(message)
-    code = code.group(1) if code else ""
+    found = AWS_ERROR.search(message)
+    code = found.group(1) if found else ""
     if code in DENIED:
         need = "read and write" if write else "read"
         return StoreError(f"store {paths.root}: access denied by {s3_endpoint()} ({code}); give this machine "

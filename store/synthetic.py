@@ -192,7 +192,7 @@ def _draw_costs(rows: list[dict[str, Any]], audit: SyntheticAudit,
                 rng: np.random.Generator) -> list[dict[str, float | None]]:
     """Each episode's cost per encoder: failures and transient successes (not held) cost more, the compared
     encoders more noisily; the primary encoder's cost is also the row's visual_cost (what the view shows)."""
-    costs = []
+    costs: list[dict[str, float | None]] = []
     for row in rows:
         fails, transient = not row["success_once"], row["success_once"] and not row["stable_success"]
         costs.append({name: float(max(0.0, 0.8 + 0.5 * fails + 0.2 * transient + rng.normal(0.0, 0.15 * (i + 1))))
