@@ -12,9 +12,8 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from pgsim.errors import PgsimError
-from pgsim.orchestrator.ledger import Ledger
 from pgsim.orchestrator.service import checked_store, ledger_rows
-from pgsim.orchestrator.service import open_ledger as _open_ledger
+from pgsim.orchestrator.service import open_ledger as service_open_ledger
 from pgsim.schema.spec import SpecError, StudySpec, load_spec, with_resource_overrides
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
@@ -63,10 +62,10 @@ def default_spec_path() -> Path:
     return Path(str(resources.files("pgsim.dags") / "toy.yaml"))
 
 
-def open_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
-    """The store at a directory or s3://bucket/prefix, checked before anything runs (service.checked_store: a
-    StoreError is one line and exit 2)."""
-    return checked_store(store_dir, must_exist, writable)
+# Opening a store or a ledger is service's: their errors are PgsimErrors, which the Commands group prints.
+open_store = checked_store
+open_ledger = service_open_ledger
+existing_ledger_rows = ledger_rows  # a reading command (query, report) never creates a ledger
 
 
 def select_study(store: Store, requested: str | None) -> str | None:
@@ -109,16 +108,6 @@ def check_audit_encoders(spec_path: Path, spec: StudySpec) -> None:
             field = "audit.clip_checkpoint" if name == "clip" else "audit.encoder"
             errors.print(f"{spec_path}: {field}: {problem}", highlight=False, markup=False, soft_wrap=True)
             raise typer.Exit(2)
-
-
-def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) -> Ledger:
-    """service.open_ledger (a LedgerError is one line and exit 2)."""
-    return _open_ledger(store, ledger_url, must_exist)
-
-
-def existing_ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
-    """service.ledger_rows: a reading command (query, report) never creates a ledger."""
-    return ledger_rows(store, ledger_url)
 
 
 def store_views(store: Store, ledger_rows: list[dict] | None = None, *, study: str | None = None,

@@ -27,7 +27,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ("README.md", "results/README.md", *sorted(f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md")))
-BLOCK = re.compile(r"<!-- output(?P<raw> md)?: (?P<command>.+?) -->\n(?P<body>.*?)<!-- /output -->\n", re.DOTALL)
+BLOCK = re.compile(r"(?P<head><!-- output(?P<raw> md)?: (?P<command>.+?) -->\n)(?P<body>.*?)<!-- /output -->\n",
+                   re.DOTALL)
 WIDTH = "120"  # rich draws its tables to the terminal's width: a fixed one, so the quote is reproducible
 TIMEOUT_S = 300
 
@@ -41,10 +42,28 @@ class Quote:
     body: str
 
 
+def _quote(doc: str, text: str, match: re.Match) -> Quote:
+    return Quote(doc, text.count("\n", 0, match.start()) + 1, match["command"], bool(match["raw"]), match["body"])
+
+
 def quotes(doc: str) -> list[Quote]:
     text = (ROOT / doc).read_text()
-    return [Quote(doc, text.count("\n", 0, m.start()) + 1, m["command"], bool(m["raw"]), m["body"])
-            for m in BLOCK.finditer(text)]
+    return [_quote(doc, text, m) for m in BLOCK.finditer(text)]
+
+
+def refreshed(doc: str) -> tuple[str, list[Quote]]:
+    """The doc's text with every quoted output as its command prints it now, and the quotes that differed."""
+    text = (ROOT / doc).read_text()
+    stale: list[Quote] = []
+
+    def fresh(match: re.Match) -> str:
+        quote = _quote(doc, text, match)
+        want = render(quote)
+        if want != quote.body:
+            stale.append(quote)
+        return f"{match['head']}{want}<!-- /output -->\n"
+
+    return BLOCK.sub(fresh, text), stale
 
 
 def render(quote: Quote) -> str:
@@ -69,16 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     stale = []
     for doc in DOCS:
-        text = (ROOT / doc).read_text()
-        for quote in quotes(doc):
-            want = render(quote)
-            if want != quote.body:
-                stale.append(f"{doc}:{quote.line}: the quoted output of `{quote.command}` is not what it prints now")
-                text = text.replace(BLOCK.search(text, text.find(f"<!-- output{' md' if quote.raw else ''}: "
-                                                                  f"{quote.command} -->")).group(0),
-                                    f"<!-- output{' md' if quote.raw else ''}: {quote.command} -->\n{want}"
-                                    "<!-- /output -->\n", 1)
-        if args.write:
+        text, differing = refreshed(doc)
+        stale += [f"{doc}:{q.line}: the quoted output of `{q.command}` is not what it prints now" for q in differing]
+        if args.write and differing:
             (ROOT / doc).write_text(text)
     for line in stale:
         print(line)

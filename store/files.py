@@ -248,16 +248,19 @@ class Store:
     def study_cell_ids(self, name: str) -> set[str]:
         return set(self.study_cells(name))
 
+    def _study_record(self, name: str) -> dict[str, Any]:
+        """studies/<name>.json as record_study wrote it ({} when the store has none)."""
+        path = self.paths.study_record(name)
+        return json.loads(self.read_bytes(path)) if self.exists(path) else {}
+
     def study_source(self, name: str) -> str | None:
         """The path of the spec study `name` was last recorded from, if the store has it."""
-        path = self.paths.study_record(name)
-        return json.loads(self.read_bytes(path)).get("source") if self.exists(path) else None
+        return self._study_record(name).get("source")
 
     def study_semantics(self, name: str) -> int | None:
         """The WORKER_SEMANTICS_VERSION of the pgsim that last recorded study `name` (None: not recorded, a record
         from before the field existed)."""
-        path = self.paths.study_record(name)
-        return json.loads(self.read_bytes(path)).get("worker_semantics_version") if self.exists(path) else None
+        return self._study_record(name).get("worker_semantics_version")
 
     def semantics_note(self, name: str) -> str | None:
         """One line for a reader when study `name` was recorded by a pgsim of other worker semantics (its rows are

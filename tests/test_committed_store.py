@@ -46,15 +46,11 @@ def committed():
 
 def pick(cells, kind: str, task: str, method: str, seed: int, **identity):
     """The one cell of the recorded study with these settings (train: `budget`; replay: `family`)."""
-    found = [c for c in cells.values() if c.kind == kind and _train_identity(c, cells)["task"] == task
-             and _train_identity(c, cells)["method"]["name"] == method and _train_identity(c, cells)["seed"] == seed
+    found = [c for c in cells.values() if c.kind == kind and c.train["task"] == task
+             and c.train["method"]["name"] == method and c.train["seed"] == seed
              and all(c.identity[key] == value for key, value in identity.items())]
     assert len(found) == 1, (kind, task, method, seed, identity, len(found))
     return found[0]
-
-
-def _train_identity(cell, cells):
-    return cell.identity if cell.kind == "train" else cells[cell.identity["train_cell_id"]].identity
 
 
 def committed_rows(store: Store, manifest: dict, table: str) -> list[tuple]:
