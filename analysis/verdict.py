@@ -25,12 +25,12 @@ import math
 from dataclasses import dataclass
 
 import duckdb
-import numpy as np
 
 from pgsim.analysis.aggregates import TIE_TOLERANCE
 from pgsim.analysis.audit_tables import audit_signal
 from pgsim.analysis.formatting import pct
-from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds, paired_bootstrap
+from pgsim.analysis.paired import SeedValues, interval_text, paired_delta, seed_metrics
+from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds
 from pgsim.analysis.verdict_stability import (
     GATE_RESAMPLES,
     STABILITY_RESAMPLES,
@@ -69,21 +69,6 @@ WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
 GROUP BY task, method, budget, family
 """
 
-# seed_summary's SELECT (schema/views.py) over the metric's per-variant rate: one row per train cell, means summed
-# in variant order, so success_once gives seed_summary's numbers bit for bit.
-SEEDS_SQL = """
-SELECT task, method, budget, seed, study,
-       100 * list_avg(list({rate} ORDER BY variant) FILTER (WHERE family = 'nominal')),
-       100 * list_avg(list({rate} ORDER BY variant) FILTER (WHERE family = 'action_shift')),
-       100 * min({rate}) FILTER (WHERE family = 'action_shift'),
-       count({rate}) FILTER (WHERE family = 'action_shift')
-FROM variant_success
-WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
-GROUP BY study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id
-ORDER BY task, method, budget, seed
-"""
-
-
 # Mean over seeds of each strict family's rate (Tables III and IX), per task, method and budget.
 STRICT_SQL = """
 SELECT task, method, budget, family, 100 * avg(rate)
@@ -112,14 +97,6 @@ class StrictWins:
 
 
 @dataclass(frozen=True)
-class SeedValues:
-    source: float | None
-    shift: float | None
-    worst: float | None
-    shift_variants: int
-
-
-@dataclass(frozen=True)
 class Comparison:
     """M minus one baseline on one task, paired on the seeds both have with action_shift evidence."""
     baseline: str
@@ -137,7 +114,7 @@ class Comparison:
         if self.shift is None or len(self.seeds) < 2:
             return f"{self.baseline} ({self.note})"
         shown = ("worst", self.worst) if self.shift.low > 0 else ("shift", self.shift)
-        return f"{self.baseline} ({shown[0]} Δ {_interval(shown[1])})"
+        return f"{self.baseline} ({shown[0]} Δ {interval_text(shown[1])})"
 
 
 @dataclass(frozen=True)
@@ -222,10 +199,6 @@ def json_ready(value):
     return value
 
 
-def _interval(result: PairedBootstrap) -> str:
-    return f"{result.mean_delta:+.1f} [{result.low:+.1f}, {result.high:+.1f}]"
-
-
 def pm_text(stats: tuple[float, float] | None) -> str:
     if stats is None:
         return "n/a"
@@ -267,12 +240,8 @@ def judge(con: duckdb.DuckDBPyConnection, method: str, baselines: list[str] | No
     for task, name, run_budget, family, episodes, stable_rows, stable, visual in con.execute(
             EVIDENCE_SQL, {"study": study, "methods": names}).fetchall():
         evidence.setdefault((task, name, run_budget), {})[family] = (episodes, stable_rows, stable, visual)
-    per_seed: dict[tuple, dict[int, SeedValues]] = {}
-    seed_studies: dict[tuple, list[str]] = {}
-    for task, name, run_budget, seed_number, study_name, source, shift, worst, variants in con.execute(
-            SEEDS_SQL.format(rate=METRICS[metric][0]), {"study": study, "methods": names}).fetchall():
-        per_seed.setdefault((task, name, run_budget), {})[seed_number] = SeedValues(source, shift, worst, variants)
-        seed_studies.setdefault((task, name, run_budget, seed_number), []).append(study_name)
+    metrics = seed_metrics(con, names, study=study, success=metric)
+    per_seed, seed_studies = metrics.values, metrics.studies
     for (task, name, run_budget, seed_number), cell_studies in seed_studies.items():
         if len(cell_studies) > 1:
             # Two train cells for one seed: pairing on seed would be ambiguous.
@@ -345,23 +314,20 @@ def _stats(values: dict[int, float]) -> tuple[float, float] | None:
 
 def _compare(baseline: str, mine: dict[int, SeedValues], theirs: dict[int, SeedValues], seed: int,
              n_resamples: int, confidence: float) -> Comparison:
-    shift = pair_seeds(_values(mine, "shift"), _values(theirs, "shift"))
+    # The worst shift is the minimum over the same action_shift variants as the shift average, so its seeds are
+    # the same ones.
+    shift, worst = (paired_delta(_values(mine, field), _values(theirs, field), seed=seed, n_resamples=n_resamples,
+                                 confidence=confidence) for field in ("shift", "worst"))
     shared = shift.seeds
     if not shared:
         return Comparison(baseline, (), None, None, None, False, "no shared seed with action_shift evidence")
-    # The worst shift is the minimum over the same action_shift variants as the shift average, so its seeds are
-    # the same ones.
-    worst = pair_seeds(_values(mine, "worst"), _values(theirs, "worst"))
-    bootstraps = [paired_bootstrap(pairs.a, pairs.b, n_resamples, confidence, rng=np.random.default_rng(seed))
-                  for pairs in (shift, worst)]
-    baseline_shift = float(np.mean(shift.b))
-    if len(shared) < 2:
-        return Comparison(baseline, shared, baseline_shift, *bootstraps, False,
-                          f"1 shared seed ({shared[0]}); a paired CI needs >= 2")
+    if not shift.decidable:
+        return Comparison(baseline, shared, shift.b_mean, shift.delta, worst.delta, False, shift.note())
+    bootstraps = [shift.delta, worst.delta]
     beaten = [result.low > 0 for result in bootstraps]
     note = "; ".join(f"{metric} {'CI includes 0' if result.high >= 0 else 'baseline better'}"
                      for metric, result, ok in zip(("shift", "worst"), bootstraps, beaten) if not ok)
-    return Comparison(baseline, shared, baseline_shift, *bootstraps, all(beaten), note)
+    return Comparison(baseline, shared, shift.b_mean, *bootstraps, all(beaten), note)
 
 
 def _judge_task(task, budget, method, requested, evidence, per_seed, seed_studies, seed, n_resamples,
@@ -503,8 +469,8 @@ def render_text(verdict: Verdict) -> str:
                 base = "n/a" if c.baseline_shift is None else f"{c.baseline_shift:.1f}"
                 verdict_cell = "yes" if c.ruled_out else f"no: {c.note}"
                 lines.append(f"| {c.baseline} | {','.join(map(str, c.seeds)) or 'none'} | {base} | "
-                             f"{_interval(c.shift) if c.shift else 'n/a'} | {_interval(c.worst) if c.worst else 'n/a'}"
-                             f" | {verdict_cell} |")
+                             f"{interval_text(c.shift) if c.shift else 'n/a'} | "
+                             f"{interval_text(c.worst) if c.worst else 'n/a'} | {verdict_cell} |")
             lines.append("")
         if task.strict_wins:
             lines.append(f"Strict replay families, Tables III / IX counting (mean {words} over seeds per family; "

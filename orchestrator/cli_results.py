@@ -259,6 +259,44 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
     raise typer.Exit(result.exit_code)
 
 
+@app.command()
+def claims(claims_file: Path = typer.Argument(None, help="A claims file (YAML); the seed paper's claims "
+                                               "(claims/paper.yaml, packaged) if omitted."),
+           store: str = typer.Option(..., "--store", help=STORE_HELP),
+           study: list[str] | None = typer.Option(
+               None, "--study", help=STUDY_HELP + " Repeat it (--study A --study B) for a column per study, marking "
+               "FLIPS where a claim's answer changes between them."),
+           seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resampling."),
+           output_format: str = typer.Option("text", "--format", help="text, md or json")):
+    """Check a paper's claims against the store: per claim holds, fails, undecided (the paired-seed CI straddles
+    the boundary, or fewer than 2 shared seeds) or missing (the study that supplies it is not in the store), with
+    the paper's figure beside pgsim's. Exit 0 if every claim holds, 1 if not."""
+    from pgsim.analysis.claims import evaluate_claims, render_markdown, render_text
+    from pgsim.schema.claims import load_claims
+
+    if output_format not in {"text", "md", "json"}:
+        fail(f"--format {output_format!r}: expected text, md or json")
+    parsed = load_claims(claims_file or packaged_claims())  # a bad file: its one-line errors, exit 2, no query
+    the_store = open_store(store, must_exist=True)
+    requested = list(dict.fromkeys(study or []))
+    scopes = [select_study(the_store, name) for name in requested] if len(requested) > 1 else \
+        [select_study(the_store, requested[0] if requested else None)]
+    report = evaluate_claims(lambda name: analysis_views(the_store, name), parsed, scopes, seed=seed)
+    if output_format == "json":
+        sys.stdout.write(json.dumps(report.to_dict()) + "\n")
+    elif output_format == "md":
+        sys.stdout.write(render_markdown(report) + "\n")
+    else:
+        console.print(render_text(report), highlight=False, markup=False)
+    raise typer.Exit(report.exit_code)
+
+
+def packaged_claims() -> Path:
+    from importlib import resources
+
+    return Path(str(resources.files("pgsim.claims") / "paper.yaml"))
+
+
 def compare_verdicts(the_store, method: str, names: list[str] | None, studies: list[str], budget: int | None,
                      metric: str, seed: int, output_format: str) -> None:
     """`--study A --study B`: each study judged on its own, side by side; exits (0 only if credited everywhere).
