@@ -8,9 +8,9 @@ STORE ?= runs/toy
 # `make check`: the tests that need no simulator, Ray cluster, database or object-store server or browser and are
 # quick (the pytest markers sim, cluster, server, browser, slow in pyproject.toml; tests/conftest.py also marks a
 # test by the cluster and server fixtures it uses). `make test`: every test, once.
-CHECK_MARKS := not (sim or cluster or server or browser or slow)
+CHECK_MARKS := not (sim or cluster or server or browser or slow or container)
 
-.PHONY: install demo check lint test bench clean
+.PHONY: install demo check lint test image bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,8 @@ $(STAMP): pyproject.toml
 	scripts/ensure_chromium.sh
 	# The ledger tests start a throwaway PostgreSQL on 127.0.0.1 (Debian's postgresql-15 binaries).
 	scripts/ensure_postgres.sh
+	# pgsim's image is built with Debian's podman (and a debootstrapped base) and tested in containers.
+	scripts/ensure_podman.sh
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -34,6 +36,8 @@ demo: install
 	# high-impulse exploit enters the goal too. On stable success (goal held over the final 5 steps) it does.
 	-$(BIN)/pgsim verdict --store $(STORE) --method pg --metric success_once
 	$(BIN)/pgsim verdict --store $(STORE) --method pg --metric stable_success
+	# The toy's claims (claims/toy.yaml): exit 1 if any does not hold, shown rather than stopping the demo.
+	-$(BIN)/pgsim claims claims/toy.yaml --store $(STORE)
 	$(BIN)/pgsim report --store $(STORE) --out $(STORE)/report.html
 
 lint: install
@@ -43,8 +47,19 @@ lint: install
 check: lint
 	$(BIN)/python -m pytest -q -m "$(CHECK_MARKS)"
 
+# The container tests (marker container, tests/test_image.py) run where podman can run containers; elsewhere
+# `make test` says why and runs the rest.
 test: install
-	$(BIN)/python -m pytest -q
+	@if why=$$($(BIN)/python scripts/image.py check 2>&1); then \
+	  $(BIN)/python -m pytest -q; \
+	else \
+	  echo "make test: the container tests (marker container) do not run here: $$why"; \
+	  $(BIN)/python -m pytest -q -m "not container"; \
+	fi
+
+# pgsim's CPU image, built with podman on a Debian base made here when none can be pulled (docker/README.md).
+image: install
+	$(BIN)/python scripts/image.py build
 
 bench: install
 	$(BIN)/python benchmarks/expand_cells.py

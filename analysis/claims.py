@@ -28,6 +28,7 @@ import numpy as np
 from pgsim.analysis.aggregates import TIE_TOLERANCE, query_rows
 from pgsim.analysis.evidence import MissingEvidence
 from pgsim.analysis.paired import SeedMetrics, interval_text, paired_delta, seed_metrics
+from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import spearman
 from pgsim.analysis.vocabulary import STRICT_FAMILIES, method_order, task_rank
 from pgsim.errors import AnalysisError
@@ -66,8 +67,11 @@ class ClaimResult:
 
     @property
     def reason(self) -> str:
-        notes = [f"{_short(c.task)}{' ' + c.subject if c.subject else ''}: {c.reason}"
-                 for c in self.checks if c.answer != "holds" and c.reason and not c.lacks]
+        by_reason: dict[str, list[str]] = {}  # one reason, every task (and pair) it applies to
+        for c in self.checks:
+            if c.answer != "holds" and c.reason and not c.lacks:
+                by_reason.setdefault(c.reason, []).append(f"{_short(c.task)}{' ' + c.subject if c.subject else ''}")
+        notes = [f"{', '.join(where)}: {reason}" for reason, where in by_reason.items()]
         lacking: dict[str, set[str]] = {}
         for check in self.checks:
             lacking.setdefault(check.task, set()).update(check.lacks)
@@ -341,7 +345,8 @@ def _auc(ctx: _Context, claim: Claim) -> list[Check]:
             exploit = [x for _, x in clips]
             subject = encoder if len(claim.a) > 1 else ""
             if not clips or all(exploit) or not any(exploit):
-                checks.append(Check(task, subject, "missing", "", f"no audited {encoder} clips of both kinds"))
+                checks.append(Check(task, subject, "missing", "",
+                                    f"no audited clips of encoder {encoder}, exploit and not"))
                 continue
             result = scorer_ablation(np.array([c for c, _ in clips]), np.array(exploit, dtype=bool))
             passed = result.auc >= claim.value if claim.relation == "at_least" else result.auc > claim.value
@@ -373,7 +378,7 @@ def _all_zero(ctx: _Context, claim: Claim) -> list[Check]:
             continue
         lacking = [m for m in claim.a if m not in {r["method"] for r in here}]
         episodes, stable = sum(r["rows"] for r in here), sum(r["stable"] for r in here)
-        figure = f"{stable} of {episodes} episodes ({len(here)} methods) @{_k(budget)}"
+        figure = f"{stable} of {episodes} episodes ({', '.join(method_order(r['method'] for r in here))}) @{_k(budget)}"
         if stable:
             top = max(here, key=lambda r: r["stable"])
             checks.append(Check(task, "", "fails", figure, f"{top['method']} holds the goal in {top['stable']}"))
@@ -446,7 +451,7 @@ def evaluate_claims(con: duckdb.DuckDBPyConnection | Callable[[str | None], duck
         for index, claim in enumerate(claims.claims):
             checks = sorted(_check(ctx, claim), key=lambda c: (task_rank(c.task), c.subject))
             results[index].append(ClaimResult(claim, scope, combine(checks), tuple(checks)))
-    return ClaimsReport(claims.source, tuple(scopes), claims.claims, tuple(tuple(row) for row in results),
+    return ClaimsReport(claims.label, tuple(scopes), claims.claims, tuple(tuple(row) for row in results),
                         {"seed": seed, "n_resamples": n_resamples, "confidence": confidence})
 
 
@@ -489,6 +494,24 @@ def render_markdown(report: ClaimsReport) -> str:
     if notes:
         out += ["", *notes]
     return "\n".join(out)
+
+
+def claims_table(report: ClaimsReport) -> TableResult:
+    """The claims of one study as a table (the evidence bundle's claims section)."""
+    rows = []
+    for index, claim in enumerate(report.claims):
+        result = report.results[index][0]
+        rows.append([claim.id, claim.text, claim.where, claim.paper or "", MARK[result.answer], result.figure,
+                     "" if result.answer == "holds" else result.reason])
+    counts = report.counts()
+    settings = report.settings
+    return TableResult(
+        f"Claims of {report.source}: " + ", ".join(f"{counts[a]} {a}" for a in ANSWERS if counts[a]),
+        ["Claim", "Statement", "Paper", "Paper's figure", "Answer", "pgsim", "Why not"], rows,
+        [f"paired-seed bootstrap, {settings.get('n_resamples')} resamples, "
+         f"{100 * settings.get('confidence', 0.95):.0f}% CI, seed {settings.get('seed')}; undecided: the CI "
+         "straddles the claim's boundary or fewer than 2 seeds are shared; missing: the study that supplies the "
+         "evidence is not in the store (`pgsim claims --store S`)"])
 
 
 def render_text(report: ClaimsReport) -> str:

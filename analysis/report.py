@@ -31,6 +31,7 @@ import numpy as np
 
 from pgsim.analysis import figures as figure_module
 from pgsim.analysis.audit_data import attach_audit_settings, audit_settings
+from pgsim.analysis.claims import claims_table, evaluate_claims
 from pgsim.analysis.figures import FIGURES, FigureResult, family_seed_success
 from pgsim.analysis.formatting import pct, pm
 from pgsim.analysis.replay_settings import replay_settings_text, study_environment_mix
@@ -58,6 +59,7 @@ from pgsim.analysis.verdict import DEFAULT_METRIC, METRICS
 from pgsim.analysis.vocabulary import FAMILY_LABELS, LEARNED_SAFETY_METHOD, encoder_label, method_order
 from pgsim.analysis.vocabulary import short_label as label
 from pgsim.errors import AnalysisError
+from pgsim.schema.claims import load_claims, packaged_claims
 from pgsim.schema.registry import COST_FORMS, FAMILIES
 from pgsim.store.duck import connect, resolve_study
 from pgsim.store.files import Store
@@ -68,6 +70,9 @@ SECTIONS = [
     ("verdict", "Checklist verdict", "", "Could a method's robustness already be explained by a cheap action-cost "
      "baseline under the same held-out shifts? (`pgsim verdict --method NAME`; `pgsim report --method NAME` judges "
      "one method only)"),
+    ("claims", "The paper's claims", "", "Each claim of the paper's results (a claims file; by default the seed "
+     "paper's, claims/paper.yaml) checked against this study: holds, fails, undecided (its paired-seed CI straddles "
+     "the boundary) or missing (the study that supplies it is not here). `pgsim claims --store S` prints it."),
     ("source", "Source task", "Nominal success, reward terms, training budget",
      "Shows what the policy was actually optimized to satisfy."),
     ("replay", "Held-out replay", "Mean and worst success under action, contact, material, and geometry shifts",
@@ -375,7 +380,7 @@ def _version() -> str:
 
 def build_report(store: Store, study: str | None = None, ledger_rows: list[dict] | None = None,
                  generated_at: datetime.datetime | None = None, budget: int | None = None,
-                 method: str | None = None, metric: str = DEFAULT_METRIC) -> Report:
+                 method: str | None = None, metric: str = DEFAULT_METRIC, claims: str | Path | None = None) -> Report:
     """The bundle of one study of the store (`study`, else its only one) at one budget (`budget`, else the
     study's largest): every summary, registry table and figure that has its inputs, and the list of those that do
     not; the verdict judges `method`, else judged_methods' choice, on `metric`. UnknownStudy /
@@ -423,6 +428,9 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
                                           "none"))
     for name in judged:
         attempt("verdict", name, "verdict", lambda name=name: verdict_tables(con, study, shown, name, metric))
+    claims_file = load_claims(claims or packaged_claims())  # a bad file: SpecError before anything is built
+    attempt("claims", Path(claims_file.source).name, "claims",
+            lambda: claims_table(evaluate_claims(con, claims_file, [study] if study else None)))
     for name, (section, summary) in SUMMARIES.items():
         attempt("summary", name, section, lambda summary=summary: summary(con, study, shown))
     for name, table in TABLES.items():
@@ -473,9 +481,9 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
 
 def write_report(store: Store, out: str | Path, study: str | None = None, ledger_rows: list[dict] | None = None,
                  budget: int | None = None, method: str | None = None,
-                 metric: str = DEFAULT_METRIC) -> tuple[Path, Report]:
+                 metric: str = DEFAULT_METRIC, claims: str | Path | None = None) -> tuple[Path, Report]:
     """Build the bundle and write it to `out` (parent folders created); returns the path and the report."""
-    report = build_report(store, study, ledger_rows, budget=budget, method=method, metric=metric)
+    report = build_report(store, study, ledger_rows, budget=budget, method=method, metric=metric, claims=claims)
     path = Path(out).expanduser()
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.tmp")

@@ -7,6 +7,7 @@
     store.relation("SELECT * FROM seed_summary").filter("method = 'pg'").aggregate("avg(shift_avg)")  # DuckDB
     store.table("VII")                            # TableResult: .title, .columns, .rows, .notes; .to_arrow()
     store.verdict("pg", metric="stable_success")  # Verdict: .credited, .tasks[i].comparisons, .stability, .to_dict()
+    store.claims()                                # ClaimsReport of claims/paper.yaml (or a file): .results, .to_dict()
 
 The guarantees are `pgsim query`'s: SQL runs over the store's views on a DuckDB connection whose file access is
 locked to the store, and only SELECT / EXPLAIN statements run (store.duck.check_read_only; anything else raises
@@ -139,6 +140,15 @@ class PgsimStore:
         from pgsim.analysis.verdict import judge
 
         return judge(self._con, method, baselines, study=self.study, budget=budget, seed=seed, metric=metric)
+
+    def claims(self, path: str | None = None, *, seed: int = 0):
+        """`pgsim claims [FILE]` of the study as data (analysis.claims.ClaimsReport): the seed paper's claims when
+        no file is given. A bad file raises SpecError with one line per problem, before any query."""
+        from pgsim.analysis.claims import evaluate_claims
+        from pgsim.schema.claims import load_claims, packaged_claims
+
+        parsed = load_claims(path or packaged_claims())
+        return evaluate_claims(self._con, parsed, [self.study] if self.study else None, seed=seed)
 
     def close(self) -> None:
         self._con.close()

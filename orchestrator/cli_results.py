@@ -170,7 +170,10 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
            method: str | None = typer.Option(
                None, "--method", help="The one method the checklist verdict judges (default: pg and every method "
                "outside the cheap-control baselines; on a store of those only, each but vanilla)."),
-           metric: str = typer.Option("success_once", "--metric", help=METRIC_HELP)):
+           metric: str = typer.Option("success_once", "--metric", help=METRIC_HELP),
+           claims_file: Path | None = typer.Option(
+               None, "--claims", help="The claims file of the bundle's claims section (default: the seed paper's, "
+               "claims/paper.yaml).")):
     """Write the evidence bundle (paper Table IV) as one self-contained HTML file: tables, figures, missing evidence."""
     from pgsim.analysis.report import write_report
 
@@ -180,7 +183,7 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
     selected = select_study(the_store, study)
     try:
         path, bundle = write_report(the_store, out, selected, existing_ledger_rows(the_store, ledger), budget=budget,
-                                    method=method, metric=metric)
+                                    method=method, metric=metric, claims=claims_file)
     except (StoreError, OSError) as exc:  # the store went away mid-read (S3 errors carry no secrets)
         fail(f"store {the_store.paths.root}: {str(exc).splitlines()[0]}")
     for item, message in bundle.missing:
@@ -272,7 +275,7 @@ def claims(claims_file: Path = typer.Argument(None, help="A claims file (YAML); 
     the boundary, or fewer than 2 shared seeds) or missing (the study that supplies it is not in the store), with
     the paper's figure beside pgsim's. Exit 0 if every claim holds, 1 if not."""
     from pgsim.analysis.claims import evaluate_claims, render_markdown, render_text
-    from pgsim.schema.claims import load_claims
+    from pgsim.schema.claims import load_claims, packaged_claims
 
     if output_format not in {"text", "md", "json"}:
         fail(f"--format {output_format!r}: expected text, md or json")
@@ -289,12 +292,6 @@ def claims(claims_file: Path = typer.Argument(None, help="A claims file (YAML); 
     else:
         console.print(render_text(report), highlight=False, markup=False)
     raise typer.Exit(report.exit_code)
-
-
-def packaged_claims() -> Path:
-    from importlib import resources
-
-    return Path(str(resources.files("pgsim.claims") / "paper.yaml"))
 
 
 def compare_verdicts(the_store, method: str, names: list[str] | None, studies: list[str], budget: int | None,

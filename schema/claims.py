@@ -92,6 +92,18 @@ class ClaimsFile:
     source: str
     claims: tuple[Claim, ...]
 
+    @property
+    def label(self) -> str:
+        """The file as output names it: a packaged file by its name in the repository (claims/paper.yaml), so
+        output does not carry the path of the machine that made it; any other as given."""
+        path = Path(self.source)
+        try:
+            if path.resolve() == packaged_claims(path.name).resolve():
+                return f"claims/{path.name}"
+        except (OSError, ValueError, ModuleNotFoundError):
+            pass
+        return self.source
+
 
 def known_method(name: str) -> bool:
     """A method name the registry knows, or a spec's named variant of one (`energy@0.1`, `dr(0.9-1.1)`): its base
@@ -246,6 +258,13 @@ def parse_claims(data: Any, source: str) -> ClaimsFile:
     if problems.lines:
         raise SpecError(problems.lines)
     return ClaimsFile(source, tuple(claim for claim in claims if claim is not None))
+
+
+def packaged_claims(name: str = "paper.yaml") -> Path:
+    """A claims file shipped with pgsim (claims/): the seed paper's (`paper.yaml`) or the toy's (`toy.yaml`)."""
+    from importlib import resources
+
+    return Path(str(resources.files("pgsim.claims") / name))
 
 
 def load_claims(path: str | Path) -> ClaimsFile:

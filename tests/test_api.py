@@ -116,6 +116,25 @@ def test_the_verdict_is_data(root):
         store.verdict("l1")
 
 
+def test_the_claims_are_data_and_equal_the_clis(root, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from pgsim.orchestrator.cli import app
+    from pgsim.schema.claims import SpecError
+
+    store = pgsim.open_store(str(root))
+    report = store.claims()
+    assert report.studies == ("synthetic",) and {c.id for c in report.claims} >= {"energy-beats-pg-pushcube"}
+    out = CliRunner().invoke(app, ["claims", "--store", str(root), "--format", "json"])
+    assert json.loads(out.output) == json.loads(json.dumps(report.to_dict())) and out.exit_code == report.exit_code
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("claims: [{id: x}]\n")
+    with pytest.raises(SpecError, match=r"bad.yaml: claims\[0\] \(x\)\.text: required"):
+        store.claims(str(bad))
+
+
 def test_studies_are_chosen_as_the_cli_chooses_them(tmp_path):
     root = tmp_path / "two"
     write_small(root, study="alpha", seed=1)

@@ -59,16 +59,27 @@ def parse_dockerfile(text: str) -> list[Instruction]:
 
 
 def base_images(instructions: list[Instruction]) -> list[str]:
-    return [next(word for word in item.arguments.split() if not word.startswith("--"))
-            for item in instructions if item.keyword == "FROM"]
+    """Every FROM's image, an `ARG NAME=default` before the first FROM standing in for `${NAME}`."""
+    defaults = {}
+    for item in instructions:
+        if item.keyword == "FROM":
+            break
+        if item.keyword == "ARG" and "=" in item.arguments:
+            name, _, value = item.arguments.partition("=")
+            defaults[name.strip()] = value.strip()
+    images = [next(word for word in item.arguments.split() if not word.startswith("--"))
+              for item in instructions if item.keyword == "FROM"]
+    return [re.sub(r"\$\{?(\w+)\}?", lambda match: defaults.get(match.group(1), match.group(0)), image)
+            for image in images]
 
 
 def unpinned_images(images: list[str]) -> list[str]:
-    """Images without an exact tag: no tag, `latest`, or a bare major such as `python:3`."""
+    """Images without an exact tag: no tag, `latest`, or a bare major such as `python:3` (Debian's point releases,
+    `debian:12.11-slim`, are exact)."""
     bad = []
     for image in images:
         name, _, tag = image.rpartition(":") if ":" in image.split("/")[-1] else (image, "", "")
-        if not tag or tag == "latest" or not re.match(r"^\d+\.\d+\.\d+", tag):
+        if not tag or tag == "latest" or not re.match(r"^\d+\.\d+(\.\d+)?(-|$)", tag):
             bad.append(image)
     return bad
 
@@ -114,7 +125,13 @@ def pip_installs(instructions: list[Instruction]) -> list[list[str]]:
         for words in shell_segments(item.arguments):
             if words[:2] == ["pip", "install"] or words[1:4] == ["-m", "pip", "install"]:
                 arguments = words[words.index("install") + 1:]
-                installs.append([word for word in arguments if not word.startswith("-") and "$" not in word])
+                kept, skip = [], False
+                for word in arguments:
+                    if skip or word.startswith("-") or "$" in word:
+                        skip = word in ("-r", "--requirement")  # the file pyproject's pins were written to
+                        continue
+                    kept.append(word)
+                installs.append(kept)
     return installs
 
 
@@ -124,7 +141,7 @@ def pin_mismatches(dockerfile_text: str, pins: dict[str, str]) -> list[str]:
     problems = []
     for arguments in pip_installs(parse_dockerfile(dockerfile_text)):
         for argument in arguments:
-            if argument == ".":
+            if argument == "." or argument.startswith("/"):  # the project itself (its folder)
                 continue
             name, _, version = argument.partition("==")
             name = normalize(re.sub(r"\[.*\]", "", name))
@@ -138,7 +155,8 @@ def pin_mismatches(dockerfile_text: str, pins: dict[str, str]) -> list[str]:
 def installs_project(instructions: list[Instruction]) -> bool:
     copies_pyproject = any(item.keyword == "COPY" and "pyproject.toml" in item.arguments.split()
                            for item in instructions)
-    return copies_pyproject and any("." in arguments for arguments in pip_installs(instructions))
+    return copies_pyproject and any(argument == "." or argument.startswith("/usr/src/pgsim")
+                                    for arguments in pip_installs(instructions) for argument in arguments)
 
 
 def environment(instructions: list[Instruction]) -> dict[str, str]:
@@ -242,7 +260,7 @@ def test_base_images_are_pinned(dockerfile):
 def test_cpu_image_is_bookworm_with_backports_mesa():
     instructions = parse_dockerfile(CPU.read_text())
     (image,) = base_images(instructions)
-    assert "bookworm" in image
+    assert image.startswith("debian:12.")  # Debian 12 is bookworm
     runs = " ".join(item.arguments for item in instructions if item.keyword == "RUN")
     assert "Suites: bookworm-backports" in runs
     assert re.search(r"apt-get install [^;]*-t bookworm-backports mesa-vulkan-drivers", runs)
@@ -267,8 +285,11 @@ def test_cuda_image_matches_torch_cuda_and_asks_for_graphics():
 
 def test_images_python_satisfies_requires_python():
     wanted = SpecifierSet(PYPROJECT["requires-python"])
-    (cpu_image,) = base_images(parse_dockerfile(CPU.read_text()))
-    assert re.match(r"python:(\d+\.\d+\.\d+)", cpu_image).group(1) in wanted
+    cpu = parse_dockerfile(CPU.read_text())
+    (cpu_image,) = base_images(cpu)
+    assert re.match(r"debian:12\.\d+-slim$", cpu_image), cpu_image  # Debian 12's python3 is 3.11
+    assert "python3 -m venv /opt/venv" in " ".join(item.arguments for item in cpu if item.keyword == "RUN")
+    assert "3.11.2" in wanted
     cuda_runs = " ".join(item.arguments for item in parse_dockerfile(CUDA.read_text()) if item.keyword == "RUN")
     assert "python3.11 -m venv" in cuda_runs and "3.11.0" in wanted
 
@@ -287,7 +308,8 @@ def test_pip_pins_equal_pyproject_and_the_package_is_installed(dockerfile):
 
 def test_pin_checker_catches_a_drifted_copy(tmp_path):
     pins = requirement_pins(PYPROJECT["dependencies"])
-    drifted = CPU.read_text().replace("torch==2.14.1", "torch==2.14.0").replace("pip install .", "pip install . rich")
+    drifted = CPU.read_text().replace("torch==2.14.1", "torch==2.14.0")
+    drifted = drifted.replace("--no-deps /usr/src/pgsim", "--no-deps /usr/src/pgsim rich")
     (tmp_path / "cpu.Dockerfile").write_text(drifted)
     problems = pin_mismatches((tmp_path / "cpu.Dockerfile").read_text(), pins)
     assert problems == ["torch==2.14.0: pyproject.toml pins torch==2.14.1", "rich: not pinned"]

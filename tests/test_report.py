@@ -197,7 +197,8 @@ def test_report_is_self_contained(synthetic_report):
 def test_sections_follow_table_iv_and_hold_every_registry_table(synthetic_report):
     path, report = synthetic_report
     sections = outline(path.read_text()).sections
-    assert list(sections)[:6] == ["verdict", "source", "replay", "baselines", "uncertainty", "failures"]
+    assert list(sections)[:7] == ["verdict", "claims", "source", "replay", "baselines", "uncertainty", "failures"]
+    assert "claims-paper-yaml" in sections["claims"]  # the seed paper's claims, checked against this study
     assert "figure-learning" in sections["source"] and "summary-source-summary" in sections["source"]
     assert {"figure-4", "figure-5", "summary-held-out-replay-summary"} <= set(sections["replay"])
     assert {"figure-3", "figure-8"} <= set(sections["baselines"])
