@@ -279,17 +279,18 @@ def failing_step(lines: Sequence[str]) -> str:
     return steps[-1] if steps else "(before the first step)"
 
 
-def build(dockerfile: Path, tag: str, base: str | None, build_args: Sequence[str] = (), log=print) -> float:
-    """podman build from the repository root; the build's output goes to a log beside the tag's name. Returns the
-    build's seconds. On failure: ImageError with the failing step and the last lines."""
+def build(dockerfile: Path, tag: str, base: str | None, build_args: Sequence[str] = (), log=print,
+          context: Path = ROOT) -> float:
+    """podman build from `context` (the repository root); the build's output goes to a log named after the tag.
+    Returns the build's seconds. On failure: ImageError with the failing step and the last lines."""
     ignore = dockerfile.with_name(dockerfile.name + ".dockerignore")
     command = ["podman", "build", "--runtime", "runc", "--network", "host", "--layers", "--force-rm",
                "-f", str(dockerfile), "--ignorefile", str(ignore), "-t", tag, *build_args]
     if base:
         command += ["--build-arg", f"BASE={base}"]
-    command.append(str(ROOT))
+    command.append(str(context))
     log_path = Path(tempfile.gettempdir()) / f"pgsim-image-{tag.rsplit('/', 1)[-1].replace(':', '-')}.log"
-    log(f"building {tag} from {dockerfile.relative_to(ROOT)} (log: {log_path})")
+    log(f"building {tag} from {dockerfile.name} (log: {log_path})")
     started = time.monotonic()
     lines: list[str] = []
     with log_path.open("w") as sink:

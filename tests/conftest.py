@@ -12,6 +12,7 @@ import pgsim  # noqa: F401 - first: it pins numpy's and torch's CPU kernels befo
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+import yaml
 
 from pgsim.schema.tables import TIMING_COLUMNS
 
@@ -33,6 +34,16 @@ ppo:
   update_epochs: 2
   checkpoint_every: 512
 """
+
+
+def tiny_spec(study: str = "tiny", **fields) -> str:
+    """The tiny toy study as YAML text, with `fields` over TINY_SPEC's: top-level fields replace, `replay:` and
+    `ppo:` mappings merge key by key (so a module states only what its test needs differently)."""
+    base = yaml.safe_load(TINY_SPEC.format(study=study, methods="[vanilla, pg]", seeds="[0, 1]",
+                                           budgets="[512, 1024]"))
+    for key, value in fields.items():
+        base[key] = {**base[key], **value} if key in ("replay", "ppo") else value
+    return yaml.safe_dump(base, sort_keys=False)
 
 
 def write_spec(folder: Path, study: str = "tiny", methods: str = "[vanilla, pg]", seeds: str = "[0, 1]",

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import tiny_spec
 
 from pgsim.schema.cells import Cell, cell_id_of
 from pgsim.schema.tables import EPISODES
@@ -198,23 +199,10 @@ def test_a_second_audit_cell_of_the_same_encoder_does_not_fill_episodes(hand_sto
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 # At 512 steps with this PPO, pg seed 0 holds the goal in its 4 nominal episodes (a stable success) and vanilla in
 # none: deterministic on pinned kernels, so a fit set of pg's episodes exists and one of vanilla's is empty.
-AUDITED_TOY = """\
-study: {study}
-tasks: [PointMass1D-v0]
-methods: [vanilla, pg]
-seeds: [0, 1]
-budgets: [512]
-replay:
-  families: [nominal, action_shift]
-  episodes: 4
-ppo: {{num_envs: 8, num_steps: 32, learning_rate: 0.003, update_epochs: 2, checkpoint_every: 512}}
-audit:
-  encoder: frame_diff
-  size: 32
-  every: 10
-  fit_success: stable_success
-  families: [nominal, action_shift]
-{extra}"""
+def audited_toy(study: str, **audit) -> str:
+    return tiny_spec(study, seeds=[0, 1], budgets=[512], ppo={"learning_rate": 0.003},
+                     audit={"encoder": "frame_diff", "size": 32, "every": 10, "fit_success": "stable_success",
+                            "families": ["nominal", "action_shift"], **audit})
 
 
 def pgsim(*args, check_rc=0):
@@ -230,7 +218,7 @@ def rows(con, sql: str, *params) -> list[tuple]:
 def test_toy_audit_study_through_pgsim_run(tmp_path):
     store_root = tmp_path / "audit store"
     every_spec = tmp_path / "every.yaml"
-    every_spec.write_text(AUDITED_TOY.format(study="every", extra=""))
+    every_spec.write_text(audited_toy("every"))
     plan = json.loads(pgsim("plan", every_spec, "--format", "json").stdout)
     assert plan["distinct"]["cells"] == {"train": 4, "replay": 8, "audit": 1}
     first = pgsim("run", every_spec, "--store", store_root, "--executor", "inprocess", "--no-progress")
@@ -274,7 +262,7 @@ def test_toy_audit_study_through_pgsim_run(tmp_path):
 
     # another fit set is another audit cell over the same replays: vanilla never held the goal, so no manifold
     vanilla_spec = tmp_path / "vanilla.yaml"
-    vanilla_spec.write_text(AUDITED_TOY.format(study="vanilla-fit", extra="  fit_methods: [vanilla]\n"))
+    vanilla_spec.write_text(audited_toy("vanilla-fit", fit_methods=["vanilla"]))
     second = pgsim("run", vanilla_spec, "--store", store_root, "--executor", "inprocess", "--no-progress")
     assert "vanilla-fit: 13 cells — 12 already done, 0 recovered from the store, 1 ran" in second.stdout
     (other_id,) = [cell for cell, kind in store.study_cells("vanilla-fit").items() if kind == "audit"]

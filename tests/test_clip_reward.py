@@ -7,7 +7,8 @@ import hashlib
 import json
 
 import pytest
-from conftest import result_rows, run_in_process
+import yaml
+from conftest import result_rows, run_in_process, tiny_spec
 from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
@@ -30,28 +31,14 @@ audit:
 """
 # A learning rate at which vanilla's 512-step checkpoint already reaches the goal band: the manifold needs
 # successful nominal episodes.
-SPEC = """\
-study: visual
-tasks: [PointMass1D-v0]
-methods: {methods}
-seeds: [0]
-budgets: [512]
-replay:
-  families: [nominal]
-  episodes: 4
-ppo:
-  num_envs: 8
-  num_steps: 32
-  update_epochs: 2
-  learning_rate: 0.003
-  gamma: 0.99
-  checkpoint_every: 512
-"""
+def spec_text(methods: list) -> str:
+    return tiny_spec("visual", methods=methods, seeds=[0], budgets=[512],
+                     replay={"families": ["nominal"]}, ppo={"learning_rate": 0.003, "gamma": 0.99})
 
 
 def visual_spec(folder, methods: str = METHODS, extra: str = AUDIT):
     path = folder / "visual.yaml"
-    path.write_text(SPEC.format(methods=methods) + extra)
+    path.write_text(spec_text(yaml.safe_load(methods)) + extra)
     return path
 
 

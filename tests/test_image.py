@@ -19,6 +19,7 @@ import io
 import os
 import re
 import secrets
+import shutil
 import subprocess
 import sys
 import time
@@ -180,3 +181,35 @@ def test_a_cluster_of_two_containers_runs_a_submitted_study_into_s3_and_postgres
                        "print(sorted({n['NodeManagerAddress'] for n in ray.nodes()}))").stdout
         assert "['127.0.0.1']" in hosts  # both nodes on loopback
         assert not [key for key, data in objects.items() if s3.secret_key.encode() in data]
+
+
+def test_a_failed_build_names_its_step_and_last_lines_and_tags_nothing(image, tmp_path):
+    """A Dockerfile whose second step fails, on the base the image was built on: exit 1, the failing step and the
+    command's last output lines, and no image under the tag."""
+    base = image_tool.make_base(log=lambda line: None)
+    dockerfile = tmp_path / "broken.Dockerfile"
+    dockerfile.write_text("ARG BASE\nFROM ${BASE}\nRUN echo pgsim-about-to-fail && false\n")
+    (tmp_path / "broken.Dockerfile.dockerignore").write_text("*\n")
+    tag = f"localhost/pgsim-test/broken:{secrets.token_hex(3)}"
+    with pytest.raises(image_tool.ImageError) as error:
+        image_tool.build(dockerfile, tag, base, log=lambda line: None, context=tmp_path)
+    message = str(error.value)
+    assert error.value.code == 1
+    assert message.startswith(f"podman build of {tag} failed at STEP 2/2: RUN echo pgsim-about-to-fail && false")
+    assert "pgsim-about-to-fail" in message.split("its last lines:", 1)[1]
+    assert not image_tool.image_exists(tag)
+
+
+def test_without_podman_the_image_commands_say_what_is_missing_in_one_line(tmp_path):
+    bare = tmp_path / "bin"
+    bare.mkdir()
+    for tool in ("python3", "sh"):
+        (bare / tool).symlink_to(shutil.which(tool))
+    env = {"PATH": str(bare), "HOME": str(tmp_path)}
+    for command in ("check", "build", "base"):
+        out = subprocess.run([sys.executable, str(ROOT / "scripts" / "image.py"), command], capture_output=True,
+                             text=True, timeout=60, env=env)
+        assert out.returncode == 2, (command, out.stdout, out.stderr)
+        assert out.stderr.strip().splitlines() == [
+            "error: podman is not installed: run scripts/ensure_podman.sh as root (Debian's podman, runc and "
+            "debootstrap)"], out.stderr

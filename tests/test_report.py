@@ -15,6 +15,7 @@ import matplotlib.image
 import numpy as np
 import pyarrow.dataset as ds
 import pytest
+from conftest import tiny_spec
 from test_figures import episode_trace, toy_positions, write_trajectories
 from test_tables import run_recorded
 
@@ -39,18 +40,7 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-back
 CONSOLE_PROBLEM = re.compile(r":CONSOLE[:(]|Uncaught|Failed to load|violates the following Content Security Policy")
 # Screenshots at half scale: a whole report fits in one capture without a huge image.
 SCALE, WIDTH, HEIGHT = 0.5, 1200, 24000
-TOY_SPEC = """\
-study: toy-report
-tasks: [PointMass1D-v0]
-methods: [vanilla, pg]
-seeds: [0, 1]
-budgets: [512]
-replay:
-  families: [nominal, action_shift]
-  episodes: 4
-  trajectories: 2
-ppo: {num_envs: 8, num_steps: 32, update_epochs: 2, checkpoint_every: 512}
-"""
+TOY_SPEC = tiny_spec("toy-report", seeds=[0, 1], budgets=[512], replay={"trajectories": 2})
 
 
 def chromium() -> str:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import run_in_process
+from conftest import run_in_process, tiny_spec
 from typer.testing import CliRunner
 
 from pgsim.analysis.audit_data import attach_audit_settings
@@ -201,28 +201,11 @@ def test_table_xxii_is_registered_in_the_baselines_section():
 
 
 # -- one tiny real study: the toy, frame_diff at 32 px, one 512-step segment per run ---------------------------
-TOY_SPEC = """\
-study: clip-toy
-tasks: [PointMass1D-v0]
-methods: [vanilla, pg,
-          {method: clip_reward, name: cr, lambda: 0.5, stride: 5, manifold: {method: vanilla, budget: 512}}]
-seeds: [0]
-budgets: [512]
-replay:
-  families: [nominal, action_shift]
-  episodes: 2
-ppo:
-  num_envs: 8
-  num_steps: 32
-  update_epochs: 2
-  learning_rate: 0.003
-  gamma: 0.99
-  checkpoint_every: 512
-audit:
-  encoder: frame_diff
-  size: 32
-  every: 5
-"""
+TOY_SPEC = tiny_spec(
+    "clip-toy", methods=["vanilla", "pg", {"method": "clip_reward", "name": "cr", "lambda": 0.5, "stride": 5,
+                                           "manifold": {"method": "vanilla", "budget": 512}}],
+    seeds=[0], budgets=[512], replay={"episodes": 2}, ppo={"learning_rate": 0.003, "gamma": 0.99},
+    audit={"encoder": "frame_diff", "size": 32, "every": 5})
 
 
 def test_a_toy_study_with_a_clip_reward_method_through_pgsim_tables(tmp_path):
