@@ -373,7 +373,7 @@ def _all_zero(ctx: _Context, claim: Claim) -> list[Check]:
         budgets = sorted({r["budget"] for r in here})
         budget = claim.budget if claim.budget is not None else (budgets[-1] if budgets else None)
         here = [r for r in here if r["budget"] == budget]
-        if not here:
+        if not here or budget is None:
             checks.append(Check(task, "", "missing", "", "no episodes with stable_success"))
             continue
         lacking = [m for m in claim.a if m not in {r["method"] for r in here}]

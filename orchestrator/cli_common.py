@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
+from typing import NoReturn
 
 import typer
 from rich.console import Console
@@ -53,7 +54,7 @@ RESOURCE_HELP = ("Resource per cell over the spec's resources:, as FIELD=VALUE o
 DASHBOARD_HELP = "The Ray dashboard serving the Jobs API, e.g. http://HEAD:8265."
 
 
-def fail(message: str, code: int = 2) -> None:
+def fail(message: str, code: int = 2) -> NoReturn:
     print_error(message)
     raise typer.Exit(code)
 

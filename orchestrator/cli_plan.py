@@ -108,8 +108,9 @@ def read_store(store_dir: str, names: list[str]) -> StoreState:
                     for name in names if name in held}
         return StoreState(root, True, committed_cell_ids(the_store), measured_medians(the_store, "train_log",
                           "steps_per_s"), measured_medians(the_store, "episodes", "wall_s"), recorded)
-    except (StoreError, OSError) as exc:
-        fail(str(exc).splitlines()[0] if str(exc) else f"store {store_dir}: {type(exc).__name__}")
+    except (StoreError, OSError) as exc:  # the CLI prints it as one line, exit 2
+        raise StoreError(str(exc).splitlines()[0] if str(exc) else f"store {store_dir}: {type(exc).__name__}") \
+            from None
 
 
 def name_conflicts(paths: list[Path], names: list[str], expanded: list[list], store_state: StoreState) -> list[dict]:

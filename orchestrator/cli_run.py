@@ -30,7 +30,7 @@ from pgsim.orchestrator.cli_common import (
     select_study,
 )
 from pgsim.orchestrator.driver import MAX_IN_FLIGHT, run_cells
-from pgsim.orchestrator.executors import ExecutorError, make_executor
+from pgsim.orchestrator.executors import Executor, ExecutorError, make_executor
 from pgsim.orchestrator.ledger import Ledger, LedgerError
 from pgsim.schema.cells import count_by_kind, expand_cells
 from pgsim.schema.spec import SpecError, StudySpec, parse_spec_text, with_resource_overrides
@@ -60,7 +60,7 @@ def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: 
     cells = expand_cells(spec)
     record_study(spec.study, spec_text, source, cells, store, ledger)
     resources_ = spec.resources.by_kind()
-    executor = None
+    executor: Executor | None = None
     try:
         executor = make_executor(executor_kind, store.paths.root, address=address, num_cpus=num_cpus)
         executor.check_resources({kind: resources_[kind] for kind in count_by_kind(cells)})
@@ -68,6 +68,7 @@ def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: 
         if executor is not None:
             executor.close()
         fail(str(exc))
+    assert executor is not None  # fail() exits
     # The in-process executor runs one cell at a time, so it claims one at a time: drivers sharing a ledger then
     # share the work instead of the first claiming every ready cell.
     max_in_flight = 1 if executor.name == "inprocess" else MAX_IN_FLIGHT

@@ -136,7 +136,7 @@ class _Run:
     failed_before: dict[str, float | None]
     summary: RunSummary
     counts: dict[str, int]
-    manifests: dict[str, dict]
+    manifests: dict[str, dict | None]
     on_progress: ProgressCallback | None = None
     in_flight: dict = field(default_factory=dict)  # executor handle -> cell
     held: dict[str, Cell] = field(default_factory=dict)  # cells other live drivers hold

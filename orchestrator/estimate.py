@@ -191,7 +191,7 @@ def cell_stepper(cell: Cell) -> str | None:
 def default_rates(task: str, stepper: str | None = None) -> tuple[float | None, float | None]:
     """(train steps/s, replay s per episode) a task is planned at without a store's rates, for its stepper."""
     train, replay = DEFAULT_TRAIN_STEPS_PER_S.get(task), DEFAULT_REPLAY_S_PER_EPISODE.get(task)
-    if stepper == "lean" and task in DEFAULT_LEAN_SPEEDUP:
+    if stepper == "lean" and task in DEFAULT_LEAN_SPEEDUP and train is not None and replay is not None:
         faster_train, faster_replay = DEFAULT_LEAN_SPEEDUP[task]
         train, replay = train * faster_train, replay / faster_replay
     return train, replay
@@ -206,12 +206,16 @@ def replay_episodes(cell: Cell) -> int:
 
 def cell_seconds(cell: Cell, rate: TaskRate | None) -> float | None:
     """Seconds one cell computes on the rates of its task; None when the task has no rate for its kind."""
-    if cell.kind == "train":
-        return None if rate.train_steps_per_s is None else rate.train_start_s + cell.steps / rate.train_steps_per_s
-    if cell.kind == "replay":
-        return None if rate.replay_s_per_episode is None else replay_episodes(cell) * rate.replay_s_per_episode
     if cell.kind == "audit":
         return len(cell.identity["scored"]) * DEFAULT_AUDIT_S_PER_REPLAY
+    if cell.kind == "train":
+        if rate is None or rate.train_steps_per_s is None:
+            return None
+        return rate.train_start_s + cell.steps / rate.train_steps_per_s
+    if cell.kind == "replay":
+        if rate is None or rate.replay_s_per_episode is None:
+            return None
+        return replay_episodes(cell) * rate.replay_s_per_episode
     return 0.0
 
 
@@ -270,7 +274,8 @@ def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str
     owners = studies_by_cell(expanded)
     distinct, separately, studies = Cost(), Cost(), []
     for index, (name, cells) in enumerate(zip(names, expanded)):
-        cost, shared_with, shared, new = Cost(), {}, 0, 0
+        cost, shared, new = Cost(), 0, 0
+        shared_with: dict[str, int] = {}
         for cell in cells:
             is_committed = cell.cell_id in committed
             rate = rates.get((cell_task(cell), cell_stepper(cell) or ""))  # (an audit cell needs none)

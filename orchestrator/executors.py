@@ -83,7 +83,7 @@ class InProcessExecutor:
         self._queue[self._next] = (payload, inputs)
         return self._next
 
-    def wait(self, handles: list[int], timeout: float) -> list[tuple[int, Outcome]]:
+    def wait(self, handles: list, timeout: float) -> list[tuple[Hashable, Outcome]]:
         if not handles:
             return []
         handle = handles[0]

@@ -144,7 +144,7 @@ class Ledger:
         read_only = read_only and backend == "sqlite" and self.url.database not in (None, "", ":memory:")
         if read_only:
             # SQLite's URI form: the file as it is, read-only and immutable (pysqlite takes it with uri=true)
-            self.url = self.url.set(database=f"file:{Path(self.url.database).resolve()}?mode=ro&immutable=1",
+            self.url = self.url.set(database=f"file:{Path(str(self.url.database)).resolve()}?mode=ro&immutable=1",
                                     query={"uri": "true"})
         elif backend == "sqlite" and self.url.database not in (None, "", ":memory:"):
             Path(self.url.database).parent.mkdir(parents=True, exist_ok=True)
@@ -232,7 +232,7 @@ class Ledger:
             return
         dialect_insert = {"postgresql": postgresql_insert, "sqlite": sqlite_insert}.get(self.engine.dialect.name)
         if dialect_insert is not None:
-            session.execute(dialect_insert(model).on_conflict_do_nothing(), rows)
+            session.execute(dialect_insert(model).on_conflict_do_nothing(), rows)  # type: ignore[attr-defined]
             return
         for row in rows:  # any other database: one savepoint per row
             try:
@@ -393,7 +393,7 @@ class Ledger:
         def work(session: Session) -> int:
             now = self._now(session)
             return session.execute(update(ClaimRecord).where(ClaimRecord.driver == driver)
-                                   .values(lease_expires_at=now + ttl_s)).rowcount
+                                   .values(lease_expires_at=now + ttl_s)).rowcount  # type: ignore[attr-defined]
 
         with self._claims_lock:
             return self._transaction(work)

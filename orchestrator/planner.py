@@ -39,7 +39,7 @@ class CellDag:
         return len(self.waiting_on)
 
     def take_ready(self, limit: int) -> list[Cell]:
-        taken = []
+        taken: list[Cell] = []
         while self.ready and len(taken) < limit:
             taken.append(self.cells[self.ready.popleft()])
         return taken

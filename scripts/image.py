@@ -192,13 +192,10 @@ def make_base(rebuild: bool = False, log=print) -> str:
         if out.returncode != 0:
             raise ImageError("debootstrap failed:\n" + "\n".join((out.stdout + out.stderr).splitlines()[-15:]))
         slim(root, stanzas)
-        tar = subprocess.Popen(["tar", "--numeric-owner", "-C", str(root), "-cf", "-", "."], stdout=subprocess.PIPE)
-        try:
-            podman("import", "--change", 'CMD ["bash"]', "--message", f"debootstrap --variant=minbase {SUITE}",
-                   "-", tag, input=tar.stdout.read())
-        finally:
-            tar.stdout.close()
-            tar.wait(timeout=60)
+        tar = subprocess.run(["tar", "--numeric-owner", "-C", str(root), "-cf", "-", "."], capture_output=True,
+                             timeout=600, check=True)
+        podman("import", "--change", 'CMD ["bash"]', "--message", f"debootstrap --variant=minbase {SUITE}",
+               "-", tag, input=tar.stdout)
     log(f"base {tag}: made in {time.monotonic() - started:.0f} s, {image_size(tag) / 1e6:.0f} MB")
     return tag
 
