@@ -379,14 +379,17 @@ def _all_zero(ctx: _Context, claim: Claim) -> list[Check]:
         lacking = [m for m in claim.a if m not in {r["method"] for r in here}]
         episodes, stable = sum(r["rows"] for r in here), sum(r["stable"] for r in here)
         figure = f"{stable} of {episodes} episodes ({', '.join(method_order(r['method'] for r in here))}) @{_k(budget)}"
-        if stable:
-            top = max(here, key=lambda r: r["stable"])
-            checks.append(Check(task, "", "fails", figure, f"{top['method']} holds the goal in {top['stable']}"))
-        elif lacking:
-            checks.append(Check(task, "", "missing", figure, f"no {', '.join(lacking)} episodes"))
-        else:
-            checks.append(Check(task, "", "holds", figure))
+        top = max(here, key=lambda r: r["stable"])
+        checks.append(_judged(task, figure, f"{top['method']} holds the goal in {top['stable']}" if stable else "",
+                              f"no {', '.join(lacking)} episodes" if lacking else ""))
     return checks
+
+
+def _judged(task: str, figure: str, failure: str, missing: str) -> Check:
+    """A central check: fails with `failure` if there is one, else missing with `missing`, else holds."""
+    if failure:
+        return Check(task, "", "fails", figure, failure)
+    return Check(task, "", "missing", figure, missing) if missing else Check(task, "", "holds", figure)
 
 
 def _same_top(ctx: _Context, claim: Claim) -> list[Check]:
@@ -407,29 +410,19 @@ def _same_top(ctx: _Context, claim: Claim) -> list[Check]:
         rho = spearman(np.array([means[(m, first)] for m in both]), np.array([means[(m, second)] for m in both]))
         figure = f"{tops[0]} @{_k(first)}, {tops[1]} @{_k(second)} (ρ {rho:.2f} over {len(both)})"
         missing = [m for m in claim.a if m not in both]
-        if tops[0] != tops[1]:
-            checks.append(Check(task, "", "fails", figure, "the top method changes"))
-        elif missing:
-            checks.append(Check(task, "", "missing", figure, f"{', '.join(missing)} not at both budgets"))
-        else:
-            checks.append(Check(task, "", "holds", figure))
+        checks.append(_judged(task, figure, "the top method changes" if tops[0] != tops[1] else "",
+                              f"{', '.join(missing)} not at both budgets" if missing else ""))
     return checks
 
 
+BY_METRIC = {"audit_auc": _auc, "selector_regret": _selector_wins}
+BY_RELATION = {"all_zero": _all_zero, "wins": _wins, "best": _best, "same_top": _same_top}
+"""how each claim is checked: by its metric where that decides, else by its relation (comparisons otherwise)"""
+
+
 def _check(ctx: _Context, claim: Claim) -> list[Check]:
-    if claim.metric == "audit_auc":
-        return _auc(ctx, claim)
-    if claim.metric == "selector_regret":
-        return _selector_wins(ctx, claim)
-    if claim.relation == "all_zero":
-        return _all_zero(ctx, claim)
-    if claim.relation == "wins":
-        return _wins(ctx, claim)
-    if claim.relation == "best":
-        return _best(ctx, claim)
-    if claim.relation == "same_top":
-        return _same_top(ctx, claim)
-    return _comparison(ctx, claim)
+    check = BY_METRIC.get(claim.metric) or BY_RELATION.get(claim.relation) or _comparison
+    return check(ctx, claim)
 
 
 def evaluate_claims(con: duckdb.DuckDBPyConnection | Callable[[str | None], duckdb.DuckDBPyConnection],

@@ -25,9 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from pgsim.errors import SpecError
+from pgsim.schema.base import read_source, yaml_document
 from pgsim.schema.registry import CUSTOM_METHODS, ENCODERS, FAMILIES, METHODS, VISUAL_METHODS, task_info
 
 METRICS = {
@@ -268,15 +267,4 @@ def packaged_claims(name: str = "paper.yaml") -> Path:
 
 
 def load_claims(path: str | Path) -> ClaimsFile:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise SpecError([f"{path}: cannot read the claims file ({exc.strerror or exc})"]) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        raise SpecError([f"{path}: {where}not valid YAML ({getattr(exc, 'problem', None) or exc})"]) from None
-    return parse_claims(data, str(path))
+    return parse_claims(yaml_document(read_source(path, "claims file"), str(path)), str(path))

@@ -18,7 +18,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator, model_s
 from pgsim.errors import SpecError
 from pgsim.schema.audit_spec import AuditConfig
 from pgsim.schema.base import FieldError as _FieldError
-from pgsim.schema.base import NonNegativeInt, PositiveInt
+from pgsim.schema.base import NonNegativeInt, PositiveInt, read_source, yaml_document
 from pgsim.schema.base import Strict as _Strict
 from pgsim.schema.custom_term import TermError, check_path_syntax, term_identity
 from pgsim.schema.registry import (
@@ -771,23 +771,11 @@ def _reject_non_finite(node: Any, source: str, path: str) -> None:
 
 def load_spec(path: str | Path) -> StudySpec:
     """Read and validate a YAML study spec; every problem is a SpecError line naming the file."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise SpecError([f"{path}: cannot read the spec ({exc.strerror or exc})"]) from None
-    return parse_spec_text(text, str(path))
+    return parse_spec_text(read_source(path, "spec"), str(path))
 
 
 def parse_spec_text(text: str, source: str) -> StudySpec:
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise SpecError([f"{source}: {where}not valid YAML ({problem})"]) from None
-    return parse_spec(data, source)
+    return parse_spec(yaml_document(text, source), source)
 
 
 def with_resource_overrides(spec: StudySpec, overrides: list[str]) -> StudySpec:
