@@ -60,10 +60,17 @@ class ClaimResult:
 
     @property
     def figure(self) -> str:
+        """pgsim's number for the claim: each check's, or for a claim of many checks the count that holds and the
+        first few that do not (the JSON has every check)."""
         parts = [check for check in self.checks if check.figure]
         if len(parts) == 1 and len(self.claim.tasks) == 1:
             return parts[0].figure
-        return "; ".join(f"{_short(c.task)}{' ' + c.subject if c.subject else ''}: {c.figure}" for c in parts)
+        if len(parts) <= SHOWN_CHECKS:
+            return "; ".join(f"{_place(c)}: {c.figure}" for c in parts)
+        others = [c for c in parts if c.answer != "holds"]
+        shown = "; ".join(f"{_place(c)} {c.answer}: {c.figure}" for c in others[:SHOWN_CHECKS])
+        more = f"; {len(others) - SHOWN_CHECKS} more" if len(others) > SHOWN_CHECKS else ""
+        return f"{len(parts) - len(others)} of {len(parts)} checks hold" + (f"; {shown}{more}" if others else "")
 
     @property
     def reason(self) -> str:
@@ -123,6 +130,13 @@ class ClaimsReport:
                 "claims": [{**claim.to_dict(), "flips": self.flips(i),
                             "results": [result.to_dict() for result in self.results[i]]}
                            for i, claim in enumerate(self.claims)]}
+
+
+SHOWN_CHECKS = 3  # a claim of more checks shows its count and its first three that do not hold
+
+
+def _place(check: Check) -> str:
+    return f"{_short(check.task)}{' ' + check.subject if check.subject else ''}"
 
 
 def _k(budget: int) -> str:

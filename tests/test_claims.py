@@ -233,3 +233,13 @@ def test_the_paper_claims_on_the_committed_store():
     assert results["stable-evaluator-all-zero"]["answer"] == "fails"  # pg holds the goal on PushCube here
     assert results["energy-beats-pg-pushcube"]["answer"] == "missing"
     assert "run dags/paper-131k.yaml" in results["energy-beats-pg-pushcube"]["reason"]
+
+
+def test_a_claim_of_many_checks_shows_its_count_and_the_first_that_do_not_hold(tmp_path):
+    root = build(tmp_path / "s", {"pg": [16, 15, 17], "l1": [4, 5, 3], "vanilla": [8, 9, 7], "smooth": [2, 3, 1]})
+    result = one(root, claim(a=["pg", "l1"], b=["vanilla", "smooth"])).results[0][0]
+    assert [(c.subject, c.answer) for c in result.checks] == [
+        ("l1 vs smooth", "holds"), ("l1 vs vanilla", "fails"), ("pg vs smooth", "holds"), ("pg vs vanilla", "holds")]
+    assert result.answer == "fails"
+    assert result.figure.startswith("3 of 4 checks hold; PushCube l1 vs vanilla fails: ")
+    assert "PushCube l1 vs vanilla: CI below 0" in result.reason
