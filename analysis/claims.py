@@ -272,8 +272,11 @@ def _best(ctx: _Context, claim: Claim) -> list[Check]:
         if mine > means[runner] + TIE_TOLERANCE:
             checks.append(Check(task, "", "holds", figure))
         else:
-            top = max(methods, key=lambda m: means[m])
-            checks.append(Check(task, "", "fails", figure, f"best is {top} ({means[top]:.1f})"))
+            best = max(means.values())
+            tops = [m for m in methods if means[m] >= best - TIE_TOLERANCE]
+            why = (f"ties with {', '.join(m for m in tops if m != claim.a[0])} at {best:.1f}" if claim.a[0] in tops
+                   else f"best is {tops[0]} ({best:.1f})")
+            checks.append(Check(task, "", "fails", figure, why))
     return checks
 
 
