@@ -18,7 +18,7 @@ check makes it undecided, then any missing one makes it missing.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -242,7 +242,7 @@ def _comparison(ctx: _Context, claim: Claim) -> list[Check]:
                     continue
                 mine = metrics.series((task, a, budget), series)
                 if b is None:
-                    theirs = dict.fromkeys(mine, float(claim.value))
+                    theirs = dict.fromkeys(mine, float(claim.value or 0.0))  # validated: b or value
                 else:
                     theirs = metrics.series((task, b, budget), series)
                 delta = ctx.paired(mine, theirs)
@@ -308,9 +308,9 @@ def _wins(ctx: _Context, claim: Claim) -> list[Check]:
             checks.append(Check(task, "", "missing", "", f"no family that {', '.join(methods)} all have"))
         elif min(seeds) < 2:
             checks.append(Check(task, "", "undecided", figure, "fewer than 2 seeds in a family"))
-        elif len(won) >= claim.k:
+        elif len(won) >= (claim.k or 0):
             checks.append(Check(task, "", "holds", figure))
-        elif len(won) + len(absent) >= claim.k:
+        elif len(won) + len(absent) >= (claim.k or 0):
             checks.append(Check(task, "", "missing", figure, f"families not in the store: {', '.join(absent)}"))
         else:
             checks.append(Check(task, "", "fails", figure, f"won {len(won)}, needs {claim.k}"))
@@ -343,7 +343,7 @@ def _selector_wins(ctx: _Context, claim: Claim) -> list[Check]:
               if task not in seen]
     if total:
         figure = f"{len(improved)}/{total} targets" + (f" ({', '.join(improved)})" if improved else "")
-        answer = "holds" if len(improved) >= claim.k else "fails"
+        answer = "holds" if len(improved) >= (claim.k or 0) else "fails"
         checks.insert(0, Check("all", "", answer, figure, "" if answer == "holds" else
                                f"{a} below {b} in {len(improved)}, needs {claim.k}"))
     return checks
@@ -366,7 +366,8 @@ def _auc(ctx: _Context, claim: Claim) -> list[Check]:
                                     f"no audited clips of encoder {encoder}, exploit and not"))
                 continue
             result = scorer_ablation(np.array([c for c, _ in clips]), np.array(exploit, dtype=bool))
-            passed = result.auc >= claim.value if claim.relation == "at_least" else result.auc > claim.value
+            value = claim.value or 0.0  # validated: audit_auc compares with a value
+            passed = result.auc >= value if claim.relation == "at_least" else result.auc > value
             checks.append(Check(task, subject, "holds" if passed else "fails",
                                 f"AUC {result.auc:.3f} over {result.clips} clips",
                                 "" if passed else f"AUC not {'at least' if claim.relation == 'at_least' else 'above'} "
@@ -443,7 +444,7 @@ def _check(ctx: _Context, claim: Claim) -> list[Check]:
 
 
 def evaluate_claims(con: duckdb.DuckDBPyConnection | Callable[[str | None], duckdb.DuckDBPyConnection],
-                    claims: ClaimsFile, studies: list[str] | None = None, *, seed: int = 0,
+                    claims: ClaimsFile, studies: Sequence[str | None] | None = None, *, seed: int = 0,
                     n_resamples: int = 10_000, confidence: float = 0.95) -> ClaimsReport:
     """Every claim of `claims` in each of `studies` (None or empty: the whole store as one scope). `con` is a
     connection over the store's views, or a function giving the connection for one study (the CLI's, which
