@@ -325,7 +325,7 @@ def _selector_wins(ctx: _Context, claim: Claim) -> list[Check]:
         _, cells = selection_cells(ctx.con, "XVIII", ctx.study, claim.budget)
     except MissingEvidence as error:
         return [Check(task, "", "missing", "", str(error).split(";")[0]) for task in claim.tasks]
-    improved, total, seen = [], 0, set()
+    improved, lost, total, seen = [], 0, 0, set()
     a, b = claim.a[0], claim.b[0]
     for cell in cells:
         if cell.slot.task not in claim.tasks:
@@ -339,10 +339,14 @@ def _selector_wins(ctx: _Context, claim: Claim) -> list[Check]:
             chosen = select(source, costs, cell.means(values), cell.settings.alpha)
             if chosen.regrets[a] < chosen.regrets[b] - TIE_TOLERANCE:
                 improved.append(f"{_short(cell.slot.task)} {target}")
+            elif chosen.regrets[a] > chosen.regrets[b] + TIE_TOLERANCE:
+                lost += 1
     checks = [Check(task, "", "missing", "", "no audited selection candidates") for task in claim.tasks
               if task not in seen]
     if total:
-        figure = f"{len(improved)}/{total} targets" + (f" ({', '.join(improved)})" if improved else "")
+        tied = total - len(improved) - lost
+        figure = (f"{len(improved)}/{total} targets improved, {tied} tied, {lost} lost"
+                  + (f" ({', '.join(improved)})" if improved else ""))
         answer = "holds" if len(improved) >= (claim.k or 0) else "fails"
         checks.insert(0, Check("all", "", answer, figure, "" if answer == "holds" else
                                f"{a} below {b} in {len(improved)}, needs {claim.k}"))
