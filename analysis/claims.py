@@ -29,7 +29,7 @@ from pgsim.analysis.aggregates import TIE_TOLERANCE, query_rows
 from pgsim.analysis.evidence import MissingEvidence
 from pgsim.analysis.paired import SeedMetrics, interval_text, paired_delta, seed_metrics
 from pgsim.analysis.render import TableResult
-from pgsim.analysis.stats import spearman
+from pgsim.analysis.stats import spearman, win_counts
 from pgsim.analysis.vocabulary import STRICT_FAMILIES, method_order, task_rank
 from pgsim.errors import AnalysisError
 from pgsim.schema.claims import Claim, ClaimsFile
@@ -291,17 +291,17 @@ def _wins(ctx: _Context, claim: Claim) -> list[Check]:
             checks.append(Check(task, "", "missing", "", f"no {claim.a[0]} runs"
                                 + (f" at budget {claim.budget}" if claim.budget else "")))
             continue
-            continue
-        present, won, seeds = [], [], []
+        present, columns, seeds = [], [], []
         for family in families:
             values = {m: metrics.series((task, m, budget), f"family:{family}") for m in methods}
             if not all(values.values()):
                 continue
             present.append(family)
             seeds.append(min(len(v) for v in values.values()))
-            means = {m: float(np.mean(list(v.values()))) for m, v in values.items()}
-            if all(means[claim.a[0]] > means[m] + TIE_TOLERANCE for m in claim.b):
-                won.append(family)
+            columns.append([float(np.mean(list(values[m].values()))) for m in methods])
+        # Table III's count: a family is a's when a alone has the top mean (row 0), within the tie tolerance.
+        winners = win_counts(np.array(columns).T, TIE_TOLERANCE).winners if present else []
+        won = [family for family, winner in zip(present, winners) if winner == 0]
         absent = [f for f in families if f not in present]
         figure = f"{len(won)}/{len(present)}" + (f" ({', '.join(won)})" if won else "") + f" @{_k(budget)}"
         if not present:
@@ -415,7 +415,7 @@ def _judged(task: str, figure: str, failure: str, missing: str) -> Check:
 
 
 def _same_top(ctx: _Context, claim: Claim) -> list[Check]:
-    metrics, series, checks = ctx.metrics(claim.success), SERIES.get(claim.metric, "shift"), []
+    metrics, series, checks = ctx.metrics(claim.success), _series_name(claim), []
     first, second = claim.budgets
     for task in claim.tasks:
         means = {}

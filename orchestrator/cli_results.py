@@ -282,8 +282,7 @@ def claims(claims_file: Path = typer.Argument(None, help="A claims file (YAML); 
     parsed = load_claims(claims_file or packaged_claims())  # a bad file: its one-line errors, exit 2, no query
     the_store = open_store(store, must_exist=True)
     requested = list(dict.fromkeys(study or []))
-    scopes = [select_study(the_store, name) for name in requested] if len(requested) > 1 else \
-        [select_study(the_store, requested[0] if requested else None)]
+    scopes = [select_study(the_store, name) for name in requested] or [select_study(the_store, None)]
     report = evaluate_claims(lambda name: analysis_views(the_store, name), parsed, scopes, seed=seed)
     if output_format == "json":
         sys.stdout.write(json.dumps(report.to_dict()) + "\n")
