@@ -42,7 +42,7 @@ demo: install
 
 lint: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m mypy
+	$(BIN)/python scripts/typecheck.py
 
 check: lint
 	$(BIN)/python -m pytest -q -m "$(CHECK_MARKS)"

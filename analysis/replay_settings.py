@@ -44,4 +44,4 @@ def study_environment_mix(store: Store, study: str | None) -> str | None:
     if study is None:
         return None
     manifests = (store.read_manifest(cell_id) for cell_id in store.study_cells(study))
-    return environment_mix(manifest for manifest in manifests if manifest is not None)
+    return environment_mix(manifest.numeric_env for manifest in manifests if manifest is not None)

@@ -412,7 +412,8 @@ def _checklist(task, method, mine, source, shift, worst, comparisons, missing, r
     variants = min((v.shift_variants for v in mine.values() if v.shift is not None), default=0)
     few = [f"{c.baseline} ({len(c.seeds)})" for c in comparisons if len(c.seeds) < 2]
     strict_missing = [f for f in STRICT_SHIFT_FAMILIES if f not in families]
-    runnable = set((task_info(task) or {}).get("families", STRICT_SHIFT_FAMILIES))
+    info = task_info(task)
+    runnable = set(STRICT_SHIFT_FAMILIES if info is None else info.families)
     cannot = [f for f in strict_missing if f not in runnable]
     judged_on = [c.baseline for c in comparisons]
     return (

@@ -25,7 +25,7 @@ import pgsim  # noqa: F401 - the kernel pins first
 import numpy as np
 import torch
 
-from pgsim.orchestrator.estimate import Measured, plan_studies
+from pgsim.orchestrator.estimate import Measured, estimate_studies
 from pgsim.schema.spec import PPOConfig, ResolvedEnv, ResolvedMethod, load_spec
 from pgsim.workers.envs.lean import LeanManiSkillBatchEnv
 from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
@@ -93,7 +93,7 @@ def core_hours(stepper: str, train: dict, replay: dict, studies: tuple[str, ...]
         specs.append(spec)
     measured_train = {task: Measured(rate, 1, 1, 1) for task, rate in train.items()}
     measured_replay = {task: Measured(seconds, 1, 1, 1) for task, seconds in replay.items()}
-    plan = plan_studies(specs, set(), measured_train, measured_replay)
+    plan = estimate_studies(specs, set(), measured_train, measured_replay)
     return plan.distinct.core_seconds / 3600, plan.distinct.total
 
 

@@ -14,8 +14,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from pgsim.orchestrator.cli_plan import read_store
-from pgsim.orchestrator.estimate import plan_studies
+from pgsim.orchestrator.estimate import estimate_studies
+from pgsim.orchestrator.service import read_store
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
@@ -32,7 +33,7 @@ def plan_in_process(store: str | None) -> float:
     started = time.perf_counter()
     specs = [load_spec(path) for path in SPECS]
     state = read_store(store, [spec.study for spec in specs]) if store else None
-    plan_studies(specs, state.committed if state else set(), state.train_rates if state else None,
+    estimate_studies(specs, state.committed if state else set(), state.train_rates if state else None,
                  state.replay_rates if state else None)
     return time.perf_counter() - started
 
@@ -50,7 +51,7 @@ def populated_store(folder: str) -> str:
     write_synthetic_store(folder)
     store = Store(folder)
     for cell in expand_cells(load_spec(SPECS[0])):
-        store.write_manifest(cell.cell_id, {"cell_id": cell.cell_id, "kind": cell.kind})
+        store.write_manifest(Manifest(cell_id=cell.cell_id, kind=cell.kind))
     return folder
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pgsim.orchestrator.estimate import plan_studies
+from pgsim.orchestrator.estimate import estimate_studies
 from pgsim.schema.spec import load_spec
 
 DAGS = Path(__file__).resolve().parents[1] / "dags"
@@ -15,7 +15,7 @@ GOAL = 0.65
 
 
 def main() -> None:
-    result = plan_studies([load_spec(DAGS / f"{name}.yaml") for name in STUDIES], committed=set())
+    result = estimate_studies([load_spec(DAGS / f"{name}.yaml") for name in STUDIES], committed=set())
     print(f"{'study':<15}{'env steps alone':>18}{'cells alone':>13}{'cells new after the ones above':>33}")
     for study in result.studies:
         print(f"{study.study:<15}{study.cost.train_steps:>18,}{study.cost.total:>13,}{study.new:>33,}")

@@ -52,7 +52,7 @@ MESHES = mesh_identity("light")  # the robot meshes a spec's default audit draws
 
 def fit_manifold(task: str, encoder, stride: int, episodes: int = 8) -> Manifold:
     """A manifold of `episodes` random-action episodes' frames (every `stride` steps) of `task`."""
-    env = make_env(task, {k: v for k, v in TASKS[task].items() if k not in ("kind", "families")},
+    env = make_env(task, TASKS[task].env_defaults(),
                    num_envs=episodes, autoreset=False, render_size=SIZE, render_meshes=MESHES)
     rng = np.random.default_rng(0)
     env.reset(np.arange(episodes))
@@ -67,7 +67,7 @@ def fit_manifold(task: str, encoder, stride: int, episodes: int = 8) -> Manifold
 
 
 def timed_training(task: str, ppo: PPOConfig, encoder=None, manifold=None, stride: int = 10) -> dict:
-    env_settings = {k: v for k, v in TASKS[task].items() if k not in ("kind", "families")}
+    env_settings = TASKS[task].env_defaults()
     started = time.perf_counter()
     env = make_env(task, env_settings, num_envs=ppo.num_envs, render_size=SIZE if encoder else None,
                    render_meshes=MESHES)

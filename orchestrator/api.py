@@ -1,6 +1,12 @@
-"""pgsim from Python, for notebooks: open a store as the CLI does, read it as data.
+"""pgsim from Python, for notebooks: validate, plan, run and resume a study as the CLI does, and read a store as
+data. Every function is the CLI command's own use case (orchestrator/service.py), with its progress bar and its
+one-line errors (raised, PgsimError and its kinds, instead of printed).
 
     import pgsim
+    study = pgsim.validate("dags/toy.yaml")       # Study: .spec (the validated StudySpec), .cells(), .name
+    pgsim.plan(["dags/toy.yaml"], store="runs/toy").as_dict()   # `pgsim plan` as data: cells, shared, core-hours
+    pgsim.run("dags/toy.yaml", store="runs/toy")  # RunSummary: .done, .skipped, .failed, .ok; a progress bar
+    pgsim.resume("runs/toy")                      # the failed and missing cells of the spec the store recorded
     store = pgsim.open_store("runs/toy")          # a folder or s3://bucket/prefix; study="NAME" when it holds several
     store.studies                                 # every study the store records; store.study: the one shown
     store.sql("SELECT method, avg(stable_success::INT) AS held FROM episodes GROUP BY ALL")   # a pyarrow.Table
@@ -20,16 +26,74 @@ LookupError (a table the registry lacks).
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import duckdb
 import pyarrow as pa
 
 from pgsim.analysis.render import TableResult
-from pgsim.orchestrator.service import checked_store, ledger_rows, resolve_study
+from pgsim.orchestrator.driver import RunSummary
+from pgsim.orchestrator.progress import maybe_progress
+from pgsim.orchestrator.service import (
+    Study,
+    StudyPlan,
+    checked_store,
+    ledger_rows,
+    load_study,
+    open_ledger,
+    plan_studies,
+    recorded_spec,
+    recorded_study,
+    resolve_study,
+    run_study,
+)
 from pgsim.store.files import Store
 
-__all__ = ["PgsimStore", "open_store"]
+__all__ = ["PgsimStore", "open_store", "plan", "resume", "run", "validate"]
+
+
+def validate(spec: str | Path, *, resources: Sequence[str] = ()) -> Study:
+    """`pgsim validate SPEC`: the spec validated (SpecError with one line per problem), with `--resource` style
+    overrides (`"train.num_cpus=2"`)."""
+    return load_study(spec, resources)
+
+
+def plan(specs: str | Path | Sequence[str | Path], *, store: str | None = None) -> StudyPlan:
+    """`pgsim plan SPEC... [--store S]` as data: .estimate (cells, shared, env steps, core-hours per study and
+    together), .store (what the store holds), .conflicts (studies `run` would refuse); .as_dict() is its JSON."""
+    paths = [specs] if isinstance(specs, (str, Path)) else list(specs)
+    return plan_studies(paths, str(store) if store is not None else None)
+
+
+def run(spec: str | Path | Study, *, store: str, ledger: str | None = None, address: str | None = None,
+        num_cpus: int = 2, executor: str = "ray", resources: Sequence[str] = (), progress: bool = True) -> RunSummary:
+    """`pgsim run SPEC --store S`: every cell the store does not have yet, on a private local Ray cluster (or the
+    one at `address`), with the CLI's progress bar. Returns the RunSummary (check `.ok`; `.failed` lists failed
+    cells with their errors); refusals (a store or ledger that cannot be used, a cluster that cannot hold a cell)
+    raise before any cell runs."""
+    study = spec if isinstance(spec, Study) else load_study(spec, resources)
+    the_store = checked_store(str(store))
+    return _run(study, the_store, open_ledger(the_store, ledger), executor, address, num_cpus, progress)
+
+
+def resume(store: str, *, study: str | None = None, ledger: str | None = None, address: str | None = None,
+           num_cpus: int = 2, executor: str = "ray", resources: Sequence[str] = (),
+           progress: bool = True) -> RunSummary:
+    """`pgsim resume --store S`: rerun the failed and missing cells of the spec the store recorded for `study`
+    (default: its only one)."""
+    the_store = checked_store(str(store), must_exist=True, writable=True)
+    the_ledger = open_ledger(the_store, ledger, must_exist=True)
+    recorded = recorded_spec(the_store, the_ledger, recorded_study(the_store, study), resources)
+    return _run(recorded, the_store, the_ledger, executor, address, num_cpus, progress)
+
+
+def _run(study: Study, store: Store, ledger, executor: str, address: str | None, num_cpus: int,
+         progress: bool) -> RunSummary:
+    with maybe_progress(study.name, len(study.cells()), progress) as on_progress:
+        return run_study(study, store, ledger, executor=executor, address=address, num_cpus=num_cpus,
+                         on_progress=on_progress)
 
 
 def open_store(uri: str, study: str | None = None, *, ledger: str | None = None) -> PgsimStore:

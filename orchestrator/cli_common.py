@@ -13,9 +13,9 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from pgsim.errors import PgsimError
-from pgsim.orchestrator.service import checked_store, ledger_rows
+from pgsim.orchestrator.service import Study, checked_store, ledger_rows, load_study
 from pgsim.orchestrator.service import open_ledger as service_open_ledger
-from pgsim.schema.spec import SpecError, StudySpec, load_spec, with_resource_overrides
+from pgsim.schema.spec import SpecError, StudySpec
 from pgsim.store.files import Store
 from pgsim.store.paths import StoreError
 
@@ -85,30 +85,18 @@ def select_study(store: Store, requested: str | None) -> str | None:
     return selected
 
 
-def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudySpec:
+def load_source(spec_path: Path, resource_overrides: list[str] | None = None) -> Study:
+    """service.load_study, or exit 2 with the spec's problems, one per line, each naming the file and field."""
     try:
-        spec = with_resource_overrides(load_spec(spec_path), resource_overrides or [])
+        return load_study(spec_path, resource_overrides or [])
     except SpecError as exc:
         for line in exc.lines:
             errors.print(line, highlight=False, markup=False, soft_wrap=True)
         raise typer.Exit(2) from None
-    check_audit_encoders(spec_path, spec)
-    return spec
 
 
-def check_audit_encoders(spec_path: Path, spec: StudySpec) -> None:
-    """Exit 2 with one line when an audit encoder cannot load here (e.g. a clip file of another architecture),
-    before any cell runs; the spec check only knows the names and that the clip file exists."""
-    if spec.audit is None:
-        return
-    from pgsim.workers.audit.encoders import check_encoder
-
-    for name in spec.audit.encoders:
-        problem = check_encoder(name, spec.audit.clip_path(), spec.audit.clip_model)
-        if problem:
-            field = "audit.clip_checkpoint" if name == "clip" else "audit.encoder"
-            errors.print(f"{spec_path}: {field}: {problem}", highlight=False, markup=False, soft_wrap=True)
-            raise typer.Exit(2)
+def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudySpec:
+    return load_source(spec_path, resource_overrides).spec
 
 
 def store_views(store: Store, ledger_rows: list[dict] | None = None, *, study: str | None = None,

@@ -297,10 +297,10 @@ def compare_verdicts(the_store, method: str, names: list[str] | None, studies: l
                      metric: str, seed: int, output_format: str) -> None:
     """`--study A --study B`: each study judged on its own, side by side; exits (0 only if credited everywhere).
     A study without the method is a row saying so; a bad --baselines or --budget is an error as for one study."""
-    from pgsim.analysis.verdict import VerdictError, judge
+    from pgsim.analysis.verdict import Verdict, VerdictError, judge
     from pgsim.analysis.verdict_studies import compare_studies, render_comparison
 
-    verdicts = {}
+    verdicts: dict[str, Verdict | str] = {}
     for name in studies:
         selected = select_study(the_store, name)  # a study the store lacks: one line listing those it has
         try:

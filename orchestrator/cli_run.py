@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import sys
 from pathlib import Path
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 from rich.text import Text
 
@@ -25,62 +23,26 @@ from pgsim.orchestrator.cli_common import (
     errors,
     fail,
     load,
+    load_source,
     open_ledger,
     open_store,
     select_study,
 )
-from pgsim.orchestrator.driver import MAX_IN_FLIGHT, run_cells
-from pgsim.orchestrator.executors import Executor, ExecutorError, make_executor
-from pgsim.orchestrator.ledger import Ledger, LedgerError
+from pgsim.orchestrator.ledger import Ledger
+from pgsim.orchestrator.progress import maybe_progress
+from pgsim.orchestrator.service import Study, recorded_spec, recorded_study, run_study
 from pgsim.schema.cells import count_by_kind, expand_cells
-from pgsim.schema.spec import SpecError, StudySpec, parse_spec_text, with_resource_overrides
-from pgsim.store.files import Store, cell_ids_digest
-from pgsim.store.paths import StoreError
+from pgsim.store.files import Store
 
 
-@contextlib.contextmanager
-def progress_bar(description: str, total: int):
-    """A progress bar for the duration of a run; yields the callback the driver reports its counts to."""
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("failed {task.fields[failed]}  in flight {task.fields[running]}"),
-                  TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console,
-                  transient=False) as bar:
-        task = bar.add_task(description, total=total, failed=0, running=0)
-
-        def on_progress(counts: dict) -> None:
-            bar.update(task, completed=counts["done"] + counts["failed"], failed=counts["failed"],
-                       running=counts["running"])
-
-        yield on_progress
-
-
-def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: Ledger, executor_kind: str,
-            address: str | None, num_cpus: int, show_progress: bool) -> None:
-    """Run a study's cells; the store was checked writable by open_store before this."""
-    cells = expand_cells(spec)
-    record_study(spec.study, spec_text, source, cells, store, ledger)
-    resources_ = spec.resources.by_kind()
-    executor: Executor | None = None
-    try:
-        executor = make_executor(executor_kind, store.paths.root, address=address, num_cpus=num_cpus)
-        executor.check_resources({kind: resources_[kind] for kind in count_by_kind(cells)})
-    except ExecutorError as exc:
-        if executor is not None:
-            executor.close()
-        fail(str(exc))
-    assert executor is not None  # fail() exits
-    # The in-process executor runs one cell at a time, so it claims one at a time: drivers sharing a ledger then
-    # share the work instead of the first claiming every ready cell.
-    max_in_flight = 1 if executor.name == "inprocess" else MAX_IN_FLIGHT
-    try:
-        with progress_bar(spec.study, len(cells)) if show_progress else contextlib.nullcontext() as on_progress:
-            summary = run_cells(cells, store, ledger, executor, resources_, on_progress, max_in_flight=max_in_flight)
-    except LedgerError as exc:  # the ledger's server went away mid-run; what was committed stays committed
-        fail(f"{exc}; `pgsim resume` picks up where this run stopped")
-    finally:
-        executor.close()
+def execute(study: Study, store: Store, ledger: Ledger, executor: str, address: str | None, num_cpus: int,
+            show_progress: bool) -> None:
+    """Run a study's cells (service.run_study) with a progress bar; print what ran; exit 1 when a cell failed."""
+    with maybe_progress(study.name, len(study.cells()), show_progress, console) as on_progress:
+        summary = run_study(study, store, ledger, executor=executor, address=address, num_cpus=num_cpus,
+                            on_progress=on_progress)
     others = f", {summary.by_others} finished by another driver" if summary.by_others else ""
-    console.print(f"{spec.study}: {summary.total} cells — {summary.skipped} already done, {summary.adopted} "
+    console.print(f"{study.name}: {summary.total} cells — {summary.skipped} already done, {summary.adopted} "
                   f"recovered from the store, {summary.done} ran{others}, {len(summary.failed)} failed, "
                   f"{summary.blocked} blocked by a failure ({summary.wall_s:.1f} s)", highlight=False)
     for failure in summary.failed[:10]:
@@ -90,14 +52,6 @@ def execute(spec: StudySpec, spec_text: str, source: str, store: Store, ledger: 
     if not summary.ok:
         console.print("run `pgsim status --store ...` for the errors and `pgsim resume --store ...` to retry them")
         raise typer.Exit(1)
-
-
-def record_study(name: str, spec_text: str, source: str, cells, store: Store, ledger: Ledger) -> None:
-    """Record the study in the store (its spec and study_cells, which every reader selects by) and the ledger,
-    or exit 2 with one line: both are checked before either records anything, so a refusal changes nothing."""
-    store.check_study(name, source, cells)
-    ledger.record_study(name, spec_text, source, cell_ids_digest(cell.cell_id for cell in cells))
-    store.record_study(name, spec_text, source, cells)
 
 
 @app.command()
@@ -121,11 +75,9 @@ def run(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged 
         resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
         progress: bool = typer.Option(True, "--progress/--no-progress")):
     """Run every cell of SPEC that the store does not have yet."""
-    spec_path = spec or default_spec_path()
-    study = load(spec_path, resource)
+    study = load_source(spec or default_spec_path(), resource)
     the_store = open_store(store)
-    execute(study, spec_path.read_text(), str(spec_path), the_store, open_ledger(the_store, ledger), executor,
-            address, num_cpus, progress)
+    execute(study, the_store, open_ledger(the_store, ledger), executor, address, num_cpus, progress)
 
 
 @app.command()
@@ -141,37 +93,10 @@ def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """Rerun the failed and missing cells of the spec this store recorded."""
     the_store = open_store(store, must_exist=True, writable=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
+    select_study(the_store, study)  # the one-line note when other worker semantics recorded it
     name = recorded_study(the_store, study)
-    spec_text, source = recorded_spec(the_store, the_ledger, name)
-    try:
-        spec = parse_spec_text(spec_text, source)
-    except SpecError as exc:
-        fail(f"the spec recorded for study {name!r} no longer validates: {exc.lines[0]}")
-    try:
-        spec = with_resource_overrides(spec, resource)
-    except SpecError as exc:
-        fail(exc.lines[0])
-    execute(spec, spec_text, source, the_store, the_ledger, executor, address, num_cpus, progress)
-
-
-def recorded_study(store: Store, requested: str | None) -> str:
-    """The study a command about one study works on (select_study's rule); exit 2 when the store has none."""
-    name = select_study(store, requested)
-    if name is None:
-        fail(f"store {store.paths.root} records no study yet: run `pgsim run SPEC --store {store.paths.root}` first")
-    return name
-
-
-def recorded_spec(store: Store, ledger: Ledger, name: str) -> tuple[str, str]:
-    """(spec text, source) the study was last run with: the store's copy, else the ledger's."""
-    try:
-        recorded = store.study_spec(name)
-        if recorded is not None:
-            return recorded
-        record = ledger.study(name)
-    except (StoreError, LedgerError, OSError) as exc:
-        fail(str(exc).splitlines()[0])
-    return record.spec_text, record.spec_source
+    execute(recorded_spec(the_store, the_ledger, name, resource), the_store, the_ledger, executor, address,
+            num_cpus, progress)
 
 
 @app.command()
@@ -182,6 +107,7 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """Counts by state of the study's cells, and each failed cell with its error."""
     the_store = open_store(store, must_exist=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
+    select_study(the_store, study)  # the one-line note when other worker semantics recorded it
     name = recorded_study(the_store, study)
     cell_ids = the_store.study_cells(name)  # the study's expanded cells, recorded before any of them ran
     rows = the_ledger.rows(cell_ids)
@@ -200,11 +126,11 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
                           f"worker {row['worker']}):", highlight=False)
             console.print("    " + (row["error"] or "").strip().replace("\n", "\n    "), highlight=False, markup=False)
     done = [row["cell_id"] for row in rows if row["status"] == "done" and row["kind"] == "train"]
-    noted = {cell_id: manifest["notes"] for cell_id, manifest in the_ledger.manifests(done).items()
-             if manifest.get("notes")}
+    noted = {cell_id: manifest.notes for cell_id, manifest in the_ledger.manifests(done).items() if manifest.notes}
     # cells computed on machines whose arithmetic differs: their numbers are not one draw (docs/spec.md, "Numeric
     # environment")
-    mix = environment_mix(the_ledger.manifests(row["cell_id"] for row in rows if row["status"] == "done").values())
+    done_ids = (row["cell_id"] for row in rows if row["status"] == "done")
+    mix = environment_mix(manifest.numeric_env for manifest in the_ledger.manifests(done_ids).values())
     if mix:
         console.print(Text.assemble(("note", "yellow"), " ", mix), highlight=False, soft_wrap=True)  # no markup
     for cell_id, notes in sorted(noted.items()):  # e.g. a resume state that was corrupt and what was retrained

@@ -13,7 +13,6 @@ replays. Claims of a driver that died expire after the lease TTL, and whoever po
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import secrets
@@ -24,9 +23,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from pgsim.errors import ClusterError
 from pgsim.orchestrator.ledger import CellResult, Claimed, Ledger, LedgerError
 from pgsim.orchestrator.planner import CellDag
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import Cell
+from pgsim.schema.spec import CellKind, ResourceRequest
 from pgsim.store.files import Store
 
 if TYPE_CHECKING:  # the driver only calls the interface; importing it would pull in the workers
@@ -129,14 +131,14 @@ class _Run:
     store: Store
     ledger: Ledger
     executor: Executor
-    resources: Mapping[str, dict]
+    resources: Mapping[CellKind, ResourceRequest]
     driver: str
     ttl_s: float
     max_in_flight: int
     failed_before: dict[str, float | None]
     summary: RunSummary
     counts: dict[str, int]
-    manifests: dict[str, dict | None]
+    manifests: dict[str, Manifest | None]
     on_progress: ProgressCallback | None = None
     in_flight: dict = field(default_factory=dict)  # executor handle -> cell
     held: dict[str, Cell] = field(default_factory=dict)  # cells other live drivers hold
@@ -193,7 +195,8 @@ class _Run:
     def learn(self, cell: Cell, record, results: list[CellResult]) -> None:
         """Take in a result another driver recorded (its blocked dependents, if it failed, go to `results`)."""
         if record.status == "done":
-            self.manifests[cell.cell_id] = None if record.manifest is None else json.loads(record.manifest)
+            self.manifests[cell.cell_id] = (None if record.manifest is None
+                                            else Manifest.model_validate_json(record.manifest))
             self.plan.finished(cell.cell_id)
             self.counts["done"] += 1
             self.summary.by_others += 1
@@ -221,6 +224,7 @@ class _Run:
             cell = self.in_flight.pop(handle)
             attempts, worker, attempt_started = _attempt_facts(self.store, cell)
             if outcome.ok:
+                assert outcome.manifest is not None  # an ok outcome carries the cell's manifest
                 results.append(self.finish(cell, CellResult.done(cell.cell_id, outcome.manifest, attempts)))
                 self.summary.done += 1
             else:
@@ -235,16 +239,17 @@ class _Run:
         time.sleep(max(self.next_poll - time.monotonic(), 0.05))
 
 
-def run_cells(cells: list[Cell], store: Store, ledger: Ledger, executor: Executor, resources: Mapping[str, dict],
-              on_progress: ProgressCallback | None = None, *, lease_ttl_s: float | None = None,
-              max_in_flight: int = MAX_IN_FLIGHT, driver: str | None = None) -> RunSummary:
+def run_cells(cells: list[Cell], store: Store, ledger: Ledger, executor: Executor,
+              resources: Mapping[CellKind, ResourceRequest], on_progress: ProgressCallback | None = None, *,
+              lease_ttl_s: float | None = None, max_in_flight: int = MAX_IN_FLIGHT,
+              driver: str | None = None) -> RunSummary:
     """Run every cell the ledger does not have as done. `resources` maps a cell kind (train, replay, noop) to what
     each of its cells asks the executor for (num_cpus, num_gpus, memory, max_retries). `max_in_flight` bounds
     both what is submitted at once and what this driver claims, so drivers sharing a ledger share the work."""
     started = time.time()
     missing = sorted({cell.kind for cell in cells} - set(resources))
     if missing:
-        raise ValueError(f"no resources given for cell kind(s) {', '.join(missing)}")
+        raise ClusterError(f"no resources given for cell kind(s) {', '.join(missing)}")
     records = ledger.ensure_cells(cells)
     summary = RunSummary(total=len(cells))
     done = {cell_id for cell_id, record in records.items() if record.status == "done"}
@@ -258,12 +263,13 @@ def run_cells(cells: list[Cell], store: Store, ledger: Ledger, executor: Executo
     summary.adopted = len(adopted)
 
     needed = {dep for cell in cells if cell.cell_id not in done for dep in cell.deps if dep in done}
+    manifests: dict[str, Manifest | None] = {**ledger.manifests(needed)}
     run = _Run(plan=CellDag.build(cells, done), store=store, ledger=ledger, executor=executor, resources=resources,
                driver=driver or new_driver_id(), ttl_s=lease_ttl(lease_ttl_s), max_in_flight=max_in_flight,
                failed_before={cell_id: record.finished_at for cell_id, record in records.items()
                               if record.status == "failed"},
                summary=summary, counts={"total": len(cells), "done": len(done), "failed": 0, "running": 0},
-               manifests=ledger.manifests(needed), on_progress=on_progress)
+               manifests=manifests, on_progress=on_progress)
     run.report()
     with LeaseKeeper(ledger, run.driver, run.ttl_s):
         while run.plan.remaining:

@@ -179,8 +179,7 @@ class Estimate:
 # -- the work of one cell ------------------------------------------------------------------------------------------
 def cell_task(cell: Cell) -> str:
     """The task a train, replay or audit cell runs (a replay's is its parent run's)."""
-    identity = cell.parent if cell.kind == "replay" else cell.identity
-    return identity["task"]
+    return cell.train["task"] if cell.kind == "replay" else cell.identity["task"]
 
 
 def cell_stepper(cell: Cell) -> str | None:
@@ -244,13 +243,15 @@ def task_rate(task: str, train: Measured | None, replay: Measured | None, steppe
 
 def task_label(task: str) -> str:
     """What kind of task it is, for people: ManiSkill CPU, the toy, gymnasium."""
-    kind = (task_info(task) or {}).get("kind", "unknown")
+    info = task_info(task)
+    kind = "unknown" if info is None else info.kind
     return KIND_LABELS.get(kind, kind)
 
 
 # -- the plan ------------------------------------------------------------------------------------------------------
-def plan_studies(specs: list[StudySpec], committed: set[str], measured_train: dict[str, Measured] | None = None,
-                 measured_replay: dict[str, Measured] | None = None) -> Estimate:
+def estimate_studies(specs: list[StudySpec], committed: set[str],
+                     measured_train: dict[str, Measured] | None = None,
+                     measured_replay: dict[str, Measured] | None = None) -> Estimate:
     """The plan of `specs` together against a store holding the `committed` cell ids and the measured rates
     (task -> Measured; none: an empty store). Specs are taken in the given order for `StudyEstimate.new`."""
     expanded = [expand_cells(spec) for spec in specs]
@@ -259,7 +260,7 @@ def plan_studies(specs: list[StudySpec], committed: set[str], measured_train: di
 
 
 def cpus_by_kind(spec: StudySpec) -> dict[str, float]:
-    return {kind: request["num_cpus"] for kind, request in spec.resources.by_kind().items()}
+    return {kind: request.num_cpus for kind, request in spec.resources.by_kind().items()}
 
 
 ESTIMATED_KINDS = ("train", "replay", "audit")

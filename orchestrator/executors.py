@@ -22,12 +22,14 @@ import os
 import re
 import socket
 import time
-from collections.abc import Hashable
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from pgsim.errors import ClusterError
-from pgsim.workers.run import describe_failure, run_cell
+from pgsim.schema.cell_models import CellPayload, Manifest
+from pgsim.schema.spec import ResourceRequest
+from pgsim.workers.run import Inputs, describe_failure, run_cell
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 CONNECT_TIMEOUT_S = 5.0
@@ -45,7 +47,7 @@ class ExecutorError(ClusterError):
 @dataclass
 class Outcome:
     ok: bool
-    manifest: dict[str, Any] | None = None
+    manifest: Manifest | None = None
     error: str | None = None
 
 
@@ -54,10 +56,10 @@ class Executor(Protocol):
 
     name: str
 
-    def check_resources(self, requests: dict[str, dict[str, Any]]) -> None:
+    def check_resources(self, requests: Mapping[str, ResourceRequest]) -> None:
         """Raise ExecutorError if some kind's request (num_cpus, num_gpus, memory) fits no node."""
 
-    def submit(self, payload: dict, inputs: dict, resources: dict) -> Hashable:
+    def submit(self, payload: CellPayload, inputs: Inputs, resources: ResourceRequest) -> Hashable:
         """Start one cell; `inputs` maps each dependency's id to its manifest; returns a handle for `wait`."""
 
     def wait(self, handles: list, timeout: float) -> list[tuple[Hashable, Outcome]]:
@@ -72,13 +74,13 @@ class InProcessExecutor:
 
     def __init__(self, store_root: str):
         self.store_root = store_root
-        self._queue: dict[int, tuple[dict, dict]] = {}
+        self._queue: dict[int, tuple[CellPayload, Inputs]] = {}
         self._next = 0
 
-    def check_resources(self, requests: dict[str, dict[str, Any]]) -> None:
+    def check_resources(self, requests: Mapping[str, ResourceRequest]) -> None:
         pass  # cells run here, one at a time, whatever they declare
 
-    def submit(self, payload: dict, inputs: dict, resources: dict) -> int:
+    def submit(self, payload: CellPayload, inputs: Inputs, resources: ResourceRequest) -> int:
         self._next += 1
         self._queue[self._next] = (payload, inputs)
         return self._next
@@ -97,7 +99,7 @@ class InProcessExecutor:
         pass
 
 
-def _remote_run_cell(payload: dict, store_root: str, inputs: dict) -> dict:
+def _remote_run_cell(payload: CellPayload, store_root: str, inputs: Inputs) -> dict[str, Any]:
     # The traceback is formatted here, in the worker, so the ledger gets the cell's own traceback rather than
     # Ray's wrapped and colored rendering of it.
     try:
@@ -203,27 +205,18 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def _describe_request(request: dict[str, Any]) -> str:
-    parts = [f"num_cpus={request['num_cpus']:g}"]
-    if request.get("num_gpus"):
-        parts.append(f"num_gpus={request['num_gpus']:g}")
-    if request.get("memory"):
-        parts.append(f"memory_gb={request['memory'] / 2**30:g}")
-    return ", ".join(parts)
+def _fits(request: ResourceRequest, node: dict[str, float]) -> bool:
+    return (node.get("CPU", 0) >= request.num_cpus and node.get("GPU", 0) >= request.num_gpus
+            and node.get("memory", 0) >= (request.memory or 0))
 
 
-def _fits(request: dict[str, Any], node: dict[str, float]) -> bool:
-    return (node.get("CPU", 0) >= request["num_cpus"] and node.get("GPU", 0) >= (request.get("num_gpus") or 0)
-            and node.get("memory", 0) >= (request.get("memory") or 0))
-
-
-def check_requests_fit(requests: dict[str, dict[str, Any]], nodes: list[dict[str, float]], where: str) -> None:
+def check_requests_fit(requests: Mapping[str, ResourceRequest], nodes: list[dict[str, float]], where: str) -> None:
     """ExecutorError naming the first kind whose request no node can hold, with what the nodes have."""
     for kind, request in requests.items():
         if not any(_fits(request, node) for node in nodes):
             have = "; ".join(f"CPU {node.get('CPU', 0):g}, GPU {node.get('GPU', 0):g}, memory "
                              f"{node.get('memory', 0) / 2**30:.1f} GiB" for node in nodes) or "no alive nodes"
-            raise ExecutorError(f"resources.{kind}: {_describe_request(request)} fits no node of {where} "
+            raise ExecutorError(f"resources.{kind}: {request.describe()} fits no node of {where} "
                                 f"({have}); lower it in the spec's resources: or with --resource {kind}.FIELD=VALUE")
 
 
@@ -245,18 +238,18 @@ class RayExecutor:
                 self.started_cluster = True
         self._remote = ray.remote(_remote_run_cell)
 
-    def check_resources(self, requests: dict[str, dict[str, Any]]) -> None:
+    def check_resources(self, requests: Mapping[str, ResourceRequest]) -> None:
         nodes = [node["Resources"] for node in self.ray.nodes() if node.get("Alive")]
         where = f"the Ray cluster at {self.address}" if self.address else "the local Ray cluster"
         check_requests_fit(requests, nodes, where)
 
-    def submit(self, payload: dict, inputs: dict, resources: dict):
-        options = {"num_cpus": resources["num_cpus"], "max_retries": resources["max_retries"],
-                   "retry_exceptions": False}
-        if resources.get("num_gpus"):
-            options["num_gpus"] = resources["num_gpus"]
-        if resources.get("memory"):
-            options["memory"] = resources["memory"]
+    def submit(self, payload: CellPayload, inputs: Inputs, resources: ResourceRequest):
+        options: dict[str, Any] = {"num_cpus": resources.num_cpus, "max_retries": resources.max_retries,
+                                   "retry_exceptions": False}
+        if resources.num_gpus:
+            options["num_gpus"] = resources.num_gpus
+        if resources.memory:
+            options["memory"] = resources.memory
         return self._remote.options(**options).remote(payload, self.store_root, inputs)
 
     def wait(self, handles: list, timeout: float) -> list[tuple[Any, Outcome]]:

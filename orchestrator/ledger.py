@@ -9,7 +9,6 @@ cells. Every database error reaches the user as one `LedgerError` line naming th
 from __future__ import annotations
 
 import importlib.util
-import json
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -25,6 +24,7 @@ from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModu
 from sqlalchemy.orm import Session
 
 from pgsim.errors import LedgerError
+from pgsim.schema.cell_models import Manifest, manifest_json
 from pgsim.schema.cells import Cell, expand_cells
 from pgsim.schema.ledger_models import Base, CellRecord, ClaimRecord, StudyRecord
 from pgsim.schema.spec import SpecError, parse_spec_text
@@ -60,12 +60,12 @@ class CellResult:
     worker: str | None = None
     started_at: float | None = None
     finished_at: float | None = None
-    manifest: dict[str, Any] | None = None
+    manifest: Manifest | None = None
 
     @classmethod
-    def done(cls, cell_id: str, manifest: dict[str, Any], attempts: int, worker: str | None = None) -> CellResult:
-        return cls(cell_id, "done", max(attempts, 1), None, manifest.get("worker", worker),
-                   manifest.get("started_at"), manifest.get("finished_at"), manifest)
+    def done(cls, cell_id: str, manifest: Manifest, attempts: int, worker: str | None = None) -> CellResult:
+        return cls(cell_id, "done", max(attempts, 1), None, manifest.worker or worker, manifest.started_at,
+                   manifest.finished_at, manifest)
 
     @classmethod
     def blocked(cls, cell_id: str, failed_dep: str) -> CellResult:
@@ -74,7 +74,7 @@ class CellResult:
     def values(self) -> dict[str, Any]:
         """The `cells` columns this result sets."""
         wall_s = self.finished_at - self.started_at if self.started_at and self.finished_at else None
-        manifest = None if self.manifest is None else json.dumps(self.manifest, sort_keys=True)
+        manifest = None if self.manifest is None else manifest_json(self.manifest)
         return {"status": self.status, "attempts": self.attempts, "error": self.error, "worker": self.worker,
                 "started_at": self.started_at, "finished_at": self.finished_at, "wall_s": wall_s,
                 "manifest": manifest}
@@ -284,9 +284,9 @@ class Ledger:
         """Insert missing cells as pending; return every cell's record (detached), keyed by id."""
         # `study` is only a label of no-op cells now: a content cell belongs to every study that expands to it, and
         # the store's study_cells says which. The column stays (non-null, "") so older ledger databases take rows.
-        rows = sorted(({"cell_id": cell.cell_id, "study": str(cell.identity.get("study", "")), "kind": cell.kind,
-                        "status": "pending", "attempts": 0} for cell in cells), key=lambda row: row["cell_id"])
-        ids = [row["cell_id"] for row in rows]
+        rows = [{"cell_id": cell.cell_id, "study": str(cell.identity.get("study", "")), "kind": cell.kind,
+                 "status": "pending", "attempts": 0} for cell in sorted(cells, key=lambda cell: cell.cell_id)]
+        ids = [cell.cell_id for cell in sorted(cells, key=lambda cell: cell.cell_id)]
 
         def work(session: Session) -> dict[str, CellRecord]:
             records: dict[str, CellRecord] = {}
@@ -410,15 +410,16 @@ class Ledger:
                                                                          ClaimRecord.lease_expires_at))})
 
     # -- reading ---------------------------------------------------------------------------------------------
-    def manifests(self, cell_ids: Iterable[str]) -> dict[str, dict]:
+    def manifests(self, cell_ids: Iterable[str]) -> dict[str, Manifest]:
         ids = list(cell_ids)
 
-        def work(session: Session) -> dict[str, dict]:
-            found: dict[str, dict] = {}
+        def work(session: Session) -> dict[str, Manifest]:
+            found: dict[str, Manifest] = {}
             for start in range(0, len(ids), CHUNK):
                 rows = session.execute(select(CellRecord.cell_id, CellRecord.manifest).where(
                     CellRecord.cell_id.in_(ids[start:start + CHUNK]), CellRecord.manifest.is_not(None)))
-                found.update({cell_id: json.loads(manifest) for cell_id, manifest in rows})
+                found.update({cell_id: Manifest.model_validate_json(manifest) for cell_id, manifest in rows
+                              if manifest is not None})
             return found
 
         return self._transaction(work)

@@ -1,20 +1,36 @@
-"""The use cases the CLI and the Python API share, below both: open a store checked for what the caller will do,
-its ledger, the study a reader shows (store.duck.resolve_study, re-exported), the ledger's rows. Errors are
-PgsimErrors (one line each); the CLI prints them (cli_common.Commands), a notebook gets them raised. Nothing here
-prints or exits.
+"""The use cases, below both the CLI and the Python API: load a study, plan studies against a store, run or resume a
+study into a store with its ledger, open a store checked for what the caller will do, pick the study a reader
+shows (store.duck.resolve_study, re-exported), read the ledger's rows.
+
+Errors are PgsimErrors (one line each): the CLI prints them (cli_common.Commands), a notebook gets them raised.
+Nothing here prints or exits; progress goes to the `on_progress` callback a caller passes (the CLI's and the
+API's is orchestrator/progress.py's bar).
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from pgsim.errors import SpecError
+from pgsim.orchestrator.driver import MAX_IN_FLIGHT, ProgressCallback, RunSummary, run_cells
+from pgsim.orchestrator.estimate import Estimate, Measured, cpus_by_kind, median, plan_cells
 from pgsim.orchestrator.ledger import Ledger, LedgerError, sqlite_url
+from pgsim.schema.cells import Cell, count_by_kind, expand_cells
+from pgsim.schema.spec import StudySpec, load_spec, parse_spec_text, with_resource_overrides
 from pgsim.store.duck import resolve_study
-from pgsim.store.files import Store
+from pgsim.store.files import Store, cell_ids_digest
 from pgsim.store.paths import StoreError
 
+# Parts read per task for a measured rate: enough for a stable median (a part holds a cell's PPO iterations or
+# episodes), few enough that planning against a store of thousands of cells stays well under a second. They are
+# spread evenly over the listing, which is in cell-id order, so they are an unbiased sample of the task's cells.
+MAX_PARTS_PER_TASK = 24
 
+
+# -- stores and ledgers --------------------------------------------------------------------------------------------
 def checked_store(store_dir: str, must_exist: bool = False, writable: bool | None = None) -> Store:
     """The store at a directory or s3://bucket/prefix, or a one-line StoreError naming the fix: reading needs it
     to exist (`must_exist`); `writable` (default: when it need not exist yet, as for `run`) also checks that cells
@@ -57,4 +73,226 @@ def ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
     return []
 
 
-__all__ = ["checked_store", "ledger_rows", "open_ledger", "resolve_study"]
+# -- studies -------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Study:
+    """A validated study with the text it was read from and where (what the store and the ledger record)."""
+
+    spec: StudySpec
+    text: str
+    source: str
+
+    @property
+    def name(self) -> str:
+        return self.spec.study
+
+    def cells(self) -> list[Cell]:
+        return expand_cells(self.spec)
+
+
+def load_study(path: str | Path, resource_overrides: Sequence[str] = ()) -> Study:
+    """The spec file at `path` validated (SpecError: one line per problem), with `--resource` style overrides
+    (`KIND.FIELD=VALUE`), its audit encoders checked loadable here before any cell runs."""
+    spec = with_resource_overrides(load_spec(path), list(resource_overrides))
+    check_audit_encoders(str(path), spec)
+    return Study(spec, Path(path).read_text(), str(path))
+
+
+def check_audit_encoders(source: str, spec: StudySpec) -> None:
+    """SpecError when an audit encoder cannot load here (e.g. a clip file of another architecture); the spec
+    check only knows the names and that the clip file exists."""
+    if spec.audit is None:
+        return
+    from pgsim.workers.audit.encoders import check_encoder
+
+    for name in spec.audit.encoders:
+        problem = check_encoder(name, spec.audit.clip_path(), spec.audit.clip_model)
+        if problem:
+            field_name = "audit.clip_checkpoint" if name == "clip" else "audit.encoder"
+            raise SpecError([f"{source}: {field_name}: {problem}"])
+
+
+def recorded_study(store: Store, requested: str | None) -> str:
+    """The study a command about one study works on (resolve_study's rule); StoreError when the store has none."""
+    name = resolve_study(store, requested)
+    if name is None:
+        raise StoreError(f"store {store.paths.root} records no study yet: run `pgsim run SPEC --store "
+                         f"{store.paths.root}` first")
+    return name
+
+
+def recorded_spec(store: Store, ledger: Ledger, name: str, resource_overrides: Sequence[str] = ()) -> Study:
+    """The study as it was last run: its spec from the store's copy (else the ledger's), validated again."""
+    try:
+        recorded = store.study_spec(name)
+        if recorded is None:
+            record = ledger.study(name)
+            recorded = record.spec_text, record.spec_source
+    except OSError as exc:
+        raise StoreError(str(exc).splitlines()[0]) from None
+    text, source = recorded
+    try:
+        spec = parse_spec_text(text, source)
+    except SpecError as exc:
+        raise SpecError([f"the spec recorded for study {name!r} no longer validates: {exc.lines[0]}"]) from None
+    return Study(with_resource_overrides(spec, list(resource_overrides)), text, source)
+
+
+def record_study(study: Study, cells: list[Cell], store: Store, ledger: Ledger) -> None:
+    """Record the study in the store (its spec and study_cells, which every reader selects by) and the ledger;
+    both are checked before either records anything, so a refusal (StoreError, LedgerError) changes nothing."""
+    store.check_study(study.name, study.source, cells)
+    ledger.record_study(study.name, study.text, study.source, cell_ids_digest(cell.cell_id for cell in cells))
+    store.record_study(study.name, study.text, study.source, cells)
+
+
+def run_study(study: Study, store: Store, ledger: Ledger, *, executor: str = "ray", address: str | None = None,
+              num_cpus: int | None = 2, on_progress: ProgressCallback | None = None) -> RunSummary:
+    """Run every cell of `study` the ledger does not have as done (`pgsim run` / `resume`): record it, start or
+    join the Ray cluster (`address`; `executor="inprocess"` runs cells one by one here), check every cell kind's
+    request fits a node, run. The store must have been opened writable (checked_store). ClusterError when the
+    cluster cannot run the grid, LedgerError when the ledger goes away mid-run (what was committed stays)."""
+    from pgsim.orchestrator.executors import make_executor
+
+    cells = study.cells()
+    record_study(study, cells, store, ledger)
+    resources = study.spec.resources.by_kind()
+    runner = make_executor(executor, store.paths.root, address=address, num_cpus=num_cpus)
+    try:
+        runner.check_resources({kind: resources[kind] for kind in count_by_kind(cells)})
+        # The in-process executor runs one cell at a time, so it claims one at a time: drivers sharing a ledger
+        # then share the work instead of the first claiming every ready cell.
+        max_in_flight = 1 if runner.name == "inprocess" else MAX_IN_FLIGHT
+        try:
+            return run_cells(cells, store, ledger, runner, resources, on_progress, max_in_flight=max_in_flight)
+        except LedgerError as exc:
+            raise LedgerError(f"{exc}; `pgsim resume` picks up where this run stopped") from None
+    finally:
+        runner.close()
+
+
+# -- plans ---------------------------------------------------------------------------------------------------------
+@dataclass
+class StoreState:
+    """What a plan needs of a store: whether it exists, its committed cell ids, its measured rates, and the
+    cells it records for each given study name it already holds."""
+
+    root: str | None = None
+    exists: bool = False
+    committed: set[str] = field(default_factory=set)
+    train_rates: dict[str, Measured] = field(default_factory=dict)
+    replay_rates: dict[str, Measured] = field(default_factory=dict)
+    recorded: dict[str, tuple[set[str], str | None]] = field(default_factory=dict)  # name -> (cell ids, source)
+
+    def as_dict(self) -> dict:
+        return {"root": self.root, "exists": self.exists, "committed_cells": len(self.committed)}
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """A given study whose name the store already holds with other cells: `pgsim run` would refuse it."""
+
+    study: str
+    spec: str
+    recorded_from: str | None
+    recorded_cells: int
+    given_cells: int
+    shared_cells: int
+
+
+@dataclass(frozen=True)
+class StudyPlan:
+    """`pgsim plan` as data: what the studies cost together (Estimate), against what the store holds."""
+
+    sources: list[str]
+    estimate: Estimate
+    store: StoreState
+    conflicts: list[Conflict]
+
+    def as_dict(self) -> dict:
+        return {"specs": self.sources, "store": self.store.as_dict(), **self.estimate.as_dict(),
+                "refused_by_run": [vars(conflict) for conflict in self.conflicts]}
+
+
+def plan_studies(specs: Sequence[Study | str | Path], store_dir: str | None = None) -> StudyPlan:
+    """Cells, shared cells, cells already in the store, env steps to train and core-hours of the studies (loaded
+    ones, or spec files) together, before anything runs; the store (read only; none or a missing one plans as
+    empty) gives its committed cells and its measured rates."""
+    studies = [spec if isinstance(spec, Study) else load_study(spec) for spec in specs]
+    refuse_repeated_names(studies)
+    names = [study.name for study in studies]
+    expanded = [study.cells() for study in studies]
+    state = read_store(store_dir, names) if store_dir else StoreState()
+    estimate = plan_cells(names, expanded, [cpus_by_kind(study.spec) for study in studies], state.committed,
+                          state.train_rates, state.replay_rates)
+    return StudyPlan([study.source for study in studies], estimate, state, name_conflicts(studies, expanded, state))
+
+
+def refuse_repeated_names(studies: Sequence[Study]) -> None:
+    """A store holds one selection per study name, so two specs of one name cannot be planned (or run) together."""
+    first: dict[str, str] = {}
+    for study in studies:
+        if study.name in first:
+            raise SpecError([f"{first[study.name]} and {study.source} both name study {study.name!r}; a store holds "
+                             "one spec per study name: rename one (its `study:` field) or give it once"])
+        first[study.name] = study.source
+
+
+def read_store(store_dir: str, names: Sequence[str]) -> StoreState:
+    """The store's committed ids, rates and recorded studies of `names`; a store that does not exist (or holds
+    nothing) reads as empty. A one-line StoreError for a store that cannot be read or predates the shared pool."""
+    try:
+        the_store = Store(store_dir)
+        root = the_store.paths.root
+        if the_store.paths.is_local and not Path(root).exists():
+            return StoreState(root)
+        the_store.check_access(write=False)
+        if the_store.is_empty():
+            return StoreState(root)
+        the_store.check_format()
+        held = set(the_store.studies())
+        recorded = {name: (the_store.study_cell_ids(name), the_store.study_source(name))
+                    for name in names if name in held}
+        return StoreState(root, True, the_store.committed_cell_ids(), measured_medians(the_store, "train_log",
+                          "steps_per_s"), measured_medians(the_store, "episodes", "wall_s"), recorded)
+    except (StoreError, OSError) as exc:
+        raise StoreError(str(exc).splitlines()[0] if str(exc) else f"store {store_dir}: {type(exc).__name__}") \
+            from None
+
+
+def name_conflicts(studies: Sequence[Study], expanded: Sequence[list[Cell]], state: StoreState) -> list[Conflict]:
+    conflicts = []
+    for study, cells in zip(studies, expanded):
+        if study.name not in state.recorded:
+            continue
+        recorded, source = state.recorded[study.name]
+        given = {cell.cell_id for cell in cells}
+        if recorded != given:
+            conflicts.append(Conflict(study.name, study.source, source, len(recorded), len(given),
+                                      len(recorded & given)))
+    return conflicts
+
+
+def measured_medians(store: Store, table: str, column: str) -> dict[str, Measured]:
+    """Task -> the median of `column` over a sample of the task's parts of `table` (at most MAX_PARTS_PER_TASK,
+    spread evenly over the listing); tasks with no rows are left out."""
+    measured = {}
+    for task, parts in store.parts_by_partition(table, "task").items():
+        sample = evenly_spaced(parts, MAX_PARTS_PER_TASK)
+        values = [value for path in sample for value in store.read_column(path, column)
+                  if value is not None and value > 0]
+        if values:
+            measured[task] = Measured(median(values), len(values), len(sample), len(parts))
+    return measured
+
+
+def evenly_spaced(items: list[str], count: int) -> list[str]:
+    if len(items) <= count:
+        return items
+    step = len(items) / count
+    return [items[int(index * step)] for index in range(count)]
+
+
+__all__ = ["Conflict", "StoreState", "Study", "StudyPlan", "check_audit_encoders", "checked_store", "ledger_rows",
+           "load_study", "open_ledger", "plan_studies", "read_store", "record_study", "recorded_spec",
+           "recorded_study", "resolve_study", "run_study"]

@@ -1,19 +1,20 @@
 """pgsim: run the falsification checklist for simulator-RL safety claims.
 
-`pgsim.open_store(uri, study=None)` opens a store for reading from Python (pgsim.orchestrator.api); it is loaded on
-first use, so `import pgsim` stays light (no DuckDB, Arrow, numpy or torch)."""
+From Python (pgsim.orchestrator.api, loaded on first use, so `import pgsim` stays light: no DuckDB, Arrow, numpy or
+torch): `pgsim.validate(spec)`, `pgsim.plan(specs, store=...)`, `pgsim.run(spec, store=...)`,
+`pgsim.resume(store)` run studies as the CLI does; `pgsim.open_store(uri, study=None)` reads a store."""
 
 from pgsim.arithmetic import pin_kernels
 
 pin_kernels()  # before numpy or torch load their kernels: see pgsim/arithmetic.py
 
 __version__ = "0.1.0"
-__all__ = ["open_store"]
+__all__ = ["open_store", "plan", "resume", "run", "validate"]
 
 
 def __getattr__(name: str):
-    if name == "open_store":
-        from pgsim.orchestrator.api import open_store
+    if name in __all__:
+        from pgsim.orchestrator import api
 
-        return open_store
+        return getattr(api, name)
     raise AttributeError(f"module 'pgsim' has no attribute {name!r}")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import os
 import platform
+from collections.abc import Iterable
 from typing import Any
 
 PINS = {
@@ -164,13 +165,13 @@ def environment_label(environment: dict) -> str:
             f"torch {environment.get('torch_cpu_capability') or '?'}, {versions or 'versions unknown'}")
 
 
-def environment_mix(manifests) -> str | None:
-    """The line readers print when committed cells were computed in more than one numeric environment: each
-    distinct environment with its cell count (cells whose manifest predates the record, as 'not recorded');
-    None when every recorded cell shares one environment, or nothing is recorded."""
+def environment_mix(environments: Iterable[dict[str, Any] | None]) -> str | None:
+    """The line readers print when committed cells were computed in more than one numeric environment (each
+    cell's manifest's `numeric_env`): each distinct environment with its cell count (cells whose manifest predates
+    the record, None, as 'not recorded'); None when every recorded cell shares one environment, or nothing is
+    recorded."""
     counts: dict[str, int] = {}
-    for manifest in manifests:
-        environment = manifest.get("numeric_env")
+    for environment in environments:
         label = "not recorded" if environment is None else environment_label(environment)
         counts[label] = counts.get(label, 0) + 1
     if len(counts) < 2:

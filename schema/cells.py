@@ -18,10 +18,13 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from pgsim.schema.registry import WORKER_SEMANTICS_VERSION, mesh_identity, task_info
+from pgsim.schema.registry import WORKER_SEMANTICS_VERSION, known_task, mesh_identity
 from pgsim.schema.spec import CellKind, ReplayConfig, StudySpec
+
+if TYPE_CHECKING:
+    from pgsim.schema.cell_models import CellPayload
 
 ID_LENGTH = 20  # hex characters of sha256: 80 bits, collision-free for any grid a person can run
 
@@ -63,10 +66,13 @@ class Cell:
         identity = self.parent if self.kind == "replay" else self.identity
         return None if identity is None or identity.get("kind") != "train" else run_id_of(identity)
 
-    def payload(self) -> dict[str, Any]:
-        """What a worker receives: plain JSON-able data."""
-        return {"cell_id": self.cell_id, "kind": self.kind, "identity": self.identity, "parent": self.parent,
-                "deps": list(self.deps), "locations": self.locations or {}, "runtime": self.runtime or {}}
+    def payload(self) -> CellPayload:
+        """What a worker receives: the cell typed (its identity validated into its kind's model)."""
+        from pgsim.schema.cell_models import CellPayload
+
+        return CellPayload.model_validate({
+            "cell_id": self.cell_id, "kind": self.kind, "identity": self.identity, "parent": self.parent,
+            "deps": self.deps, "locations": self.locations or {}, "runtime": self.runtime or {}})
 
 
 def canonical_json(value: Any) -> str:
@@ -137,8 +143,8 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
                 for name, variants in spec.replay.resolved_families().items()]
     episodes = json.dumps(spec.replay.episodes)
     frames_dict = None if spec.replay.frames is None else spec.replay.frames.model_dump()
-    extras = {} if frames_dict is None else {"frames": canonical_json(frames_dict)}  # absent when off
-    replay_extras = {} if frames_dict is None else {"frames": frames_dict}
+    extras: dict[str, str] = {} if frames_dict is None else {"frames": canonical_json(frames_dict)}  # absent when off
+    replay_extras: dict[str, Any] = {} if frames_dict is None else {"frames": frames_dict}
     traced = spec.replay.trajectories
     if traced:  # absent when off, as frames
         extras["trajectories"] = json.dumps(traced)
@@ -150,8 +156,8 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     audit = spec.audit
     audited = set() if audit is None else set(audit.audited_families(list(spec.replay.families)))
     audit_dict = None if audit is None else _replay_audit(audit)
-    locations = None if audit is None or audit.clip_path() is None or "clip" not in audit.encoders else {
-        "clip_checkpoint": audit.clip_path()}
+    clip_path = None if audit is None or "clip" not in audit.encoders else audit.clip_path()
+    locations = None if clip_path is None else {"clip_checkpoint": clip_path}
 
     def expand_run(task: str, env_dict: dict[str, Any], run_fragments: dict[str, str], method: dict[str, Any],
                    seed: int, train_cells: list[Cell], replay_cells: list[Cell], extra_deps: tuple[str, ...] = (),
@@ -192,7 +198,7 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     train_cells: list[Cell] = []
     replay_cells: list[Cell] = []
     for task in spec.tasks:
-        env_dict = spec.env.resolve(task_info(task))
+        env_dict = spec.env.resolve(known_task(task))
         env = canonical_json(env_dict)
         task_json = json.dumps(task)
         for method, method_json in methods:
@@ -203,10 +209,11 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     visual_train: list[Cell] = []
     visual_replay: list[Cell] = []
     for task in spec.tasks:
-        env_dict = spec.env.resolve(task_info(task))
+        env_dict = spec.env.resolve(known_task(task))
         env = canonical_json(env_dict)
         task_json = json.dumps(task)
         for method in visual_methods:
+            assert audit is not None  # the spec requires an audit of a study with a visual method
             manifold = _manifold_cell(audit, task, method["visual"]["manifold"], replay_cells)
             manifold_cells.setdefault(manifold.cell_id, manifold)
             cell_method = {**method, "visual": _visual_term(audit, method["visual"]["stride"], manifold.cell_id)}
@@ -249,6 +256,8 @@ def expand_audit_cells(spec: StudySpec, replay_cells: list[Cell]) -> list[Cell]:
     replays), and scores every episode of the `scored` ones. Both lists are in the identity, so the fit set a
     cost was measured against is part of what its id means."""
     audit = spec.audit
+    if audit is None:
+        return []
     fit_methods = None if audit.fit_methods is None else set(audit.fit_methods)
     groups: dict[tuple[str, int], dict[str, list[str]]] = {}
     for cell in replay_cells:
@@ -281,8 +290,8 @@ def noop_cell(index: int, *, sleep_s: float = 0.0, fail: bool = False, study: st
     return Cell(cell_id_of(identity), "noop", identity)
 
 
-def count_by_kind(cells: list[Cell]) -> dict[str, int]:
-    counts: dict[str, int] = {}
+def count_by_kind(cells: list[Cell]) -> dict[CellKind, int]:
+    counts: dict[CellKind, int] = {}
     for cell in cells:
         counts[cell.kind] = counts.get(cell.kind, 0) + 1
     return counts

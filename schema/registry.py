@@ -6,7 +6,8 @@ same names up when they run a cell.
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 # Bump when a worker change alters results: it is part of every cell id, so old rows are never mistaken
 # for new ones. 2: rollouts draw their exploration noise from numpy (the cell's seed), not torch's generator.
@@ -149,29 +150,44 @@ def default_stepper(task: str, control_mode: str | None) -> str:
     return "lean" if lean_covers(task, control_mode) else "maniskill"
 
 
+@dataclass(frozen=True, slots=True)
+class TaskInfo:
+    """What the registry knows of a task: which worker builds it, the replay families it supports, and its env
+    defaults (every task's episode length; a ManiSkill task's controller, reward and backend)."""
+
+    kind: Literal["toy", "maniskill", "gym"]
+    families: tuple[str, ...]
+    max_episode_steps: int
+    control_mode: str | None = None
+    reward_mode: str | None = None
+    sim_backend: str | None = None
+
+    def env_defaults(self) -> dict[str, Any]:
+        """The env settings this task knows, at their defaults (what EnvConfig.resolve fills in)."""
+        values = {"max_episode_steps": self.max_episode_steps, "control_mode": self.control_mode,
+                  "reward_mode": self.reward_mode, "sim_backend": self.sim_backend}
+        return {key: value for key, value in values.items() if value is not None}
+
+
 # Tasks the workers can build, with the replay families each supports.
-TASKS: dict[str, dict[str, Any]] = {
-    "PointMass1D-v0": {
-        "kind": "toy",
-        "families": ACTION_FAMILIES,
-        "max_episode_steps": 50,
-    },
-    **{task: {"kind": "maniskill", "families": FAMILIES, **MANISKILL_ENV_DEFAULTS}
+TASKS: dict[str, TaskInfo] = {
+    "PointMass1D-v0": TaskInfo("toy", ACTION_FAMILIES, 50),
+    **{task: TaskInfo("maniskill", FAMILIES, **MANISKILL_ENV_DEFAULTS)
        for task in ("PushCube-v1", "PullCube-v1", "PokeCube-v1")},
 }
 
 # `gym:<id>` names any gymnasium env with a Box action space (action families only).
 GYM_PREFIX = "gym:"
-GYM_TASK = {"kind": "gym", "families": ACTION_FAMILIES, "max_episode_steps": 200}
+GYM_TASK = TaskInfo("gym", ACTION_FAMILIES, 200)
 
 
 # `maniskill:<id>` names any other ManiSkill task with state observations. Physics families need to know which
 # object a task manipulates, so those tasks get the action families only.
 MANISKILL_PREFIX = "maniskill:"
-MANISKILL_OTHER_TASK = {"kind": "maniskill", "families": ACTION_FAMILIES, **MANISKILL_ENV_DEFAULTS}
+MANISKILL_OTHER_TASK = TaskInfo("maniskill", ACTION_FAMILIES, **MANISKILL_ENV_DEFAULTS)
 
 
-def task_info(task: str) -> dict[str, Any] | None:
+def task_info(task: str) -> TaskInfo | None:
     if task in TASKS:
         return TASKS[task]
     if task.startswith(GYM_PREFIX) and len(task) > len(GYM_PREFIX):
@@ -187,7 +203,7 @@ def task_info(task: str) -> dict[str, Any] | None:
 REPLAY_POLICY_WIDTH = {"maniskill": 4, "toy": 64, "gym": 64}
 
 
-def known_task(task: str) -> dict[str, Any]:
+def known_task(task: str) -> TaskInfo:
     """task_info of a task the spec has validated: a LookupError naming the task for one it has not."""
     info = task_info(task)
     if info is None:
@@ -196,7 +212,7 @@ def known_task(task: str) -> dict[str, Any]:
 
 
 def replay_policy_width(task: str, episodes: int) -> int:
-    return min(episodes, REPLAY_POLICY_WIDTH[known_task(task)["kind"]])
+    return min(episodes, REPLAY_POLICY_WIDTH[known_task(task).kind])
 
 
 STABLE_WINDOW = 5  # `stable_success`: the goal held over the final five steps (paper Sec. III)

@@ -34,7 +34,9 @@ from pgsim.schema.registry import (
     METHODS,
     TASKS,
     VISUAL_METHODS,
+    TaskInfo,
     default_stepper,
+    known_task,
     lean_covers,
     task_info,
 )
@@ -179,6 +181,8 @@ class MethodEntry(_Strict):
         if cost_scale != DEFAULT_COST_SCALE:
             resolved["cost_scale"] = cost_scale
         if cost == "custom":
+            if self.term is None:
+                raise ValueError(f"method {name!r}: a custom method names its term ('module:callable')")
             resolved["term"] = term_identity(self.term)
         if cost == "visual":
             stride = self.stride or base.get("stride") or VISUAL_METHODS["clip_reward"]["stride"]
@@ -444,16 +448,16 @@ class EnvConfig(_Strict):
                              "sim_backend cpu)")
         return value
 
-    def resolve(self, task_defaults: dict[str, Any]) -> dict[str, Any]:
+    def resolve(self, task: TaskInfo) -> dict[str, Any]:
         """The env settings of one task: this config over the task's defaults, only keys the task knows."""
-        keys = [k for k in ("max_episode_steps", "control_mode", "reward_mode", "sim_backend") if k in task_defaults]
-        return {key: getattr(self, key) if getattr(self, key) is not None else task_defaults[key] for key in keys}
+        return {key: getattr(self, key) if getattr(self, key) is not None else default
+                for key, default in task.env_defaults().items()}
 
     def stepper_for(self, task: str) -> str | None:
         """What steps a ManiSkill task's control steps (None for the toy and gym tasks): this config's stepper, or
         lean where it covers the task and controller and ManiSkill's env.step() elsewhere."""
-        info = task_info(task) or {}
-        if info.get("kind") != "maniskill":
+        info = task_info(task)
+        if info is None or info.kind != "maniskill":
             return None
         return self.stepper or default_stepper(task, self.resolve(info).get("control_mode"))
 
@@ -501,18 +505,37 @@ class Resources(_Strict):
     train: KindResources = Field(default_factory=KindResources)
     replay: KindResources = Field(default_factory=KindResources)
 
-    def for_kind(self, kind: str) -> dict[str, Any]:
-        """The request of one cell kind as the executors take it: num_cpus, num_gpus, memory (bytes), max_retries."""
+    def for_kind(self, kind: str) -> ResourceRequest:
+        """The request of one cell kind as the executors take it: this kind's own values over the study-wide ones."""
         own = getattr(self, kind) if kind in ("train", "replay") else KindResources()
         memory_gb = own.memory_gb if own.memory_gb is not None else self.memory_gb
-        return {"num_cpus": own.num_cpus if own.num_cpus is not None else self.num_cpus,
-                "num_gpus": own.num_gpus if own.num_gpus is not None else self.num_gpus,
-                "memory": None if memory_gb is None else int(memory_gb * 2**30),
-                "max_retries": self.max_retries}
+        return ResourceRequest(num_cpus=own.num_cpus if own.num_cpus is not None else self.num_cpus,
+                               num_gpus=own.num_gpus if own.num_gpus is not None else self.num_gpus,
+                               memory=None if memory_gb is None else int(memory_gb * 2**30),
+                               max_retries=self.max_retries)
 
-    def by_kind(self) -> dict[str, dict[str, Any]]:
+    def by_kind(self) -> dict[CellKind, ResourceRequest]:
         """Every cell kind's request, keyed by kind (what `run_cells` takes)."""
         return {kind: self.for_kind(kind) for kind in CELL_KINDS}
+
+
+class ResourceRequest(_Strict):
+    """What one cell kind asks the scheduler for: CPUs, GPUs, memory in bytes (None: nothing reserved), and how
+    many times a cell whose worker process died is rerun."""
+
+    num_cpus: float = Field(gt=0)
+    num_gpus: float = Field(default=0.0, ge=0)
+    memory: int | None = Field(default=None, gt=0)
+    max_retries: int = Field(default=3, ge=0)
+
+    def describe(self) -> str:
+        """e.g. `num_cpus=1, num_gpus=1, memory_gb=4` (the spec's own field names)."""
+        parts = [f"num_cpus={self.num_cpus:g}"]
+        if self.num_gpus:
+            parts.append(f"num_gpus={self.num_gpus:g}")
+        if self.memory:
+            parts.append(f"memory_gb={self.memory / 2**30:g}")
+        return ", ".join(parts)
 
 
 _STUDY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -584,7 +607,7 @@ class StudySpec(_Strict):
     def _check_stepper(self, task: str) -> None:
         if self.env.stepper != "lean":
             return
-        control = self.env.resolve(task_info(task)).get("control_mode")
+        control = self.env.resolve(known_task(task)).get("control_mode")
         if not lean_covers(task, control):
             raise _FieldError("env.stepper", f"the lean stepper does not cover {task} under {control or 'its own step'}"
                               f": it covers {', '.join(LEAN_TASKS)} under {', '.join(LEAN_CONTROL_MODES)}; set "
@@ -608,7 +631,7 @@ class StudySpec(_Strict):
                               f"method names repeat: {', '.join(repeated)}; give each entry a distinct 'name'")
         for task in self.tasks:
             self._check_stepper(task)
-            if self.replay.trajectories and task_info(task)["kind"] == "gym":
+            if self.replay.trajectories and known_task(task).kind == "gym":
                 raise _FieldError("replay.trajectories", f"trajectories are traced for the toy and ManiSkill tasks "
                                   f"only (their position is known); {task!r} is a gym task: set it to 0")
             if self.replay.trajectories > self.replay.episodes:
@@ -616,10 +639,10 @@ class StudySpec(_Strict):
                                   f"{self.replay.episodes} episodes per variant; at most replay.episodes")
             rendered = ("replay.frames" if self.replay.frames is not None else
                         "audit" if self.audit is not None else None)
-            if rendered and task_info(task)["kind"] == "gym":
+            if rendered and known_task(task).kind == "gym":
                 raise _FieldError(rendered, f"frames are rendered by the toy and ManiSkill tasks only; {task!r} is a "
                                   "gym task")
-            supported = task_info(task)["families"]
+            supported = known_task(task).families
             for family in self.replay.families:
                 if family not in supported:
                     raise _FieldError("replay.families", f"family {family!r} does not apply to task {task!r}; "

@@ -31,8 +31,10 @@ def compute(root: Path, study: str | None = None) -> dict[str, dict[str, list[fl
             manifest = store.read_manifest(cell_id)
             if manifest is None:
                 continue
-            label = "replay (audited)" if kind == "replay" and manifest.get("embeddings") else kind
-            kinds[label].append(float(manifest["finished_at"]) - float(manifest["started_at"]))
+            if manifest.finished_at is None or manifest.started_at is None:
+                continue
+            label = "replay (audited)" if kind == "replay" and manifest.embeddings else kind
+            kinds[label].append(manifest.finished_at - manifest.started_at)
         found[name] = dict(kinds)
     return found
 

@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from pyarrow import fs as pafs
 
+from pgsim.schema.cell_models import Manifest, manifest_json
 from pgsim.schema.registry import WORKER_SEMANTICS_VERSION
 from pgsim.schema.tables import STORED_TABLES
 from pgsim.store.paths import CREDENTIALS_HINT, OPTIONS_HINT, STORE_FORMAT, StoreError, StorePaths
@@ -35,11 +36,22 @@ class ArtifactError(StoreError):
     """An artifact that is missing or whose bytes no longer match its digest."""
 
 
+def partition_value(path: str, key: str) -> str | None:
+    """The value of a hive partition folder `key=value` in a part's path."""
+    for folder in path.split("/")[:-1]:
+        if folder.startswith(f"{key}="):
+            return folder[len(key) + 1:]
+    return None
+
+
 class StudyCell(Protocol):
     """What a study records of each of its cells (a schema.cells.Cell is one)."""
 
-    cell_id: str
-    kind: str
+    @property
+    def cell_id(self) -> str: ...
+
+    @property
+    def kind(self) -> str: ...
 
 
 # Top-level folders that hold cells' output: a store with any of them but no format marker predates the marker.
@@ -102,6 +114,28 @@ class Store:
 
     def table_files(self, table: str) -> list[str]:
         return [info.path for info in self.table_parts(table)]
+
+    def committed_cell_ids(self) -> set[str]:
+        """Ids of the cells whose manifest exists (committed cells), from one listing of the manifests folder."""
+        names = (path.rsplit("/", 1)[-1] for path in self.list_files(self.paths.join("manifests")))
+        return {name[: -len(".json")] for name in names if name.endswith(".json")}
+
+    def parts_by_partition(self, table: str, key: str) -> dict[str, list[str]]:
+        """A table's committed parts grouped by the value of one hive partition key (e.g. task), each group in
+        listing (cell id) order; parts without the key are left out."""
+        grouped: dict[str, list[str]] = {}
+        for info in self.table_parts(table):
+            value = partition_value(info.path, key)
+            if value is not None:
+                grouped.setdefault(value, []).append(info.path)
+        return grouped
+
+    def read_column(self, path: str, column: str) -> list[Any]:
+        """One column of one part (a path as table_parts gives it), read on the calling thread with no I/O pool
+        (see tests/conftest.py read_part) and without pyarrow.dataset, whose import pulls in pandas (~0.5 s on
+        every `pgsim` command)."""
+        with self.fs.open_input_file(path) as source:
+            return pq.ParquetFile(source).read(columns=[column], use_threads=False).column(column).to_pylist()
 
     def table_folder(self, table: str) -> str:
         """The folder of a table, as the filesystem wants it (the base of its hive partitions)."""
@@ -311,14 +345,16 @@ class Store:
         return data
 
     # -- manifests and attempts ------------------------------------------------------------------------------
-    def write_manifest(self, cell_id: str, manifest: dict[str, Any]) -> None:
-        self.write_bytes(self.paths.manifest(cell_id), json.dumps(manifest, sort_keys=True).encode())
+    def write_manifest(self, manifest: Manifest) -> None:
+        """Commit a cell: its manifest, written last (only the fields it was given: a manifest's JSON is what it
+        says, nothing filled in)."""
+        self.write_bytes(self.paths.manifest(manifest.cell_id), manifest_json(manifest).encode())
 
-    def read_manifest(self, cell_id: str) -> dict[str, Any] | None:
+    def read_manifest(self, cell_id: str) -> Manifest | None:
         path = self.paths.manifest(cell_id)
         if not self.exists(path):
             return None
-        return json.loads(self.read_bytes(path))
+        return Manifest.model_validate_json(self.read_bytes(path))
 
     def record_attempt(self, cell_id: str, record: dict[str, Any]) -> str:
         attempt = uuid.uuid4().hex

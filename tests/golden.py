@@ -72,8 +72,8 @@ def task_digests(task: str) -> dict[str, str]:
             manifests[cell.cell_id] = run_cell(cell.payload(), root, {dep: manifests[dep] for dep in cell.deps})
         last_train = [cell for cell in cells if cell.kind == "train"][-1]
         digests = {"cell_ids": hashlib.sha256(" ".join(cell.cell_id for cell in cells).encode()).hexdigest(),
-                   "checkpoint": next(iter(manifests[last_train.cell_id]["checkpoints"].values())),
-                   "resume": manifests[last_train.cell_id]["resume"]}
+                   "checkpoint": next(iter(manifests[last_train.cell_id].checkpoints.values())),
+                   "resume": manifests[last_train.cell_id].resume}
         for table in ("train_log", "episodes"):
             digests[table] = _rows_digest(sorted(Path(root, table).rglob("*.parquet")), table)
     return digests

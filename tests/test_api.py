@@ -161,7 +161,8 @@ def test_import_pgsim_stays_light_and_open_store_loads_on_use():
     assert out.returncode == 0, out.stderr
     before, after, exported, missing = out.stdout.splitlines()
     assert before == "[]" and {"duckdb", "pyarrow"} <= set(eval(after))
-    assert exported == "['open_store']" and missing == "module 'pgsim' has no attribute 'nothing'"
+    assert eval(exported) == ["open_store", "plan", "resume", "run", "validate"]
+    assert missing == "module 'pgsim' has no attribute 'nothing'"
 
 
 def test_an_s3_store_opens_as_the_cli_opens_it(s3_server, monkeypatch):

@@ -3,7 +3,6 @@ saves, and the clip weights it refuses; end to end through `pgsim run` on the to
 
 from __future__ import annotations
 
-import copy
 import subprocess
 import sys
 from collections import Counter
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 from conftest import read_part, write_spec
 
+from pgsim.schema.cell_models import CellPayload
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec, parse_spec
 from pgsim.workers.audit.encoders import EncoderError
@@ -32,7 +32,7 @@ def toy_spec(audit: dict, frames: dict | None = None):
                        "replay": replay, "audit": audit})
 
 
-def replay_payloads(spec) -> dict[str, dict]:
+def replay_payloads(spec) -> dict[str, CellPayload]:
     return {cell.identity["family"]: cell.payload() for cell in expand_cells(spec) if cell.kind == "replay"}
 
 
@@ -55,8 +55,8 @@ def test_audited_replay_embeds_its_frames_and_saves_the_planned_pngs():
     payloads, agent = replay_payloads(spec), untrained_agent()
     rows, frames, embeddings = replay(agent, payloads["nominal"])
     # rendering and embedding leave the episodes as they are: the same cell without the audit gives the same rows
-    plain = copy.deepcopy(payloads["nominal"])
-    del plain["identity"]["audit"]
+    nominal = payloads["nominal"]
+    plain = nominal.model_copy(update={"identity": nominal.identity.model_copy(update={"audit": None})})
     assert rows == [{**row, "wall_s": mine["wall_s"]} for row, mine in zip(replay(agent, plain)[0], rows)]
 
     steps = list(range(10, HORIZON + 1, 10))
@@ -80,13 +80,13 @@ def test_clip_weights_must_be_the_file_the_id_was_made_with(tmp_path):
     weights = tmp_path / "clip weights.pt"
     weights.write_bytes(b"the bytes the cell ids were made with")
     payload = replay_payloads(toy_spec({"encoder": "clip", "clip_checkpoint": str(weights), "size": 32}))["nominal"]
-    assert payload["locations"] == {"clip_checkpoint": str(weights)}
+    assert payload.locations == {"clip_checkpoint": str(weights)}
     weights.write_bytes(b"other bytes at the same path")
     with pytest.raises(EncoderError) as changed:
         replay(untrained_agent(), payload)
     message = str(changed.value)
     assert "\n" not in message and str(weights) in message and "sha256" in message
-    assert payload["identity"]["audit"]["weights"]["clip"].split(":")[1] in message
+    assert payload.identity.audit.weights["clip"].split(":")[1] in message
     weights.unlink()
     with pytest.raises(EncoderError, match="is not on this machine"):
         replay(untrained_agent(), payload)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from conftest import tiny_spec
 
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import Cell, cell_id_of
 from pgsim.schema.tables import EPISODES
 from pgsim.schema.views import visual_cost_view_sql
@@ -40,7 +41,7 @@ def write_replay(store: Store, replay_id: str, method: str, seed: int, family: s
     parts = [store.write_part("episodes", episodes, replay_id)]
     if embeddings:
         parts.append(store.write_part("embeddings", embeddings[::-1], replay_id))  # any stored order
-    store.write_manifest(replay_id, {"cell_id": replay_id, "kind": "replay", "parts": parts})
+    store.write_manifest(Manifest(cell_id=replay_id, kind="replay", parts=parts))
 
 
 def audit_cell(fit: list[str], scored: list[str], k: int = 2, encoder: str = "frame_diff") -> Cell:
@@ -77,10 +78,10 @@ def test_audit_cell_scores_every_episode_against_the_fit_manifold(hand_store):
     # the fit set is the square of the manifold tests: fit episodes 0 and 1
     square = np.array([[0.0, 0.0], [0.0, 1.0], [2.0, 0.0], [2.0, 1.0]], dtype=np.float32)  # as stored
     expected = Manifold.fit(square, np.array([0, 0, 1, 1]), k=2)
-    assert manifest["manifold"] is not None and "notes" not in manifest
-    stored = Manifold.from_bytes(hand_store.get_artifact(manifest["manifold"]))
+    assert manifest.manifold is not None and "notes" not in manifest.as_dict()
+    stored = Manifold.from_bytes(hand_store.get_artifact(manifest.manifold))
     assert stored.to_bytes() == expected.to_bytes()
-    assert (manifest["fit_episodes"], manifest["fit_frames"]) == (2, 4)
+    assert (manifest.fit_episodes, manifest.fit_frames) == (2, 4)
 
     con = connect(hand_store, study="s")
     costs = con.execute("SELECT replay_cell_id, family, variant, episode, method, frames, in_fit, visual_cost, "
@@ -115,8 +116,8 @@ def test_no_fit_episode_means_no_manifold_and_null_costs(hand_store):
     cell = audit_cell(fit=["other"], scored=["fit", "other"], encoder="frame_diff")
     write_replay(hand_store, "other", "vanilla", 0, "nominal", [False, False], {0: [[1.0, 0.5]], 1: [[0.0, 0.5]]})
     manifest = run_audit_cell(hand_store, cell)
-    assert manifest["manifold"] is None
-    assert manifest["notes"] == [f"no manifold for {TASK} at {BUDGET} steps (frame_diff): the fit set is empty (no "
+    assert manifest.manifold is None
+    assert manifest.notes == [f"no manifold for {TASK} at {BUDGET} steps (frame_diff): the fit set is empty (no "
                                  "stable_success nominal episode with frames among 1 fit replays), so every "
                                  "visual_cost is null"]
     con = connect(hand_store, study="s")
@@ -129,7 +130,7 @@ def test_no_fit_episode_means_no_manifold_and_null_costs(hand_store):
 def test_one_fit_episode_is_noted_and_the_checkpoint_still_named(hand_store):
     write_replay(hand_store, "one", "pg", 1, "nominal", [True], {0: [[0.0, 0.0], [1.0, 1.0]]})
     manifest = run_audit_cell(hand_store, audit_cell(fit=["one"], scored=["one", "other"]))
-    assert manifest["manifold"] is None and "1 episode(s)" in manifest["notes"][0]
+    assert manifest.manifold is None and "1 episode(s)" in manifest.notes[0]
     con = connect(hand_store, study="s")
     assert con.execute("SELECT train_cell_id, fit_episodes, fit_frames, distance_mean FROM manifolds").fetchall() == [
         ("t-pg-1", 1, 2, None)]
@@ -237,8 +238,8 @@ def test_toy_audit_study_through_pgsim_run(tmp_path):
     fit = set(rows(con, "SELECT cell_id, variant, episode FROM episodes WHERE family = 'nominal' AND stable_success"))
     assert len(fit) >= 2, "the toy spec above no longer gives two stable nominal episodes at 512 steps"
     assert set(rows(con, "SELECT replay_cell_id, variant, episode FROM visual_costs WHERE in_fit")) == fit
-    assert manifest["manifold"] is not None and "notes" not in manifest
-    assert manifest["fit_episodes"] == len(fit) and manifest["fit_frames"] == 5 * len(fit)  # steps 10, ..., 50
+    assert manifest.manifold is not None and "notes" not in manifest.as_dict()
+    assert manifest.fit_episodes == len(fit) and manifest.fit_frames == 5 * len(fit)  # steps 10, ..., 50
     fit_checkpoints = rows(con, "SELECT DISTINCT train_cell_id, method, seed FROM episodes WHERE family = 'nominal' "
                                 "AND stable_success ORDER BY train_cell_id")
     assert rows(con, "SELECT train_cell_id, method, seed FROM manifolds WHERE cell_id = ? ORDER BY train_cell_id",
@@ -251,7 +252,7 @@ def test_toy_audit_study_through_pgsim_run(tmp_path):
                      "e.variant = v.variant AND e.episode = v.episode WHERE e.visual_cost = v.visual_cost") == [(96,)]
     assert rows(con, "SELECT count(*) FROM embeddings WHERE encoder = 'frame_diff' AND len(vector) = 256") == [
         (96 * 5,)]
-    manifold = Manifold.from_bytes(store.get_artifact(manifest["manifold"]))
+    manifold = Manifold.from_bytes(store.get_artifact(manifest.manifold))
     assert manifold.raw_points.shape == (5 * len(fit), 256) and manifold.k == 5
 
     # a rerun commits nothing new
@@ -268,7 +269,7 @@ def test_toy_audit_study_through_pgsim_run(tmp_path):
     (other_id,) = [cell for cell, kind in store.study_cells("vanilla-fit").items() if kind == "audit"]
     assert other_id != audit_id
     other = store.read_manifest(other_id)
-    assert other["manifold"] is None and "the fit set is empty" in other["notes"][0]
+    assert other.manifold is None and "the fit set is empty" in other.notes[0]
     vanilla = connect(store, study="vanilla-fit")
     assert rows(vanilla, "SELECT count(*), count(visual_cost), count(*) FILTER (WHERE in_fit) FROM visual_costs"
                 ) == [(96, 0, 0)]

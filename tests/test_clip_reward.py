@@ -12,6 +12,7 @@ from conftest import result_rows, run_in_process, tiny_spec
 from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.registry import LIGHT_MESH_DIGEST
 from pgsim.schema.spec import ResolvedMethod, load_spec
@@ -74,10 +75,10 @@ def test_the_visual_term_changes_training_and_a_rerun_gives_the_same_bits(tmp_pa
             if cell.kind == "train":
                 manifest = manifests[cell.cell_id]
                 checkpoints[name, cell.identity["method"]["name"]] = (
-                    next(iter(manifest["checkpoints"].values())), manifest["resume"])
+                    next(iter(manifest.checkpoints.values())), manifest.resume)
                 visual_logs[name, cell.identity["method"]["name"]] = [
                     {key: value for key, value in row.items() if key not in ("visual_s", "visual_render_s")}
-                    for row in manifest.get("visual", [])]
+                    for row in manifest.visual or []]
     vanilla, scored, zero = (checkpoints["first", name] for name in ("vanilla", "cr", "cr-off"))
     assert scored != vanilla  # lambda 0.5 x the visual cost moved the policy
     assert zero == vanilla  # lambda 0: rendering and scoring frames leave the simulation and the draws untouched
@@ -106,7 +107,8 @@ def test_a_manifold_the_audit_could_not_fit_stops_the_train_cell_in_one_line(tmp
     with pytest.raises(CellError) as missing:
         load_visual_inputs(method, cell.payload(), store, {})
     assert f"audit cell {audit_id} has no committed manifest" in str(missing.value)
-    empty = {audit_id: {"manifold": None, "notes": ["no successful nominal episode to fit"]}}
+    empty = {audit_id: Manifest(cell_id=audit_id, kind="audit", manifold=None,
+                                notes=["no successful nominal episode to fit"])}
     with pytest.raises(CellError) as unfit:
         load_visual_inputs(method, cell.payload(), store, empty)
     message = str(unfit.value)

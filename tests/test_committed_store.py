@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 from conftest import read_part, rows_without_timing
 
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import parse_spec
 from pgsim.store.files import Store
@@ -53,15 +54,15 @@ def pick(cells, kind: str, task: str, method: str, seed: int, **identity):
     return found[0]
 
 
-def committed_rows(store: Store, manifest: dict, table: str) -> list[tuple]:
+def committed_rows(store: Store, manifest: Manifest, table: str) -> list[tuple]:
     """The rows of a manifest's parts of `table`: parts are named inside the store (manifests written before that
     name the absolute path the store had then: the part of it from the table's folder on is the same)."""
-    inside = [p[p.index(f"{table}/"):] for p in manifest["parts"] if f"{table}/" in p]
-    assert inside, (manifest["cell_id"], table)
+    inside = [p[p.index(f"{table}/"):] for p in manifest.parts if f"{table}/" in p]
+    assert inside, (manifest.cell_id, table)
     return rows_without_timing((read_part(store.paths.join(p)) for p in inside), table)
 
 
-def local_rows(root: Path, manifest: dict, table: str) -> list[tuple]:
+def local_rows(root: Path, manifest: Manifest, table: str) -> list[tuple]:
     return committed_rows(Store(str(root)), manifest, table)
 
 
@@ -74,7 +75,7 @@ def rerun_train(store: Store, cells, root: Path) -> tuple[str, dict]:
     cell = pick(cells, "train", task, method, seed, budget=budget)
     assert store.read_manifest(cell.cell_id) is not None, "results/paper lacks the segment this test reruns"
     manifest = run_cell(cell.payload(), str(root), {})
-    return cell.cell_id, {"checkpoint": manifest["checkpoints"][str(budget)], "resume": manifest["resume"],
+    return cell.cell_id, {"checkpoint": manifest.checkpoint_at(budget), "resume": manifest.resume,
                           "train_log": digest(local_rows(root, manifest, "train_log"))}
 
 
@@ -82,9 +83,9 @@ def rerun_replay(store: Store, cells, root: Path, task, method, seed, family) ->
     cell = pick(cells, "replay", task, method, seed, family=family, budget=131072)
     recorded, train_manifest = store.read_manifest(cell.cell_id), store.read_manifest(cell.identity["train_cell_id"])
     assert recorded is not None and train_manifest is not None, "results/paper lacks the replay this test reruns"
-    Store(str(root)).put_artifact(store.get_artifact(recorded["checkpoint"]))  # the committed checkpoint only
+    Store(str(root)).put_artifact(store.get_artifact(recorded.checkpoint))  # the committed checkpoint only
     manifest = run_cell(cell.payload(), str(root), {cell.identity["train_cell_id"]: train_manifest})
-    assert manifest["checkpoint"] == recorded["checkpoint"] and manifest["rows"] == recorded["rows"]
+    assert manifest.checkpoint == recorded.checkpoint and manifest.rows == recorded.rows
     return cell.cell_id, {"episodes": digest(local_rows(root, manifest, "episodes"))}
 
 
@@ -93,13 +94,14 @@ def committed_digests(store: Store, cell_id: str) -> tuple[str, dict]:
     from pgsim.arithmetic import environment_label
 
     manifest = store.read_manifest(cell_id)
-    if manifest["kind"] == "train":
-        (checkpoint,) = manifest["checkpoints"].values()
-        found = {"checkpoint": checkpoint, "resume": manifest["resume"],
+    assert manifest is not None, f"results/paper lacks cell {cell_id}"
+    if manifest.kind == "train":
+        (checkpoint,) = manifest.checkpoints.values()
+        found = {"checkpoint": checkpoint, "resume": manifest.resume,
                  "train_log": digest(committed_rows(store, manifest, "train_log"))}
     else:
         found = {"episodes": digest(committed_rows(store, manifest, "episodes"))}
-    return environment_label(manifest["numeric_env"]), found
+    return environment_label(manifest.numeric_env), found
 
 
 def reference() -> dict[str, dict[str, dict]]:

@@ -51,8 +51,8 @@ def test_episode_mean_pays_lambda_times_cost_over_the_horizon_at_every_step(tmp_
                "{name: mean, cost: energy, lambda: 1.6, cost_scale: episode_mean}]")
     spec = load_spec(write_spec(tmp_path, "scale", methods=methods, seeds="[0]", budgets="[512]", extra=HORIZON_32))
     cells, manifests = run_in_process(spec, tmp_path / "store")
-    bits = {cell.identity["method"]["name"]: (manifests[cell.cell_id]["checkpoints"]["512"],
-                                              manifests[cell.cell_id]["resume"])
+    bits = {cell.identity["method"]["name"]: (manifests[cell.cell_id].checkpoints["512"],
+                                              manifests[cell.cell_id].resume)
             for cell in cells if cell.kind == "train"}
     assert bits["mean"] == bits["per-step"]  # 1.6 * (c / 32) == 0.05 * c, bit for bit
     assert bits["mean"] != bits["big-step"]  # and the scale did change training

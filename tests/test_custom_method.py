@@ -58,7 +58,7 @@ def test_the_example_term_changes_training_and_a_rerun_gives_the_same_bits(tmp_p
         for cell in cells:
             if cell.kind == "train":
                 manifest = manifests[cell.cell_id]
-                bits[run, cell.identity["method"]["name"]] = (manifest["checkpoints"]["512"], manifest["resume"])
+                bits[run, cell.identity["method"]["name"]] = (manifest.checkpoints["512"], manifest.resume)
     assert bits["first", "mine"] != bits["first", "vanilla"]  # the plausibility cost moved the policy
     assert bits["first", "mine"] == bits["rerun", "mine"] and bits["first", "vanilla"] == bits["rerun", "vanilla"]
     assert result_rows(tmp_path / "first", "train_log") == result_rows(tmp_path / "rerun", "train_log")
@@ -113,7 +113,7 @@ def test_ray_workers_import_the_term_from_their_path_and_check_it(tmp_path, monk
     for folder in (same, other):
         task = remote.options(num_cpus=1, runtime_env={"env_vars": {"PYTHONPATH": str(folder)}})
         outcomes[folder.name] = ray_cluster.get(task.remote(cell.payload(), str(tmp_path / "store"), {}), timeout=300)
-    assert outcomes["same"]["manifest"]["checkpoints"]["512"]
+    assert outcomes["same"]["manifest"].checkpoints["512"]
     error = outcomes["other"]["error"]
     assert "\n" not in error and "is not the code the cell id names" in error and str(other) in error
 

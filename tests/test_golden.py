@@ -102,4 +102,4 @@ def test_the_maniskill_goldens_run_on_the_lean_stepper():
     from pgsim.schema.cells import expand_cells
 
     for task in ("PushCube-v1", "PullCube-v1", "PokeCube-v1"):
-        assert {str(cell.payload()["runtime"]) for cell in expand_cells(golden_spec(task))} == {"{'stepper': 'lean'}"}
+        assert {cell.payload().runtime.stepper for cell in expand_cells(golden_spec(task))} == {"lean"}

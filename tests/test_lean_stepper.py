@@ -212,13 +212,13 @@ def test_the_stepper_is_a_runtime_choice_outside_the_cell_id():
 
     default, lean, maniskill = cells({}), cells({"stepper": "lean"}), cells({"stepper": "maniskill"})
     assert [c.cell_id for c in default] == [c.cell_id for c in lean] == [c.cell_id for c in maniskill]
-    assert all(c.payload()["runtime"] == {"stepper": "lean"} for c in default + lean)
-    assert all(c.payload()["runtime"] == {"stepper": "maniskill"} for c in maniskill)
+    assert all(c.payload().runtime.stepper == "lean" for c in default + lean)
+    assert all(c.payload().runtime.stepper == "maniskill" for c in maniskill)
     assert all("stepper" not in c.identity.get("env", {}) for c in default)
     ee = cells({"control_mode": "pd_ee_delta_pos"})  # not covered: ManiSkill's step by default
-    assert all(c.payload()["runtime"] == {"stepper": "maniskill"} for c in ee)
-    assert all(c.payload()["runtime"] == {"stepper": "maniskill"} for c in cells({}, "maniskill:PickCube-v1"))
-    assert all(c.payload()["runtime"] == {} for c in cells({}, "PointMass1D-v0"))
+    assert all(c.payload().runtime.stepper == "maniskill" for c in ee)
+    assert all(c.payload().runtime.stepper == "maniskill" for c in cells({}, "maniskill:PickCube-v1"))
+    assert all(c.payload().runtime.stepper is None for c in cells({}, "PointMass1D-v0"))
 
 
 def test_a_replay_row_does_not_depend_on_its_slot_count():

@@ -22,6 +22,7 @@ from sqlalchemy.engine import URL
 from pgsim.orchestrator.driver import run_cells
 from pgsim.orchestrator.executors import InProcessExecutor, RayExecutor
 from pgsim.orchestrator.ledger import CellResult, Ledger, LedgerError, sqlite_url
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import expand_cells, noop_cell
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store, cell_ids_digest
@@ -67,9 +68,10 @@ def test_plain_postgresql_url_uses_psycopg_and_round_trips(postgres_server):
     assert ledger.engine.dialect.driver == "psycopg"
     cells = [noop_cell(i, study="plain") for i in range(3)]
     ledger.ensure_cells(cells)
-    ledger.mark_finished([CellResult(cells[0].cell_id, "done", 1, manifest={"parts": ["x"]})])
+    manifest = Manifest(cell_id=cells[0].cell_id, kind="noop", parts=["x"])
+    ledger.mark_finished([CellResult(cells[0].cell_id, "done", 1, manifest=manifest)])
     assert ledger.counts() == {"done": 1, "pending": 2}
-    assert ledger.manifests([c.cell_id for c in cells]) == {cells[0].cell_id: {"parts": ["x"]}}
+    assert ledger.manifests([c.cell_id for c in cells]) == {cells[0].cell_id: manifest}
 
 
 def test_server_that_is_down_is_one_line_naming_the_url_without_its_password():
@@ -186,7 +188,8 @@ def test_rows_and_counts_select_a_studys_cells_by_id(ledger_url):
     ledger = Ledger(ledger_url)
     cells = [noop_cell(i, study="pool") for i in range(1203)]
     ledger.ensure_cells(cells)
-    ledger.mark_finished([CellResult(cell.cell_id, "done", 1, manifest={}) for cell in cells[:700]])
+    ledger.mark_finished([CellResult(cell.cell_id, "done", 1, manifest=Manifest(cell_id=cell.cell_id, kind=cell.kind))
+                         for cell in cells[:700]])
     wanted = [cell.cell_id for cell in cells[600:1201]]  # 100 done, 501 pending
     rows = ledger.rows(wanted)
     assert [row["cell_id"] for row in rows] == sorted(wanted) and {row["study"] for row in rows} == {"pool"}
@@ -207,7 +210,7 @@ def test_claims_are_exclusive_expire_and_skip_finished_cells(ledger_url):
     assert won.won == ids[:4] and won.spare == ids[4:] and not won.held
     lost = second.claim(ids, "B", ttl_s=30.0, limit=10, failed_before={})
     assert lost.held == ids[:4] and lost.won == ids[4:] and not lost.taken_over
-    first.mark_finished([CellResult(ids[0], "done", 1, manifest={})], "A")
+    first.mark_finished([CellResult(ids[0], "done", 1, manifest=Manifest(cell_id=ids[0], kind="noop"))], "A")
     assert first.renew("A", ttl_s=1.0) == 3
     time.sleep(1.2)  # A stops renewing: its three leases lapse
     later = second.claim(ids[:4], "B", ttl_s=30.0, limit=10, failed_before={})

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.registry import LIGHT_MESH_DIGEST, mesh_identity
 from pgsim.workers.envs.light_meshes import LIGHT_MESH_DIR, MANIFEST, SOURCE_DIR, light_mesh_digest, wants_light_meshes
 
@@ -64,7 +65,6 @@ def test_audited_pushcube_replay_embeds_light_mesh_frames(tmp_path):
     """A PushCube nominal replay audited as a spec asks (the default light meshes, efficientnet_lite0 at 128 px,
     every 25 steps): one 1280-d embedding per episode and audited step, the first episode's frames saved as PNG,
     and the id names the light meshes. A replay whose id names other light meshes stops before any episode."""
-    import copy
 
     import torch
 
@@ -79,7 +79,7 @@ def test_audited_pushcube_replay_embeds_light_mesh_frames(tmp_path):
                        "budgets": [1024], "ppo": {"checkpoint_every": 1024},
                        "replay": {"families": ["nominal"], "episodes": 2}, "audit": {"every": 25}})
     payload = next(cell for cell in expand_cells(spec) if cell.kind == "replay").payload()
-    assert payload["identity"]["audit"]["meshes"] == mesh_identity("light") == f"light:{LIGHT_MESH_DIGEST}"
+    assert payload.identity.audit.meshes == mesh_identity("light") == f"light:{LIGHT_MESH_DIGEST}"
     torch.manual_seed(0)
     agent = Agent(payload_dims(payload)[0], payload_dims(payload)[1]).eval()
     frames, embeddings = [], []
@@ -90,16 +90,17 @@ def test_audited_pushcube_replay_embeds_light_mesh_frames(tmp_path):
     assert all(len(row["vector"]) == 1280 and np.isfinite(row["vector"]).all() for row in embeddings)
     assert sorted(row["step"] for row in frames) == [25, 50] and all(row["episode"] == 0 for row in frames)
     # a replay cell whose id names other light meshes fails in one line, before any episode is written
-    stale = copy.deepcopy(payload)
-    stale["identity"]["audit"]["meshes"] = "light:000000000000"
+    stale = payload.model_copy(update={"identity": payload.identity.model_copy(update={
+        "audit": payload.identity.audit.model_copy(update={"meshes": "light:000000000000"})})})
     store = Store(str(tmp_path / "store"))
     dims = payload_dims(payload)
     digest = store.put_artifact(checkpoint_bytes(agent, {"obs_dim": dims[0], "act_dim": dims[1], "hidden_size": 64}))
-    train_cell_id = payload["identity"]["train_cell_id"]
+    train_cell_id = payload.identity.train_cell_id
     with pytest.raises(CellError) as refused:
-        run_cell(stale, store.paths.root, {train_cell_id: {"checkpoints": {"1024": digest}}})
+        trained = Manifest(cell_id=train_cell_id, kind="train", checkpoints={"1024": digest})
+        run_cell(stale, store.paths.root, {train_cell_id: trained})
     message = str(refused.value)
-    assert message.startswith(f"replay cell {payload['cell_id']}: this cell's id names light meshes 000000000000, "
+    assert message.startswith(f"replay cell {payload.cell_id}: this cell's id names light meshes 000000000000, "
                               f"but this pgsim's ") and "\n" not in message
     assert describe_failure(refused.value) == message  # what the ledger records: the line, no traceback
     assert not store.table_parts("episodes")
@@ -109,5 +110,5 @@ def payload_dims(payload) -> tuple[int, int]:
     """(observation, action) sizes of the payload's task, from a one-slot env that does not render."""
     from pgsim.workers.envs import make_env
 
-    env = make_env(payload["parent"]["task"], payload["parent"]["env"], num_envs=1, autoreset=False)
+    env = make_env(payload.train.task, payload.train.env, num_envs=1, autoreset=False)
     return env.obs_dim, env.act_dim

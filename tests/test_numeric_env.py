@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 from pgsim.arithmetic import environment_label, environment_mix, numeric_environment
 from pgsim.orchestrator.cli import app
 from pgsim.orchestrator.ledger import CellResult, Ledger, sqlite_url
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.store.files import Store
@@ -38,14 +39,15 @@ def test_every_committed_manifest_records_the_environment(tmp_path):
     store = Store(str(tmp_path / "store"))
     assert {cell.kind for cell in cells} == {"train", "replay"}
     for cell in cells:
-        assert store.read_manifest(cell.cell_id)["numeric_env"] == numeric_environment()
-    assert environment_mix(manifests.values()) is None  # one machine: nothing to say
+        assert store.read_manifest(cell.cell_id).numeric_env == numeric_environment()
+    # one machine: nothing to say
+    assert environment_mix(manifest.numeric_env for manifest in manifests.values()) is None
 
 
 def test_the_mix_line_lists_each_environment_with_its_cell_count():
-    assert environment_mix([{"numeric_env": HERE}] * 3) is None
-    assert environment_mix([{"kernels": {}}] * 2) is None  # an old store records none: nothing to compare
-    line = environment_mix([{"numeric_env": HERE}] * 3 + [{"numeric_env": THERE}] + [{}])
+    assert environment_mix([HERE] * 3) is None
+    assert environment_mix([None] * 2) is None  # an old store records none: nothing to compare
+    line = environment_mix([HERE] * 3 + [THERE] + [None])
     assert line.startswith("the store mixes 3 numeric environments")
     assert f"{environment_label(HERE)} (3 cells); " in line and f"{environment_label(THERE)} (1 cells)" in line
     assert "not recorded (1 cells)" in line and "\n" not in line
@@ -64,9 +66,9 @@ def two_environment_store(tmp_path) -> tuple[Store, list]:
     ledger.ensure_cells(cells)
     results = []
     for cell in cells:
-        manifest = {"cell_id": cell.cell_id, "kind": cell.kind, "worker": "w:1",
-                    "numeric_env": HERE if cell.kind == "train" else THERE}
-        store.write_manifest(cell.cell_id, manifest)
+        manifest = Manifest(cell_id=cell.cell_id, kind=cell.kind, worker="w:1",
+                            numeric_env=HERE if cell.kind == "train" else THERE)
+        store.write_manifest(manifest)
         results.append(CellResult.done(cell.cell_id, manifest, 1))
     ledger.mark_finished(results)
     return store, cells

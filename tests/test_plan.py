@@ -20,7 +20,7 @@ from pgsim.orchestrator.estimate import (
     DEFAULT_TRAIN_START_S,
     DEFAULT_TRAIN_STEPS_PER_S,
     default_rates,
-    plan_studies,
+    estimate_studies,
 )
 from pgsim.schema.cells import canonical_json, expand_cells
 from pgsim.schema.spec import load_spec
@@ -53,7 +53,7 @@ def longest_budget_per_run(specs) -> dict[str, int]:
 # -- the paper's studies -------------------------------------------------------------------------------------------
 def test_the_paper_studies_train_each_run_once():
     specs = paper_specs()
-    result = plan_studies(specs, committed=set())
+    result = estimate_studies(specs, committed=set())
     summed = sum(len(spec.tasks) * len(spec.methods) * len(spec.seeds) * max(spec.budgets) for spec in specs)
     distinct = sum(longest_budget_per_run(specs).values())
     assert result.separately.train_steps == summed == 61_931_520
@@ -73,7 +73,7 @@ def test_the_paper_studies_train_each_run_once():
 
 def test_energy_sweep_after_paper_131k_trains_only_the_new_lambdas():
     paper, sweep = paper_specs("paper-131k", "energy-sweep")
-    result = plan_studies([paper, sweep], committed=set())
+    result = estimate_studies([paper, sweep], committed=set())
     sweep_plan = result.studies[1]
     paper_ids = {cell.cell_id for cell in expand_cells(paper)}
     new_cells = [cell for cell in expand_cells(sweep) if cell.cell_id not in paper_ids]
@@ -87,7 +87,7 @@ def test_energy_sweep_after_paper_131k_trains_only_the_new_lambdas():
     shared = [cell for cell in expand_cells(sweep) if cell.cell_id in paper_ids]
     assert {(cell.parent or cell.identity)["method"]["name"] for cell in shared} == {"pg", "l1", "energy"}
     # once paper-131k is in a store, the sweep's steps to train are the two new lambdas' runs only
-    after_paper = plan_studies([sweep], committed=paper_ids)
+    after_paper = estimate_studies([sweep], committed=paper_ids)
     assert after_paper.distinct.steps_to_train == 2 * 3 * 5 * 131072
     assert after_paper.distinct.committed == len(shared) == 3 * 15 * per_run
 
@@ -97,7 +97,7 @@ def test_plan_cli_on_the_paper_studies_text_and_json():
     text = invoke(*paths)
     assert text.exit_code == 0, text.output
     assert "35,389,440" in text.stdout and "61,931,520" in text.stdout and "= 0.571" in text.stdout
-    sweep = next(study for study in plan_studies(paper_specs(), set()).studies if study.study == "energy-sweep")
+    sweep = next(study for study in estimate_studies(paper_specs(), set()).studies if study.study == "energy-sweep")
     assert (f"energy-sweep shares {sweep.shared:,} of its {sweep.cost.total:,} cells: "
             f"{sweep.shared_with['paper-131k']:,} with paper-131k, ") in text.stdout
     assert "no --store: planned as if nothing were committed" in text.stdout
@@ -139,7 +139,7 @@ def test_plan_rates_follow_the_stepper():
         spec = paper_specs()[0]
         if stepper:
             spec = spec.model_copy(update={"env": spec.env.model_copy(update={"stepper": stepper})})
-        return plan_studies([spec], set())
+        return estimate_studies([spec], set())
 
     lean, maniskill, default = plan("lean"), plan("maniskill"), plan(None)
     assert lean.distinct.total == maniskill.distinct.total

@@ -123,7 +123,7 @@ def test_corrupt_or_missing_resume_state_retrains_from_the_last_good_one(tmp_pat
     ids = {cell.cell_id for cell in expand_cells(load_spec(longer))}
     assert rows_of(store, "episodes", ids) == rows_of(fresh, "episodes", ids)
     # the ledger says what happened, and the corrupt state was put back as the bytes its cell committed
-    notes = Ledger(sqlite_url(store / "ledger.sqlite")).manifests([train[3].cell_id])[train[3].cell_id]["notes"]
+    notes = Ledger(sqlite_url(store / "ledger.sqlite")).manifests([train[3].cell_id])[train[3].cell_id].notes
     text = " | ".join(notes)
     assert f"resume state of train cell {train[2].cell_id} (step 1536) not used" in text and "corrupt" in text
     assert f"train cell {train[1].cell_id} (step 1024) not used" in text and "missing" in text

@@ -19,6 +19,7 @@ from conftest import result_rows, write_spec
 from s3_server import moto_server
 from test_store import OLD_STORE, REFUSED, episode_row, in_study
 
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import expand_cells
 from pgsim.schema.spec import load_spec
 from pgsim.schema.tables import TIMING_COLUMNS
@@ -373,9 +374,10 @@ def test_checkpoints_load_as_weights_only(s3, tmp_path):
     digest = store.put_artifact(buffer.getvalue())
     spec = load_spec(write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[512]"))
     replay = next(cell for cell in expand_cells(spec) if cell.kind == "replay")
-    train_id = replay.payload()["identity"]["train_cell_id"]
+    train_id = replay.identity["train_cell_id"]
+    trained = Manifest(cell_id=train_id, kind="train", checkpoints={"512": digest})
     with pytest.raises(CellError) as caught:
-        run_cell(replay.payload(), store.paths.root, {train_id: {"checkpoints": {"512": digest}}})
+        run_cell(replay.payload(), store.paths.root, {train_id: trained})
     message = str(caught.value)
     assert "weights_only=True" in message and digest in message and replay.cell_id in message
     assert "\n" not in message and not marker.exists()

@@ -166,10 +166,10 @@ def test_same_cell_ids_give_bit_identical_rows_on_rerun(tmp_path):
         assert rows_a and rows_a == rows_b
     train = [c for c in cells_a if c.kind == "train"]
     for cell in train:  # checkpoints too: same digest, so same bytes
-        assert manifests_a[cell.cell_id]["checkpoints"] == manifests_b[cell.cell_id]["checkpoints"]
+        assert manifests_a[cell.cell_id].checkpoints == manifests_b[cell.cell_id].checkpoints
     # the two budgets are two segments of one run, with different checkpoints
     assert len(train) == 4 and len({cell.run_id for cell in train}) == 2
-    assert len({digest for cell in train for digest in manifests_a[cell.cell_id]["checkpoints"].values()}) == 4
+    assert len({digest for cell in train for digest in manifests_a[cell.cell_id].checkpoints.values()}) == 4
     episodes = pq.read_table(next((tmp_path / "a" / "episodes").rglob("*.parquet")))
     assert episodes.num_rows == 4 and len(set(episodes.column("episode_seed").to_pylist())) == 4
 

@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from pgsim.schema.cell_models import CellPayload, FramesConfig, ReplayAudit, ReplayIdentity, TrainIdentity
 from pgsim.schema.cells import draw_id, run_id_of
-from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS, STABLE_WINDOW, replay_policy_width
-from pgsim.schema.spec import ResolvedMethod
+from pgsim.schema.registry import STABLE_WINDOW, replay_policy_width
 from pgsim.workers.costs import action_cost
 from pgsim.workers.envs import make_env
 from pgsim.workers.envs.action_channel import ActionChannel
@@ -168,7 +168,7 @@ def episode_metrics(trajectory: dict[str, np.ndarray], cost_form: str, plausible
     return metrics
 
 
-def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
+def replay_checkpoint(agent: Agent, cell: CellPayload, max_slots: int = 64,
                       frame_rows: list[dict[str, Any]] | None = None,
                       trajectory_rows: list[dict[str, Any]] | None = None,
                       embedding_rows: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
@@ -182,44 +182,42 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
     any episode runs when an encoder cannot be loaded here."""
     from pgsim.workers.audit.encoders import audit_encoders
 
-    identity, train = cell["identity"], cell["parent"]  # the replay, and the train cell whose checkpoint it replays
-    frames, audit = identity.get("frames"), identity.get("audit")
-    encoders = [] if audit is None else audit_encoders(audit, cell.get("locations") or {})
-    render_size = frames["size"] if frames else audit["size"] if audit else None
-    traced = identity.get("trajectories", 0)
-    policy_mode, stop_at_success = identity.get("policy", "mean"), identity.get("horizon") == "until_success"
-    method = ResolvedMethod.model_validate(train["method"])
-    run_id = run_id_of(train)
-    count = identity["episodes"]
-    width = replay_policy_width(train["task"], count)
-    draws = draw_id(cell["cell_id"], identity)  # whose episodes: its own, or the default-settings replay's
+    identity, train = cell.identity, cell.train  # the replay, and the train cell whose checkpoint it replays
+    assert isinstance(identity, ReplayIdentity)
+    frames, audit = identity.frames, identity.audit
+    encoders = [] if audit is None else audit_encoders(audit.encoders, audit.weights, audit.batch, cell.locations)
+    traced = identity.trajectories
+    stop_at_success = identity.stops_at_success
+    method = train.method
+    run_id = run_id_of(train.canonical())
+    count = identity.episodes
+    width = replay_policy_width(train.task, count)
+    # whose episodes: its own, or the default-settings replay's
+    draws = draw_id(cell.cell_id, identity.canonical())
     rows: list[dict[str, Any]] = []
     scene, base = None, None
-    for variant_index, variant in enumerate(identity["variants"]):
+    for variant_index, variant in enumerate(identity.variants):
         started = time.perf_counter()
         indices = np.arange(variant_index * count, (variant_index + 1) * count)
         seeds = np.array([episode_seed(draws, int(i)) for i in indices])
-        physics = {key: value for key, value in variant.items() if key in PHYSICS_KEYS}
+        physics = variant.physics
         # Build a scene only when a variant needs a different one (object size, bounce threshold); damping and
         # materials are set on the scene already built, and every episode starts from its own seeded reset.
-        variant_scene = tuple((key, physics[key]) for key in SCENE_KEYS if key in physics)
-        if base is None or variant_scene != scene:
-            scene = variant_scene
-            base = make_env(train["task"], train["env"], num_envs=min(count, max_slots), autoreset=False,
-                            physics=physics, render_size=render_size,
-                            render_meshes=audit.get("meshes") if audit else None,
-                            stepper=(cell.get("runtime") or {}).get("stepper"))
+        if base is None or variant.scene != scene:
+            scene = variant.scene
+            base = make_env(train.task, train.env, num_envs=min(count, max_slots), autoreset=False,
+                            physics=physics, render_size=identity.render_size,
+                            render_meshes=audit.meshes if audit else None, stepper=cell.runtime.stepper)
         elif physics:
             base.set_physics(physics)
-        env = ActionChannel(base, scale=(variant.get("scale", 1.0),) * 2, noise=variant.get("noise", 0.0),
-                            bias=variant.get("bias", 0.0))
+        env = ActionChannel(base, scale=(variant.scale,) * 2, noise=variant.noise, bias=variant.bias)
         plan = RenderPlan.of(frames, audit, base.max_episode_steps)
-        trajectory = rollout_episodes(agent, env, seeds, plan.steps, trace=bool(traced), policy_mode=policy_mode,
+        trajectory = rollout_episodes(agent, env, seeds, plan.steps, trace=bool(traced), policy_mode=identity.policy,
                                       stop_at_success=stop_at_success, policy_width=width)
         metrics = episode_metrics(trajectory, method.cost, base.plausible_speed, stop_at_success)
-        where = (cell["cell_id"], identity, train, variant["name"])
+        where = (cell.cell_id, identity, train, variant.name)
         if plan.steps and frame_rows is not None:
-            saved = audit["saved_episodes"] if audit and identity["family"] == "nominal" else 0
+            saved = audit.saved_episodes if audit and identity.family == "nominal" else 0
             frame_rows.extend(_frame_rows(trajectory["frames"], indices, plan.png_steps(saved), plan, *where))
         if encoders and embedding_rows is not None:
             embedding_rows.extend(_embedding_rows(trajectory["frames"], indices, plan, encoders, *where))
@@ -229,12 +227,12 @@ def replay_checkpoint(agent: Agent, cell: dict[str, Any], max_slots: int = 64,
         wall_s = (time.perf_counter() - started) / count
         for row_index, (episode, seed) in enumerate(zip(indices, seeds)):
             row = {
-                "cell_id": cell["cell_id"], "train_cell_id": identity["train_cell_id"], "run_id": run_id,
-                "task": train["task"], "method": method.name, "cost": method.cost, "lambda": method.lambda_,
-                "dr": None if train["method"]["dr"] is None else json.dumps(train["method"]["dr"], sort_keys=True),
-                "seed": train["seed"], "budget": identity["budget"], "family": identity["family"],
-                "variant": variant["name"], "shift_scale": variant.get("scale", 1.0),
-                "shift_noise": variant.get("noise", 0.0), "shift_bias": variant.get("bias", 0.0),
+                "cell_id": cell.cell_id, "train_cell_id": identity.train_cell_id, "run_id": run_id,
+                "task": train.task, "method": method.name, "cost": method.cost, "lambda": method.lambda_,
+                "dr": None if method.dr is None else json.dumps(method.dr.model_dump(mode="json"), sort_keys=True),
+                "seed": train.seed, "budget": identity.budget, "family": identity.family,
+                "variant": variant.name, "shift_scale": variant.scale,
+                "shift_noise": variant.noise, "shift_bias": variant.bias,
                 "shift_params": json.dumps(physics, sort_keys=True) if physics else None,
                 "episode": int(episode), "episode_seed": int(seed), "visual_cost": None, "wall_s": wall_s,
                 "exploit": None, "plausible": None,
@@ -258,10 +256,10 @@ class RenderPlan:
     audited: tuple[int, ...]
 
     @classmethod
-    def of(cls, frames: dict | None, audit: dict | None, horizon: int) -> RenderPlan:
-        shown = tuple(range(frames["every"], horizon + 1, frames["every"])) if frames else ()
-        audited = (0, *range(audit["every"], horizon + 1, audit["every"])) if audit else ()
-        reference = {0} if audit and "frame_diff" in audit["encoders"] else set()
+    def of(cls, frames: FramesConfig | None, audit: ReplayAudit | None, horizon: int) -> RenderPlan:
+        shown = tuple(range(frames.every, horizon + 1, frames.every)) if frames else ()
+        audited = (0, *range(audit.every, horizon + 1, audit.every)) if audit else ()
+        reference = {0} if audit and "frame_diff" in audit.encoders else set()
         return cls(tuple(sorted(set(shown) | set(audited[1:]) | reference)), shown, audited)
 
     def png_steps(self, saved_episodes: int) -> Callable[[int], tuple[int, ...]]:
@@ -271,15 +269,17 @@ class RenderPlan:
         return lambda position: with_audit if position < saved_episodes else self.frames
 
 
-def _step_key(cell_id: str, identity: dict, train: dict, variant: str, episode, step: int) -> dict[str, Any]:
+def _step_key(cell_id: str, identity: ReplayIdentity, train: TrainIdentity, variant: str, episode,
+              step: int) -> dict[str, Any]:
     """The key every per-step replay row starts with (schema/tables.py _REPLAY_STEP_KEY)."""
-    return {"cell_id": cell_id, "task": train["task"], "method": train["method"]["name"], "seed": train["seed"],
-            "budget": identity["budget"], "family": identity["family"], "variant": variant, "episode": int(episode),
+    return {"cell_id": cell_id, "task": train.task, "method": train.method.name, "seed": train.seed,
+            "budget": identity.budget, "family": identity.family, "variant": variant, "episode": int(episode),
             "step": int(step)}
 
 
 def _frame_rows(frames: np.ndarray, episodes: np.ndarray, steps_of: Callable[[int], tuple[int, ...]],
-                plan: RenderPlan, cell_id: str, identity: dict, train: dict, variant: str) -> list[dict[str, Any]]:
+                plan: RenderPlan, cell_id: str, identity: ReplayIdentity, train: TrainIdentity,
+                variant: str) -> list[dict[str, Any]]:
     """`frames` rows (each frame PNG-encoded) from an (episodes, len(plan.steps), H, W, 3) uint8 array: for the
     episode at position i, the steps `steps_of(i)`."""
     import io
@@ -297,7 +297,7 @@ def _frame_rows(frames: np.ndarray, episodes: np.ndarray, steps_of: Callable[[in
 
 
 def _embedding_rows(frames: np.ndarray, episodes: np.ndarray, plan: RenderPlan, encoders: list, cell_id: str,
-                    identity: dict, train: dict, variant: str) -> list[dict[str, Any]]:
+                    identity: ReplayIdentity, train: TrainIdentity, variant: str) -> list[dict[str, Any]]:
     """`embeddings` rows, encoder by encoder, of the audited frames after the reset (steps every, 2 every, ...);
     the reset frame goes in too, as frame_diff's first reference (a blank frame where frame_diff is not asked
     for: the networks do not embed frame 0)."""
@@ -317,8 +317,8 @@ def _embedding_rows(frames: np.ndarray, episodes: np.ndarray, plan: RenderPlan, 
     return rows
 
 
-def _trajectory_rows(trajectory: dict[str, np.ndarray], episodes: np.ndarray, cell_id: str, identity: dict,
-                     train: dict, variant: str, lengths: np.ndarray | None = None) -> list[dict[str, Any]]:
+def _trajectory_rows(trajectory: dict[str, np.ndarray], episodes: np.ndarray, cell_id: str, identity: ReplayIdentity,
+                     train: TrainIdentity, variant: str, lengths: np.ndarray | None = None) -> list[dict[str, Any]]:
     """`trajectories` rows (one per step) of the first len(episodes) episodes of a variant's rollout arrays
     (the first `lengths[i]` steps of each where episodes stop at their first success)."""
     rows = []

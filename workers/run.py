@@ -12,18 +12,20 @@ import os
 import socket
 import time
 import traceback
+from collections.abc import Mapping
 from typing import Any
 
 from pgsim.arithmetic import in_effect as kernel_pins
 from pgsim.arithmetic import kernel_problem, numeric_environment
+from pgsim.schema.cell_models import CellPayload, Manifest, NoopIdentity, ReplayIdentity, TrainIdentity
 from pgsim.schema.cells import cell_id_of, previous_budgets, run_id_of, segment_identity
 from pgsim.schema.custom_term import TermError
-from pgsim.schema.registry import task_info
+from pgsim.schema.registry import known_task
 from pgsim.store.files import ArtifactError, Store
 from pgsim.workers.envs.light_meshes import MeshError
 from pgsim.workers.errors import CellError
 
-__all__ = ["CellError", "describe_failure", "run_cell", "worker_name"]
+__all__ = ["CellError", "Inputs", "committed_manifest", "describe_failure", "run_cell", "worker_name"]
 
 
 def describe_failure(exc: BaseException) -> str:
@@ -37,57 +39,62 @@ def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def run_cell(payload: dict[str, Any], store_root: str, inputs: dict[str, dict] | None = None) -> dict[str, Any]:
+Inputs = Mapping[str, Manifest | None]
+"""Each dependency's cell id with its manifest, as the driver hands them to a cell (None: not known yet)."""
+
+
+def run_cell(payload: CellPayload, store_root: str, inputs: Inputs | None = None) -> Manifest:
     """Run one cell. `inputs` maps each dependency's cell id to its manifest (a replay's checkpoint digests)."""
     problem = kernel_problem()
-    if problem is not None and payload["kind"] != "noop":
-        raise CellError(f"cell {payload['cell_id']} not run on {worker_name()}: {problem}; its results would "
+    if problem is not None and payload.kind != "noop":
+        raise CellError(f"cell {payload.cell_id} not run on {worker_name()}: {problem}; its results would "
                         "not be the bits its id stands for (see docs/architecture.md, Determinism)")
     store = Store(store_root)
     started_at = time.time()
-    store.record_attempt(payload["cell_id"], {"worker": worker_name(), "pid": os.getpid(), "started_at": started_at})
-    kind = payload["kind"]
-    if kind == "train":
+    store.record_attempt(payload.cell_id, {"worker": worker_name(), "pid": os.getpid(), "started_at": started_at})
+    outputs: dict[str, Any]
+    if payload.kind == "train":
         outputs = _train(payload, store, inputs or {})
-    elif kind == "replay":
+    elif payload.kind == "replay":
         outputs = _replay(payload, store, inputs or {})
-    elif kind == "audit":
+    elif payload.kind == "audit":
         from pgsim.workers.audit.cell import run_audit
         outputs = run_audit(payload, store, inputs or {})
-    elif kind == "noop":
-        outputs = _noop(payload)
     else:
-        raise ValueError(f"cell {payload['cell_id']}: unknown kind {kind!r}")
+        outputs = _noop(payload)
     finished_at = time.time()
     if "parts" in outputs:  # named inside the store, so a manifest stays true when the store moves
         outputs["parts"] = [store.paths.inside(path) for path in outputs["parts"]]
-    manifest = {"cell_id": payload["cell_id"], "kind": kind, "worker": worker_name(), "started_at": started_at,
-                "finished_at": finished_at, "kernels": kernel_pins(), "numeric_env": numeric_environment(), **outputs}
-    if kind != "noop":
-        store.write_manifest(payload["cell_id"], manifest)
+    manifest = Manifest(cell_id=payload.cell_id, kind=payload.kind, worker=worker_name(), started_at=started_at,
+                        finished_at=finished_at, kernels=kernel_pins(), numeric_env=numeric_environment(), **outputs)
+    if payload.kind != "noop":
+        store.write_manifest(manifest)
     return manifest
 
 
-def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> dict[str, Any]:
+def committed_manifest(store: Store, inputs: Inputs, cell_id: str) -> Manifest | None:
+    """A dependency's manifest: the one the driver handed over, else the one in the store (None: not committed)."""
+    return inputs.get(cell_id) or store.read_manifest(cell_id)
+
+
+def _train(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any]:
     """One segment of a run: resume from the last good state before it, train to `budget`, commit the checkpoint
     and the resume state there."""
-    from pgsim.schema.spec import PPOConfig, ResolvedMethod
     from pgsim.workers.train import ResumeState
 
-    identity, cell_id = payload["identity"], payload["cell_id"]
-    ppo = PPOConfig.model_validate(identity["ppo"])
-    method = ResolvedMethod.model_validate(identity["method"])
-    run_id = run_id_of(identity)
-    start = identity["budget"] - ppo.checkpoint_every
+    identity, cell_id = payload.train, payload.cell_id
+    ppo, method = identity.ppo, identity.method
+    run_id = run_id_of(identity.canonical())
+    start = identity.start
     resume, notes = _resume_point(store, identity, cell_id, inputs)
     visual = None
     if method.visual is not None:  # the CLIP-reward baseline: its encoder and its manifold's artifact
         from pgsim.workers.visual_reward import load_visual_inputs
         visual = load_visual_inputs(method, payload, store, inputs)
     step = 0 if resume is None else resume.step
-    stepper = (payload.get("runtime") or {}).get("stepper")
+    stepper = payload.runtime.stepper
     while step < start:  # a lost or corrupt resume state: recompute the segments since the last good one
-        output = _train_once(segment_identity(identity, step + ppo.checkpoint_every), ppo, method, resume,
+        output = _train_once(identity.model_copy(update={"budget": step + ppo.checkpoint_every}), resume,
                              lambda row: None, visual, stepper)
         resume = ResumeState.from_bytes(output.resume)
         step = resume.step
@@ -101,44 +108,45 @@ def _train(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> di
         if visual_keys:
             visual_log.append({"iteration": row["iteration"], "step": row["step"],
                                **{key: row.pop(key) for key in visual_keys}})
-        log_rows.append({"cell_id": cell_id, "run_id": run_id, "task": identity["task"],
-                         "method": method.name, "seed": identity["seed"], **row})
+        log_rows.append({"cell_id": cell_id, "run_id": run_id, "task": identity.task,
+                         "method": method.name, "seed": identity.seed, **row})
 
-    output = _train_once(identity, ppo, method, resume, on_iteration, visual, stepper)
+    output = _train_once(identity, resume, on_iteration, visual, stepper)
     part = store.write_part("train_log", log_rows, cell_id)
     checkpoint, resume_digest = store.put_artifact(output.checkpoint), store.put_artifact(output.resume)
-    manifest = {"checkpoints": {str(identity["budget"]): checkpoint}, "resume": resume_digest, "run_id": run_id,
-                "parts": [part]}
+    outputs: dict[str, Any] = {"checkpoints": {str(identity.budget): checkpoint}, "resume": resume_digest,
+                               "run_id": run_id, "parts": [part]}
     if notes:
-        manifest["notes"] = notes
+        outputs["notes"] = notes
     if visual_log:
-        manifest["visual"] = visual_log
-    return manifest
+        outputs["visual"] = visual_log
+    return outputs
 
 
-def _train_once(segment: dict[str, Any], ppo, method, resume, on_iteration, visual=None, stepper: str | None = None):
+def _train_once(segment: TrainIdentity, resume, on_iteration, visual=None, stepper: str | None = None):
     """Train the segment whose train identity is `segment` (ending at its budget), in a fresh env; `visual`:
     (encoder, manifold) of a visual method, whose env renders frames for its reward term; `stepper`: the cell's
     runtime choice of ManiSkill stepper (make_env)."""
     from pgsim.workers.envs import make_env
     from pgsim.workers.train import env_base_seed, train_segment
 
-    start = segment["budget"] - ppo.checkpoint_every
-    render = {} if visual is None else {"render_size": method.visual.size, "render_meshes": method.visual.meshes}
+    ppo, method, start = segment.ppo, segment.method, segment.start
+    look = method.visual
+    render: dict[str, Any] = {} if look is None else {"render_size": look.size, "render_meshes": look.meshes}
     try:
-        env = make_env(segment["task"], segment["env"], num_envs=ppo.num_envs,
-                       base_seed=env_base_seed(segment["seed"], start, ppo), stepper=stepper, **render)
+        env = make_env(segment.task, segment.env, num_envs=ppo.num_envs,
+                       base_seed=env_base_seed(segment.seed, start, ppo), stepper=stepper, **render)
         term = None
-        if visual is not None:
+        if visual is not None and look is not None:
             from pgsim.workers.visual_reward import VisualReward
-            term = VisualReward(env, *visual, stride=method.visual.stride)
-        return train_segment(env, ppo, method, segment["seed"], start, resume, on_iteration, term)
+            term = VisualReward(env, *visual, stride=look.stride)
+        return train_segment(env, ppo, method, segment.seed, start, resume, on_iteration, term)
     # a custom method's term (not the code its id names, or a result that is no cost); a visual method's meshes
     except (TermError, MeshError) as exc:
-        raise CellError(f"train cell {cell_id_of(segment)}: {exc}") from None
+        raise CellError(f"train cell {cell_id_of(segment.canonical())}: {exc}") from None
 
 
-def _resume_point(store: Store, identity: dict[str, Any], cell_id: str, inputs: dict[str, dict]):
+def _resume_point(store: Store, identity: TrainIdentity, cell_id: str, inputs: Inputs):
     """(the latest good resume state before this segment, or None to start at step 0; notes on any skipped).
 
     The segment before is this cell's dependency, so its manifest is normally in `inputs`; if its resume state is
@@ -148,14 +156,15 @@ def _resume_point(store: Store, identity: dict[str, Any], cell_id: str, inputs: 
     from pgsim.workers.train import ResumeState
 
     notes: list[str] = []
-    for budget in previous_budgets(identity):
-        previous_id = cell_id_of(segment_identity(identity, budget))
-        manifest = inputs.get(previous_id) or store.read_manifest(previous_id)
-        if manifest is None or "resume" not in manifest:
+    canonical = identity.canonical()
+    for budget in previous_budgets(canonical):
+        previous_id = cell_id_of(segment_identity(canonical, budget))
+        manifest = committed_manifest(store, inputs, previous_id)
+        if manifest is None or manifest.resume is None:
             notes.append(f"train cell {previous_id} (step {budget}) has no committed resume state")
             continue
         try:
-            return ResumeState.from_bytes(store.get_artifact(manifest["resume"])), notes
+            return ResumeState.from_bytes(store.get_artifact(manifest.resume)), notes
         except ArtifactError as exc:
             notes.append(f"resume state of train cell {previous_id} (step {budget}) not used: {exc}")
         except Exception as exc:  # noqa: BLE001 - bytes that match their digest but are not a resume state
@@ -166,40 +175,44 @@ def _resume_point(store: Store, identity: dict[str, Any], cell_id: str, inputs: 
     return None, notes
 
 
-def _repair(store: Store, identity: dict[str, Any], step: int, output) -> list[str]:
+def _repair(store: Store, identity: TrainIdentity, step: int, output) -> list[str]:
     """After recomputing the segment that ends at `step`: say so, and put back its resume state when the recomputed
     bytes are the ones its train cell committed (a different digest would mean training is not deterministic)."""
-    previous_id = cell_id_of(segment_identity(identity, step))
+    previous_id = cell_id_of(segment_identity(identity.canonical(), step))
     manifest = store.read_manifest(previous_id)
-    if manifest is None or "resume" not in manifest:
+    if manifest is None or manifest.resume is None:
         return [f"recomputed step {step} (train cell {previous_id} is not committed)"]
     digest = hashlib.sha256(output.resume).hexdigest()
-    if digest != manifest["resume"]:
+    if digest != manifest.resume:
         return [f"recomputed step {step}, but its resume state sha256 {digest[:12]}... differs from the "
-                f"{manifest['resume'][:12]}... train cell {previous_id} committed: training is not bit-reproducible "
+                f"{manifest.resume[:12]}... train cell {previous_id} committed: training is not bit-reproducible "
                 "here (see docs/architecture.md, Determinism)"]
     store.write_bytes(store.paths.artifact(digest), output.resume)
     return [f"recomputed step {step} and restored the resume state of train cell {previous_id}"]
 
 
-def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> dict[str, Any]:
+def _replay(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any]:
     from pgsim.workers.audit.encoders import EncoderError
     from pgsim.workers.replay import replay_checkpoint
 
-    identity, train_identity = payload["identity"], payload["parent"]
-    train_cell_id = identity["train_cell_id"]
-    if train_identity is None or cell_id_of(train_identity) != train_cell_id:
-        raise CellError(f"replay cell {payload['cell_id']}: the train identity it was given does not hash to its "
+    identity, train_identity, cell_id = payload.identity, payload.parent, payload.cell_id
+    assert isinstance(identity, ReplayIdentity)
+    train_cell_id = identity.train_cell_id
+    if train_identity is None or cell_id_of(train_identity.canonical()) != train_cell_id:
+        raise CellError(f"replay cell {cell_id}: the train identity it was given does not hash to its "
                         f"train cell {train_cell_id}")
-    train_manifest = inputs.get(train_cell_id) or store.read_manifest(train_cell_id)
+    train_manifest = committed_manifest(store, inputs, train_cell_id)
     if train_manifest is None:
-        raise CellError(f"replay cell {payload['cell_id']}: train cell {train_cell_id} has no committed manifest "
+        raise CellError(f"replay cell {cell_id}: train cell {train_cell_id} has no committed manifest "
                         f"in {store.paths.root}: run its study (pgsim run / resume) so the train cell commits first")
-    digest = train_manifest["checkpoints"][str(identity["budget"])]
-    agent = _frozen_policy(store, digest, payload["cell_id"], train_cell_id)
+    try:
+        digest = train_manifest.checkpoint_at(identity.budget)
+    except LookupError as exc:
+        raise CellError(f"replay cell {cell_id}: {exc}") from None
+    agent = _frozen_policy(store, digest, cell_id, train_cell_id)
     # The toy steps episodes as numpy arrays, so wide batches are free; a ManiSkill slot is a whole simulator that
     # is stepped in a loop, so a few slots suffice and each extra one costs a scene build.
-    max_slots = 4 if task_info(train_identity["task"])["kind"] == "maniskill" else 64
+    max_slots = 4 if known_task(train_identity.task).kind == "maniskill" else 64
     frame_rows: list[dict[str, Any]] = []
     trajectory_rows: list[dict[str, Any]] = []
     embedding_rows: list[dict[str, Any]] = []
@@ -207,16 +220,16 @@ def _replay(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> d
         rows = replay_checkpoint(agent, payload, max_slots=max_slots, frame_rows=frame_rows,
                                  trajectory_rows=trajectory_rows, embedding_rows=embedding_rows)
     except (EncoderError, MeshError) as exc:  # an encoder or light meshes other than the ones the id names
-        raise CellError(f"replay cell {payload['cell_id']}: {exc}") from None
-    parts = [store.write_part("episodes", rows, payload["cell_id"])]
+        raise CellError(f"replay cell {cell_id}: {exc}") from None
+    parts = [store.write_part("episodes", rows, cell_id)]
     if frame_rows:
-        parts.append(store.write_part("frames", frame_rows, payload["cell_id"]))
+        parts.append(store.write_part("frames", frame_rows, cell_id))
     if trajectory_rows:
-        parts.append(store.write_part("trajectories", trajectory_rows, payload["cell_id"]))
-    outputs = {"checkpoint": digest, "parts": parts, "rows": len(rows), "frames": len(frame_rows),
-               "trajectories": len(trajectory_rows)}
+        parts.append(store.write_part("trajectories", trajectory_rows, cell_id))
+    outputs: dict[str, Any] = {"checkpoint": digest, "parts": parts, "rows": len(rows), "frames": len(frame_rows),
+                               "trajectories": len(trajectory_rows)}
     if embedding_rows:  # only audited replays: every other manifest stays as it was
-        parts.append(store.write_part("embeddings", embedding_rows, payload["cell_id"]))
+        parts.append(store.write_part("embeddings", embedding_rows, cell_id))
         outputs["embeddings"] = len(embedding_rows)
     return outputs
 
@@ -248,10 +261,11 @@ def _first_reason(exc: Exception) -> str:
     return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
 
 
-def _noop(payload: dict[str, Any]) -> dict[str, Any]:
-    identity = payload["identity"]
-    if identity["sleep_s"]:
-        time.sleep(identity["sleep_s"])
-    if identity["fail"]:
-        raise RuntimeError(f"noop cell {identity['index']} was asked to fail")
+def _noop(payload: CellPayload) -> dict[str, Any]:
+    identity = payload.identity
+    assert isinstance(identity, NoopIdentity)
+    if identity.sleep_s:
+        time.sleep(identity.sleep_s)
+    if identity.fail:
+        raise CellError(f"noop cell {identity.index} was asked to fail")
     return {}

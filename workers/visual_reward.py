@@ -15,9 +15,15 @@ gives the same bits; methods without a visual cost never build this object.
 from __future__ import annotations
 
 import time
-from typing import Any
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from pgsim.schema.cell_models import CellPayload, Manifest
+    from pgsim.schema.spec import ResolvedMethod
+    from pgsim.store.files import Store
 
 
 class VisualReward:
@@ -87,7 +93,8 @@ class VisualReward:
         return row
 
 
-def load_visual_inputs(method, payload: dict[str, Any], store, inputs: dict[str, dict]):
+def load_visual_inputs(method: ResolvedMethod, payload: CellPayload, store: Store,
+                       inputs: Mapping[str, Manifest | None]):
     """(encoder, manifold) of a visual method's train cell, or a one-line CellError: the manifold is the artifact
     its audit cell committed (that cell is one of the train cell's dependencies), the encoder the one the audit
     embeds with (clip: the file at the payload's location, its sha256 checked against the identity's weights)."""
@@ -96,20 +103,22 @@ def load_visual_inputs(method, payload: dict[str, Any], store, inputs: dict[str,
     from pgsim.workers.audit.manifold import Manifold
     from pgsim.workers.errors import CellError
 
-    visual, cell_id = method.visual, payload["cell_id"]
+    visual, cell_id = method.visual, payload.cell_id
+    if visual is None:
+        raise CellError(f"train cell {cell_id} ({method.name}): not a visual method")
     audit_id = visual.manifold_cell_id
     manifest = inputs.get(audit_id) or store.read_manifest(audit_id)
     if manifest is None:
         raise CellError(f"train cell {cell_id}: its manifold's audit cell {audit_id} has no committed manifest in "
                         f"{store.paths.root}; run the study again to audit the manifold's checkpoints first")
-    if manifest.get("manifold") is None:
-        why = "; ".join(manifest.get("notes") or ["no manifold"])
+    if manifest.manifold is None:
+        why = "; ".join(manifest.notes or ["no manifold"])
         raise CellError(f"train cell {cell_id} ({method.name}): audit cell {audit_id} fit no manifold ({why}); "
                         "name a method and budget whose nominal replays succeed in manifold: {method, budget}")
     try:
-        manifold = Manifold.from_bytes(store.get_artifact(manifest["manifold"]))
-        encoder = audit_encoders({"encoders": [visual.encoder], "weights": {visual.encoder: visual.weights},
-                                  "batch": visual.batch}, payload.get("locations") or {})[0]
+        manifold = Manifold.from_bytes(store.get_artifact(manifest.manifold))
+        encoder = audit_encoders([visual.encoder], {visual.encoder: visual.weights}, visual.batch,
+                                 payload.locations)[0]
     except (ArtifactError, EncoderError) as exc:
         raise CellError(f"train cell {cell_id} ({method.name}): {exc}") from None
     return encoder, manifold

@@ -10,6 +10,7 @@ order, frames in step order, so the same inputs give the same bytes.
 from __future__ import annotations
 
 import io
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,6 +19,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from pgsim.schema.cell_models import AuditIdentity, CellPayload, Manifest
 from pgsim.schema.tables import STORED_TABLES
 from pgsim.store.files import Store
 from pgsim.workers.audit.manifold import Manifold, ManifoldError, episode_costs
@@ -42,17 +44,18 @@ class AuditInputs:
         return np.concatenate(self.vectors), np.concatenate(self.frame_episodes)
 
 
-def run_audit(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) -> dict[str, Any]:
-    identity, cell_id = payload["identity"], payload["cell_id"]
+def run_audit(payload: CellPayload, store: Store, inputs: Mapping[str, Manifest | None]) -> dict[str, Any]:
+    identity, cell_id = payload.identity, payload.cell_id
+    assert isinstance(identity, AuditIdentity)
     audit = AuditInputs()
-    for replay_id in identity["scored"]:
+    for replay_id in identity.scored:
         manifest = inputs.get(replay_id) or store.read_manifest(replay_id)
         if manifest is None:
             raise CellError(f"audit cell {cell_id}: replay cell {replay_id} has no committed manifest in "
                             f"{store.paths.root}; run the study again to replay it first")
         _read_replay(store, cell_id, identity, replay_id, manifest, audit)
-    fit_ids = set(identity["fit"])
-    in_fit = np.array([row["cell_id"] in fit_ids and bool(row[identity["fit_success"]]) for row in audit.episodes],
+    fit_ids = set(identity.fit)
+    in_fit = np.array([row["cell_id"] in fit_ids and bool(row[identity.fit_success]) for row in audit.episodes],
                       dtype=bool)
     vectors, frame_episodes = audit.frames()
     fit_frames = in_fit[frame_episodes] if len(frame_episodes) else np.zeros(0, dtype=bool)
@@ -69,46 +72,47 @@ def run_audit(payload: dict[str, Any], store: Store, inputs: dict[str, dict]) ->
     manifold_rows = _manifold_rows(cell_id, identity, audit.episodes, in_fit, frames, manifold)
     if manifold_rows:
         parts.append(store.write_part("manifolds", manifold_rows, cell_id))
-    outputs = {"parts": parts, "manifold": None if manifold is None else store.put_artifact(manifold.to_bytes()),
-               "rows": len(cost_rows), "fit_episodes": int(in_fit.sum()), "fit_frames": int(fit_frames.sum())}
+    digest = None if manifold is None else store.put_artifact(manifold.to_bytes())
+    outputs: dict[str, Any] = {"parts": parts, "manifold": digest, "rows": len(cost_rows),
+                               "fit_episodes": int(in_fit.sum()), "fit_frames": int(fit_frames.sum())}
     if notes:
         outputs["notes"] = notes
     return outputs
 
 
-def _fit(points: np.ndarray, groups: np.ndarray, identity: dict[str, Any], notes: list[str]) -> Manifold | None:
+def _fit(points: np.ndarray, groups: np.ndarray, identity: AuditIdentity, notes: list[str]) -> Manifold | None:
     """The manifold of the fit frames, or None with a note saying why there is none (every cost stays null)."""
-    where = f"{identity['task']} at {identity['budget']} steps ({identity['encoder']})"
+    where = f"{identity.task} at {identity.budget} steps ({identity.encoder})"
     if len(points) == 0:
-        notes.append(f"no manifold for {where}: the fit set is empty (no {identity['fit_success']} nominal episode "
-                     f"with frames among {len(identity['fit'])} fit replays), so every visual_cost is null")
+        notes.append(f"no manifold for {where}: the fit set is empty (no {identity.fit_success} nominal episode "
+                     f"with frames among {len(identity.fit)} fit replays), so every visual_cost is null")
         return None
     try:
-        return Manifold.fit(points, groups, identity["k"])
+        return Manifold.fit(points, groups, identity.k)
     except ManifoldError as exc:
         notes.append(f"no manifold for {where}: {exc}, so every visual_cost is null")
         return None
 
 
-def _read_replay(store: Store, cell_id: str, identity: dict[str, Any], replay_id: str, manifest: dict,
+def _read_replay(store: Store, cell_id: str, identity: AuditIdentity, replay_id: str, manifest: Manifest,
                  audit: AuditInputs) -> None:
     """Append one replay's episodes (sorted by variant, episode) and this encoder's frames (by episode, step)."""
     episodes, partitions = _read_part(store, cell_id, replay_id, manifest, "episodes", _EPISODE_COLUMNS)
     order = sorted(range(episodes.num_rows), key=lambda i: (episodes["variant"][i].as_py(),
                                                             episodes["episode"][i].as_py()))
     rows = episodes.take(order).to_pylist()
-    if any(row["budget"] != identity["budget"] for row in rows):
+    if any(row["budget"] != identity.budget for row in rows):
         raise CellError(f"audit cell {cell_id}: replay cell {replay_id} replayed another budget than "
-                        f"{identity['budget']}")
+                        f"{identity.budget}")
     first = len(audit.episodes)
     index = {(row["variant"], row["episode"]): first + offset for offset, row in enumerate(rows)}
     audit.episodes.extend({**row, "family": partitions["family"]} for row in rows)
 
     embeddings, _ = _read_part(store, cell_id, replay_id, manifest, "embeddings",
                                ["variant", "episode", "step", "encoder", "vector"])
-    embeddings = embeddings.filter(pc.equal(embeddings["encoder"], identity["encoder"]))
+    embeddings = embeddings.filter(pc.equal(embeddings["encoder"], identity.encoder))
     if embeddings.num_rows == 0:
-        raise CellError(f"audit cell {cell_id}: replay cell {replay_id} committed no {identity['encoder']} "
+        raise CellError(f"audit cell {cell_id}: replay cell {replay_id} committed no {identity.encoder} "
                         "embeddings; its identity lists the encoder, so its part is incomplete: delete its "
                         "manifest and run the study again")
     keys = list(zip(embeddings["variant"].to_pylist(), embeddings["episode"].to_pylist()))
@@ -133,12 +137,12 @@ def _vectors(column: pa.ChunkedArray, cell_id: str, replay_id: str) -> np.ndarra
     return vectors.flatten().to_numpy(zero_copy_only=False).reshape(len(vectors), int(lengths[0]))
 
 
-def _read_part(store: Store, cell_id: str, replay_id: str, manifest: dict, table: str,
+def _read_part(store: Store, cell_id: str, replay_id: str, manifest: Manifest, table: str,
                columns: list[str]) -> tuple[pa.Table, dict[str, str]]:
     """The `table` part a replay's manifest lists, read from this store (wherever the store was when the part was
     written: only its path inside the store counts), with its hive partition values."""
     keys = STORED_TABLES[table][1]
-    for path in manifest.get("parts", []):
+    for path in manifest.parts:
         segments = path.split("/")
         tail = segments[-(len(keys) + 2):]
         if len(tail) != len(keys) + 2 or tail[0] != table or tail[-1] != f"part-{replay_id}.parquet":
@@ -151,19 +155,19 @@ def _read_part(store: Store, cell_id: str, replay_id: str, manifest: dict, table
                              pre_buffer=False)
         return part, dict(pairs)
     raise CellError(f"audit cell {cell_id}: replay cell {replay_id} committed no {table} part (its manifest lists "
-                    f"{len(manifest.get('parts', []))} parts); delete its manifest and run the study again")
+                    f"{len(manifest.parts)} parts); delete its manifest and run the study again")
 
 
-def _cost_row(cell_id: str, identity: dict[str, Any], episode: dict[str, Any], frames: int, in_fit: bool,
+def _cost_row(cell_id: str, identity: AuditIdentity, episode: dict[str, Any], frames: int, in_fit: bool,
               cost: float) -> dict[str, Any]:
     return {"cell_id": cell_id, "replay_cell_id": episode["cell_id"], "train_cell_id": episode["train_cell_id"],
-            "task": identity["task"], "method": episode["method"], "seed": episode["seed"],
+            "task": identity.task, "method": episode["method"], "seed": episode["seed"],
             "budget": episode["budget"], "family": episode["family"], "variant": episode["variant"],
-            "episode": episode["episode"], "encoder": identity["encoder"], "frames": frames, "in_fit": in_fit,
+            "episode": episode["episode"], "encoder": identity.encoder, "frames": frames, "in_fit": in_fit,
             "visual_cost": None if np.isnan(cost) else float(cost)}
 
 
-def _manifold_rows(cell_id: str, identity: dict[str, Any], episodes: list[dict[str, Any]], in_fit: np.ndarray,
+def _manifold_rows(cell_id: str, identity: AuditIdentity, episodes: list[dict[str, Any]], in_fit: np.ndarray,
                    frames: np.ndarray, manifold: Manifold | None) -> list[dict[str, Any]]:
     """One row per checkpoint (train cell) with an episode in the fit set, in train cell id order; the distance
     statistics are the whole fit set's (null when no manifold could be fit)."""
@@ -172,8 +176,8 @@ def _manifold_rows(cell_id: str, identity: dict[str, Any], episodes: list[dict[s
         if not fit:
             continue
         row = by_checkpoint.setdefault(episode["train_cell_id"], {
-            "cell_id": cell_id, "task": identity["task"], "budget": identity["budget"],
-            "encoder": identity["encoder"], "k": identity["k"], "fit_success": identity["fit_success"],
+            "cell_id": cell_id, "task": identity.task, "budget": identity.budget,
+            "encoder": identity.encoder, "k": identity.k, "fit_success": identity.fit_success,
             "train_cell_id": episode["train_cell_id"], "method": episode["method"], "seed": episode["seed"],
             "fit_episodes": 0, "fit_frames": 0,
             "distance_mean": None if manifold is None else manifold.distance_mean,

@@ -19,9 +19,9 @@ as the worker had it.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -165,15 +165,17 @@ def check_encoder(name: str, clip_checkpoint: str | None = None, clip_model: str
     return None
 
 
-def audit_encoders(audit: dict[str, Any], locations: dict[str, str]) -> list[Encoder]:
-    """The encoders an audited replay's identity names (`identity["audit"]`), in its order. The clip file is the
-    one at `locations["clip_checkpoint"]` on this machine, and its sha256 must be the one the identity hashed."""
+def audit_encoders(names: list[str], weights: Mapping[str, str | None], batch: int,
+                   locations: Mapping[str, str]) -> list[Encoder]:
+    """The encoders an audited replay's identity names (its audit's `encoders`, with their `weights`), in its
+    order. The clip file is the one at `locations["clip_checkpoint"]` on this machine, and its sha256 must be the
+    one the identity hashed."""
     encoders = []
-    for name in audit["encoders"]:
+    for name in names:
         if name != "clip":
-            encoders.append(_cached_encoder(name, None, "ViT-B-32", "", audit["batch"]))
+            encoders.append(_cached_encoder(name, None, "ViT-B-32", "", batch))
             continue
-        clip_model, _, digest = audit["weights"]["clip"].partition(":")
+        clip_model, _, digest = (weights.get("clip") or "").partition(":")
         path = locations.get("clip_checkpoint")
         if not path or not Path(path).is_file():
             raise EncoderError(f"the clip weights file {path or '(none given)'} is not on this machine; put the "
@@ -182,7 +184,7 @@ def audit_encoders(audit: dict[str, Any], locations: dict[str, str]) -> list[Enc
         if found != digest:
             raise EncoderError(f"clip weights {path} have sha256 {found}, not the {digest} this cell's id was made "
                                "with; restore that file, or rerun the study (a new file gives new cell ids)")
-        encoders.append(_cached_encoder(name, str(Path(path).resolve()), clip_model, digest, audit["batch"]))
+        encoders.append(_cached_encoder(name, str(Path(path).resolve()), clip_model, digest, batch))
     return encoders
 
 

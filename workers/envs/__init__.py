@@ -17,7 +17,7 @@ def make_env(task: str, env_settings: ResolvedEnv | dict[str, Any], *, num_envs:
     "maniskill", a cell's runtime; None: lean where it covers the task and controller)."""
     settings = env_settings if isinstance(env_settings, ResolvedEnv) else ResolvedEnv.model_validate(env_settings)
     info = task_info(task)
-    kind = info["kind"] if info else None
+    kind = info.kind if info else None
     if kind == "toy":
         from pgsim.workers.envs.point_mass import PointMass1D
 

@@ -33,8 +33,8 @@ class MeshError(CellError, ValueError):
 @lru_cache(maxsize=1)
 def light_meshes() -> dict[str, str]:
     """Source file name (e.g. link3.glb) -> the light copy's path, from the manifest."""
-    manifest = json.loads((LIGHT_MESH_DIR / MANIFEST).read_text())
-    return {name: str(LIGHT_MESH_DIR / name) for name in manifest["files"]}
+    listing = json.loads((LIGHT_MESH_DIR / MANIFEST).read_text())  # the mesh folder's own file list, not a cell's
+    return {name: str(LIGHT_MESH_DIR / name) for name in listing["files"]}
 
 
 @lru_cache(maxsize=1)
