@@ -61,8 +61,8 @@ from pgsim.analysis.vocabulary import short_label as label
 from pgsim.errors import AnalysisError
 from pgsim.schema.claims import load_claims, packaged_claims
 from pgsim.schema.registry import COST_FORMS, FAMILIES
-from pgsim.store.duck import connect, resolve_study
-from pgsim.store.files import Store
+from pgsim.store.duck import connect
+from pgsim.store.files import Store, resolve_study
 from pgsim.store.paths import StoreError
 
 # (key, heading, minimum report, why it matters): Table IV of the paper.

@@ -16,7 +16,7 @@ from pgsim.errors import PgsimError
 from pgsim.orchestrator.service import Study, checked_store, ledger_rows, load_study
 from pgsim.orchestrator.service import open_ledger as service_open_ledger
 from pgsim.schema.spec import SpecError, StudySpec
-from pgsim.store.files import Store
+from pgsim.store.files import Store, resolve_study
 from pgsim.store.paths import StoreError
 
 console = Console(soft_wrap=True)
@@ -70,11 +70,9 @@ existing_ledger_rows = ledger_rows  # a reading command (query, report) never cr
 
 
 def select_study(store: Store, requested: str | None) -> str | None:
-    """The study a reading command shows (store.duck.resolve_study: --study, else the only one), or exit 2 with
+    """The study a reading command shows (store.files.resolve_study: --study, else the only one), or exit 2 with
     one line; None when the store records no study yet. A study recorded by other worker semantics is read with a
     one-line note on stderr."""
-    from pgsim.store.duck import resolve_study
-
     try:
         selected = resolve_study(store, requested)
         note = None if selected is None else store.semantics_note(selected)

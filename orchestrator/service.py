@@ -1,6 +1,6 @@
 """The use cases, below both the CLI and the Python API: load a study, plan studies against a store, run or resume a
 study into a store with its ledger, open a store checked for what the caller will do, pick the study a reader
-shows (store.duck.resolve_study, re-exported), read the ledger's rows.
+shows (store.files.resolve_study, re-exported), read the ledger's rows.
 
 Errors are PgsimErrors (one line each): the CLI prints them (cli_common.Commands), a notebook gets them raised.
 Nothing here prints or exits; progress goes to the `on_progress` callback a caller passes (the CLI's and the
@@ -20,8 +20,7 @@ from pgsim.orchestrator.estimate import Estimate, Measured, cpus_by_kind, median
 from pgsim.orchestrator.ledger import Ledger, LedgerError, sqlite_url
 from pgsim.schema.cells import Cell, count_by_kind, expand_cells
 from pgsim.schema.spec import StudySpec, load_spec, parse_spec_text, with_resource_overrides
-from pgsim.store.duck import resolve_study
-from pgsim.store.files import Store, cell_ids_digest
+from pgsim.store.files import Store, cell_ids_digest, resolve_study
 from pgsim.store.paths import StoreError
 
 # Parts read per task for a measured rate: enough for a stable median (a part holds a cell's PPO iterations or

@@ -2,8 +2,8 @@
 `manifolds`, `study_cells`, `cells`, the per-seed aggregates, and a read-only query gate.
 
 Stored rows name no study; every public view puts `study` first and shows the selected study's cells only
-(schema/views.py, `study_selection_sql`). `resolve_study` is the one rule every reader uses to pick the study.
-A study with an audit section sees `episodes.visual_cost` from its primary encoder's `visual_costs` rows.
+(schema/views.py, `study_selection_sql`). `store.files.resolve_study` is the one rule every reader uses to pick
+the study. A study with an audit section sees `episodes.visual_cost` from its primary encoder's `visual_costs` rows.
 
 Workers never write DuckDB; it only reads the Parquet parts they committed. The `cells` view comes from the
 ledger (any SQLAlchemy URL), loaded into an in-memory Arrow table, so no DuckDB extension is needed.
@@ -52,23 +52,6 @@ LEDGER_SCHEMA = pa.schema([
 
 class QueryRefused(StoreError):
     """A statement `pgsim query` will not run: it writes, attaches, loads, copies or reads outside the store."""
-
-
-def resolve_study(store: Store, requested: str | None, *, flag: str = "--study") -> str | None:
-    """The study a reader shows: `requested` if given (it must be one the store records), else the store's only
-    study; None when the store records none yet. Several and none requested is a one-line StoreError naming the
-    fix as the caller spells it (`flag`: "--study" for the CLI, "study=" for pgsim.open_store)."""
-    studies = store.studies()
-    option = "--study " if flag == "--study" else flag
-    if requested is not None:
-        if requested not in studies:
-            held = f"it holds {', '.join(studies)}" if studies else "it holds no study yet"
-            raise StoreError(f"{option}{requested!r}: store {store.paths.root} has no study of that name; {held}")
-        return requested
-    if len(studies) > 1:
-        fix = "pass --study NAME" if flag == "--study" else f"open_store(uri, {flag}NAME)"
-        raise StoreError(f"store {store.paths.root} holds several studies ({', '.join(studies)}): {fix}")
-    return studies[0] if studies else None
 
 
 def connect(store: Store, ledger_rows: list[dict] | None = None, *, study: str | None = None,

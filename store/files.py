@@ -36,6 +36,23 @@ class ArtifactError(StoreError):
     """An artifact that is missing or whose bytes no longer match its digest."""
 
 
+def resolve_study(store: Store, requested: str | None, *, flag: str = "--study") -> str | None:
+    """The study a reader shows: `requested` if given (it must be one the store records), else the store's only
+    study; None when the store records none yet. Several and none requested is a one-line StoreError naming the
+    fix as the caller spells it (`flag`: "--study" for the CLI, "study=" for pgsim.open_store)."""
+    studies = store.studies()
+    option = "--study " if flag == "--study" else flag
+    if requested is not None:
+        if requested not in studies:
+            held = f"it holds {', '.join(studies)}" if studies else "it holds no study yet"
+            raise StoreError(f"{option}{requested!r}: store {store.paths.root} has no study of that name; {held}")
+        return requested
+    if len(studies) > 1:
+        fix = "pass --study NAME" if flag == "--study" else f"open_store(uri, {flag}NAME)"
+        raise StoreError(f"store {store.paths.root} holds several studies ({', '.join(studies)}): {fix}")
+    return studies[0] if studies else None
+
+
 def partition_value(path: str, key: str) -> str | None:
     """The value of a hive partition folder `key=value` in a part's path."""
     for folder in path.split("/")[:-1]:

@@ -11,8 +11,8 @@ from pgsim.schema.cells import Cell
 from pgsim.schema.registry import WORKER_SEMANTICS_VERSION
 from pgsim.schema.tables import EPISODES
 from pgsim.schema.views import empty_view_sql, parquet_view_sql, sql_string_literal, study_selection_sql
-from pgsim.store.duck import QueryRefused, connect, resolve_study, run_query
-from pgsim.store.files import Store
+from pgsim.store.duck import QueryRefused, connect, run_query
+from pgsim.store.files import Store, resolve_study
 from pgsim.store.paths import StoreError
 
 
