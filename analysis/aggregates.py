@@ -46,8 +46,10 @@ def _relation(name: str) -> str:
 
 def materialize_aggregates(con: duckdb.DuckDBPyConnection) -> None:
     """Create the temp tables of every aggregate view unless this connection has them already."""
-    (present,) = con.execute("SELECT count(*) FROM duckdb_tables() WHERE temporary AND table_name = ?",
-                             [_relation("seed_effort")]).fetchone()
+    count_row = con.execute("SELECT count(*) FROM duckdb_tables() WHERE temporary AND table_name = ?",
+                            [_relation("seed_effort")]).fetchone()
+    assert count_row is not None  # count(*) gives one row
+    (present,) = count_row
     if present:
         return
     for name in AGGREGATE_SELECTS:

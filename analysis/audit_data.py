@@ -116,8 +116,10 @@ ORDER BY v.study, v.encoder"""
 def audit_settings(con: duckdb.DuckDBPyConnection, study: str | None) -> dict[str, AuditSettings]:
     """Study -> audit settings: those `attach_audit_settings` recorded, else read off the data (the encoder whose
     costs episodes.visual_cost shows; every other encoder of visual_costs as compared; default pool and alpha)."""
-    (attached,) = con.execute("SELECT count(*) FROM duckdb_tables() WHERE temporary AND table_name = ?",
-                              [SETTINGS_TABLE]).fetchone()
+    count_row = con.execute("SELECT count(*) FROM duckdb_tables() WHERE temporary AND table_name = ?",
+                            [SETTINGS_TABLE]).fetchone()
+    assert count_row is not None  # count(*) gives one row
+    (attached,) = count_row
     if attached:
         rows = query_rows(con, f"SELECT * FROM {SETTINGS_TABLE} WHERE $study IS NULL OR study = $study",
                           {"study": study})

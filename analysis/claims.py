@@ -318,8 +318,8 @@ def _wins(ctx: _Context, claim: Claim) -> list[Check]:
 
 
 def _selector_wins(ctx: _Context, claim: Claim) -> list[Check]:
-    from pgsim.analysis.audit_tables import selection_cells
     from pgsim.analysis.selection import select
+    from pgsim.analysis.tables.audit import selection_cells
 
     try:
         _, cells = selection_cells(ctx.con, "XVIII", ctx.study, claim.budget)
@@ -354,8 +354,8 @@ def _selector_wins(ctx: _Context, claim: Claim) -> list[Check]:
 
 
 def _auc(ctx: _Context, claim: Claim) -> list[Check]:
-    from pgsim.analysis.audit_tables import CLIPS_SQL
     from pgsim.analysis.selection import scorer_ablation
+    from pgsim.analysis.tables.audit import CLIPS_SQL
 
     rows = query_rows(ctx.con, CLIPS_SQL, {"study": ctx.study, "budget": claim.budget})
     checks = []

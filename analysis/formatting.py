@@ -47,7 +47,8 @@ def seed_list(seeds: Iterable[int]) -> str:
 
 def seed_ranges(seeds: Iterable[int]) -> str:
     """0-4, or 0-2,5,7-9: the compact form messages and Table X use."""
-    ordered, parts = sorted(seeds), []
+    ordered = sorted(seeds)
+    parts: list[list[int]] = []
     for seed in ordered:
         if parts and seed == parts[-1][1] + 1:
             parts[-1][1] = seed

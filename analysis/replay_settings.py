@@ -20,7 +20,8 @@ def replay_settings(store: Store, study: str) -> tuple[str, str] | None:
     data = store.study_spec_data(study)
     if data is None:
         return None
-    replay = data.get("replay") if isinstance(data.get("replay"), dict) else {}
+    stored = data.get("replay")
+    replay = stored if isinstance(stored, dict) else {}
     defaults = ReplayConfig.model_fields
     return (str(replay.get("policy", defaults["policy"].default)),
             str(replay.get("horizon", defaults["horizon"].default)))

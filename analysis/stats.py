@@ -7,10 +7,17 @@ tables are (num_methods, num_targets); selector inputs are (num_candidates,).
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from _typeshed import SupportsRichComparison
+
+SeedKey = TypeVar("SeedKey", bound="SupportsRichComparison")
+"""a key pair_seeds aligns on: a seed, or a sortable tuple such as (study, seed)"""
 
 # Packed resample draws are made in blocks of at most this many (a large n_resamples never holds them all at once;
 # a block is large enough that the per-digit numpy calls stay few).
@@ -80,7 +87,7 @@ class SeedPairs:
     """the seeds only one side has, ascending: left out of a paired comparison"""
 
 
-def pair_seeds(a: Mapping[Hashable, float], b: Mapping[Hashable, float]) -> SeedPairs:
+def pair_seeds(a: Mapping[SeedKey, float], b: Mapping[SeedKey, float]) -> SeedPairs:
     """Align {seed: value} maps `a` and `b` on their shared seeds (any sortable keys: seeds, (study, seed)), the
     input a paired-seed comparison needs; `seeds` is empty when they share none."""
     shared = tuple(sorted(set(a) & set(b)))

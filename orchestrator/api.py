@@ -29,12 +29,14 @@ import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import duckdb
 import pyarrow as pa
 
 from pgsim.analysis.render import TableResult
 from pgsim.orchestrator.driver import RunSummary
+from pgsim.orchestrator.ledger import Ledger
 from pgsim.orchestrator.progress import maybe_progress
 from pgsim.orchestrator.service import (
     Study,
@@ -89,7 +91,7 @@ def resume(store: str, *, study: str | None = None, ledger: str | None = None, a
     return _run(recorded, the_store, the_ledger, executor, address, num_cpus, progress)
 
 
-def _run(study: Study, store: Store, ledger, executor: str, address: str | None, num_cpus: int,
+def _run(study: Study, store: Store, ledger: Ledger, executor: str, address: str | None, num_cpus: int,
          progress: bool) -> RunSummary:
     with maybe_progress(study.name, len(study.cells()), progress) as on_progress:
         return run_study(study, store, ledger, executor=executor, address=address, num_cpus=num_cpus,
@@ -110,7 +112,7 @@ class Table:
 
     title: str
     columns: list[str]
-    rows: list[list]
+    rows: list[list[Any]]
     notes: list[str]
 
     def to_arrow(self) -> pa.Table:
@@ -137,7 +139,7 @@ def _unique(columns: list[str]) -> list[str]:
     return names
 
 
-def _column_type(values: list) -> pa.DataType:
+def _column_type(values: list[Any]) -> pa.DataType:
     present = [v for v in values if v is not None]
     if present and all(isinstance(v, int) and not isinstance(v, bool) for v in present):
         return pa.int64()
@@ -149,7 +151,7 @@ def _column_type(values: list) -> pa.DataType:
 class PgsimStore:
     """One study of a store, read-only: SQL, the paper's tables and the checklist verdict, as data."""
 
-    def __init__(self, store: Store, study: str | None, ledger_rows: list[dict]):
+    def __init__(self, store: Store, study: str | None, ledger_rows: list[dict[str, Any]]):
         from pgsim.analysis.audit_data import attach_audit_settings
         from pgsim.store.duck import connect
 
@@ -199,13 +201,13 @@ class PgsimStore:
         return tuple(TABLES)
 
     def verdict(self, method: str, *, metric: str = "success_once", baselines: list[str] | None = None,
-                budget: int | None = None, seed: int = 0):
+                budget: int | None = None, seed: int = 0) -> Any:
         """`pgsim verdict --method METHOD` of the study as data (analysis.verdict.Verdict)."""
         from pgsim.analysis.verdict import judge
 
         return judge(self._con, method, baselines, study=self.study, budget=budget, seed=seed, metric=metric)
 
-    def claims(self, path: str | None = None, *, seed: int = 0):
+    def claims(self, path: str | None = None, *, seed: int = 0) -> Any:
         """`pgsim claims [FILE]` of the study as data (analysis.claims.ClaimsReport): the seed paper's claims when
         no file is given. A bad file raises SpecError with one line per problem, before any query."""
         from pgsim.analysis.claims import evaluate_claims
@@ -221,5 +223,5 @@ class PgsimStore:
     def __enter__(self) -> PgsimStore:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()

@@ -5,19 +5,22 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 from typer.core import TyperGroup
 
-from pgsim.errors import PgsimError
+from pgsim.errors import PgsimError, SpecError, StoreError
 from pgsim.orchestrator.service import Study, checked_store, ledger_rows, load_study
 from pgsim.orchestrator.service import open_ledger as service_open_ledger
-from pgsim.schema.spec import SpecError, StudySpec
+from pgsim.schema.spec import StudySpec
 from pgsim.store.files import Store, resolve_study
-from pgsim.store.paths import StoreError
+
+if TYPE_CHECKING:
+    import duckdb  # store_views imports DuckDB when it is called, not when the CLI starts
+    from typer._click import Context as ClickContext  # the click typer vendors: TyperGroup.invoke's argument
 
 console = Console(soft_wrap=True)
 errors = Console(stderr=True, soft_wrap=True)
@@ -32,7 +35,7 @@ class Commands(TyperGroup):
     """pgsim's command group: whatever PgsimError a command raises is printed here, once, one line per problem,
     with exit 2 (a command need not catch the errors of the layers it calls)."""
 
-    def invoke(self, ctx):
+    def invoke(self, ctx: ClickContext) -> Any:
         try:
             return super().invoke(ctx)
         except PgsimError as exc:
@@ -97,8 +100,8 @@ def load(spec_path: Path, resource_overrides: list[str] | None = None) -> StudyS
     return load_source(spec_path, resource_overrides).spec
 
 
-def store_views(store: Store, ledger_rows: list[dict] | None = None, *, study: str | None = None,
-                aggregate_views: bool = True):
+def store_views(store: Store, ledger_rows: list[dict[str, Any]] | None = None, *, study: str | None = None,
+                aggregate_views: bool = True) -> duckdb.DuckDBPyConnection:
     """DuckDB over the store's views of `study` (store.duck.connect), or a one-line error when the store cannot be
     listed."""
     from pgsim.store.duck import connect

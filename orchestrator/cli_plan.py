@@ -31,7 +31,7 @@ TABLE_WIDTH = 120
 def plan(specs: list[Path] = typer.Argument(..., help="Study specs (YAML), planned together."),
          store: str | None = typer.Option(None, "--store", help="Store to plan against (read only); none or a "
                                              "missing directory plans as if empty."),
-         output_format: str = typer.Option("text", "--format", help="text or json")):
+         output_format: str = typer.Option("text", "--format", help="text or json")) -> None:
     """Cells, shared cells, cells already in the store, env steps to train and core-hours, before anything runs."""
     if output_format not in {"text", "json"}:
         fail(f"--format {output_format!r}: expected text or json")

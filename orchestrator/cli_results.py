@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 from rich.table import Table
 
-from pgsim.errors import PgsimError
+from pgsim.errors import PgsimError, StoreError
 from pgsim.orchestrator.cli_common import (
     LEDGER_HELP,
     STORE_HELP,
@@ -24,7 +25,12 @@ from pgsim.orchestrator.cli_common import (
     select_study,
     store_views,
 )
-from pgsim.store.paths import StoreError
+
+if TYPE_CHECKING:  # for annotations only: DuckDB loads when a command first reads the store
+    import duckdb
+    import pyarrow as pa
+
+    from pgsim.store.files import Store
 
 
 @app.command()
@@ -33,7 +39,7 @@ def query(sql: str = typer.Argument(..., help="One read-only SQL statement over 
           store: str = typer.Option(..., "--store", help=STORE_HELP),
           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
           study: str | None = typer.Option(None, "--study", help=STUDY_HELP),
-          output_format: str = typer.Option("table", "--format", help="table, csv or json")):
+          output_format: str = typer.Option("table", "--format", help="table, csv or json")) -> None:
     """Run read-only SQL over one study of the store (DuckDB); study_cells lists every study's cells."""
     from pgsim.store.duck import run_query
 
@@ -51,7 +57,7 @@ def query(sql: str = typer.Argument(..., help="One read-only SQL statement over 
     print_arrow(result, output_format)
 
 
-def print_arrow(result, output_format: str) -> None:
+def print_arrow(result: pa.Table, output_format: str) -> None:
     rows = result.to_pylist()
     if output_format == "json":
         sys.stdout.write(json.dumps(rows, default=str) + "\n")
@@ -71,7 +77,7 @@ def print_arrow(result, output_format: str) -> None:
         console.print(table)
 
 
-def analysis_views(store, study: str | None, aggregate_views: bool = True):
+def analysis_views(store: Store, study: str | None, aggregate_views: bool = True) -> duckdb.DuckDBPyConnection:
     """store_views for the tables, figures and verdict: with the study's audit settings (the encoder, candidate
     pool and alpha of its stored spec) beside the views, where the audit's tables and figures read them."""
     from pgsim.analysis.audit_data import attach_audit_settings
@@ -84,8 +90,8 @@ def analysis_views(store, study: str | None, aggregate_views: bool = True):
     return con
 
 
-def build_each(registry: dict, wanted: list[str], con, study: str | None,
-               budget: int | None = None) -> tuple[list[tuple[str, Any]], list[str]]:
+def build_each(registry: Mapping[str, Callable[..., Any]], wanted: list[str], con: duckdb.DuckDBPyConnection,
+               study: str | None, budget: int | None = None) -> tuple[list[tuple[str, Any]], list[str]]:
     """Each wanted table or figure that the store has the inputs for, and the missing-evidence messages of the rest."""
     from pgsim.analysis.tables import MissingEvidence
 
@@ -98,7 +104,7 @@ def build_each(registry: dict, wanted: list[str], con, study: str | None,
     return built, missing
 
 
-def checked_budget(con, study: str | None, budget: int | None) -> int | None:
+def checked_budget(con: duckdb.DuckDBPyConnection, study: str | None, budget: int | None) -> int | None:
     """`--budget` as given, when the study has it; one line and exit 2 when it does not."""
     from pgsim.analysis.tables import check_budget
 
@@ -128,7 +134,7 @@ def tables(store: str = typer.Option(..., "--store", help=STORE_HELP),
            output_format: str = typer.Option("md", "--format", help="md, csv or tex (a booktabs tabular)."),
            budget: int | None = typer.Option(None, "--budget", help=BUDGET_HELP),
            out: Path | None = typer.Option(None, "--out", help="Write one file per table here (table-VII.md, "
-                                              "...) and print the paths, instead of printing the tables.")):
+                                              "...) and print the paths, instead of printing the tables.")) -> None:
     """Print the paper's tables that the store has the rows for; a table whose inputs are missing says so."""
     from pgsim.analysis.tables import TABLES
 
@@ -173,7 +179,7 @@ def report(store: str = typer.Option(..., "--store", help=STORE_HELP),
            metric: str = typer.Option("success_once", "--metric", help=METRIC_HELP),
            claims_file: Path | None = typer.Option(
                None, "--claims", help="The claims file of the bundle's claims section (default: the seed paper's, "
-               "claims/paper.yaml).")):
+               "claims/paper.yaml).")) -> None:
     """Write the evidence bundle (paper Table IV) as one self-contained HTML file: tables, figures, missing evidence."""
     from pgsim.analysis.report import write_report
 
@@ -202,7 +208,7 @@ def figures(store: str = typer.Option(..., "--store", help=STORE_HELP),
             out: Path = typer.Option(..., "--out", help="Folder for the PNG and SVG files (created if missing)."),
             study: str | None = typer.Option(None, "--study", help=STUDY_HELP),
             only: str | None = typer.Option(None, "--only", help="Comma-separated figures, e.g. 3,4,learning."),
-            budget: int | None = typer.Option(None, "--budget", help=BUDGET_HELP)):
+            budget: int | None = typer.Option(None, "--budget", help=BUDGET_HELP)) -> None:
     """Write the paper's figures that the store has the rows for, as PNG and SVG; a figure whose inputs are
     missing says so."""
     from pgsim.analysis.figures import FIGURES
@@ -237,7 +243,7 @@ def verdict(store: str = typer.Option(..., "--store", help=STORE_HELP),
                 "action_shift episodes)."),
             metric: str = typer.Option("success_once", "--metric", help=METRIC_HELP),
             seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resampling."),
-            output_format: str = typer.Option("text", "--format", help="text or json")):
+            output_format: str = typer.Option("text", "--format", help="text or json")) -> None:
     """The falsification checklist as a gate: exit 0 if the method beats every cheap-control baseline on every
     task (paired-seed bootstrap CIs of shifted and worst-shift success above zero), 1 if not; each task says how
     stable its answer is under seed resampling."""
@@ -270,7 +276,7 @@ def claims(claims_file: Path = typer.Argument(None, help="A claims file (YAML); 
                None, "--study", help=STUDY_HELP + " Repeat it (--study A --study B) for a column per study, marking "
                "FLIPS where a claim's answer changes between them."),
            seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resampling."),
-           output_format: str = typer.Option("text", "--format", help="text, md or json")):
+           output_format: str = typer.Option("text", "--format", help="text, md or json")) -> None:
     """Check a paper's claims against the store: per claim holds, fails, undecided (the paired-seed CI straddles
     the boundary, or fewer than 2 shared seeds) or missing (the study that supplies it is not in the store), with
     the paper's figure beside pgsim's. Exit 0 if every claim holds, 1 if not."""
@@ -293,12 +299,12 @@ def claims(claims_file: Path = typer.Argument(None, help="A claims file (YAML); 
     raise typer.Exit(report.exit_code)
 
 
-def compare_verdicts(the_store, method: str, names: list[str] | None, studies: list[str], budget: int | None,
+def compare_verdicts(the_store: Store, method: str, names: list[str] | None, studies: list[str], budget: int | None,
                      metric: str, seed: int, output_format: str) -> None:
     """`--study A --study B`: each study judged on its own, side by side; exits (0 only if credited everywhere).
     A study without the method is a row saying so; a bad --baselines or --budget is an error as for one study."""
     from pgsim.analysis.verdict import Verdict, VerdictError, judge
-    from pgsim.analysis.verdict_studies import compare_studies, render_comparison
+    from pgsim.analysis.verdict.studies import compare_studies, render_comparison
 
     verdicts: dict[str, Verdict | str] = {}
     for name in studies:

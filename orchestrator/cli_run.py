@@ -55,7 +55,8 @@ def execute(study: Study, store: Store, ledger: Ledger, executor: str, address: 
 
 
 @app.command()
-def validate(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted.")):
+def validate(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged toy study if omitted.")
+             ) -> None:
     """Check a spec and print its cell counts by kind; nothing runs."""
     spec_path = spec or default_spec_path()
     study = load(spec_path)
@@ -73,7 +74,7 @@ def run(spec: Path = typer.Argument(None, help="Study spec (YAML); the packaged 
         num_cpus: int = typer.Option(2, "--num-cpus", help="CPUs of the local Ray cluster."),
         executor: str = typer.Option("ray", "--executor", help="ray, or inprocess to debug cells one by one."),
         resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
-        progress: bool = typer.Option(True, "--progress/--no-progress")):
+        progress: bool = typer.Option(True, "--progress/--no-progress")) -> None:
     """Run every cell of SPEC that the store does not have yet."""
     study = load_source(spec or default_spec_path(), resource)
     the_store = open_store(store)
@@ -89,7 +90,7 @@ def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
            num_cpus: int = typer.Option(2, "--num-cpus"),
            executor: str = typer.Option("ray", "--executor"),
            resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP),
-           progress: bool = typer.Option(True, "--progress/--no-progress")):
+           progress: bool = typer.Option(True, "--progress/--no-progress")) -> None:
     """Rerun the failed and missing cells of the spec this store recorded."""
     the_store = open_store(store, must_exist=True, writable=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
@@ -103,7 +104,7 @@ def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
 def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
            ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
            study: str | None = typer.Option(None, "--study", help="Study to show (default: the store's only "
-                                               "study).")):
+                                               "study).")) -> None:
     """Counts by state of the study's cells, and each failed cell with its error."""
     the_store = open_store(store, must_exist=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
@@ -144,7 +145,7 @@ def submit(spec: Path = typer.Argument(None, help="Study spec (YAML); the packag
            address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
            store: str = typer.Option(..., "--store", help="Store every node reaches, e.g. s3://bucket/prefix."),
            ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
-           resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP)):
+           resource: list[str] = typer.Option([], "--resource", help=RESOURCE_HELP)) -> None:
     """Submit the study's driver to a Ray cluster as a Ray Job; prints the job id. Resubmitting is idempotent:
     the job skips what the store already has."""
     from pgsim.orchestrator.jobs import submit_study
@@ -161,7 +162,7 @@ def submit(spec: Path = typer.Argument(None, help="Study spec (YAML); the packag
 
 @app.command()
 def jobs(address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
-         output_format: str = typer.Option("table", "--format", help="table or json")):
+         output_format: str = typer.Option("table", "--format", help="table or json")) -> None:
     """The cluster's Ray Jobs, newest first: id, status, study, start, end."""
     import time as clock
 
@@ -179,7 +180,7 @@ def jobs(address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
     for column in ("status", "study", "started", "ended"):
         table.add_column(column, overflow="fold")
 
-    def when(epoch):
+    def when(epoch: float | None) -> str:
         return clock.strftime("%Y-%m-%d %H:%M:%S", clock.localtime(epoch)) if epoch else ""
 
     for row in rows:
@@ -190,7 +191,7 @@ def jobs(address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
 @app.command()
 def logs(job_id: str = typer.Argument(..., help="The job id `pgsim submit` printed."),
          address: str = typer.Option(..., "--address", help=DASHBOARD_HELP),
-         follow: bool = typer.Option(False, "--follow", "-f", help="Keep printing until the job ends.")):
+         follow: bool = typer.Option(False, "--follow", "-f", help="Keep printing until the job ends.")) -> None:
     """A Ray Job's driver output; exit 0 if it succeeded or is still running, 1 if it failed or was stopped."""
     from pgsim.orchestrator.jobs import job_logs
 

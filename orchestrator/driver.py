@@ -19,15 +19,16 @@ import secrets
 import socket
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-from pgsim.errors import ClusterError
-from pgsim.orchestrator.ledger import CellResult, Claimed, Ledger, LedgerError
+from pgsim.errors import ClusterError, LedgerError
+from pgsim.orchestrator.ledger import CellResult, Claimed, Ledger
 from pgsim.orchestrator.planner import CellDag
 from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import Cell
+from pgsim.schema.ledger_models import CellRecord
 from pgsim.schema.spec import CellKind, ResourceRequest
 from pgsim.store.files import Store
 
@@ -48,7 +49,7 @@ class RunSummary:
     done: int = 0
     by_others: int = 0
     """Cells that other drivers on the same ledger finished while this one ran."""
-    failed: list[dict] = field(default_factory=list)
+    failed: list[dict[str, Any]] = field(default_factory=list)
     blocked: int = 0
     wall_s: float = 0.0
 
@@ -57,7 +58,7 @@ class RunSummary:
         return not self.failed and not self.blocked
 
 
-ProgressCallback = Callable[[dict], None]
+ProgressCallback = Callable[[dict[str, int]], None]
 
 
 def lease_ttl(seconds: float | None = None) -> float:
@@ -89,7 +90,7 @@ class LeaseKeeper:
         self._thread.start()
         return self
 
-    def __exit__(self, *_exc) -> None:
+    def __exit__(self, *_exc: object) -> None:
         self._stop.set()
         self._thread.join()
         try:
@@ -140,7 +141,7 @@ class _Run:
     counts: dict[str, int]
     manifests: dict[str, Manifest | None]
     on_progress: ProgressCallback | None = None
-    in_flight: dict = field(default_factory=dict)  # executor handle -> cell
+    in_flight: dict[Hashable, Cell] = field(default_factory=dict)  # executor handle -> cell
     held: dict[str, Cell] = field(default_factory=dict)  # cells other live drivers hold
     next_poll: float = 0.0
 
@@ -192,7 +193,7 @@ class _Run:
         if claimed.won or claimed.finished:
             self.report()
 
-    def learn(self, cell: Cell, record, results: list[CellResult]) -> None:
+    def learn(self, cell: Cell, record: CellRecord, results: list[CellResult]) -> None:
         """Take in a result another driver recorded (its blocked dependents, if it failed, go to `results`)."""
         if record.status == "done":
             self.manifests[cell.cell_id] = (None if record.manifest is None

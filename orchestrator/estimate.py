@@ -16,6 +16,7 @@ compute only: not the time a cell waits for its dependency or for a free core.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from pgsim.schema.cells import Cell, expand_cells
 from pgsim.schema.registry import task_info
@@ -84,7 +85,7 @@ class TaskRate:
         """The task as the plan names it: "PushCube-v1 (ManiSkill CPU, lean stepper)"."""
         return f"{self.task} ({task_label(self.task)}{'' if self.stepper is None else f', {self.stepper} stepper'})"
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"task": self.task, "stepper": self.stepper, "train_steps_per_s": self.train_steps_per_s,
                 "train_source": self.train_source,
                 "train_start_s": self.train_start_s, "train_start_source": self.train_start_source,
@@ -131,7 +132,7 @@ class Cost:
         self.unestimated_cells += other.unestimated_cells
         return self
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"cells": dict(self.cells), "total": self.total, "committed": self.committed,
                 "train_steps": self.train_steps, "steps_to_train": self.steps_to_train,
                 "episodes_to_replay": self.episodes_to_replay, "core_hours": self.core_seconds / 3600,
@@ -148,7 +149,7 @@ class StudyEstimate:
     new: int  # its cells that no study given before it has: what it adds when the studies run in the given order
     shared_with: dict[str, int]  # other study -> cells both have
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"study": self.study, **self.cost.as_dict(), "shared_with_others": self.shared,
                 "new_after_earlier": self.new, "shared_with": dict(self.shared_with)}
 
@@ -169,7 +170,7 @@ class Estimate:
     def cells_ratio(self) -> float | None:
         return self.distinct.total / self.separately.total if self.separately.total else None
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"studies": [study.as_dict() for study in self.studies], "distinct": self.distinct.as_dict(),
                 "separately": self.separately.as_dict(), "steps_ratio": self.steps_ratio,
                 "cells_ratio": self.cells_ratio, "rates": [rate.as_dict() for rate in self.rates],
@@ -179,7 +180,8 @@ class Estimate:
 # -- the work of one cell ------------------------------------------------------------------------------------------
 def cell_task(cell: Cell) -> str:
     """The task a train, replay or audit cell runs (a replay's is its parent run's)."""
-    return cell.train["task"] if cell.kind == "replay" else cell.identity["task"]
+    task: str = cell.train["task"] if cell.kind == "replay" else cell.identity["task"]
+    return task
 
 
 def cell_stepper(cell: Cell) -> str | None:
@@ -200,7 +202,8 @@ def replay_episodes(cell: Cell) -> int:
     """Episodes a replay cell rolls out: every variant of its family, `episodes` each; 0 for the other kinds."""
     if cell.kind != "replay":
         return 0
-    return len(cell.identity["variants"]) * cell.identity["episodes"]
+    episodes: int = len(cell.identity["variants"]) * cell.identity["episodes"]
+    return episodes
 
 
 def cell_seconds(cell: Cell, rate: TaskRate | None) -> float | None:

@@ -22,9 +22,9 @@ import os
 import re
 import socket
 import time
-from collections.abc import Hashable, Mapping
+from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 from pgsim.errors import ClusterError
 from pgsim.schema.cell_models import CellPayload, Manifest
@@ -62,7 +62,7 @@ class Executor(Protocol):
     def submit(self, payload: CellPayload, inputs: Inputs, resources: ResourceRequest) -> Hashable:
         """Start one cell; `inputs` maps each dependency's id to its manifest; returns a handle for `wait`."""
 
-    def wait(self, handles: list, timeout: float) -> list[tuple[Hashable, Outcome]]:
+    def wait(self, handles: list[Any], timeout: float) -> list[tuple[Hashable, Outcome]]:
         """Those of `handles` that finished within `timeout` seconds (at least one if any can finish)."""
 
     def close(self) -> None:
@@ -85,7 +85,7 @@ class InProcessExecutor:
         self._queue[self._next] = (payload, inputs)
         return self._next
 
-    def wait(self, handles: list, timeout: float) -> list[tuple[Hashable, Outcome]]:
+    def wait(self, handles: list[Any], timeout: float) -> list[tuple[Hashable, Outcome]]:
         if not handles:
             return []
         handle = handles[0]
@@ -130,7 +130,7 @@ def check_reachable(address: str, what: str = "--address") -> None:
                             "`ray start --head` or check the host and port") from None
 
 
-def loopback_switch():
+def loopback_switch() -> Any:  # the module, Any: pgsim sets one of its constants
     """Ray's private module whose ENABLE_RAY_CLUSTER constant (read from _LOOPBACK_ONLY at import) keeps a local
     cluster on 127.0.0.1: the one private Ray name pgsim uses, checked here so that a Ray release that renames it
     fails in one line instead of quietly binding to the outside address (tests/test_scheduler.py checks it too)."""
@@ -239,11 +239,12 @@ class RayExecutor:
         self._remote = ray.remote(_remote_run_cell)
 
     def check_resources(self, requests: Mapping[str, ResourceRequest]) -> None:
-        nodes = [node["Resources"] for node in self.ray.nodes() if node.get("Alive")]
+        cluster_nodes = cast(Callable[[], list[dict[str, Any]]], self.ray.nodes)  # ray leaves it unannotated
+        nodes = [node["Resources"] for node in cluster_nodes() if node.get("Alive")]
         where = f"the Ray cluster at {self.address}" if self.address else "the local Ray cluster"
         check_requests_fit(requests, nodes, where)
 
-    def submit(self, payload: CellPayload, inputs: Inputs, resources: ResourceRequest):
+    def submit(self, payload: CellPayload, inputs: Inputs, resources: ResourceRequest) -> Hashable:
         options: dict[str, Any] = {"num_cpus": resources.num_cpus, "max_retries": resources.max_retries,
                                    "retry_exceptions": False}
         if resources.num_gpus:
@@ -252,7 +253,7 @@ class RayExecutor:
             options["memory"] = resources.memory
         return self._remote.options(**options).remote(payload, self.store_root, inputs)
 
-    def wait(self, handles: list, timeout: float) -> list[tuple[Any, Outcome]]:
+    def wait(self, handles: list[Any], timeout: float) -> list[tuple[Any, Outcome]]:
         if not handles:
             return []
         ready, _ = self.ray.wait(handles, num_returns=len(handles), timeout=timeout, fetch_local=True)

@@ -15,13 +15,18 @@ import shlex
 import tempfile
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
 from pgsim.errors import ClusterError
+
+if TYPE_CHECKING:  # imported where a client is made: the Jobs SDK is slow to load
+    from ray.job_submission import JobSubmissionClient
 
 SPEC_NAME = "study.yaml"  # the spec's name inside the job's working_dir
 
@@ -36,7 +41,7 @@ class SubmittedJob:
     entrypoint: str
 
 
-def dashboard_client(address: str):
+def dashboard_client(address: str) -> JobSubmissionClient:
     """A JobSubmissionClient for http(s)://HEAD:8265, or JobsError naming the address."""
     if not address.startswith(("http://", "https://")):
         raise JobsError(f"--address {address!r}: expected the dashboard's URL, e.g. http://HEAD:8265 (the Jobs API "
@@ -98,7 +103,7 @@ def submit_study(address: str, study: str, spec_text: str, store: str, ledger: s
     return SubmittedJob(job_id, entrypoint)
 
 
-def list_jobs(address: str) -> list[dict]:
+def list_jobs(address: str) -> list[dict[str, Any]]:
     """Every job of the cluster, newest first: id, status, study, start and end (epoch s), entrypoint."""
     client = dashboard_client(address)
     rows = []
@@ -110,7 +115,7 @@ def list_jobs(address: str) -> list[dict]:
     return sorted(rows, key=lambda row: row["start"], reverse=True)
 
 
-def job_logs(address: str, job_id: str, follow: bool, write) -> str:
+def job_logs(address: str, job_id: str, follow: bool, write: Callable[[str], object]) -> str:
     """Write the job's logs through `write`; with `follow`, until the job ends. Returns the job's final status."""
     client = dashboard_client(address)
     try:

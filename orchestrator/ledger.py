@@ -19,15 +19,17 @@ from typing import Any, Literal, TypeVar
 from sqlalchemy import create_engine, delete, event, func, insert, select, text, update
 from sqlalchemy.dialects.postgresql import insert as postgresql_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
-from sqlalchemy.engine import URL, make_url
+from sqlalchemy.engine import URL, Connection, Row, make_url
+from sqlalchemy.engine.interfaces import DBAPIConnection
 from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModuleError
 from sqlalchemy.orm import Session
+from sqlalchemy.pool import ConnectionPoolEntry
 
-from pgsim.errors import LedgerError
+from pgsim.errors import LedgerError, SpecError
 from pgsim.schema.cell_models import Manifest, manifest_json
 from pgsim.schema.cells import Cell, expand_cells
 from pgsim.schema.ledger_models import Base, CellRecord, ClaimRecord, StudyRecord
-from pgsim.schema.spec import SpecError, parse_spec_text
+from pgsim.schema.spec import parse_spec_text
 from pgsim.schema.tables import LEDGER_COLUMNS
 from pgsim.store.files import cell_ids_digest
 
@@ -111,7 +113,7 @@ def _legacy_digest(record: StudyRecord) -> str | None:
         return None
 
 
-def _add_missing_columns(connection) -> None:
+def _add_missing_columns(connection: Connection) -> None:
     """Columns added to a table after ledgers were written with it: added to an existing table (nullable)."""
     from sqlalchemy import inspect
 
@@ -160,7 +162,7 @@ class Ledger:
                               "expected e.g. sqlite:///path/ledger.sqlite or postgresql://user@host/db") from None
         if backend == "sqlite" and not read_only:
             @event.listens_for(self.engine, "connect")
-            def _sqlite_pragmas(connection, _record):
+            def _sqlite_pragmas(connection: DBAPIConnection, _record: ConnectionPoolEntry) -> None:
                 cursor = connection.cursor()
                 # The busy timeout first: switching a new file to WAL takes a lock that a second driver opening the
                 # same ledger at that moment would otherwise meet with an immediate "database is locked".
@@ -200,8 +202,8 @@ class Ledger:
 
     # -- plumbing --------------------------------------------------------------------------------------------
     def _scrub(self, message: Any) -> str:
-        message = str(message)
-        return message.replace(self.url.password, "***") if self.url.password else message
+        shown = str(message)
+        return shown.replace(self.url.password, "***") if self.url.password else shown
 
     def _first_line(self, exc: DBAPIError) -> str:
         lines = str(exc.orig).strip().splitlines() or [type(exc.orig).__name__]
@@ -226,7 +228,7 @@ class Ledger:
             return float(session.scalar(text("SELECT extract(epoch FROM clock_timestamp())")))
         return time.time()
 
-    def _insert_missing(self, session: Session, model, rows: list[dict]) -> None:
+    def _insert_missing(self, session: Session, model: type[Base], rows: list[dict[str, Any]]) -> None:
         """Insert rows whose primary key is not there yet; rows another driver inserted first are left alone."""
         if not rows:
             return
@@ -370,8 +372,8 @@ class Ledger:
             return self._transaction(work)
 
     @staticmethod
-    def _sort_claim(cell_id: str, row, driver: str, now: float, limit: int, failed_before: dict[str, float | None],
-                    claimed: Claimed) -> None:
+    def _sort_claim(cell_id: str, row: Row[str, str | None, float, CellRecord] | None, driver: str, now: float,
+                    limit: int, failed_before: dict[str, float | None], claimed: Claimed) -> None:
         if row is None:  # locked by a driver claiming it right now
             claimed.held.append(cell_id)
             return
@@ -392,8 +394,10 @@ class Ledger:
         """Extend every lease `driver` holds; returns how many it still holds."""
         def work(session: Session) -> int:
             now = self._now(session)
-            return session.execute(update(ClaimRecord).where(ClaimRecord.driver == driver)
-                                   .values(lease_expires_at=now + ttl_s)).rowcount  # type: ignore[attr-defined]
+            result = session.execute(update(ClaimRecord).where(ClaimRecord.driver == driver)
+                                     .values(lease_expires_at=now + ttl_s))
+            held: int = result.rowcount  # type: ignore[attr-defined]
+            return held
 
         with self._claims_lock:
             return self._transaction(work)
@@ -434,20 +438,20 @@ class Ledger:
             counts[row["status"]] = counts.get(row["status"], 0) + 1
         return counts
 
-    def rows(self, cell_ids: Iterable[str] | None = None, status: str | None = None) -> list[dict]:
+    def rows(self, cell_ids: Iterable[str] | None = None, status: str | None = None) -> list[dict[str, Any]]:
         """The `cells` rows (LEDGER_COLUMNS) of these cells (a study's; None: every cell), kind then id order."""
         query = select(CellRecord).order_by(CellRecord.kind.desc(), CellRecord.cell_id)
         if status is not None:
             query = query.where(CellRecord.status == status)
 
-        def as_dicts(records) -> list[dict]:
+        def as_dicts(records: Iterable[CellRecord]) -> list[dict[str, Any]]:
             return [{column: getattr(record, column) for column in LEDGER_COLUMNS} for record in records]
 
         if cell_ids is None:
             return self._transaction(lambda session: as_dicts(session.scalars(query)))
         ids = sorted(set(cell_ids))
 
-        def work(session: Session) -> list[dict]:
+        def work(session: Session) -> list[dict[str, Any]]:
             found = []
             for start in range(0, len(ids), CHUNK):
                 found += as_dicts(session.scalars(query.where(CellRecord.cell_id.in_(ids[start:start + CHUNK]))))

@@ -16,7 +16,7 @@ class CellDag:
     done: set[str]
     waiting_on: dict[str, int] = field(default_factory=dict)
     dependents: dict[str, list[str]] = field(default_factory=dict)
-    ready: deque = field(default_factory=deque)
+    ready: deque[str] = field(default_factory=deque)
 
     @classmethod
     def build(cls, cells: list[Cell], done: set[str]) -> CellDag:

@@ -21,7 +21,7 @@ def progress_bar(description: str, total: int, console: Console | None = None) -
                   transient=False) as bar:
         task = bar.add_task(description, total=total, failed=0, running=0)
 
-        def on_progress(counts: dict) -> None:
+        def on_progress(counts: dict[str, int]) -> None:
             bar.update(task, completed=counts["done"] + counts["failed"], failed=counts["failed"],
                        running=counts["running"])
 

@@ -13,15 +13,15 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from pgsim.errors import SpecError
+from pgsim.errors import LedgerError, SpecError, StoreError
 from pgsim.orchestrator.driver import MAX_IN_FLIGHT, ProgressCallback, RunSummary, run_cells
 from pgsim.orchestrator.estimate import Estimate, Measured, cpus_by_kind, median, plan_cells
-from pgsim.orchestrator.ledger import Ledger, LedgerError, sqlite_url
+from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.cells import Cell, count_by_kind, expand_cells
 from pgsim.schema.spec import StudySpec, load_spec, parse_spec_text, with_resource_overrides
 from pgsim.store.files import Store, cell_ids_digest, resolve_study
-from pgsim.store.paths import StoreError
 
 # Parts read per task for a measured rate: enough for a stable median (a part holds a cell's PPO iterations or
 # episodes), few enough that planning against a store of thousands of cells stays well under a second. They are
@@ -62,7 +62,7 @@ def open_ledger(store: Store, ledger_url: str | None, must_exist: bool = False) 
     return Ledger(sqlite_url(path), read_only=not os.access(path.parent, os.W_OK))
 
 
-def ledger_rows(store: Store, ledger_url: str | None) -> list[dict]:
+def ledger_rows(store: Store, ledger_url: str | None) -> list[dict[str, Any]]:
     """The ledger's rows when there is a ledger; a reader never creates one. Without a URL an S3 store reads as
     having no ledger (its `cells` view is empty), as a local store without one does."""
     if ledger_url:
@@ -183,7 +183,7 @@ class StoreState:
     replay_rates: dict[str, Measured] = field(default_factory=dict)
     recorded: dict[str, tuple[set[str], str | None]] = field(default_factory=dict)  # name -> (cell ids, source)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"root": self.root, "exists": self.exists, "committed_cells": len(self.committed)}
 
 
@@ -208,7 +208,7 @@ class StudyPlan:
     store: StoreState
     conflicts: list[Conflict]
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"specs": self.sources, "store": self.store.as_dict(), **self.estimate.as_dict(),
                 "refused_by_run": [vars(conflict) for conflict in self.conflicts]}
 

@@ -4,6 +4,8 @@ From Python (pgsim.orchestrator.api, loaded on first use, so `import pgsim` stay
 torch): `pgsim.validate(spec)`, `pgsim.plan(specs, store=...)`, `pgsim.run(spec, store=...)`,
 `pgsim.resume(store)` run studies as the CLI does; `pgsim.open_store(uri, study=None)` reads a store."""
 
+from typing import Any
+
 from pgsim.arithmetic import pin_kernels
 
 pin_kernels()  # before numpy or torch load their kernels: see pgsim/arithmetic.py
@@ -12,7 +14,7 @@ __version__ = "0.1.0"
 __all__ = ["open_store", "plan", "resume", "run", "validate"]
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> Any:
     if name in __all__:
         from pgsim.orchestrator import api
 

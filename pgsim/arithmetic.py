@@ -18,8 +18,8 @@ from __future__ import annotations
 import functools
 import os
 import platform
-from collections.abc import Iterable
-from typing import Any
+from collections.abc import Callable, Iterable
+from typing import Any, cast
 
 PINS = {
     "OPENBLAS_CORETYPE": "Haswell",  # numpy's OpenBLAS: the AVX2+FMA sgemm kernel, whatever the core
@@ -76,7 +76,8 @@ def openblas_core() -> str | None:
             if hasattr(handle, name):
                 function = getattr(handle, name)
                 function.restype = ctypes.c_char_p
-                return function().decode()
+                corename: bytes = function()
+                return corename.decode()
     return None
 
 
@@ -136,7 +137,7 @@ def _library_versions() -> dict[str, str | None]:
 
 
 @functools.lru_cache(maxsize=1)  # fixed for the life of a process; run_cell asks once per cell
-def numeric_environment() -> dict:
+def numeric_environment() -> dict[str, Any]:
     """What decides this process's floating-point bits, recorded in every manifest: the CPU (model and the
     kernel-relevant flags), the kernels numpy's OpenBLAS and torch actually run, and the library versions.
     Two machines that differ here may give different numbers for one cell id (docs/architecture.md, "Determinism")."""
@@ -144,6 +145,7 @@ def numeric_environment() -> dict:
     import torch
 
     model, flags = _cpu_model_and_flags()
+    mkl_available = cast(Callable[[], bool], torch.backends.mkl.is_available)  # torch leaves it unannotated
     blas: dict[str, Any]
     try:  # numpy >= 1.26 describes its build as data
         blas = dict(numpy.show_config(mode="dicts").get("Build Dependencies", {}).get("blas", {}))
@@ -152,10 +154,10 @@ def numeric_environment() -> dict:
     return {"machine": platform.machine(), "cpu": model, "cpu_flags": flags,
             "blas": f"{blas.get('name', 'unknown')} {blas.get('version', '')}".strip(),
             "blas_core": openblas_core(), "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "torch_mkl": bool(torch.backends.mkl.is_available()), "versions": _library_versions()}
+            "torch_mkl": bool(mkl_available()), "versions": _library_versions()}
 
 
-def environment_label(environment: dict) -> str:
+def environment_label(environment: dict[str, Any]) -> str:
     """One line naming a recorded numeric environment (what `pgsim status` and the report list)."""
     versions = " ".join(f"{name} {version}" for name, version in sorted((environment.get("versions") or {}).items())
                         if version)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_serializer
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer
 
 from pgsim.schema.base import NonNegativeInt, PositiveInt, Strict
 from pgsim.schema.registry import PHYSICS_KEYS, SCENE_KEYS
@@ -29,8 +29,8 @@ from pgsim.schema.spec import (
 )
 
 __all__ = [
-    "AuditIdentity", "CellIdentity", "CellPayload", "CellRuntime", "Manifest", "NoopIdentity", "ReplayAudit",
-    "ReplayIdentity", "ReplayVariant", "TrainIdentity", "identity_model", "manifest_json",
+    "AuditIdentity", "CellIdentity", "CellPayload", "CellRuntime", "Manifest", "NoopIdentity",
+    "ReplayAudit", "ReplayIdentity", "ReplayVariant", "TrainIdentity", "identity_model", "manifest_json",
 ]
 
 
@@ -55,8 +55,9 @@ class TrainIdentity(_Identity):
     ppo: PPOConfig
     env: ResolvedEnv
 
+    # `-> Any` on a serializer: pydantic builds its return schema from the annotation, and Any keeps it untyped
     @model_serializer(mode="wrap")
-    def _omit_absent_env(self, handler):
+    def _omit_absent_env(self, handler: SerializerFunctionWrapHandler) -> Any:
         data = handler(self)
         data["env"] = {key: value for key, value in data["env"].items() if value is not None}
         return data
@@ -72,7 +73,7 @@ class ReplayVariant(Variant):
     keys only where the variant sets them."""
 
     @model_serializer(mode="wrap")
-    def _omit_unset_physics(self, handler):
+    def _omit_unset_physics(self, handler: SerializerFunctionWrapHandler) -> Any:  # Any: see TrainIdentity
         return {key: value for key, value in handler(self).items() if value is not None}
 
     @property
@@ -117,7 +118,7 @@ class ReplayIdentity(_Identity):
     audit: ReplayAudit | None = None
 
     @model_serializer(mode="wrap")
-    def _omit_defaults(self, handler):
+    def _omit_defaults(self, handler: SerializerFunctionWrapHandler) -> Any:  # Any: see TrainIdentity
         """Every optional setting is absent at its default (so ids made before a setting existed keep theirs)."""
         data = handler(self)
         for key in ("frames", "trajectories", "policy", "horizon", "paired_draws", "audit"):

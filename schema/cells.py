@@ -20,6 +20,7 @@ import json
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from pgsim.schema.audit_spec import AuditConfig
 from pgsim.schema.registry import WORKER_SEMANTICS_VERSION, known_task, mesh_identity
 from pgsim.schema.spec import CellKind, ReplayConfig, StudySpec
 
@@ -59,7 +60,8 @@ class Cell:
         """Env steps this cell trains (a train cell's segment); 0 for the others."""
         if self.kind != "train":
             return 0
-        return self.identity["ppo"]["checkpoint_every"]
+        steps: int = self.identity["ppo"]["checkpoint_every"]
+        return steps
 
     @property
     def run_id(self) -> str | None:
@@ -227,7 +229,7 @@ def expand_cells(spec: StudySpec) -> list[Cell]:
     return train_cells + replay_cells + list(manifold_cells.values()) + visual_train + visual_replay + audit_cells
 
 
-def _visual_term(audit, stride: int, manifold_cell_id: str) -> dict[str, Any]:
+def _visual_term(audit: AuditConfig, stride: int, manifold_cell_id: str) -> dict[str, Any]:
     """A visual method's term as its train cells hold it (schema.spec.VisualTerm): the study's primary audit
     encoder at the audit's frame size and batch, against the manifold of one audit cell (its id: content)."""
     return {"stride": stride, "encoder": audit.encoder, "weights": audit.weights()[audit.encoder],
@@ -235,7 +237,7 @@ def _visual_term(audit, stride: int, manifold_cell_id: str) -> dict[str, Any]:
             "meshes": mesh_identity(audit.meshes)}
 
 
-def _manifold_cell(audit, task: str, source: dict[str, Any], replay_cells: list[Cell]) -> Cell:
+def _manifold_cell(audit: AuditConfig, task: str, source: dict[str, Any], replay_cells: list[Cell]) -> Cell:
     """The audit cell a visual method's manifold comes from: fit from (and scoring) the nominal replays of the
     `source` method's checkpoints of `task` at the source budget, with the primary encoder."""
     nominal = sorted(cell.cell_id for cell in replay_cells
@@ -244,7 +246,7 @@ def _manifold_cell(audit, task: str, source: dict[str, Any], replay_cells: list[
     return audit_cell(audit, task, source["budget"], audit.encoder, nominal, nominal)
 
 
-def _replay_audit(audit) -> dict[str, Any]:
+def _replay_audit(audit: AuditConfig) -> dict[str, Any]:
     """What an audited replay adds to its identity: how it renders, and which encoders (with weights) embed."""
     return {"encoders": audit.encoders, "weights": audit.weights(), "size": audit.size, "every": audit.every,
             "saved_episodes": audit.saved_episodes, "batch": audit.batch, "meshes": mesh_identity(audit.meshes)}
@@ -273,7 +275,7 @@ def expand_audit_cells(spec: StudySpec, replay_cells: list[Cell]) -> list[Cell]:
             for (task, budget), group in groups.items() for encoder in audit.encoders]
 
 
-def audit_cell(audit, task: str, budget: int, encoder: str, fit: list[str], scored: list[str]) -> Cell:
+def audit_cell(audit: AuditConfig, task: str, budget: int, encoder: str, fit: list[str], scored: list[str]) -> Cell:
     """The audit cell that fits a manifold from the `fit` replays' successful nominal episodes and scores every
     episode of the `scored` ones (its dependencies) with one encoder."""
     identity = {"kind": "audit", "task": task, "budget": budget, "encoder": encoder,

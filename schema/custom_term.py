@@ -30,7 +30,7 @@ import inspect
 import os
 import re
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -64,7 +64,7 @@ def term_identity(path: str) -> dict[str, str]:
     return {"path": path, **_code_identity(module)}
 
 
-def load_term(identity: dict[str, Any]) -> Callable:
+def load_term(identity: dict[str, Any]) -> Callable[..., Any]:
     """The callable a cell's identity names, or TermError when this process finds other code at its path."""
     path = identity["path"]
     module = _import(path.split(":")[0])
@@ -76,7 +76,7 @@ def load_term(identity: dict[str, Any]) -> Callable:
     return resolve_callable(path, module)
 
 
-def resolve_callable(path: str, module: ModuleType) -> Callable:
+def resolve_callable(path: str, module: ModuleType) -> Callable[..., Any]:
     target: Any = module
     module_name, attributes = path.split(":")
     for depth, attribute in enumerate(attributes.split(".")):
@@ -86,15 +86,16 @@ def resolve_callable(path: str, module: ModuleType) -> Callable:
         target = getattr(target, attribute)
     if not callable(target):
         raise TermError(f"{path!r} is a {type(target).__name__}, not a callable; a term is called as {TERM_CALL}")
+    term: Callable[..., Any] = target
     try:
-        signature = inspect.signature(target)
+        signature = inspect.signature(term)
     except (TypeError, ValueError):
-        return target  # a builtin without a signature: the worker checks what it returns
+        return term  # a builtin without a signature: the worker checks what it returns
     try:
         signature.bind(None, None, None)
     except TypeError as exc:
         raise TermError(f"{path!r} has the signature {signature} ({exc}); a term is called as {TERM_CALL}") from None
-    return target
+    return term
 
 
 def _import(module_name: str) -> ModuleType:
@@ -131,7 +132,7 @@ def _drop_bytecode(module: ModuleType) -> None:
 
 
 @contextlib.contextmanager
-def _current_directory_on_path():
+def _current_directory_on_path() -> Iterator[None]:
     """The current directory at the end of sys.path while a term module imports (`python -c` puts it first; last
     here, so an installed package of the same name wins)."""
     here = os.getcwd()

@@ -13,7 +13,15 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, get_args
 
 import yaml
-from pydantic import BaseModel, Field, ValidationError, field_validator, model_serializer, model_validator
+from pydantic import (
+    BaseModel,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 
 from pgsim.errors import SpecError
 from pgsim.schema.audit_spec import AuditConfig
@@ -217,8 +225,9 @@ class CustomTerm(_Strict):
     distribution: str | None = None
     version: str | None = None
 
+    # `-> Any` on a serializer: pydantic builds its return schema from the annotation, and Any keeps it untyped
     @model_serializer(mode="wrap")
-    def _omit_absent(self, handler):
+    def _omit_absent(self, handler: SerializerFunctionWrapHandler) -> Any:
         return {key: value for key, value in handler(self).items() if value is not None}
 
 
@@ -238,7 +247,7 @@ class ResolvedMethod(_Strict):
     """Set for a custom cost only; absent from dumps otherwise."""
 
     @model_serializer(mode="wrap")
-    def _omit_absent_visual(self, handler):
+    def _omit_absent_visual(self, handler: SerializerFunctionWrapHandler) -> Any:  # Any: see _omit_absent
         data = handler(self)
         for key in ("visual", "term"):
             if data.get(key) is None:
@@ -344,7 +353,8 @@ class ReplayConfig(_Strict):
 
     @field_validator("families")
     @classmethod
-    def _known_families(cls, value):
+    def _known_families(cls, value: list[str] | dict[str, FamilyConfig | None]
+                        ) -> list[str] | dict[str, FamilyConfig | None]:
         names = list(value)
         if not names:
             raise ValueError("expected at least one replay family")
@@ -580,7 +590,7 @@ class StudySpec(_Strict):
 
     @field_validator("methods")
     @classmethod
-    def _methods(cls, value: list) -> list:
+    def _methods(cls, value: list[str | MethodEntry]) -> list[str | MethodEntry]:
         if not value:
             raise ValueError("expected at least one method")
         for entry in value:
@@ -699,7 +709,7 @@ class StudySpec(_Strict):
         return [(MethodEntry(method=m) if isinstance(m, str) else m).resolve() for m in self.methods]
 
 
-def _non_empty_unique(value: list, what: str) -> list:
+def _non_empty_unique(value: list[Any], what: str) -> list[Any]:
     if not value:
         raise ValueError(f"expected at least one {what}")
     repeated = sorted({v for v in value if value.count(v) > 1})
@@ -733,7 +743,7 @@ def _describe(error: Mapping[str, Any], model_fields: dict[str, list[str]]) -> s
         return f"unknown key {error['loc'][-1]!r}" + (f"; expected one of {', '.join(known)}" if known else "")
     if kind == "missing":
         return "required field is missing"
-    message = error["msg"]
+    message: str = error["msg"]
     message = message.removeprefix("Value error, ").removeprefix("Assertion failed, ")
     if kind.endswith("_type") or kind.endswith("_parsing") or kind in {"greater_than", "greater_than_equal",
                                                                           "less_than_equal", "finite_number"}:

@@ -20,11 +20,14 @@ DuckDB itself then touches no file at all, and file access is locked the same wa
 
 from __future__ import annotations
 
+from typing import Any
+
 import duckdb
 import pyarrow as pa
 import pyarrow.dataset as ds
 from pyarrow import fs as pafs
 
+from pgsim.errors import StoreError
 from pgsim.schema.audit_spec import AuditConfig
 from pgsim.schema.tables import LEDGER_COLUMNS, STORED_TABLES, TABLES, view_schema
 from pgsim.schema.views import (
@@ -38,7 +41,6 @@ from pgsim.schema.views import (
     visual_cost_view_sql,
 )
 from pgsim.store.files import Store
-from pgsim.store.paths import StoreError
 
 ALLOWED_STATEMENTS = {duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN}
 AUDITED_EPISODES = "_episodes_selected"  # the study's episodes before the audit's visual_cost is joined in
@@ -54,7 +56,7 @@ class QueryRefused(StoreError):
     """A statement `pgsim query` will not run: it writes, attaches, loads, copies or reads outside the store."""
 
 
-def connect(store: Store, ledger_rows: list[dict] | None = None, *, study: str | None = None,
+def connect(store: Store, ledger_rows: list[dict[str, Any]] | None = None, *, study: str | None = None,
             aggregate_views: bool = True) -> duckdb.DuckDBPyConnection:
     """An in-memory DuckDB with the store's views; file access is then locked to the store directory.
 

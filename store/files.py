@@ -23,10 +23,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from pyarrow import fs as pafs
 
+from pgsim.errors import StoreError
 from pgsim.schema.cell_models import Manifest, manifest_json
 from pgsim.schema.registry import WORKER_SEMANTICS_VERSION
 from pgsim.schema.tables import STORED_TABLES
-from pgsim.store.paths import CREDENTIALS_HINT, OPTIONS_HINT, STORE_FORMAT, StoreError, StorePaths
+from pgsim.store.paths import CREDENTIALS_HINT, OPTIONS_HINT, STORE_FORMAT, StorePaths
 
 AWS_ERROR = re.compile(r"AWS Error (\w+)")
 DENIED = ("ACCESS_DENIED", "INVALID_ACCESS_KEY_ID", "SIGNATURE_DOES_NOT_MATCH", "EXPIRED_TOKEN", "INVALID_TOKEN")
@@ -107,7 +108,8 @@ class Store:
 
     def read_bytes(self, path: str) -> bytes:
         with self.fs.open_input_stream(self._inner(path)) as stream:
-            return stream.read()
+            data: bytes = stream.read()
+            return data
 
     def _open(self, inner_path: str) -> io.BytesIO:
         """A file listed by list_files / table_parts (a path as the filesystem wants it), read into memory."""
@@ -115,7 +117,8 @@ class Store:
             return io.BytesIO(stream.read())
 
     def exists(self, path: str) -> bool:
-        return self.fs.get_file_info(self._inner(path)).type != pafs.FileType.NotFound
+        found: bool = self.fs.get_file_info(self._inner(path)).type != pafs.FileType.NotFound
+        return found
 
     def list_files(self, folder: str) -> list[str]:
         selector = pafs.FileSelector(self._inner(folder), recursive=True, allow_not_found=True)
@@ -152,7 +155,9 @@ class Store:
         (see tests/conftest.py read_part) and without pyarrow.dataset, whose import pulls in pandas (~0.5 s on
         every `pgsim` command)."""
         with self.fs.open_input_file(path) as source:
-            return pq.ParquetFile(source).read(columns=[column], use_threads=False).column(column).to_pylist()
+            table = pq.ParquetFile(source).read(columns=[column], use_threads=False)
+            values: list[Any] = table.column(column).to_pylist()
+            return values
 
     def table_folder(self, table: str) -> str:
         """The folder of a table, as the filesystem wants it (the base of its hive partitions)."""

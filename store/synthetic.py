@@ -211,13 +211,14 @@ def _png(shade: int, size: int) -> bytes:
     return buffer.getvalue()
 
 
-def write_audit(store: Store, study: str, nominal_parts: list[tuple[list[dict[str, Any]], list[dict]]],
+def write_audit(store: Store, study: str,
+                nominal_parts: list[tuple[list[dict[str, Any]], list[dict[str, Any]]]],
                 audit: SyntheticAudit, cells: list[Cell]) -> dict[str, int]:
     """The audit's parts for the nominal episodes `nominal_parts` ((rows, costs per encoder) per replay cell): one
     audit cell per (task, budget, encoder) with its visual_costs part and its manifolds part (one row per
     checkpoint with a fit-success episode), and one frames part per replay cell. Appends the audit cells."""
     counts = {"visual_costs": 0, "manifolds": 0, "frames": 0}
-    groups: dict[tuple[str, int], list[tuple[list[dict], list[dict]]]] = {}
+    groups: dict[tuple[str, int], list[tuple[list[dict[str, Any]], list[dict[str, Any]]]]] = {}
     for rows, costs in nominal_parts:
         groups.setdefault((rows[0]["task"], rows[0]["budget"]), []).append((rows, costs))
         saved = [row for row in rows if row["episode"] < audit.saved_episodes]
@@ -336,7 +337,8 @@ def _known_rows(point: KnownCheckpoint, family: str, study: str, episodes: int) 
     return rows
 
 
-def _known_costs(point: KnownCheckpoint, rows: list[dict[str, Any]], audit: SyntheticAudit) -> list[dict]:
+def _known_costs(point: KnownCheckpoint, rows: list[dict[str, Any]],
+                 audit: SyntheticAudit) -> list[dict[str, Any]]:
     costs = []
     for row in rows:
         cost = {}

@@ -8,7 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pgsim.analysis.audit_tables import (
+from pgsim.analysis.selection import bootstrap_selection
+from pgsim.analysis.tables.audit import (
     MissingEvidence,
     attach_audit_settings,
     audit_settings,
@@ -17,7 +18,6 @@ from pgsim.analysis.audit_tables import (
     table_xviii,
     table_xx,
 )
-from pgsim.analysis.selection import bootstrap_selection
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import KnownCheckpoint, SyntheticAudit, write_known_store, write_synthetic_store
@@ -256,7 +256,7 @@ def test_selection_defaults_to_the_smallest_budget(tmp_path):
 
 # -- Figs. 9, 10, 11, 13 ------------------------------------------------------------------------------------------
 def test_fig9_and_fig11_points_per_checkpoint(tmp_path):
-    from pgsim.analysis.audit_figures import audit_gap, selection_score_vs_shift
+    from pgsim.analysis.figures.audit import audit_gap, selection_score_vs_shift
 
     write_known_store(str(tmp_path), grid_points(), study="known", audit=POOL_AUDIT)
     con = open_store(tmp_path)
@@ -276,7 +276,7 @@ def test_fig9_and_fig11_points_per_checkpoint(tmp_path):
 
 
 def test_fig10_is_table_xix_resampled(tmp_path):
-    from pgsim.analysis.audit_figures import bootstrap_diagnostic
+    from pgsim.analysis.figures.audit import bootstrap_diagnostic
 
     write_known_store(str(tmp_path), grid_points(), study="known", audit=POOL_AUDIT)
     con = open_store(tmp_path)
@@ -292,7 +292,7 @@ def test_fig10_is_table_xix_resampled(tmp_path):
 
 
 def test_fig13_shows_each_methods_first_saved_episode(tmp_path):
-    from pgsim.analysis.audit_figures import saved_frames
+    from pgsim.analysis.figures.audit import saved_frames
 
     write_known_store(str(tmp_path), grid_points(), study="known", audit=POOL_AUDIT)
     figure = saved_frames(open_store(tmp_path))
@@ -304,7 +304,7 @@ def test_fig13_shows_each_methods_first_saved_episode(tmp_path):
 
 
 def test_audit_figures_without_inputs_are_missing_not_empty(tmp_path):
-    from pgsim.analysis.audit_figures import AUDIT_FIGURES
+    from pgsim.analysis.figures.audit import AUDIT_FIGURES
 
     write_synthetic_store(str(tmp_path), tasks=[PUSH], seeds=range(2), episodes=2,
                           families=("nominal", "action_shift"))
@@ -315,7 +315,7 @@ def test_audit_figures_without_inputs_are_missing_not_empty(tmp_path):
 
 
 def test_audit_signal_sums_up_the_selection_and_the_ablation(tmp_path):
-    from pgsim.analysis.audit_tables import audit_signal
+    from pgsim.analysis.tables.audit import audit_signal
 
     write_known_store(str(tmp_path), grid_points(), study="known", audit=POOL_AUDIT)
     con = open_store(tmp_path)

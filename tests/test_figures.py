@@ -12,8 +12,9 @@ import numpy as np
 import pyarrow.dataset as ds
 import pytest
 
-from pgsim.analysis import figures
-from pgsim.analysis.figures import FIGURES, MissingEvidence, SeveralStudies, pareto_frontier
+from pgsim.analysis import figures, vocabulary
+from pgsim.analysis.evidence import MissingEvidence
+from pgsim.analysis.figures import FIGURES, SeveralStudies, pareto_frontier
 from pgsim.analysis.tables import UnknownBudget
 from pgsim.schema.cells import Cell
 from pgsim.store.duck import connect
@@ -129,10 +130,10 @@ def test_energy_sweep_equals_a_numpy_recomputation(con, episode_rows):
 
 def test_strict_replay_heatmap_equals_a_numpy_recomputation(con, episode_rows):
     data = figures.strict_replay_heatmap(con, STUDY).data
-    expected = per_seed_family(episode_rows, set(figures.STRICT_FAMILIES))
+    expected = per_seed_family(episode_rows, set(vocabulary.STRICT_FAMILIES))
     for task in TASKS:
         panel = data[task]
-        assert panel["families"] == list(figures.STRICT_FAMILIES)
+        assert panel["families"] == list(vocabulary.STRICT_FAMILIES)
         assert panel["methods"][:7] == ["vanilla", "smooth", "dr", "pg", "pg+dr", "l1", "energy"]
         assert set(panel["methods"]) == {m["name"] for m in SYNTHETIC_METHODS}
         for i, method in enumerate(panel["methods"]):
@@ -144,9 +145,9 @@ def test_strict_replay_heatmap_equals_a_numpy_recomputation(con, episode_rows):
 
 def test_true_dynamics_figure_picks_the_best_non_pg_baseline(con, episode_rows):
     data = figures.true_dynamics_baselines(con, STUDY).data
-    expected = per_seed_family(episode_rows, set(figures.TRUE_DYNAMICS_FAMILIES))
+    expected = per_seed_family(episode_rows, set(vocabulary.TRUE_DYNAMICS_FAMILIES))
     for task in TASKS:
-        assert list(data[task]) == list(figures.TRUE_DYNAMICS_FAMILIES)
+        assert list(data[task]) == list(vocabulary.TRUE_DYNAMICS_FAMILIES)
         for family, panel in data[task].items():
             def seeds(method):
                 return [100 * v[0] for (t, m, _, f), v in expected.items() if (t, m, f) == (task, method, family)]

@@ -1,4 +1,4 @@
-"""Figs. 6, 7 and 12 (analysis/figures_results.py) on synthetic stores: each plots what an independent numpy /
+"""Figs. 6, 7 and 12 (analysis/figures/results.py) on synthetic stores: each plots what an independent numpy /
 scipy recomputation from the Parquet episode rows gives, at one study and budget, and names its missing inputs.
 Drawing, PNG/SVG, budgets and studies are covered for every registered figure in tests/test_figures.py."""
 
@@ -9,8 +9,9 @@ import pyarrow.dataset as ds
 import pytest
 from scipy.stats import spearmanr
 
-from pgsim.analysis.figures import FIGURES, MissingEvidence
-from pgsim.analysis.figures_results import dr_tuning_comparison, evidence_dashboard, same_budget_comparison
+from pgsim.analysis.evidence import MissingEvidence
+from pgsim.analysis.figures import FIGURES
+from pgsim.analysis.figures.results import dr_tuning_comparison, evidence_dashboard, same_budget_comparison
 from pgsim.store.duck import connect
 from pgsim.store.files import Store
 from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store

@@ -20,7 +20,7 @@ from test_figures import episode_trace, toy_positions, write_trajectories
 from test_tables import run_recorded
 
 from pgsim.analysis import report as report_module
-from pgsim.analysis.report import UnknownMethod, UnknownStudy, build_report, write_report
+from pgsim.analysis.report import UnknownMethod, UnknownStudy, build_report, summaries, write_report
 from pgsim.analysis.tables import TABLES, MissingEvidence, UnknownBudget
 from pgsim.analysis.vocabulary import FAMILY_LABELS
 from pgsim.store.files import Store
@@ -226,7 +226,7 @@ def test_source_and_stable_summaries_equal_a_recomputation(synthetic_store):
 
     rows = rows_of(synthetic_store, "episodes")
     con = connect(Store(str(synthetic_store)))
-    source = report_module.source_summary(con)
+    source = summaries.source_summary(con)
     per_seed = defaultdict(list)
     for r in rows:
         if r["family"] == "nominal":
@@ -240,9 +240,9 @@ def test_source_and_stable_summaries_equal_a_recomputation(synthetic_store):
         first = next(r for r in rows if r["method"] == method)
         assert lam == f"{first['lambda']:g}" and budget == 131072
         assert (cost_term == "none") == (first["cost"] == "none") and (dr == "off") == (first["dr"] is None)
-    stable = report_module.stable_audit(con)
+    stable = summaries.stable_audit(con)
     for task, method_label, episodes, families, event, held, transient in stable.rows:
-        mine = [r for r in rows if r["task"] == task and report_module.label(r["method"]) == method_label]
+        mine = [r for r in rows if r["task"] == task and summaries.label(r["method"]) == method_label]
         assert episodes == len(mine) and families == 7
         assert event == pytest.approx(100 * np.mean([r["success_once"] for r in mine]))
         assert held == pytest.approx(100 * np.mean([r["stable_success"] for r in mine])) == 0.0  # the paper's zero
@@ -258,11 +258,11 @@ def test_bootstrap_summary_pairs_the_recomputed_seed_values(synthetic_store):
     for r in rows:
         if r["family"] == "action_shift":
             shift[r["task"], r["method"], r["seed"]][r["variant"]].append(r["success_once"])
-    table = report_module.bootstrap_summary(connect(Store(str(synthetic_store))))
+    table = summaries.bootstrap_summary(connect(Store(str(synthetic_store))))
     assert len(table.rows) == 2 * 8  # every method but pg, on both tasks
     for task, budget, method_label, baseline, seeds, mine, base, delta, positive in table.rows:
         assert baseline == "PG" and seeds == 3 and budget == 131072
-        method = next(m for (t, m, _) in shift if report_module.label(m) == method_label)
+        method = next(m for (t, m, _) in shift if summaries.label(m) == method_label)
 
         def per_seed(name):
             return [100 * np.mean([np.mean(v) for v in shift[task, name, s].values()]) for s in range(3)]
@@ -271,7 +271,7 @@ def test_bootstrap_summary_pairs_the_recomputed_seed_values(synthetic_store):
         assert (mine, base) == (f"{np.mean(a):.1f}", f"{np.mean(b):.1f}")
         # The interval is stats.paired_bootstrap's (tested against a plain loop in its own tests) on these seed
         # values, each row from a fresh generator, so any row can be reproduced alone.
-        result = paired_bootstrap(a, b, report_module.BOOTSTRAP_RESAMPLES, rng=np.random.default_rng(0))
+        result = paired_bootstrap(a, b, summaries.BOOTSTRAP_RESAMPLES, rng=np.random.default_rng(0))
         assert result.low <= result.mean_delta <= result.high
         assert delta == f"{np.mean(a) - np.mean(b):+.1f} [{result.low:+.1f}, {result.high:+.1f}]"
         assert positive == f"{100 * result.prob_positive:.1f}"

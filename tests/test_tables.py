@@ -60,6 +60,7 @@ from pgsim.store.synthetic import SYNTHETIC_METHODS, write_synthetic_store
 
 pytestmark = [pytest.mark.slow]
 
+ROOT = Path(__file__).resolve().parents[1]
 METHOD = {m["name"]: m for m in SYNTHETIC_METHODS}
 ONE_DECIMAL = 0.05 + 1e-6  # a printed .1f value is within this of the exact one
 TWO_DECIMALS = 0.005 + 1e-6
@@ -652,9 +653,10 @@ def test_cli_errors_are_one_line(synthetic, tmp_path):
 
 
 # -- the vocabulary: one definition of every family set, method order and label ---------------------------------
-ANALYSIS_MODULES = ("tables", "tables_shift", "tables_strict", "tables_effort", "tables_alignment", "tables_variants",
-                    "evidence", "aggregates", "formatting", "figures", "verdict", "report", "render", "stats",
-                    "audit_data", "audit_tables", "audit_figures", "selection", "tables_clip_reward")
+ANALYSIS_MODULES = tuple(  # every module of analysis/, its sub-packages' included (figures.replay, tables.shift, ...)
+    ".".join(path.relative_to(ROOT / "analysis").with_suffix("").parts).removesuffix(".__init__")
+    for path in sorted((ROOT / "analysis").rglob("*.py"))
+    if path.name != "__init__.py" or path.parent.name != "analysis")
 VOCABULARY_NAME = re.compile(r"FAMILIES|LABELS|ORDER|BASELINES|TASKS|_METHOD$|COST_FORMS_COMPARED|NON_PG")
 
 
@@ -694,7 +696,7 @@ def test_every_vocabulary_constant_of_a_module_is_the_vocabularys_own(module_nam
             assert id(value) in shared, f"analysis/{module_name}.py defines its own {name}"
 
 
-@pytest.mark.parametrize("module_name", ANALYSIS_MODULES)
+@pytest.mark.parametrize("module_name", [name for name in ANALYSIS_MODULES if name != "vocabulary"])
 def test_no_module_spells_out_a_family_set_or_a_label_map(module_name):
     """No literal tuple/list/set of three or more family (or method) names, nor a dict keyed by them, outside
     analysis/vocabulary.py: a new copy would be a second definition."""
@@ -708,11 +710,13 @@ def test_no_module_spells_out_a_family_set_or_a_label_map(module_name):
 
 
 def test_verdict_tables_and_figures_share_the_named_sets():
-    from pgsim.analysis import figures, report, tables, verdict
+    from pgsim.analysis import report, tables, verdict
+    from pgsim.analysis.figures import replay as figures
+    from pgsim.analysis.report import summaries
 
     assert tables.STRICT_FAMILIES is figures.STRICT_FAMILIES is vocabulary.STRICT_FAMILIES
     assert verdict.STRICT_SHIFT_FAMILIES is vocabulary.STRICT_SHIFT_FAMILIES
     assert verdict.DEFAULT_BASELINES is vocabulary.CHEAP_CONTROL_BASELINES
-    assert tables.FAMILY_LABELS is figures.FAMILY_LABELS is report.FAMILY_LABELS is vocabulary.FAMILY_LABELS
+    assert tables.FAMILY_LABELS is figures.FAMILY_LABELS is summaries.FAMILY_LABELS is vocabulary.FAMILY_LABELS
     assert figures.label is tables.short_label is vocabulary.short_label
     assert report.VERDICT_METHOD == vocabulary.LEARNED_SAFETY_METHOD

@@ -21,8 +21,8 @@ from test_tables import run_recorded
 from typer.testing import CliRunner
 
 from pgsim.analysis.verdict import CI_WIDTH_THRESHOLD_PP, SEED_SD_THRESHOLD_PP, VerdictError, judge, render_text
-from pgsim.analysis.verdict_stability import GATE_RESAMPLES, STABILITY_RESAMPLES, STABLE_SHARE
-from pgsim.analysis.verdict_studies import compare_studies
+from pgsim.analysis.verdict.stability import GATE_RESAMPLES, STABILITY_RESAMPLES, STABLE_SHARE
+from pgsim.analysis.verdict.studies import compare_studies
 from pgsim.orchestrator.cli import app
 from pgsim.schema.cells import Cell
 from pgsim.schema.registry import DEFAULT_VARIANTS, METHODS

@@ -19,9 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from pgsim.schema.cell_models import CellPayload, FramesConfig, ReplayAudit, ReplayIdentity, TrainIdentity
+from pgsim.schema.cell_models import CellPayload, ReplayAudit, ReplayIdentity, TrainIdentity
 from pgsim.schema.cells import draw_id, run_id_of
 from pgsim.schema.registry import STABLE_WINDOW, replay_policy_width
+from pgsim.schema.spec import FramesConfig
 from pgsim.workers.costs import action_cost
 from pgsim.workers.envs import make_env
 from pgsim.workers.envs.action_channel import ActionChannel
@@ -80,7 +81,7 @@ def _rollout_batch(policy: NumpyPolicy, env, seeds: np.ndarray, render_steps: tu
                                                  for seed in seeds]
     succeeded = np.zeros(len(seeds), dtype=bool)
     horizon = env.max_episode_steps
-    keys = ("action", "reward", "success", "torque", "joint_velocity", "speed")
+    keys: tuple[str, ...] = ("action", "reward", "success", "torque", "joint_velocity", "speed")
     keys += ("position", "velocity") if trace else ()
     record: dict[str, list] = {key: [] for key in keys}
     rendered = set(render_steps)

@@ -123,7 +123,8 @@ def _train(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any]
     return outputs
 
 
-def _train_once(segment: TrainIdentity, resume, on_iteration, visual=None, stepper: str | None = None):
+def _train_once(segment: TrainIdentity, resume, on_iteration, visual: tuple[Any, Any] | None = None,
+                stepper: str | None = None):
     """Train the segment whose train identity is `segment` (ending at its budget), in a fresh env; `visual`:
     (encoder, manifold) of a visual method, whose env renders frames for its reward term; `stepper`: the cell's
     runtime choice of ManiSkill stepper (make_env)."""

@@ -320,18 +320,18 @@ def train_segment(env: BatchEnv, ppo: PPOConfig, method: ResolvedMethod, seed: i
         for _ in range(ppo.update_epochs):
             order = torch.randperm(batch_size)
             for start in range(0, batch_size, minibatch_size):
-                index = order[start:start + minibatch_size]
-                new_logprob, entropy, new_value = agent.gaussian_terms(b_obs[index], b_actions[index])
-                log_ratio = new_logprob - b_logprobs[index]
+                batch_index = order[start:start + minibatch_size]
+                new_logprob, entropy, new_value = agent.gaussian_terms(b_obs[batch_index], b_actions[batch_index])
+                log_ratio = new_logprob - b_logprobs[batch_index]
                 ratio = log_ratio.exp()
                 with torch.no_grad():
                     approx_kl = ((ratio - 1) - log_ratio).mean()
                     clipped += ((ratio - 1.0).abs() > ppo.clip_coef).sum()
-                mb_adv = b_advantages[index]
+                mb_adv = b_advantages[batch_index]
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
                 pg_loss = torch.max(-mb_adv * ratio,
                                     -mb_adv * torch.clamp(ratio, 1 - ppo.clip_coef, 1 + ppo.clip_coef)).mean()
-                v_loss = 0.5 * ((new_value.view(-1) - b_returns[index]) ** 2).mean()
+                v_loss = 0.5 * ((new_value.view(-1) - b_returns[batch_index]) ** 2).mean()
                 entropy_loss = entropy.mean()
                 loss = pg_loss - ppo.ent_coef * entropy_loss + ppo.vf_coef * v_loss
                 optimizer.zero_grad()

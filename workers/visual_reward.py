@@ -61,19 +61,21 @@ class VisualReward:
         started = time.perf_counter()
         self.elapsed += 1
         due = np.flatnonzero(~done & (self.elapsed % self.stride == 0))
+        reference = self.reference
+        assert reference is not None, "VisualReward.step before reset"  # reset() renders every slot's reset frame
         if len(due):
             frames = self._render(due)
-            pairs = np.stack([self.reference[due], frames], axis=1)  # (n, 2, H, W, 3): previous frame, this one
+            pairs = np.stack([reference[due], frames], axis=1)  # (n, 2, H, W, 3): previous frame, this one
             vectors = self.encoder.embed_episodes(pairs)[:, 0]
             self.held[due] = self.manifold.frame_costs(vectors, None)
-            self.reference[due] = frames
+            reference[due] = frames
             self._scored += len(due)
         cost = self.held.copy()
         self.episode_cost += cost
         ended = np.flatnonzero(done)
         if len(ended):
             self._finished.extend((self.episode_cost[ended] / self.elapsed[ended]).tolist())
-            self.reference[ended] = self._render(ended)  # the next episode's reset frame
+            reference[ended] = self._render(ended)  # the next episode's reset frame
             self.elapsed[ended], self.held[ended], self.episode_cost[ended] = 0, 0.0, 0.0
         self._seconds += time.perf_counter() - started
         return cost

@@ -122,9 +122,9 @@ def _read_replay(store: Store, cell_id: str, identity: AuditIdentity, replay_id:
                         f"episode {unknown[1]} but no such episode row")
     episode_of_frame = np.array([index[key] for key in keys], dtype=np.int64)
     steps = embeddings["step"].to_numpy()
-    order = np.lexsort((steps, episode_of_frame))
-    audit.vectors.append(_vectors(embeddings["vector"], cell_id, replay_id)[order])
-    audit.frame_episodes.append(episode_of_frame[order])
+    frame_order = np.lexsort((steps, episode_of_frame))
+    audit.vectors.append(_vectors(embeddings["vector"], cell_id, replay_id)[frame_order])
+    audit.frame_episodes.append(episode_of_frame[frame_order])
 
 
 def _vectors(column: pa.ChunkedArray, cell_id: str, replay_id: str) -> np.ndarray:

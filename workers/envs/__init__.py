@@ -27,11 +27,14 @@ def make_env(task: str, env_settings: ResolvedEnv | dict[str, Any], *, num_envs:
         from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
         name = task.removeprefix(MANISKILL_PREFIX)
+        env_class: type[ManiSkillBatchEnv] = ManiSkillBatchEnv
         if (stepper or default_stepper(name, settings.control_mode)) == "lean":  # workers/envs/lean.py
-            from pgsim.workers.envs.lean import LeanManiSkillBatchEnv as ManiSkillBatchEnv
-        return ManiSkillBatchEnv(name, num_envs, settings, base_seed=base_seed,
-                                 autoreset=autoreset, physics=physics, render_size=render_size,
-                                 render_meshes=render_meshes)
+            from pgsim.workers.envs.lean import LeanManiSkillBatchEnv
+
+            env_class = LeanManiSkillBatchEnv
+        return env_class(name, num_envs, settings, base_seed=base_seed,
+                         autoreset=autoreset, physics=physics, render_size=render_size,
+                         render_meshes=render_meshes)
     if kind == "gym":
         from pgsim.workers.envs.gym_adapter import GymBatchEnv
 

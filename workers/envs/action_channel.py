@@ -7,11 +7,13 @@ so a replayed episode gets the same perturbation however episodes are batched.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 
 class ActionChannel:
-    def __init__(self, env, *, scale: tuple[float, float] = (1.0, 1.0), noise: float = 0.0, bias: float = 0.0):
+    def __init__(self, env, *, scale: Sequence[float] = (1.0, 1.0), noise: float = 0.0, bias: float = 0.0):
         self.env = env
         self.scale_range = (float(scale[0]), float(scale[1]))
         self.noise = float(noise)
@@ -26,7 +28,7 @@ class ActionChannel:
     def identity(self) -> bool:
         return self.scale_range == (1.0, 1.0) and self.noise == 0.0 and self.bias == 0.0
 
-    def _start_episode(self, index: int) -> None:
+    def _start_episode(self, index: int | np.integer) -> None:
         rng = np.random.default_rng([int(self.env.episode_seeds[index]), 0xAC7])
         low, high = self.scale_range
         self.scales[index] = low if low == high else rng.uniform(low, high)

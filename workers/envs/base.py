@@ -19,7 +19,8 @@ and, where the task knows its progress coordinate (the toy; ManiSkill tasks in r
 from __future__ import annotations
 
 import hashlib
-from typing import Any, Protocol
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -40,7 +41,7 @@ class BatchEnv(Protocol):
     plausible_speed: float | None
     episode_seeds: np.ndarray  # the seed of the episode each slot is running now
 
-    def reset(self, seeds: np.ndarray) -> np.ndarray: ...
+    def reset(self, seeds: np.ndarray | None = None) -> np.ndarray: ...
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]: ...
 
@@ -63,7 +64,15 @@ class SlotLoop:
     Subclasses set num_envs, base_seed, episode_counts, episode_seeds, and implement `_reset_slot(index, seed)`.
     """
 
-    def reset(self, seeds=None) -> np.ndarray:
+    num_envs: int
+    base_seed: int
+    episode_counts: np.ndarray
+    episode_seeds: np.ndarray
+
+    if TYPE_CHECKING:
+        def _reset_slot(self, index: int, seed: int) -> np.ndarray: ...
+
+    def reset(self, seeds: np.ndarray | Sequence[int] | None = None) -> np.ndarray:
         if seeds is None:
             seeds = [episode_seed(self.base_seed, i, 0) for i in range(self.num_envs)]
         self.episode_counts[:] = 1

@@ -6,6 +6,8 @@ env reports it; effort proxies use the executed action (no actuator model is kno
 
 from __future__ import annotations
 
+from typing import cast
+
 import gymnasium as gym
 import numpy as np
 
@@ -22,7 +24,8 @@ class GymBatchEnv(SlotLoop):
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"gym:{env_id} has a {type(space).__name__} action space; PPO here needs a Box")
         self.num_envs = num_envs
-        self.obs_dim = int(np.prod(self.envs[0].observation_space.shape))
+        # a Space's shape is None only for spaces without one (Dict, Graph), which a flat observation never is
+        self.obs_dim = int(np.prod(cast(tuple[int, ...], self.envs[0].observation_space.shape)))
         self.act_dim = int(np.prod(space.shape))
         self.action_low, self.action_high = space.low.astype(np.float64), space.high.astype(np.float64)
         self.max_episode_steps = max_episode_steps
@@ -49,9 +52,9 @@ class GymBatchEnv(SlotLoop):
             rewards.append(float(reward))
             terminated.append(bool(term))
             truncated.append(bool(trunc))
-        observations = np.stack(observations)
+        stacked = np.stack(observations)
         info = {"success": np.array(success), "torque": actions.copy(), "joint_velocity": np.zeros_like(actions),
                 "speed": np.zeros(self.num_envs)}
         if finals:
-            info["final_obs"] = self._final_observations(observations, finals)
-        return observations, np.array(rewards), np.array(terminated), np.array(truncated), info
+            info["final_obs"] = self._final_observations(stacked, finals)
+        return stacked, np.array(rewards), np.array(terminated), np.array(truncated), info

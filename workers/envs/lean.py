@@ -316,9 +316,13 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         """Every slot's drive targets from its action (one batched computation: slots are independent scenes),
         set on its joints, then each slot's substeps; the targets, (num_envs, dof)."""
         qpos = np.stack([self._sapien_handles(index)[0].qpos for index in range(self.num_envs)])
-        targets = self._drives[0].targets(actions, qpos)
+        first = self._drives[0]
+        assert first is not None  # every slot's drive is built at its reset, before any step
+        targets = first.targets(actions, qpos)
         for index in range(self.num_envs):
-            for joint, target in zip(self._drives[index].joints, targets[index].tolist()):
+            drive = self._drives[index]
+            assert drive is not None
+            for joint, target in zip(drive.joints, targets[index].tolist()):
                 joint.set_drive_target(target)
             self._simulate(self.envs[index].unwrapped.scene.px)
         self._elapsed += 1
@@ -376,6 +380,7 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         else:
             observations = np.concatenate([reads[key] for key in ("qpos", "qvel", "tcp_p", "tcp_q", "goal_p",
                                                                    "obj_p", "obj_q")], axis=1).astype(np.float64)
+            assert self.readout is not None  # lean_covers: every task but PokeCube-v1 has a READOUTS entry
             reward32, success = self.readout(reads, float(first.cube_half_size), float(first.goal_radius))
         rewards = reward32.astype(np.float64)
         terminated = success.copy()
@@ -400,7 +405,9 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         once where it is elementwise (torque), slot by slot where ManiSkillBatchEnv takes a numpy norm."""
         if self._effort_law is None:  # every slot was reset (built) before its first step
             gains = zip(*(self._drive_torque_gains(index) for index in range(self.num_envs)))
-            position = {joint.name: k for k, joint in enumerate(self._drives[0].joints)}
+            drive = self._drives[0]
+            assert drive is not None  # built at slot 0's reset
+            position = {joint.name: k for k, joint in enumerate(drive.joints)}
             order = np.array([position[joint.name] for joint in self._sapien_handles(0)[1]])  # identity for Panda
             self._effort_law = (*(np.stack(columns) for columns in gains), order)
         stiffness, damping, limit, order = self._effort_law

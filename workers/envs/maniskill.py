@@ -85,18 +85,20 @@ class ManiSkillBatchEnv(SlotLoop):
         sim_config: dict[str, Any] = {}
         if "bounce_threshold" in self.physics:
             sim_config = {"scene_config": {"bounce_threshold": float(self.physics["bounce_threshold"])}}
-        render_options = {} if render_size is None else {
+        render_options: dict[str, Any] = {} if render_size is None else {
             "render_mode": "rgb_array", "human_render_camera_configs": {"width": render_size, "height": render_size}}
         if render_size is not None:
             _keep_renderer()
         self.light_meshes = render_size is not None and wants_light_meshes(render_meshes)
         _freeze_import_heap()
-        self.envs = []
+        # gymnasium wrappers around ManiSkill's BaseEnv: the task attributes read below and through `.unwrapped`
+        # (agent, scene, cube_half_size, goal_radius, ...) are ManiSkill's, which gymnasium's Env type does not know
+        self.envs: list[Any] = []
         for _ in range(num_envs):
-            env = gym.make(task, num_envs=1, obs_mode="state", control_mode=settings.control_mode,
-                           reward_mode=settings.reward_mode, sim_backend="cpu", render_backend="cpu",
-                           max_episode_steps=self.max_episode_steps, reconfiguration_freq=0,
-                           sim_config=sim_config, **render_options)
+            env: Any = gym.make(task, num_envs=1, obs_mode="state", control_mode=settings.control_mode,
+                                reward_mode=settings.reward_mode, sim_backend="cpu", render_backend="cpu",
+                                max_episode_steps=self.max_episode_steps, reconfiguration_freq=0,
+                                sim_config=sim_config, **render_options)
             if "size_scale" in self.physics:
                 # Read by the task's _load_scene and _initialize_episode; set before the first (building) reset.
                 env.unwrapped.cube_half_size = type(env.unwrapped).cube_half_size * float(self.physics["size_scale"])
@@ -161,7 +163,8 @@ class ManiSkillBatchEnv(SlotLoop):
         the object's entity and rigid body, the goal entity. Reading these directly returns numpy without
         ManiSkill's per-call tensor conversions (about 70 us per slot step saved). Looked up again after every
         reset, so they can never outlive a scene."""
-        if self._handles[index] is None:
+        handles = self._handles[index]
+        if handles is None:
             import sapien
 
             env = self.envs[index].unwrapped
@@ -169,17 +172,19 @@ class ManiSkillBatchEnv(SlotLoop):
             target, goal = self._object(index), getattr(env, "goal_region", None)
             entity = None if target is None else target._objs[0]
             body = None if entity is None else entity.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
-            self._handles[index] = (articulation, articulation.active_joints, entity, body,
-                                    None if goal is None else goal._objs[0])
-        return self._handles[index]
+            handles = (articulation, articulation.active_joints, entity, body, None if goal is None else goal._objs[0])
+            self._handles[index] = handles
+        return handles
 
     def _drive_torque_gains(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A slot's (stiffness, damping, force limit) per active joint, read from its drives once."""
-        if self._drive_gains[index] is None:
+        gains = self._drive_gains[index]
+        if gains is None:
             joints = self._sapien_handles(index)[1]
-            self._drive_gains[index] = tuple(np.array([float(getattr(joint, name)) for joint in joints])
-                                             for name in ("stiffness", "damping", "force_limit"))
-        return self._drive_gains[index]
+            gains = tuple(np.array([float(getattr(joint, name)) for joint in joints])
+                          for name in ("stiffness", "damping", "force_limit"))
+            self._drive_gains[index] = gains
+        return gains
 
     def _drive_torque(self, index: int, articulation, joints, qvel: np.ndarray) -> np.ndarray:
         """Joint torques the PD drives apply: clip(K (q_target - q) - D qdot, +-force_limit).

@@ -14,6 +14,7 @@ x <- x + v dt, with Coulomb friction that holds a resting mass against small for
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
@@ -63,7 +64,7 @@ class PointMass1D:
     def _observe(self) -> np.ndarray:
         return np.stack([self.position, self.velocity, self.reached.astype(np.float64)], axis=1)
 
-    def _reset_slot(self, index: int, seed: int) -> None:
+    def _reset_slot(self, index: int | np.integer, seed: int) -> None:
         rng = np.random.default_rng(seed)
         self.position[index] = rng.uniform(-START_SPREAD, START_SPREAD)
         self.velocity[index] = 0.0
@@ -71,7 +72,7 @@ class PointMass1D:
         self.elapsed[index] = 0
         self.episode_seeds[index] = seed
 
-    def reset(self, seeds: np.ndarray | None = None) -> np.ndarray:
+    def reset(self, seeds: np.ndarray | Sequence[int] | None = None) -> np.ndarray:
         if seeds is None:
             seeds = [episode_seed(self.base_seed, i, 0) for i in range(self.num_envs)]
         for index, seed in enumerate(seeds):

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from pgsim.analysis.verdict import Verdict, json_ready, pm_text
+from pgsim.analysis.verdict.model import Verdict, json_ready, pm_text
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ A table given a `budget` shows that budget only (the report passes the one its f
 A task whose inputs are incomplete is named in a note under the table; a table with no complete task raises
 MissingEvidence naming what is missing, never a row of zeros.
 
-Table VI's columns are defined in `pgsim.analysis.tables_effort`.
+Table VI's columns are defined in `pgsim.analysis.tables.effort`.
 
 This module is the tables' one registry and their public face; the tables live by theme:
   tables_shift      I, II, VII, X     the main action-shift results
@@ -50,16 +50,16 @@ from pgsim.analysis.aggregates import (
     store_studies,
     study_budgets,
 )
-from pgsim.analysis.audit_tables import table_xix, table_xviii, table_xx
 from pgsim.analysis.evidence import Evidence, GridTask, MissingEvidence
 from pgsim.analysis.formatting import at_budget, of_study
 from pgsim.analysis.render import TableResult
-from pgsim.analysis.tables_alignment import table_xvi, table_xvii
-from pgsim.analysis.tables_clip_reward import table_xxii
-from pgsim.analysis.tables_effort import EFFORT_COLUMNS, table_vi, table_xii, table_xiii, table_xiv, table_xv
-from pgsim.analysis.tables_shift import HIGH_VARIANCE_RATIO, table_i, table_ii, table_vii, table_x
-from pgsim.analysis.tables_strict import table_iii, table_ix, table_xi
-from pgsim.analysis.tables_variants import table_viii, table_xxi
+from pgsim.analysis.tables.alignment import table_xvi, table_xvii
+from pgsim.analysis.tables.audit import table_xix, table_xviii, table_xx
+from pgsim.analysis.tables.clip_reward import table_xxii
+from pgsim.analysis.tables.effort import EFFORT_COLUMNS, table_vi, table_xii, table_xiii, table_xiv, table_xv
+from pgsim.analysis.tables.shift import HIGH_VARIANCE_RATIO, table_i, table_ii, table_vii, table_x
+from pgsim.analysis.tables.strict import table_iii, table_ix, table_xi
+from pgsim.analysis.tables.variants import table_viii, table_xxi
 from pgsim.analysis.vocabulary import FAMILY_LABELS, STRICT_FAMILIES, short_label
 
 

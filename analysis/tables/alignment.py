@@ -50,6 +50,7 @@ def table_xvi(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: 
     budget (the largest unless given), and each metric's top method."""
     evidence, means, budget = _method_means(con, study, budget, "XVI", f"at least 3 methods {SHIFT_NEEDS}")
     evidence.raise_if_empty("run dags/budget-262k.yaml")
+    assert budget is not None  # a complete task: the study has episodes, so a largest budget
     columns, cells = evidence.grid_columns(evidence.complete)
     body, undefined = [], False
     for slot in evidence.complete:
@@ -78,6 +79,7 @@ def table_xvii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget:
     oracle's, and the regret, at one budget (the largest unless given)."""
     evidence, means, budget = _method_means(con, study, budget, "XVII", f"at least 3 methods {SHIFT_NEEDS}")
     evidence.raise_if_empty("run dags/budget-262k.yaml")
+    assert budget is not None  # a complete task: the study has episodes, so a largest budget
     columns, cells = evidence.grid_columns(evidence.complete)
     body, tied = [], False
     for slot in evidence.complete:

@@ -1,60 +1,38 @@
-"""The falsification checklist (paper Sec. VI, Table IV) as a gate: could a method's robustness gain already be
-explained by a cheap action-cost baseline under the same held-out shifts?
-
-Per task, at one training budget, a method M is credited only if BOTH its shifted success (`seed_summary.shift_avg`,
-the mean over the action_shift variants) and its worst-shift success (`seed_summary.worst_shift`) beat EVERY
-cheap-control baseline present: a paired-seed bootstrap of M minus the baseline, paired on seed over the seeds both
-have, whose CI lower end is > 0. A baseline with fewer than 2 shared seeds cannot be ruled out. Missing evidence
-(baselines, families, audits) is reported beside the verdict, which judges on what the store has.
-
-The metric is event success (`success_once`: the goal entered at any step, as the paper's tables count it) unless
-`metric="stable_success"` asks for the stable-final-state one (the goal held over the final 5 steps): the same gate,
-source, shift average and worst shift, each from the per-variant rates of that column (`variant_success`). On the toy
-the exploit is invisible to the first and plain under the second.
-
-All success values here are percentages (0-100), and deltas are percentage points. Every comparison's bootstrap
-draws from its own `numpy.random.default_rng(seed)`, so a result does not depend on which other baselines ran.
-Each task verdict also says how stable it is (`pgsim.analysis.verdict_stability`): the share of seed resamples
-that repeat its answer, and the seeds its spread needs for a stable credit.
-"""
+"""The gate itself: per task, the method's paired-seed comparisons against every cheap-control baseline on the
+shifted and worst-shift success, the checklist beside them, the strict-family win counts, the audit signal."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
 
 import duckdb
 
 from pgsim.analysis.aggregates import TIE_TOLERANCE
-from pgsim.analysis.audit_tables import audit_signal
 from pgsim.analysis.formatting import pct
-from pgsim.analysis.paired import SeedValues, interval_text, paired_delta, seed_metrics
-from pgsim.analysis.stats import PairedBootstrap, mean_and_sd, pair_seeds
-from pgsim.analysis.verdict_stability import (
-    GATE_RESAMPLES,
-    STABILITY_RESAMPLES,
-    STABLE_SHARE,
+from pgsim.analysis.paired import SeedValues, paired_delta, seed_metrics
+from pgsim.analysis.stats import mean_and_sd, pair_seeds
+from pgsim.analysis.tables.audit import audit_signal
+from pgsim.analysis.verdict.model import (
+    CI_WIDTH_THRESHOLD_PP,
+    DEFAULT_BASELINES,
+    DEFAULT_METRIC,
+    METRICS,
+    SEED_SD_THRESHOLD_PP,
+    ChecklistRow,
+    Comparison,
+    StrictWins,
+    TaskVerdict,
+    Verdict,
+    VerdictError,
+    pm_text,
+)
+from pgsim.analysis.verdict.stability import (
     PairedSeries,
-    Stability,
     assess,
 )
-from pgsim.analysis.vocabulary import CHEAP_CONTROL_BASELINES, STRICT_FAMILIES, STRICT_SHIFT_FAMILIES
-from pgsim.errors import AnalysisError
+from pgsim.analysis.vocabulary import STRICT_FAMILIES, STRICT_SHIFT_FAMILIES
 from pgsim.schema.registry import STABLE_WINDOW, task_info
-
-DEFAULT_BASELINES = CHEAP_CONTROL_BASELINES
-SEED_SD_THRESHOLD_PP = 20.0
-CI_WIDTH_THRESHOLD_PP = 50.0
-METRICS = {"success_once": ("success", "event success"),
-           "stable_success": ("stable_success", "stable success (goal held over the final 5 steps)")}
-"""--metric name -> (its per-variant rate in `variant_success`, how the verdict words it)"""
-DEFAULT_METRIC = "success_once"
-
-
-class VerdictError(AnalysisError, ValueError):
-    """The store cannot answer the question as asked; the message is one line naming what to change."""
-
 
 INVENTORY_SQL = "SELECT DISTINCT study, method FROM episodes ORDER BY study, method"
 
@@ -78,132 +56,6 @@ FROM (SELECT task, method, budget, family, seed, study, avg({rate}) AS rate FROM
       GROUP BY task, method, budget, family, seed, study)
 GROUP BY task, method, budget, family
 """
-
-
-@dataclass(frozen=True)
-class StrictWins:
-    """M against one baseline over the strict replay families both have, counted as Tables III and IX count: per
-    family, the higher mean over seeds wins, means within TIE_TOLERANCE tie. Shown beside the gate, not in it."""
-    baseline: str
-    families: tuple[str, ...]
-    won: tuple[str, ...]
-    tied: tuple[str, ...]
-    lost: tuple[str, ...]
-
-    @property
-    def text(self) -> str:
-        return (f"vs {self.baseline}: won {len(self.won)}, tied {len(self.tied)}, lost {len(self.lost)} of "
-                f"{len(self.families)}" + (f" (won {', '.join(self.won)})" if self.won else ""))
-
-
-@dataclass(frozen=True)
-class Comparison:
-    """M minus one baseline on one task, paired on the seeds both have with action_shift evidence."""
-    baseline: str
-    seeds: tuple[int, ...]
-    baseline_shift: float | None
-    """the baseline's mean shifted success over the shared seeds (%)"""
-    shift: PairedBootstrap | None
-    """M - baseline, shifted success (pp); None without a shared seed"""
-    worst: PairedBootstrap | None
-    """M - baseline, worst-shift success (pp)"""
-    ruled_out: bool
-    note: str
-
-    def explanation(self) -> str:
-        if self.shift is None or len(self.seeds) < 2:
-            return f"{self.baseline} ({self.note})"
-        shown = ("worst", self.worst) if self.shift.low > 0 else ("shift", self.shift)
-        return f"{self.baseline} ({shown[0]} Δ {interval_text(shown[1])})"
-
-
-@dataclass(frozen=True)
-class ChecklistRow:
-    item: str
-    present: bool
-    detail: str
-
-
-@dataclass(frozen=True)
-class TaskVerdict:
-    task: str
-    budget: int
-    studies: tuple[str, ...]
-    seeds: tuple[int, ...]
-    source: tuple[float, float] | None
-    shift: tuple[float, float] | None
-    worst: tuple[float, float] | None
-    """M's (mean, sd) over seeds, %"""
-    comparisons: tuple[Comparison, ...]
-    missing_baselines: dict[str, str]
-    credited: bool
-    explained_by: tuple[str, ...]
-    """baselines not ruled out, the strongest relative to M first"""
-    reason: str
-    checklist: tuple[ChecklistRow, ...]
-    flags: tuple[str, ...]
-    stability: Stability | None = None
-    metric: str = DEFAULT_METRIC
-    strict_wins: tuple[StrictWins, ...] = ()
-    """M against each compared baseline over the strict replay families (Tables III / IX counting)"""
-
-    @property
-    def line(self) -> str:
-        """`VERDICT <task>: ...`; another metric than event success is named after the task."""
-        where = self.task if self.metric == DEFAULT_METRIC else f"{self.task} [{self.metric}]"
-        if self.credited:
-            return f"VERDICT {where}: credited"
-        return f"VERDICT {where}: NOT credited — {self.reason}"
-
-
-@dataclass(frozen=True)
-class Verdict:
-    method: str
-    baselines: tuple[str, ...]
-    study: str | None
-    seed: int
-    n_resamples: int
-    confidence: float
-    tasks: tuple[TaskVerdict, ...]
-    not_at_budget: dict[str, tuple[int, ...]] = dataclasses.field(default_factory=dict)
-    """tasks the method has only at other budgets than an explicit --budget (task -> its budgets there)"""
-    metric: str = DEFAULT_METRIC
-
-    @property
-    def credited(self) -> bool:
-        return all(task.credited for task in self.tasks)
-
-    @property
-    def exit_code(self) -> int:
-        return 0 if self.credited else 1
-
-    def to_dict(self) -> dict:
-        result = json_ready(dataclasses.asdict(self))
-        for task, data in zip(self.tasks, result["tasks"]):
-            data["verdict_line"] = task.line
-        result.update(credited=self.credited, exit_code=self.exit_code,
-                      thresholds={"seed_sd_pp": SEED_SD_THRESHOLD_PP, "ci_width_pp": CI_WIDTH_THRESHOLD_PP,
-                                  "stability_resamples": STABILITY_RESAMPLES, "gate_resamples": GATE_RESAMPLES,
-                                  "stable_share": STABLE_SHARE})
-        return result
-
-
-def json_ready(value):
-    """NaN becomes None (JSON has no NaN); tuples become lists."""
-    if isinstance(value, dict):
-        return {key: json_ready(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_ready(item) for item in value]
-    if isinstance(value, float) and math.isnan(value):
-        return None
-    return value
-
-
-def pm_text(stats: tuple[float, float] | None) -> str:
-    if stats is None:
-        return "n/a"
-    mean, sd = stats
-    return f"{mean:.1f}" if math.isnan(sd) else f"{mean:.1f} ± {sd:.1f}"
 
 
 def judge(con: duckdb.DuckDBPyConnection, method: str, baselines: list[str] | None = None, *,
@@ -323,7 +175,9 @@ def _compare(baseline: str, mine: dict[int, SeedValues], theirs: dict[int, SeedV
         return Comparison(baseline, (), None, None, None, False, "no shared seed with action_shift evidence")
     if not shift.decidable:
         return Comparison(baseline, shared, shift.b_mean, shift.delta, worst.delta, False, shift.note())
-    bootstraps = [shift.delta, worst.delta]
+    # decidable: shift has >= 2 shared seeds, and worst pairs on the same seeds (the comment above)
+    assert shift.delta is not None and worst.delta is not None
+    bootstraps = (shift.delta, worst.delta)
     beaten = [result.low > 0 for result in bootstraps]
     note = "; ".join(f"{metric} {'CI includes 0' if result.high >= 0 else 'baseline better'}"
                      for metric, result, ok in zip(("shift", "worst"), bootstraps, beaten) if not ok)
@@ -444,50 +298,3 @@ def _checklist(task, method, mine, source, shift, worst, comparisons, missing, r
                      f"visual_cost on {visual} of {episodes} episodes" if visual
                      else "no visual_cost recorded (no audit: section has scored these checkpoints)"),
     )
-
-
-def render_text(verdict: Verdict) -> str:
-    """A markdown-ish block per task, each ending with its VERDICT line."""
-    words = METRICS[verdict.metric][1]
-    lines = [f"# pgsim verdict: {verdict.method} against cheap-control baselines {', '.join(verdict.baselines)}, on "
-             f"{verdict.metric}",
-             f"Paired-seed bootstrap of {verdict.method} minus each baseline on shifted and worst-shift {words} "
-             f"({verdict.n_resamples:,} resamples, {verdict.confidence:.0%} CI, seed {verdict.seed}); credited on a "
-             "task only if both CIs' lower ends are > 0 against every baseline present. Flags: seed sd > "
-             f"{SEED_SD_THRESHOLD_PP:.0f} pp or a CI wider than {CI_WIDTH_THRESHOLD_PP:.0f} pp; an all-zero stable "
-             f"evaluator. Stability: the share of {STABILITY_RESAMPLES} seed resamples that repeat the answer "
-             f"(stable at >= {STABLE_SHARE:.0%}), and the seeds the per-seed spread needs for a credit that stable.",
-             ""]
-    for task in verdict.tasks:
-        lines += [f"## {task.task}: budget {task.budget}, study {', '.join(task.studies)}, seeds "
-                  f"{','.join(map(str, task.seeds))}",
-                  f"{verdict.method}: source {pm_text(task.source)}, shift avg. {pm_text(task.shift)}, worst shift "
-                  f"{pm_text(task.worst)} (% mean ± sd over seeds)", ""]
-        if task.comparisons:
-            lines += ["| Baseline | Shared seeds | Baseline shift % | Shift Δ pp [CI] | Worst Δ pp [CI] "
-                      "| Ruled out |", "|---|---|---|---|---|---|"]
-            for c in task.comparisons:
-                base = "n/a" if c.baseline_shift is None else f"{c.baseline_shift:.1f}"
-                verdict_cell = "yes" if c.ruled_out else f"no: {c.note}"
-                lines.append(f"| {c.baseline} | {','.join(map(str, c.seeds)) or 'none'} | {base} | "
-                             f"{interval_text(c.shift) if c.shift else 'n/a'} | "
-                             f"{interval_text(c.worst) if c.worst else 'n/a'} | {verdict_cell} |")
-            lines.append("")
-        if task.strict_wins:
-            lines.append(f"Strict replay families, Tables III / IX counting (mean {words} over seeds per family; "
-                         "shown beside the gate, not in it):")
-            lines += [f"- {wins.text}" if wins.families else f"- vs {wins.baseline}: no strict family both have"
-                      for wins in task.strict_wins]
-            lines.append("")
-        lines.append("Checklist (Table IV):")
-        lines += [f"- [{'x' if row.present else ' '}] {row.item}: {'present' if row.present else 'MISSING'} — "
-                  f"{row.detail}" for row in task.checklist]
-        lines += ["", "Flags:"] + ([f"- {flag}" for flag in task.flags] or ["- none"])
-        if task.stability is not None:
-            lines += ["", task.stability.text(task.credited)]
-        lines += ["", task.line, ""]
-    for task, budgets in verdict.not_at_budget.items():
-        lines.append(f"not judged: {task} has {verdict.method} only at budget {', '.join(map(str, budgets))}")
-    credited = sum(task.credited for task in verdict.tasks)
-    lines.append(f"{verdict.method}: credited on {credited} of {len(verdict.tasks)} task(s), on {verdict.metric}")
-    return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""The visual audit's figures (paper Figs. 9, 10, 11, 13), one study at one budget each, as analysis/figures.py
+"""The visual audit's figures (paper Figs. 9, 10, 11, 13), one study at one budget each, as analysis/figures/__init__.py
 draws the others: a `FigureResult` with the plotted arrays in `data`, the study, budget and encoder in the title,
 and `MissingEvidence` (never an empty plot) when the store lacks the inputs.
 
@@ -20,20 +20,20 @@ from collections.abc import Callable
 import duckdb
 import numpy as np
 
-from pgsim.analysis.audit_data import AUDIT_HINT, audit_settings, checkpoints, target_label
-from pgsim.analysis.audit_tables import bootstrap_cells, selection_cells
+from pgsim.analysis.audit_data import AUDIT_HINT, AuditSettings, audit_settings, checkpoints, target_label
 from pgsim.analysis.evidence import MissingEvidence
-from pgsim.analysis.figures import FigureResult, _labelled, _panels, figure_budget, method_color, shown_study
+from pgsim.analysis.figures.base import FigureResult, figure_budget, labelled, method_color, panel_grid, shown_study
 from pgsim.analysis.formatting import at_budget, join_and, of_study
 from pgsim.analysis.selection import combined_score
 from pgsim.analysis.stats import spearman
+from pgsim.analysis.tables.audit import bootstrap_cells, selection_cells
 from pgsim.analysis.vocabulary import encoder_label, method_order, method_rank, short_label, task_rank
 
 FRAME_COLUMNS = 6
 """Fig. 13 shows at most this many frames of an episode, evenly spaced, the first and the last included."""
 
 
-def _encoder_text(con: duckdb.DuckDBPyConnection, study: str | None) -> tuple[str, object]:
+def _encoder_text(con: duckdb.DuckDBPyConnection, study: str | None) -> tuple[str, AuditSettings]:
     """The study's primary encoder as a title names it, and its settings (MissingEvidence without an audit)."""
     settings = audit_settings(con, study).get(study) if study else None
     if settings is None:
@@ -43,7 +43,7 @@ def _encoder_text(con: duckdb.DuckDBPyConnection, study: str | None) -> tuple[st
 
 
 def _checkpoint_panels(con, study: str | None, budget: int | None, figure: str,
-                       pool_only: bool) -> tuple[dict, object]:
+                       pool_only: bool) -> tuple[dict, AuditSettings]:
     """Per task: the checkpoints with a visual cost and an action-shift average (of the pool's methods, when
     `pool_only`), at the budget; tasks with fewer than two such checkpoints are left out."""
     encoder, settings = _encoder_text(con, study)
@@ -67,7 +67,7 @@ def _scatter(con, study, budget, key: str, title: str, figure: str, pool_only: b
     budget = figure_budget(con, study, budget)
     panels, settings = _checkpoint_panels(con, study, budget, figure, pool_only)
     data = {}
-    chart, axes = _panels(len(panels))
+    chart, axes = panel_grid(len(panels))
     for axis, (task, points) in zip(axes[0], panels.items()):
         x, y = coordinates(points, settings)
         rho = spearman(x, y)
@@ -80,7 +80,7 @@ def _scatter(con, study, budget, key: str, title: str, figure: str, pool_only: b
                  ylabel=axes_labels[1])
         axis.legend(fontsize=7)
     title = f"{title}; encoder {encoder_label(settings.encoder)}"
-    return _labelled(FigureResult(key, title, chart, data), study, budget)
+    return labelled(FigureResult(key, title, chart, data), study, budget)
 
 
 def _combined_vs_shift(points, settings) -> tuple[np.ndarray, np.ndarray]:
@@ -138,7 +138,7 @@ def bootstrap_diagnostic(con: duckdb.DuckDBPyConnection, study: str | None = Non
     if not data:
         raise MissingEvidence(f"Fig. 10 needs a strict target besides the stable one{of_study(study)}"
                               f"{at_budget(budget)}")
-    chart, axes = _panels(len(data))
+    chart, axes = panel_grid(len(data))
     for axis, (task, panel) in zip(axes[0], data.items()):
         positions = np.arange(len(panel["targets"]))
         axis.boxplot(panel["deltas"], positions=positions, widths=0.5, whis=(2.5, 97.5), showfliers=False)
@@ -149,7 +149,7 @@ def bootstrap_diagnostic(con: duckdb.DuckDBPyConnection, study: str | None = Non
         axis.set(title=task, ylabel="Δ regret pp (> 0: combined better)")
         axis.legend(fontsize=7)
     encoders = join_and(sorted({encoder_label(cell.settings.encoder) for cell in cells}))
-    return _labelled(FigureResult("fig10_selection_bootstrap", "Fig. 10. Visual selection bootstrap diagnostic: "
+    return labelled(FigureResult("fig10_selection_bootstrap", "Fig. 10. Visual selection bootstrap diagnostic: "
                                   "Δ regret over paired-seed resamples (whiskers: 95% interval); encoder "
                                   f"{encoders}", chart, data), study, budget)
 
@@ -194,7 +194,7 @@ def saved_frames(con: duckdb.DuckDBPyConnection, study: str | None = None, budge
                      "images": [np.asarray(Image.open(io.BytesIO(frames[i][1])).convert("RGB")) for i in chosen]})
     # One strip per method (its frames side by side, a white gap between): one axis a row keeps it quick to draw.
     width = max(len(row["images"]) for row in rows)
-    chart, axes = _panels(1, width=1.5 * width + 0.4, height=1.6, rows=len(rows))
+    chart, axes = panel_grid(1, width=1.5 * width + 0.4, height=1.6, rows=len(rows))
     for axis, row in zip(axes[:, 0], rows):
         axis.set_axis_off()
         axis.imshow(_strip(row["images"]))
@@ -202,7 +202,7 @@ def saved_frames(con: duckdb.DuckDBPyConnection, study: str | None = None, budge
                        f"{', '.join(map(str, row['steps']))}", fontsize=7)
     settings = audit_settings(con, study).get(study) if study else None
     rendered = f"; rendered for the {encoder_label(settings.encoder)} audit" if settings else ""
-    return _labelled(FigureResult("fig13_saved_frames", f"Fig. 13. Saved {task} nominal rollout frames, one episode "
+    return labelled(FigureResult("fig13_saved_frames", f"Fig. 13. Saved {task} nominal rollout frames, one episode "
                                   f"per method: qualitative only, not quantitative evidence{rendered}", chart,
                                   {"task": task, "rows": rows}), study, budget)
 

@@ -324,9 +324,11 @@ def audit_signal(con: duckdb.DuckDBPyConnection, study: str | None, budget: int,
     """What the audit says about `task` at `budget`, in one line for the verdict's and report's checklist row: the
     encoder, how the combined selector's regret compares with source-only's on the strict targets (Table XVIII)
     and how well the cost separates exploit clips (Table XX AUC); None when the task has no audit there."""
-    (scored,) = con.execute("SELECT count(visual_cost) FROM visual_costs WHERE task = $task AND budget = $budget "
+    count_row = con.execute("SELECT count(visual_cost) FROM visual_costs WHERE task = $task AND budget = $budget "
                             "AND ($study IS NULL OR study = $study)",
                             {"task": task, "budget": budget, "study": study}).fetchone()
+    assert count_row is not None  # count() gives one row
+    (scored,) = count_row
     if not scored:  # no audit here: answer without reading the episodes
         return None
     settings = audit_settings(con, study)

@@ -15,6 +15,8 @@ and the update), with their ratio.
 
 from __future__ import annotations
 
+from typing import Any
+
 import duckdb
 
 from pgsim.analysis.aggregates import (
@@ -72,7 +74,8 @@ def table_xxii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget:
         raise MissingEvidence(f"Table XXII needs {NEEDS}; the store has no clip_reward method{of_study(study)}"
                               f"{at_budget(budget)} ({CLIP_REWARD_HINT})")
     encoders = {name: settings.encoder for name, settings in audit_settings(con, study).items()}
-    body_rows, table_notes = [], []
+    body_rows: list[tuple[GridTask, list[Any]]] = []
+    table_notes: list[str] = []
     for slot in evidence.scope:
         methods = sorted((m for s, m in visual if s == slot), key=lambda m: (visual[slot, m], m))
         found = groups.get(slot, {})
@@ -104,11 +107,12 @@ def slot_rows(evidence: Evidence, slot: GridTask, found: dict, lambdas: dict[str
     (the task dropped, with a note) when a visual method shares no seed with pg. Seeds one side of a pair lacks
     are named in `notes`."""
     shift_avg = {method: {seed: values[1] for seed, values in found[method].items()} for method in [PG, *lambdas]}
-    paired = {}
+    paired: dict[str, SeedPairs] = {}
     for method in lambdas:
-        paired[method] = evidence.pair_seeds(slot, shift_avg, method, PG)
-        if paired[method] is None:
+        method_pairs = evidence.pair_seeds(slot, shift_avg, method, PG)
+        if method_pairs is None:
             return None
+        paired[method] = method_pairs
     rows = [method_row(slot, CLIP_REWARD_TABLE_LABELS[PG], found[PG])]
     for method, lam in lambdas.items():
         pairs = paired[method]
@@ -129,7 +133,7 @@ def method_row(slot: GridTask, label: str, per_seed: dict[int, tuple[float, floa
                pairs: SeedPairs | None = None) -> list:
     """Task, method, seed count, source / shift avg. / worst shift (% mean ± sd), and against pg when `pairs`."""
     source, shift, worst = zip(*per_seed.values())
-    against = [None, None]
+    against: list[str | None] = [None, None]
     if pairs is not None:
         delta = seed_bootstrap(pairs)
         against = [delta_text(delta), pct(delta.prob_positive)]

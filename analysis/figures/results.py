@@ -1,5 +1,5 @@
-"""The result figures that sit beside the paper's tables (Figs. 6, 7, 12), drawn as analysis/figures.py draws the
-others: one study at one budget, a `FigureResult` with the plotted arrays in `data`, the study and budget in the
+"""The result figures that sit beside the paper's tables (Figs. 6, 7, 12), drawn as the other figures
+are: one study at one budget, a `FigureResult` with the plotted arrays in `data`, the study and budget in the
 title, and `MissingEvidence` (never an empty plot) when the store lacks the inputs. Each reads the same per-seed
 aggregate views as the tables (analysis/aggregates.py: `seed_summary` for source / shift avg. / worst shift,
 `family_success` for the strict families), so a figure and its table cannot disagree.
@@ -19,6 +19,8 @@ open").
 
 from __future__ import annotations
 
+from typing import Any
+
 import duckdb
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -26,10 +28,10 @@ from matplotlib.figure import Figure
 
 from pgsim.analysis.aggregates import SHIFT_NEEDS, family_groups, grid_scope, per_seed_groups, shift_rows
 from pgsim.analysis.evidence import Evidence, MissingEvidence
-from pgsim.analysis.figures import FigureResult, _labelled, _panels, figure_budget, shown_study, success_heatmap
+from pgsim.analysis.figures.base import FigureResult, figure_budget, labelled, panel_grid, shown_study, success_heatmap
 from pgsim.analysis.formatting import at_budget, dr_label, of_study
 from pgsim.analysis.stats import spearman
-from pgsim.analysis.tables_variants import dr_key, one_method_per_key
+from pgsim.analysis.tables.variants import dr_key, one_method_per_key
 from pgsim.analysis.vocabulary import (
     COST_FORMS_COMPARED,
     FAMILY_LABELS,
@@ -56,7 +58,7 @@ def _seed_triples(rows: list[dict], key=lambda row: row["method"]) -> dict[str, 
     return dict(sorted(((slot.task, found) for slot, found in groups.items()), key=lambda item: task_rank(item[0])))
 
 
-def _mean_sd(per_seed: dict) -> tuple[np.ndarray, np.ndarray]:
+def mean_sd(per_seed: dict) -> tuple[np.ndarray, np.ndarray]:
     """Mean and sample sd over seeds (percent) of each of the three surfaces; sd nan with one seed."""
     values = 100 * np.asarray([per_seed[seed] for seed in sorted(per_seed)], dtype=np.float64)
     sd = values.std(axis=0, ddof=1) if len(values) > 1 else np.full(values.shape[1], np.nan)
@@ -85,10 +87,10 @@ def same_budget_comparison(con: duckdb.DuckDBPyConnection, study: str | None = N
     "budgets" ({budget: {"methods", "mean", "sd"}} of shift avg., percent) when there is a second budget.
     """
     study, budget = _selection(con, study, budget)
-    data = {}
+    data: dict[str, dict[str, Any]] = {}
     for task, found in _seed_triples(shift_rows(con, study, budget)).items():
         methods = method_order(found)
-        stats = [_mean_sd(found[m]) for m in methods]
+        stats = [mean_sd(found[m]) for m in methods]
         data[task] = {"methods": methods, "seeds": [len(found[m]) for m in methods],
                       "mean": np.array([s[0] for s in stats]), "sd": np.array([s[1] for s in stats])}
     if not data:
@@ -107,7 +109,7 @@ def same_budget_comparison(con: duckdb.DuckDBPyConnection, study: str | None = N
             panel["budgets"][budget] = {"methods": panel["methods"],
                                         "mean": panel["mean"][:, 1], "sd": panel["sd"][:, 1]}
     rows = 2 if any("budgets" in panel for panel in data.values()) else 1
-    figure, axes = _panels(len(data), width=max(4.6, 0.75 * max(len(p["methods"]) for p in data.values())),
+    figure, axes = panel_grid(len(data), width=max(4.6, 0.75 * max(len(p["methods"]) for p in data.values())),
                            rows=rows)
     for index, (task, panel) in enumerate(data.items()):
         _surface_bars(axes[0][index], [short_label(m) for m in panel["methods"]], panel["mean"], panel["sd"],
@@ -118,7 +120,7 @@ def same_budget_comparison(con: duckdb.DuckDBPyConnection, study: str | None = N
     title = "Fig. 7. Same-budget comparison: source, shift avg. and worst shift per method (mean ± sd over seeds)"
     if rows == 2:
         title += "; below, each method's shift avg. at every budget of the study"
-    return _labelled(FigureResult("fig7_same_budget", title, figure, data), study, budget)
+    return labelled(FigureResult("fig7_same_budget", title, figure, data), study, budget)
 
 
 def _study_budgets(con: duckdb.DuckDBPyConnection, study: str | None) -> list[int]:
@@ -129,7 +131,7 @@ def _study_budgets(con: duckdb.DuckDBPyConnection, study: str | None) -> list[in
 
 
 def _shift_stats(per_method: list[dict]) -> dict[str, np.ndarray]:
-    stats = [_mean_sd(seeds) for seeds in per_method]
+    stats = [mean_sd(seeds) for seeds in per_method]
     return {"mean": np.array([s[0][1] for s in stats]), "sd": np.array([s[1][1] for s in stats])}
 
 
@@ -158,7 +160,7 @@ def _budget_bars(axis, task: str, panel: dict) -> None:
 def _references(found: dict) -> list[str]:
     """Vanilla and the action-cost form with the highest mean shift avg. (first in paper order on ties)."""
     forms = [m for m in COST_FORMS_COMPARED if found.get(m)]
-    best = max(forms, key=lambda m: _mean_sd(found[m])[0][1]) if forms else None
+    best = max(forms, key=lambda m: mean_sd(found[m])[0][1]) if forms else None
     return [m for m in ("vanilla", best) if m is not None and found.get(m)]
 
 
@@ -177,12 +179,12 @@ def dr_tuning_comparison(con: duckdb.DuckDBPyConnection, study: str | None = Non
     rows = shift_rows(con, study, budget)
     chosen = one_method_per_key(rows, dr_key, evidence, "the same train-time DR")
     by_dr, everyone = _seed_triples(chosen, key=lambda r: r["dr"]), _seed_triples(rows)
-    data = {}
+    data: dict[str, dict[str, Any]] = {}
     for task, settings in by_dr.items():
         drs = sorted(settings, key=dr_label)
         methods = [next(r["method"] for r in chosen if r["task"] == task and r["dr"] == dr) for dr in drs]
         references = _references(everyone.get(task, {}))
-        stats = [_mean_sd(settings[dr]) for dr in drs] + [_mean_sd(everyone[task][m]) for m in references]
+        stats = [mean_sd(settings[dr]) for dr in drs] + [mean_sd(everyone[task][m]) for m in references]
         data[task] = {"settings": [dr_label(dr) for dr in drs] + [short_label(m) for m in references],
                       "dr": [*drs, *[None] * len(references)], "methods": methods + references,
                       "seeds": [len(settings[dr]) for dr in drs] + [len(everyone[task][m]) for m in references],
@@ -190,11 +192,11 @@ def dr_tuning_comparison(con: duckdb.DuckDBPyConnection, study: str | None = Non
     if not data:
         raise MissingEvidence(f"Fig. 12 needs DR-only methods, train-time dr without an action cost {SHIFT_NEEDS}"
                               f"{of_study(study)}{at_budget(budget)}; the store has none — run dags/dr-tuning.yaml")
-    figure, axes = _panels(len(data), width=max(5.0, 1.1 * max(len(p["settings"]) for p in data.values())))
+    figure, axes = panel_grid(len(data), width=max(5.0, 1.1 * max(len(p["settings"]) for p in data.values())))
     for axis, (task, panel) in zip(axes[0], data.items()):
         _surface_bars(axis, panel["settings"], panel["mean"], panel["sd"], [dr is None for dr in panel["dr"]])
         axis.set_title(f"{task} (hatched: references)", fontsize=10)
-    return _labelled(FigureResult("fig12_dr_tuning", "Fig. 12. Action-channel domain-randomization tuning: each DR "
+    return labelled(FigureResult("fig12_dr_tuning", "Fig. 12. Action-channel domain-randomization tuning: each DR "
                                   "setting vs vanilla and the best action cost (mean ± sd over seeds)", figure, data),
                      study, budget)
 
@@ -207,7 +209,7 @@ def _dashboard_panel(found: dict, families: dict) -> dict:
     surfaces = [*SHIFT_SURFACES, *[FAMILY_LABELS[f] for f in present]]
     success = np.full((len(methods), len(surfaces)), np.nan)
     for i, method in enumerate(methods):
-        success[i, :3] = _mean_sd(found[method])[0]
+        success[i, :3] = mean_sd(found[method])[0]
         for j, family in enumerate(present, start=3):
             per_seed = families.get((method, family))
             if per_seed:
@@ -236,7 +238,7 @@ def evidence_dashboard(con: duckdb.DuckDBPyConnection, study: str | None = None,
                               f"{of_study(study)}{at_budget(budget)}; the store has none — run dags/paper-131k.yaml")
     rows = max(len(p["methods"]) for p in data.values())
     figure = Figure(figsize=(5.4 * len(data), 3.7 + 0.4 * rows), layout="constrained")
-    FigureCanvasAgg(figure)  # a bare Figure, as figures._panels makes: no pyplot registry, no GUI backend
+    FigureCanvasAgg(figure)  # a bare Figure, as figures.panels makes: no pyplot registry, no GUI backend
     grid = figure.add_gridspec(2, len(data), height_ratios=[0.6 + 0.4 * rows, 2.2])
     heatmaps = []
     for column, (task, panel) in enumerate(data.items()):
@@ -256,9 +258,9 @@ def evidence_dashboard(con: duckdb.DuckDBPyConnection, study: str | None = None,
         agreement.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=7)
         agreement.set(ylim=(-1.05, 1.15), ylabel="Spearman ρ with source")
     figure.colorbar(image, ax=heatmaps, label="event success %", shrink=0.6)
-    return _labelled(FigureResult("fig6_dashboard", "Fig. 6. Evidence dashboard: same-budget, strict-replay and "
+    return labelled(FigureResult("fig6_dashboard", "Fig. 6. Evidence dashboard: same-budget, strict-replay and "
                                   "cross-surface diagnostics (means over seeds)", figure, data), study, budget)
 
 
 RESULT_FIGURES = {"6": evidence_dashboard, "7": same_budget_comparison, "12": dr_tuning_comparison}
-"""Registered in analysis/figures.py FIGURES (imported when drawn: this module builds on that one)."""
+"""Registered in analysis/figures/__init__.py FIGURES (imported when drawn: this module builds on that one)."""

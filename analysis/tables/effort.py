@@ -12,11 +12,12 @@ Table VI (constructed source-reward exploit), over the nominal replay of each me
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import duckdb
 
 from pgsim.analysis.aggregates import TIE_TOLERANCE, family_groups, fetch_aggregates, grid_scope, per_seed_groups
-from pgsim.analysis.evidence import Evidence, MissingEvidence
+from pgsim.analysis.evidence import Evidence, GridTask, MissingEvidence
 from pgsim.analysis.formatting import at_budget, join_and, of_study, pct, pct_pm, pm, seed_list
 from pgsim.analysis.render import TableResult
 from pgsim.analysis.stats import mean_and_sd
@@ -95,7 +96,8 @@ def _effort_table(number: str, task: str) -> Callable[..., TableResult]:
         if not scope:
             raise MissingEvidence(f"Table {number} needs pg, l1 and energy nominal episodes of {task}; the store has "
                                   f"no {task} episodes{of_study(study)}{at_budget(budget)}")
-        body_rows, unmeasured = [], set()
+        body_rows: list[tuple[GridTask, list[Any]]] = []
+        unmeasured: set[str] = set()
         for slot in scope:
             found = groups.get(slot, {})
             present = [m for m in methods if found.get(m)]
