@@ -24,11 +24,11 @@ from pgsim.orchestrator.executors import InProcessExecutor, RayExecutor
 from pgsim.orchestrator.ledger import CellResult, Ledger, LedgerError, sqlite_url
 from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import expand_cells, noop_cell
-from pgsim.schema.spec import load_spec
+from pgsim.schema.spec import ResourceRequest, load_spec
 from pgsim.store.files import Store, cell_ids_digest
 
 TESTS = Path(__file__).parent
-RESOURCES = {kind: {"num_cpus": 1, "num_gpus": 0, "memory": None, "max_retries": 3}
+RESOURCES = {kind: ResourceRequest(num_cpus=1, num_gpus=0, memory=None, max_retries=3)
              for kind in ("train", "replay", "noop")}
 
 

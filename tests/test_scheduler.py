@@ -12,11 +12,11 @@ from pgsim.orchestrator.executors import InProcessExecutor, RayExecutor
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.orchestrator.planner import CellDag
 from pgsim.schema.cells import expand_cells, noop_cell
-from pgsim.schema.spec import load_spec
+from pgsim.schema.spec import ResourceRequest, load_spec
 from pgsim.store.files import Store
 
 # What run_cells takes: each cell kind's request to the executor.
-RESOURCES = {kind: {"num_cpus": 1, "num_gpus": 0, "memory": None, "max_retries": 3}
+RESOURCES = {kind: ResourceRequest(num_cpus=1, num_gpus=0, memory=None, max_retries=3)
              for kind in ("train", "replay", "noop")}
 
 

@@ -268,5 +268,6 @@ def _noop(payload: CellPayload) -> dict[str, Any]:
     if identity.sleep_s:
         time.sleep(identity.sleep_s)
     if identity.fail:
-        raise CellError(f"noop cell {identity.index} was asked to fail")
+        # a bug, not a one-line CellError: the driver records its traceback (tests/test_scheduler.py)
+        raise RuntimeError(f"noop cell {identity.index} was asked to fail")
     return {}
