@@ -40,3 +40,32 @@ def test_store_compute_counts_the_committed_cells():
     found = store_compute.compute(ROOT / "results" / "paper", "stepper-lean")["stepper-lean"]
     assert len(found["train"]) == 40 and len(found["replay"]) == 20  # 2 methods x 5 seeds x 4 segments; 2 families
     assert all(seconds > 0 for kind in found.values() for seconds in kind)
+
+
+def test_every_whole_study_has_its_committed_bundle_showing_the_stores_rows():
+    """results/reports/<study>.html (scripts/results_reports.py) for every whole study of results/paper, each
+    showing the study and the row counts the store holds for it now: a store that gains or loses rows of a whole
+    study without its bundle written again is caught."""
+    import html
+    import re
+
+    import results_reports
+
+    from pgsim.analysis.report import store_overview
+    from pgsim.orchestrator.service import ledger_rows
+    from pgsim.store.duck import connect
+    from pgsim.store.files import Store
+
+    store = Store(str(results_reports.STORE))
+    whole = results_reports.whole_studies(results_reports.STORE)
+    assert "paper-131k" in whole and "selection-65k" in whole
+    rows = ledger_rows(store, None)
+    for study in whole:
+        path = results_reports.REPORTS / f"{study}.html"
+        assert path.is_file(), f"{path} missing: python scripts/results_reports.py {study}"
+        page = path.read_text()
+        assert f"Evidence bundle of study &#x27;{study}&#x27;" in page
+        shown = html.unescape(re.search(r"<tr><td>Rows</td><td>([^<]*)</td></tr>", page).group(1))
+        con = connect(store, rows, study=study)
+        _, counts = store_overview(con, study)
+        assert shown == ", ".join(f"{view} {count:,}" for view, count in counts.items()), study
