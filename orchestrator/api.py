@@ -3,7 +3,7 @@ data. Every function is the CLI command's own use case (orchestrator/service.py)
 one-line errors (raised, PgsimError and its kinds, instead of printed).
 
     import pgsim
-    study = pgsim.validate("dags/toy.yaml")       # Study: .spec (the validated StudySpec), .cells(), .name
+    study = pgsim.validate("dags/toy.yaml")       # Study: .spec (the validated StudySpec), .cells, .name
     pgsim.plan(["dags/toy.yaml"], store="runs/toy").as_dict()   # `pgsim plan` as data: cells, shared, core-hours
     pgsim.run("dags/toy.yaml", store="runs/toy")  # RunSummary: .done, .skipped, .failed, .ok; a progress bar
     pgsim.resume("runs/toy")                      # the failed and missing cells of the spec the store recorded
@@ -93,7 +93,7 @@ def resume(store: str, *, study: str | None = None, ledger: str | None = None, a
 
 def _run(study: Study, store: Store, ledger: Ledger, executor: str, address: str | None, num_cpus: int,
          progress: bool) -> RunSummary:
-    with maybe_progress(study.name, len(study.cells()), progress) as on_progress:
+    with maybe_progress(study.name, len(study.cells), progress) as on_progress:
         return run_study(study, store, ledger, executor=executor, address=address, num_cpus=num_cpus,
                          on_progress=on_progress)
 

@@ -78,12 +78,21 @@ def select_study(store: Store, requested: str | None) -> str | None:
     one-line note on stderr."""
     try:
         selected = resolve_study(store, requested)
-        note = None if selected is None else store.semantics_note(selected)
+    except (StoreError, OSError) as exc:
+        fail(str(exc).splitlines()[0])
+    if selected is not None:
+        note_semantics(store, selected)
+    return selected
+
+
+def note_semantics(store: Store, study: str) -> None:
+    """The one-line note on stderr when `study` was recorded by other worker semantics than this pgsim's."""
+    try:
+        note = store.semantics_note(study)
     except (StoreError, OSError) as exc:
         fail(str(exc).splitlines()[0])
     if note:
         errors.print(f"note: {note}", markup=False, highlight=False)
-    return selected
 
 
 def load_source(spec_path: Path, resource_overrides: list[str] | None = None) -> Study:

@@ -24,9 +24,9 @@ from pgsim.orchestrator.cli_common import (
     fail,
     load,
     load_source,
+    note_semantics,
     open_ledger,
     open_store,
-    select_study,
 )
 from pgsim.orchestrator.ledger import Ledger
 from pgsim.orchestrator.progress import maybe_progress
@@ -38,7 +38,7 @@ from pgsim.store.files import Store
 def execute(study: Study, store: Store, ledger: Ledger, executor: str, address: str | None, num_cpus: int,
             show_progress: bool) -> None:
     """Run a study's cells (service.run_study) with a progress bar; print what ran; exit 1 when a cell failed."""
-    with maybe_progress(study.name, len(study.cells()), show_progress, console) as on_progress:
+    with maybe_progress(study.name, len(study.cells), show_progress, console) as on_progress:
         summary = run_study(study, store, ledger, executor=executor, address=address, num_cpus=num_cpus,
                             on_progress=on_progress)
     others = f", {summary.by_others} finished by another driver" if summary.by_others else ""
@@ -94,8 +94,8 @@ def resume(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """Rerun the failed and missing cells of the spec this store recorded."""
     the_store = open_store(store, must_exist=True, writable=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
-    select_study(the_store, study)  # the one-line note when other worker semantics recorded it
     name = recorded_study(the_store, study)
+    note_semantics(the_store, name)
     execute(recorded_spec(the_store, the_ledger, name, resource), the_store, the_ledger, executor, address,
             num_cpus, progress)
 
@@ -108,8 +108,8 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """Counts by state of the study's cells, and each failed cell with its error."""
     the_store = open_store(store, must_exist=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
-    select_study(the_store, study)  # the one-line note when other worker semantics recorded it
     name = recorded_study(the_store, study)
+    note_semantics(the_store, name)
     cell_ids = the_store.study_cells(name)  # the study's expanded cells, recorded before any of them ran
     rows = the_ledger.rows(cell_ids)
     counts = {state: 0 for state in ("done", "failed", "running", "pending")}

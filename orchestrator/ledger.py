@@ -286,9 +286,10 @@ class Ledger:
         """Insert missing cells as pending; return every cell's record (detached), keyed by id."""
         # `study` is only a label of no-op cells now: a content cell belongs to every study that expands to it, and
         # the store's study_cells says which. The column stays (non-null, "") so older ledger databases take rows.
+        ordered = sorted(cells, key=lambda cell: cell.cell_id)
         rows = [{"cell_id": cell.cell_id, "study": str(cell.identity.get("study", "")), "kind": cell.kind,
-                 "status": "pending", "attempts": 0} for cell in sorted(cells, key=lambda cell: cell.cell_id)]
-        ids = [cell.cell_id for cell in sorted(cells, key=lambda cell: cell.cell_id)]
+                 "status": "pending", "attempts": 0} for cell in ordered]
+        ids = [cell.cell_id for cell in ordered]
 
         def work(session: Session) -> dict[str, CellRecord]:
             records: dict[str, CellRecord] = {}

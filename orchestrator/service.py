@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +20,9 @@ from pgsim.errors import LedgerError, SpecError, StoreError
 from pgsim.orchestrator.driver import MAX_IN_FLIGHT, ProgressCallback, RunSummary, run_cells
 from pgsim.orchestrator.estimate import Estimate, Measured, cpus_by_kind, median, plan_cells
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
+from pgsim.schema.base import read_source
 from pgsim.schema.cells import Cell, count_by_kind, expand_cells
-from pgsim.schema.spec import StudySpec, load_spec, parse_spec_text, with_resource_overrides
+from pgsim.schema.spec import StudySpec, parse_spec_text, with_resource_overrides
 from pgsim.store.files import Store, cell_ids_digest, resolve_study
 
 # Parts read per task for a measured rate: enough for a stable median (a part holds a cell's PPO iterations or
@@ -85,16 +87,19 @@ class Study:
     def name(self) -> str:
         return self.spec.study
 
+    @cached_property
     def cells(self) -> list[Cell]:
+        """Its cells, expanded once (a caller's progress total and the run share them)."""
         return expand_cells(self.spec)
 
 
 def load_study(path: str | Path, resource_overrides: Sequence[str] = ()) -> Study:
     """The spec file at `path` validated (SpecError: one line per problem), with `--resource` style overrides
     (`KIND.FIELD=VALUE`), its audit encoders checked loadable here before any cell runs."""
-    spec = with_resource_overrides(load_spec(path), list(resource_overrides))
+    text = read_source(path, "spec")
+    spec = with_resource_overrides(parse_spec_text(text, str(path)), list(resource_overrides))
     check_audit_encoders(str(path), spec)
-    return Study(spec, Path(path).read_text(), str(path))
+    return Study(spec, text, str(path))
 
 
 def check_audit_encoders(source: str, spec: StudySpec) -> None:
@@ -112,8 +117,12 @@ def check_audit_encoders(source: str, spec: StudySpec) -> None:
 
 
 def recorded_study(store: Store, requested: str | None) -> str:
-    """The study a command about one study works on (resolve_study's rule); StoreError when the store has none."""
-    name = resolve_study(store, requested)
+    """The study a command about one study works on (resolve_study's rule); StoreError when the store has none or
+    cannot be listed."""
+    try:
+        name = resolve_study(store, requested)
+    except OSError as exc:  # an S3 listing that failed after access was granted (its errors carry no secret)
+        raise StoreError(str(exc).splitlines()[0]) from None
     if name is None:
         raise StoreError(f"store {store.paths.root} records no study yet: run `pgsim run SPEC --store "
                          f"{store.paths.root}` first")
@@ -153,7 +162,7 @@ def run_study(study: Study, store: Store, ledger: Ledger, *, executor: str = "ra
     cluster cannot run the grid, LedgerError when the ledger goes away mid-run (what was committed stays)."""
     from pgsim.orchestrator.executors import make_executor
 
-    cells = study.cells()
+    cells = study.cells
     record_study(study, cells, store, ledger)
     resources = study.spec.resources.by_kind()
     runner = make_executor(executor, store.paths.root, address=address, num_cpus=num_cpus)
@@ -220,7 +229,7 @@ def plan_studies(specs: Sequence[Study | str | Path], store_dir: str | None = No
     studies = [spec if isinstance(spec, Study) else load_study(spec) for spec in specs]
     refuse_repeated_names(studies)
     names = [study.name for study in studies]
-    expanded = [study.cells() for study in studies]
+    expanded = [study.cells for study in studies]
     state = read_store(store_dir, names) if store_dir else StoreState()
     estimate = plan_cells(names, expanded, [cpus_by_kind(study.spec) for study in studies], state.committed,
                           state.train_rates, state.replay_rates)

@@ -18,14 +18,12 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from pgsim.schema.audit_spec import AuditConfig
+from pgsim.schema.cell_models import CellPayload
 from pgsim.schema.registry import WORKER_SEMANTICS_VERSION, known_task, mesh_identity
 from pgsim.schema.spec import CellKind, ReplayConfig, StudySpec
-
-if TYPE_CHECKING:
-    from pgsim.schema.cell_models import CellPayload
 
 ID_LENGTH = 20  # hex characters of sha256: 80 bits, collision-free for any grid a person can run
 
@@ -70,8 +68,6 @@ class Cell:
 
     def payload(self) -> CellPayload:
         """What a worker receives: the cell typed (its identity validated into its kind's model)."""
-        from pgsim.schema.cell_models import CellPayload
-
         return CellPayload.model_validate({
             "cell_id": self.cell_id, "kind": self.kind, "identity": self.identity, "parent": self.parent,
             "deps": self.deps, "locations": self.locations or {}, "runtime": self.runtime or {}})

@@ -15,15 +15,15 @@ gives the same bits; methods without a visual cost never build this object.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 if TYPE_CHECKING:
-    from pgsim.schema.cell_models import CellPayload, Manifest
+    from pgsim.schema.cell_models import CellPayload
     from pgsim.schema.spec import ResolvedMethod
     from pgsim.store.files import Store
+    from pgsim.workers.run import Inputs
 
 
 class VisualReward:
@@ -96,7 +96,7 @@ class VisualReward:
 
 
 def load_visual_inputs(method: ResolvedMethod, payload: CellPayload, store: Store,
-                       inputs: Mapping[str, Manifest | None]):
+                       inputs: Inputs):
     """(encoder, manifold) of a visual method's train cell, or a one-line CellError: the manifold is the artifact
     its audit cell committed (that cell is one of the train cell's dependencies), the encoder the one the audit
     embeds with (clip: the file at the payload's location, its sha256 checked against the identity's weights)."""
@@ -104,12 +104,13 @@ def load_visual_inputs(method: ResolvedMethod, payload: CellPayload, store: Stor
     from pgsim.workers.audit.encoders import EncoderError, audit_encoders
     from pgsim.workers.audit.manifold import Manifold
     from pgsim.workers.errors import CellError
+    from pgsim.workers.run import committed_manifest
 
     visual, cell_id = method.visual, payload.cell_id
     if visual is None:
         raise CellError(f"train cell {cell_id} ({method.name}): not a visual method")
     audit_id = visual.manifold_cell_id
-    manifest = inputs.get(audit_id) or store.read_manifest(audit_id)
+    manifest = committed_manifest(store, inputs, audit_id)
     if manifest is None:
         raise CellError(f"train cell {cell_id}: its manifold's audit cell {audit_id} has no committed manifest in "
                         f"{store.paths.root}; run the study again to audit the manifold's checkpoints first")

@@ -10,7 +10,6 @@ order, frames in step order, so the same inputs give the same bytes.
 from __future__ import annotations
 
 import io
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -24,6 +23,7 @@ from pgsim.schema.tables import STORED_TABLES
 from pgsim.store.files import Store
 from pgsim.workers.audit.manifold import Manifold, ManifoldError, episode_costs
 from pgsim.workers.errors import CellError
+from pgsim.workers.run import Inputs, committed_manifest
 
 _EPISODE_COLUMNS = ["cell_id", "train_cell_id", "method", "seed", "budget", "variant", "episode",
                     "success_once", "stable_success"]
@@ -44,12 +44,12 @@ class AuditInputs:
         return np.concatenate(self.vectors), np.concatenate(self.frame_episodes)
 
 
-def run_audit(payload: CellPayload, store: Store, inputs: Mapping[str, Manifest | None]) -> dict[str, Any]:
+def run_audit(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any]:
     identity, cell_id = payload.identity, payload.cell_id
     assert isinstance(identity, AuditIdentity)
     audit = AuditInputs()
     for replay_id in identity.scored:
-        manifest = inputs.get(replay_id) or store.read_manifest(replay_id)
+        manifest = committed_manifest(store, inputs, replay_id)
         if manifest is None:
             raise CellError(f"audit cell {cell_id}: replay cell {replay_id} has no committed manifest in "
                             f"{store.paths.root}; run the study again to replay it first")
