@@ -113,7 +113,7 @@ def method_of(key: tuple[str, str]) -> str:
 
 # -- the action-shift rows: source, shift average, worst shift per seed -------------------------------------------
 SHIFT_SQL = """
-SELECT study, budget, task, method, cost, "lambda", dr, seed, source, shift_avg, worst_shift
+SELECT study, budget, task, method, cost, "lambda", dr, cost_scale, seed, source, shift_avg, worst_shift
 FROM {seed_summary}
 WHERE source IS NOT NULL AND shift_avg IS NOT NULL AND ($study IS NULL OR study = $study)
       AND ($budget IS NULL OR budget = $budget)

@@ -182,7 +182,7 @@ class MethodEntry(_Strict):
                 name += "" if dr is None else f"(dr={dr['scale'][0]:g}-{dr['scale'][1]:g},n={dr['noise']:g})"
         cost_scale = self.cost_scale or DEFAULT_COST_SCALE
         if self.name is None and cost_scale != DEFAULT_COST_SCALE:
-            name += f"@{cost_scale}"  # energy@episode_mean: tables tell the two scales apart by name
+            name += f"@{cost_scale}"  # energy@episode_mean (the rows say it too: episodes.cost_scale)
         if cost == "none" and lam != 0.0:
             raise ValueError(f"method {name!r}: cost form 'none' takes no lambda (got {lam:g})")
         resolved = {"name": name, "cost": cost, "lambda": lam, "dr": dr}

@@ -19,6 +19,7 @@ EPISODES = pa.schema([
     ("cost", pa.string()),
     ("lambda", pa.float64()),
     ("dr", pa.string()),  # canonical JSON of the train-time DR, null when off
+    ("cost_scale", pa.string()),  # how lambda * c(a_t) reached the reward: step or episode_mean (ADDED_COLUMNS)
     ("seed", pa.int64()),
     ("budget", pa.int64()),
     ("family", pa.string()),
@@ -131,9 +132,27 @@ MANIFOLDS = pa.schema([  # one row per checkpoint whose successful nominal episo
     ("distance_sd", pa.float64()),
 ])
 
+# Columns added to a table after stores of it were written. A part written before holds no such column: the views
+# read it there as the SQL expression given, over the part's own columns, so old and new parts read alike and no
+# stored part is rewritten. The cost scale of a part before the column is the one the spec's naming rule put in an
+# unnamed method's name (energy@episode_mean); a method named by hand with cost_scale episode_mean in such a part
+# reads as step. Digests of a cell's rows that predate a column (tests/golden_digests.json, the committed-rerun
+# references) are taken without it (digest_columns).
+ADDED_COLUMNS: dict[str, dict[str, str]] = {
+    "episodes": {"cost_scale": "CASE WHEN ends_with(\"method\", '@episode_mean') THEN 'episode_mean' ELSE 'step' END"},
+}
+
 # Columns that measure the machine, not the policy: everything else is bit-identical on a rerun of a cell.
 TIMING_COLUMNS = {"episodes": ("wall_s",), "train_log": ("steps_per_s",), "frames": (), "trajectories": (),
                   "embeddings": (), "visual_costs": (), "manifolds": ()}
+
+
+def digest_columns(table: str, names: list[str]) -> list[str]:
+    """The columns of `names` that a row digest covers: not the timing columns, nor those added since the digests
+    were first recorded (ADDED_COLUMNS), which their own tests check."""
+    left_out = set(TIMING_COLUMNS[table]) | set(ADDED_COLUMNS.get(table, {}))
+    return [name for name in names if name not in left_out]
+
 
 # Which cells each study has: written by the driver from the expanded spec (one part per study), read by every view.
 STUDY_CELL_PARTITIONS = ("study",)

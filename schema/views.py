@@ -23,16 +23,31 @@ def column_list(schema: pa.Schema) -> str:
     return ", ".join(f'"{field.name}"' for field in schema)
 
 
-def parquet_view_sql(view: str, glob: str, schema: pa.Schema) -> str:
-    """A view over a hive-partitioned Parquet dataset, columns in schema order and types."""
-    columns = ", ".join(f'CAST("{f.name}" AS {_DUCKDB_TYPES[f.type]}) AS "{f.name}"' for f in schema)
-    return (f"CREATE OR REPLACE VIEW {view} AS SELECT {columns} FROM read_parquet({sql_string_literal(glob)}, "
-            f"hive_partitioning = true, hive_types_autocast = false, union_by_name = true)")
+def parquet_view_sql(view: str, glob: str, schema: pa.Schema, added: dict[str, str] | None = None) -> str:
+    """A view over a hive-partitioned Parquet dataset, columns in schema order and types. `added` (ADDED_COLUMNS of
+    the table): columns that parts written before them lack, read there as the expression given; they are there
+    even when no part has them (a typed empty relation joins the union by name)."""
+    added = added or {}
+    columns = ", ".join(_filled(f'CAST("{f.name}" AS {_DUCKDB_TYPES[f.type]})', f.name, added) for f in schema)
+    source = (f"read_parquet({sql_string_literal(glob)}, hive_partitioning = true, hive_types_autocast = false, "
+              f"union_by_name = true)")
+    if added:
+        empty = ", ".join(f'CAST(NULL AS {_DUCKDB_TYPES[schema.field(name).type]}) AS "{name}"' for name in added)
+        source = f"(SELECT * FROM {source} UNION ALL BY NAME SELECT {empty} WHERE false)"
+    return f"CREATE OR REPLACE VIEW {view} AS SELECT {columns} FROM {source}"
 
 
-def relation_view_sql(view: str, relation: str, schema: pa.Schema) -> str:
-    """A view over a registered relation that already has the schema (an S3 store's Arrow dataset)."""
-    return f"CREATE OR REPLACE VIEW {view} AS SELECT {column_list(schema)} FROM {relation}"
+def relation_view_sql(view: str, relation: str, schema: pa.Schema, added: dict[str, str] | None = None) -> str:
+    """A view over a registered relation that already has the schema (an S3 store's Arrow dataset, which reads a
+    column a part lacks as NULL); `added` as in parquet_view_sql."""
+    added = added or {}
+    columns = ", ".join(_filled(f'"{f.name}"', f.name, added) for f in schema)
+    return f"CREATE OR REPLACE VIEW {view} AS SELECT {columns} FROM {relation}"
+
+
+def _filled(expression: str, name: str, added: dict[str, str]) -> str:
+    """`expression AS name`, or its value where a part predates the column: coalesce(expression, fill)."""
+    return f'coalesce({expression}, {added[name]}) AS "{name}"' if name in added else f'{expression} AS "{name}"'
 
 
 def stored_view_name(table: str) -> str:
@@ -92,8 +107,8 @@ def empty_view_sql(view: str, schema: pa.Schema) -> str:
 # Per-seed aggregates the tables use, as views a user's own `pgsim query` can use too. Each is a SELECT over the
 # relations named in braces, so the same SQL defines the view and (analysis.tables) a temp table materialized once
 # per connection. A train cell is one segment of a (task, method, seed) run, its checkpoint at `budget`; run_id
-# names the run across budgets; cost, lambda and dr identify its method.
-_CELL = 'study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id'
+# names the run across budgets; cost, lambda, dr and cost_scale identify its method.
+_CELL = 'study, task, method, cost, "lambda", dr, cost_scale, seed, budget, train_cell_id, run_id'
 
 _LINE = ",\n       "
 _EFFORT = ("action_l1", "action_energy", "action_norm", "action_delta", "torque_abs", "torque_power")

@@ -29,7 +29,7 @@ from pyarrow import fs as pafs
 
 from pgsim.errors import StoreError
 from pgsim.schema.audit_spec import AuditConfig
-from pgsim.schema.tables import LEDGER_COLUMNS, STORED_TABLES, TABLES, view_schema
+from pgsim.schema.tables import ADDED_COLUMNS, LEDGER_COLUMNS, STORED_TABLES, TABLES, view_schema
 from pgsim.schema.views import (
     AGGREGATE_VIEWS,
     empty_view_sql,
@@ -124,15 +124,15 @@ def stored_view_sql(con: duckdb.DuckDBPyConnection, store: Store, table: str, vi
     """The view `view` over a stored table's parts as written (`parts`: Store.table_parts): DuckDB's read_parquet
     over a local glob, or the S3 parts' Arrow dataset registered as `_<table>_parts`; typed and empty when the
     table has no part yet."""
-    schema = STORED_TABLES[table][0]
+    schema, added = STORED_TABLES[table][0], ADDED_COLUMNS.get(table)
     if store.paths.is_local:
-        return parquet_view_sql(view, store.paths.table_glob(table), schema) if parts else empty_view_sql(
+        return parquet_view_sql(view, store.paths.table_glob(table), schema, added) if parts else empty_view_sql(
             view, schema)
     dataset = parts_dataset(store, table, parts)
     if dataset is None:
         return empty_view_sql(view, schema)
     con.register(f"_{table}_parts", dataset)
-    return relation_view_sql(view, f"_{table}_parts", schema)
+    return relation_view_sql(view, f"_{table}_parts", schema, added)
 
 
 def parts_dataset(store: Store, table: str, parts: list[pafs.FileInfo] | None = None) -> ds.Dataset | None:

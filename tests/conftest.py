@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from pgsim.schema.tables import TIMING_COLUMNS
+from pgsim.schema.tables import TIMING_COLUMNS, digest_columns
 
 # Server fixtures that live in their own modules (each also usable as a plain context manager by benchmarks).
 pytest_plugins: list[str] = ["pg_server", "ray_nodes", "s3_server"]
@@ -61,11 +61,13 @@ def read_part(source) -> pa.Table:
     return pq.read_table(source, partitioning=None, use_threads=False, pre_buffer=False)
 
 
-def rows_without_timing(parts, table: str) -> list[tuple]:
-    """The rows of Parquet parts of `table`, timing columns dropped, sorted: for exact comparisons of runs."""
+def rows_without_timing(parts, table: str, *, as_recorded: bool = False) -> list[tuple]:
+    """The rows of Parquet parts of `table`, timing columns dropped, sorted: for exact comparisons of runs.
+    `as_recorded`: the columns of a recorded digest only (schema.tables.digest_columns: no column added since)."""
     rows = []
     for data in parts:
-        keep = [name for name in data.column_names if name not in TIMING_COLUMNS[table]]
+        keep = (digest_columns(table, data.column_names) if as_recorded
+                else [name for name in data.column_names if name not in TIMING_COLUMNS[table]])
         rows.extend(tuple(sorted(row.items())) for row in data.select(keep).to_pylist())
     return sorted(rows, key=repr)
 

@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 from pgsim.schema.cells import canonical_json, expand_cells
 from pgsim.schema.registry import WORKER_SEMANTICS_VERSION
 from pgsim.schema.spec import parse_spec
-from pgsim.schema.tables import TIMING_COLUMNS
+from pgsim.schema.tables import digest_columns
 
 GOLDEN_FILE = Path(__file__).with_name("golden_digests.json")
 
@@ -57,7 +57,7 @@ def _rows_digest(files: list[Path], table: str) -> str:
     rows = []
     for file in files:
         data = pq.read_table(file, partitioning=None)
-        keep = [name for name in data.column_names if name not in TIMING_COLUMNS[table]]
+        keep = digest_columns(table, data.column_names)  # the recorded columns: none added since
         rows.extend(canonical_json(row) for row in data.select(keep).to_pylist())
     return hashlib.sha256("\n".join(sorted(rows)).encode()).hexdigest()
 

@@ -59,7 +59,7 @@ def committed_rows(store: Store, manifest: Manifest, table: str) -> list[tuple]:
     name the absolute path the store had then: the part of it from the table's folder on is the same)."""
     inside = [p[p.index(f"{table}/"):] for p in manifest.parts if f"{table}/" in p]
     assert inside, (manifest.cell_id, table)
-    return rows_without_timing((read_part(store.paths.join(p)) for p in inside), table)
+    return rows_without_timing((read_part(store.paths.join(p)) for p in inside), table, as_recorded=True)
 
 
 def local_rows(root: Path, manifest: Manifest, table: str) -> list[tuple]:
@@ -86,6 +86,11 @@ def rerun_replay(store: Store, cells, root: Path, task, method, seed, family) ->
     Store(str(root)).put_artifact(store.get_artifact(recorded.checkpoint))  # the committed checkpoint only
     manifest = run_cell(cell.payload(), str(root), {cell.identity["train_cell_id"]: train_manifest})
     assert manifest.checkpoint == recorded.checkpoint and manifest.rows == recorded.rows
+    # The rerun writes episodes.cost_scale, which the committed parts predate (schema.tables.ADDED_COLUMNS): the
+    # digest covers the recorded columns, and the new column holds the run's cost scale.
+    parts = [part[part.index("episodes/"):] for part in manifest.parts if "episodes/" in part]
+    scales = {scale for part in parts for scale in read_part(root / part).column("cost_scale").to_pylist()}
+    assert scales == {cell.payload().train.method.cost_scale} == {"step"}
     return cell.cell_id, {"episodes": digest(local_rows(root, manifest, "episodes"))}
 
 

@@ -80,22 +80,70 @@ def test_the_cost_scale_study_holds_both_scales_of_energy_and_l1_on_pushcube():
     assert {m.get("cost_scale", "step") for m in methods.values() if m["cost"] != "none"} == {"step", "episode_mean"}
 
 
-def test_the_tables_tell_the_two_scales_apart_by_name(tmp_path):
-    """Table VII lists energy@episode_mean beside energy; Table VIII's lambda sweep (step scale) leaves it out rather
-    than calling it the same training as energy."""
+def test_the_tables_tell_the_two_scales_apart_by_the_rows_cost_scale(tmp_path):
+    """Table VII lists the episode_mean runs beside energy; Table VIII's lambda sweep (step scale) leaves them out
+    rather than calling them the same training as energy. The rows' cost_scale says which is which, not the name:
+    `mean-energy` is named by hand."""
     import numpy as np
 
     from pgsim.store.synthetic import write_synthetic_store
 
-    methods = [{"name": name, "cost": cost, "lambda": lam, "dr": None} for name, cost, lam in (
-        ("vanilla", "none", 0.0), ("pg", "norm", 0.05), ("l1", "l1", 0.05), ("energy", "energy", 0.05),
-        ("energy@episode_mean", "energy", 0.05), ("l1@episode_mean", "l1", 0.05))]
+    methods = [{"name": name, "cost": cost, "lambda": lam, "dr": None, "cost_scale": scale}
+               for name, cost, lam, scale in (
+        ("vanilla", "none", 0.0, "step"), ("pg", "norm", 0.05, "step"), ("l1", "l1", 0.05, "step"),
+        ("energy", "energy", 0.05, "step"), ("mean-energy", "energy", 0.05, "episode_mean"),
+        ("l1@episode_mean", "l1", 0.05, "episode_mean"))]
     write_synthetic_store(str(tmp_path), tasks=["PushCube-v1"], methods=methods, seeds=range(3), episodes=4,
                           families=["nominal", "action_shift"], rng=np.random.default_rng(3))
     result = CliRunner().invoke(app, ["tables", "--store", str(tmp_path), "--only", "VII,VIII", "--format", "csv"])
     assert result.exit_code == 0, result.output
     vii, viii = result.stdout.strip().split("\n\n")[:2]
     assert [line.split(",")[1] for line in vii.splitlines()[1:]] == [
-        "Vanilla RL", "PG-SimRL", "Action L1", "Action energy", "energy@episode_mean", "l1@episode_mean"]
+        "Vanilla RL", "PG-SimRL", "Action L1", "Action energy", "l1@episode_mean", "mean-energy"]
     assert viii.splitlines()[0] == "Task,PG norm,Action L1,Energy 0.05"
     assert "episode_mean" not in viii and "train with the same cost form" not in result.output
+    query = CliRunner().invoke(app, ["query", "--store", str(tmp_path), "--format", "csv", "SELECT method, "
+                                     "any_value(cost_scale) AS s FROM episodes GROUP BY method ORDER BY method"])
+    assert query.exit_code == 0, query.output
+    assert query.stdout.split() == ["method,s", "energy,step", "l1,step", "l1@episode_mean,episode_mean",
+                                    "mean-energy,episode_mean", "pg,step", "vanilla,step"]
+
+
+def test_a_part_written_before_the_cost_scale_column_reads_it_from_the_methods_name(tmp_path):
+    """Parts that predate episodes.cost_scale (schema.tables.ADDED_COLUMNS) lack it: the view reads it from the
+    name the spec gave an unnamed method at another scale, beside new parts that hold it, even when no part has it."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from pgsim.store.duck import connect
+    from pgsim.store.files import Store
+    from pgsim.store.synthetic import write_synthetic_store
+
+    methods = [{"name": name, "cost": "energy", "lambda": 0.05, "dr": None, "cost_scale": scale}
+               for name, scale in (("energy", "step"), ("energy@episode_mean", "episode_mean"))]
+    write_synthetic_store(str(tmp_path), tasks=["PushCube-v1"], methods=methods, seeds=range(2), episodes=2,
+                          families=["nominal"], rng=np.random.default_rng(0))
+    parts = sorted(tmp_path.joinpath("episodes").rglob("*.parquet"))
+
+    def scales() -> list[tuple]:
+        return connect(Store(str(tmp_path))).execute(
+            "SELECT method, cost_scale, count(*) FROM episodes GROUP BY ALL ORDER BY ALL").fetchall()
+
+    assert scales() == [("energy", "step", 4), ("energy@episode_mean", "episode_mean", 4)]
+    for part in parts:  # every part as an earlier pgsim wrote it: no cost_scale column
+        data = pq.read_table(part, partitioning=None)
+        pq.write_table(data.drop_columns(["cost_scale"]), part)
+    assert scales() == [("energy", "step", 4), ("energy@episode_mean", "episode_mean", 4)]
+    # One new part beside the old ones: its stored value is what it reads, whatever the name says.
+    part = next(part for part in parts if set(pq.read_table(part, partitioning=None).column("method").to_pylist())
+                == {"energy"})
+    data = pq.read_table(part, partitioning=None)
+    pq.write_table(data.append_column("cost_scale", pa_strings(["episode_mean"] * data.num_rows)), part)
+    assert scales() == [("energy", "episode_mean", 2), ("energy", "step", 2),
+                        ("energy@episode_mean", "episode_mean", 4)]
+
+
+def pa_strings(values: list[str]):
+    import pyarrow as pa
+
+    return pa.array(values, pa.string())

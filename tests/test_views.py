@@ -21,14 +21,14 @@ from pgsim.store.files import Store
 def test_aggregate_sql_builders_exactly():
     assert list(AGGREGATE_VIEWS) == ["variant_success", "family_success", "seed_summary", "seed_effort"]
     assert aggregate_select_sql("family_success", {"variant_success": "vs"}) == (
-        'SELECT study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id, family,\n'
+        'SELECT study, task, method, cost, "lambda", dr, cost_scale, seed, budget, train_cell_id, run_id, family,\n'
         "       count(*) AS variants,\n"
         "       sum(episodes) AS episodes,\n"
         "       list_avg(list(success ORDER BY variant)) AS success,\n"
         "       min(success) AS worst,\n"
         "       list_avg(list(stable_success ORDER BY variant)) AS stable_success\n"
         "FROM vs\n"
-        'GROUP BY study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id, family')
+        'GROUP BY study, task, method, cost, "lambda", dr, cost_scale, seed, budget, train_cell_id, run_id, family')
     assert aggregate_view_sql("seed_summary") == AGGREGATE_VIEWS["seed_summary"]
     assert AGGREGATE_VIEWS["seed_summary"].startswith("CREATE OR REPLACE VIEW seed_summary AS\nSELECT ")
     assert AGGREGATE_VIEWS["seed_summary"].splitlines()[-2] == "FROM variant_success"

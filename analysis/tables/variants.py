@@ -34,10 +34,9 @@ def one_method_per_key(rows: list[dict], key: Callable[[dict], Hashable | None],
 
 
 def cost_key(row: dict) -> tuple[str, float] | None:
-    """(cost form, lambda) of a method without train-time DR: how Table VIII tells the coefficient sweep apart."""
-    if row["dr"] is not None or row["cost"] not in ("norm", "l1", "energy"):
-        return None
-    if row["method"].endswith("@episode_mean"):  # another cost scale: not the sweep's lambda (rows hold no scale)
+    """(cost form, lambda) of a method without train-time DR at the step cost scale: how Table VIII tells the
+    coefficient sweep apart (a lambda at another cost scale is another coefficient: the episodes' cost_scale)."""
+    if row["dr"] is not None or row["cost"] not in ("norm", "l1", "energy") or row["cost_scale"] != "step":
         return None
     return row["cost"], round(float(row["lambda"]), 6)
 
