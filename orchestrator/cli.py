@@ -1,4 +1,5 @@
-"""`pgsim` command line: validate, run, resume, status, submit, jobs, logs, query, tables, report, figures, verdict.
+"""`pgsim` command line: validate, run, resume, status, prune, submit, jobs, logs, query, tables, report, figures,
+verdict.
 
 The commands live in cli_run (running studies, on this machine or a cluster) and cli_results (reading a store);
 both register on the one typer app of cli_common.

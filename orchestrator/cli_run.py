@@ -1,4 +1,4 @@
-"""`pgsim validate / run / resume / status` and the cluster commands `submit / jobs / logs`."""
+"""`pgsim validate / run / resume / status / prune` and the cluster commands `submit / jobs / logs`."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ from pgsim.orchestrator.cli_common import (
 )
 from pgsim.orchestrator.ledger import Ledger
 from pgsim.orchestrator.progress import maybe_progress
-from pgsim.orchestrator.service import Study, recorded_spec, recorded_study, run_study
+from pgsim.orchestrator.service import Study, prune_resume_states, recorded_spec, recorded_study, run_study
 from pgsim.schema.cells import count_by_kind, expand_cells
 from pgsim.store.files import Store
 
@@ -138,6 +138,24 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
         console.print(f"[yellow]note[/yellow] train {cell_id}:", highlight=False)
         for note in notes:
             console.print(f"    {note}", highlight=False, markup=False)
+
+
+@app.command()
+def prune(store: str = typer.Option(..., "--store", help=STORE_HELP),
+          dry_run: bool = typer.Option(False, "--dry-run", help="Say what would be removed; remove nothing.")) -> None:
+    """Remove the resume states of the store's committed train cells, for a store to publish or commit.
+
+    Checkpoints, rows, manifests and the ledger stay, so every reading command reads the same numbers. A later
+    budget of a pruned run retrains it from step 0 (the same bytes on the same arithmetic): prune when the store's
+    runs have stopped and no longer budget is planned.
+    """
+    the_store = open_store(store, must_exist=True, writable=not dry_run)
+    pruned = prune_resume_states(the_store, dry_run=dry_run)
+    verb = "would remove" if dry_run else "removed"
+    absent = f"; {pruned.absent} already absent" if pruned.absent else ""
+    console.print(f"{the_store.paths.root}: {verb} {pruned.states} resume states ({pruned.bytes / 1e6:.1f} MB) of "
+                  f"{pruned.train_cells} train cells{absent}; checkpoints, rows and manifests are kept, and a later "
+                  "segment of these runs retrains from step 0", highlight=False)
 
 
 @app.command()

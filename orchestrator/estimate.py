@@ -15,6 +15,7 @@ compute only: not the time a cell waits for its dependency or for a free core.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -103,18 +104,24 @@ class Cost:
     episodes_to_replay: int = 0
     core_seconds: float = 0.0
     unestimated_cells: int = 0  # cells to run whose task has neither a measured nor a default rate
+    retrained_cells: int = 0  # train cells to run that retrain their run first (a pruned resume state before them)
+    retrained_steps: int = 0  # the env steps they retrain, within steps_to_train
 
     @property
     def total(self) -> int:
         return sum(self.cells.values())
 
-    def add(self, cell: Cell, committed: bool, seconds: float | None) -> None:
+    def add(self, cell: Cell, committed: bool, seconds: float | None, retrain_steps: int = 0) -> None:
+        """Count a cell; `retrain_steps`: env steps a train cell retrains before its segment (the run's resume
+        state before it was pruned: it starts from an earlier step)."""
         self.cells[cell.kind] = self.cells.get(cell.kind, 0) + 1
         self.train_steps += cell.steps
         if committed:
             self.committed += 1
             return
-        self.steps_to_train += cell.steps
+        self.steps_to_train += cell.steps + retrain_steps
+        self.retrained_cells += 1 if retrain_steps else 0
+        self.retrained_steps += retrain_steps
         self.episodes_to_replay += replay_episodes(cell)
         if seconds is None:
             self.unestimated_cells += 1
@@ -130,13 +137,16 @@ class Cost:
         self.episodes_to_replay += other.episodes_to_replay
         self.core_seconds += other.core_seconds
         self.unestimated_cells += other.unestimated_cells
+        self.retrained_cells += other.retrained_cells
+        self.retrained_steps += other.retrained_steps
         return self
 
     def as_dict(self) -> dict[str, Any]:
         return {"cells": dict(self.cells), "total": self.total, "committed": self.committed,
                 "train_steps": self.train_steps, "steps_to_train": self.steps_to_train,
                 "episodes_to_replay": self.episodes_to_replay, "core_hours": self.core_seconds / 3600,
-                "unestimated_cells": self.unestimated_cells}
+                "unestimated_cells": self.unestimated_cells, "retrained_cells": self.retrained_cells,
+                "retrained_steps": self.retrained_steps}
 
 
 @dataclass
@@ -206,14 +216,15 @@ def replay_episodes(cell: Cell) -> int:
     return episodes
 
 
-def cell_seconds(cell: Cell, rate: TaskRate | None) -> float | None:
-    """Seconds one cell computes on the rates of its task; None when the task has no rate for its kind."""
+def cell_seconds(cell: Cell, rate: TaskRate | None, retrain_steps: int = 0) -> float | None:
+    """Seconds one cell computes on the rates of its task (a train cell: `retrain_steps` more env steps where it
+    first retrains its run from an earlier step); None when the task has no rate for its kind."""
     if cell.kind == "audit":
         return len(cell.identity["scored"]) * DEFAULT_AUDIT_S_PER_REPLAY
     if cell.kind == "train":
         if rate is None or rate.train_steps_per_s is None:
             return None
-        return rate.train_start_s + cell.steps / rate.train_steps_per_s
+        return rate.train_start_s + (cell.steps + retrain_steps) / rate.train_steps_per_s
     if cell.kind == "replay":
         if rate is None or rate.replay_s_per_episode is None:
             return None
@@ -270,7 +281,10 @@ ESTIMATED_KINDS = ("train", "replay", "audit")
 
 
 def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str, float]], committed: set[str],
-               measured_train: dict[str, Measured], measured_replay: dict[str, Measured]) -> Estimate:
+               measured_train: dict[str, Measured], measured_replay: dict[str, Measured],
+               retrain: dict[str, int] | None = None) -> Estimate:
+    """The plan of expanded studies; `retrain`: train cell id -> env steps it retrains first (retrain_steps)."""
+    retrain = retrain or {}
     keys = sorted({(cell_task(cell), cell_stepper(cell) or "") for cells in expanded for cell in cells
                    if cell.kind in ("train", "replay")})
     rates = {(task, stepper): task_rate(task, measured_train.get(task), measured_replay.get(task), stepper or None)
@@ -283,9 +297,10 @@ def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str
         for cell in cells:
             is_committed = cell.cell_id in committed
             rate = rates.get((cell_task(cell), cell_stepper(cell) or ""))  # (an audit cell needs none)
-            seconds = cell_seconds(cell, rate) if cell.kind in ESTIMATED_KINDS else 0.0
+            extra = retrain.get(cell.cell_id, 0)
+            seconds = cell_seconds(cell, rate, extra) if cell.kind in ESTIMATED_KINDS else 0.0
             seconds = None if seconds is None else seconds * cpus[index].get(cell.kind, 1.0)
-            cost.add(cell, is_committed, seconds)
+            cost.add(cell, is_committed, seconds, extra)
             holders = owners[cell.cell_id]
             if len(holders) > 1:
                 shared += 1
@@ -294,10 +309,30 @@ def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str
                         shared_with[names[other]] = shared_with.get(names[other], 0) + 1
             if holders[0] == index:  # the first study given that has it
                 new += 1
-                distinct.add(cell, is_committed, seconds)
+                distinct.add(cell, is_committed, seconds, extra)
         separately += cost
         studies.append(StudyEstimate(name, cost, shared, new, shared_with))
     return Estimate(studies, distinct, separately, [rates[key] for key in keys])
+
+
+def retrain_steps(cells: list[Cell], committed: set[str], resume_held: Callable[[str], bool]) -> dict[str, int]:
+    """Train cell id -> the env steps it retrains before its own segment: for a cell to run whose earlier segments
+    are committed, from the last of them whose resume state the store holds (`resume_held(committed train cell
+    id)`) or from step 0 (workers.run._resume_point walks back the same way). Cells whose
+    segment before is not committed are left out: it runs first and commits its resume state."""
+    by_id = {cell.cell_id: cell for cell in cells if cell.kind == "train"}
+    retrain = {}
+    for cell in by_id.values():
+        if cell.cell_id in committed or not cell.deps or cell.deps[0] not in committed:
+            continue
+        previous: Cell | None = by_id.get(cell.deps[0])
+        walked = 0
+        while previous is not None and previous.cell_id in committed and not resume_held(previous.cell_id):
+            walked += previous.steps
+            previous = by_id.get(previous.deps[0]) if previous.deps else None
+        if walked:
+            retrain[cell.cell_id] = walked
+    return retrain
 
 
 def studies_by_cell(expanded: list[list[Cell]]) -> dict[str, list[int]]:

@@ -18,7 +18,7 @@ from typing import Any
 
 from pgsim.errors import LedgerError, SpecError, StoreError
 from pgsim.orchestrator.driver import MAX_IN_FLIGHT, ProgressCallback, RunSummary, run_cells
-from pgsim.orchestrator.estimate import Estimate, Measured, cpus_by_kind, median, plan_cells
+from pgsim.orchestrator.estimate import Estimate, Measured, cpus_by_kind, median, plan_cells, retrain_steps
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.base import read_source
 from pgsim.schema.cells import Cell, count_by_kind, expand_cells
@@ -179,6 +179,48 @@ def run_study(study: Study, store: Store, ledger: Ledger, *, executor: str = "ra
         runner.close()
 
 
+# -- pruning -------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Pruned:
+    """What `prune_resume_states` removed (or, dry, would remove): resume states by digest and their bytes, of how
+    many committed train cells; `absent`: states the manifests name that the store no longer holds."""
+
+    states: int
+    bytes: int
+    train_cells: int
+    absent: int
+    dry_run: bool
+
+
+def prune_resume_states(store: Store, *, dry_run: bool = False) -> Pruned:
+    """Remove the resume states of a store's committed train cells: what a published store does not need to read.
+
+    A resume state is only what the next segment of a run starts from. Checkpoints (what replays load and what the
+    tables read), rows, manifests and the ledger are kept, and a manifest keeps naming its state's digest, so a
+    later segment of a pruned run finds it absent and retrains the run from its last held state, here step 0
+    (workers.run._resume_point: training is deterministic, the same bytes on the same arithmetic): pruning costs
+    compute later, never a wrong or lost result. An artifact any manifest also names as a checkpoint is kept.
+    """
+    try:
+        return _prune(store, dry_run)
+    except OSError as exc:
+        raise StoreError(f"store {store.paths.root}: cannot prune: {str(exc).splitlines()[0]}") from None
+
+
+def _prune(store: Store, dry_run: bool) -> Pruned:
+    every = store.manifests()
+    kept = {digest for manifest in every for digest in (*manifest.checkpoints.values(), manifest.checkpoint) if digest}
+    trains = [manifest for manifest in every if manifest.kind == "train" and manifest.resume]
+    sizes = {digest: store.artifact_size(digest) for digest in sorted({m.resume for m in trains if m.resume} - kept)}
+    held = {digest for digest, size in sizes.items() if size is not None}
+    if not dry_run:
+        for digest in sorted(held):
+            store.delete_artifact(digest)
+    return Pruned(states=len(held), bytes=sum(sizes[digest] or 0 for digest in held),
+                  train_cells=sum(1 for manifest in trains if manifest.resume in held),
+                  absent=len(sizes) - len(held), dry_run=dry_run)
+
+
 # -- plans ---------------------------------------------------------------------------------------------------------
 @dataclass
 class StoreState:
@@ -231,9 +273,32 @@ def plan_studies(specs: Sequence[Study | str | Path], store_dir: str | None = No
     names = [study.name for study in studies]
     expanded = [study.cells for study in studies]
     state = read_store(store_dir, names) if store_dir else StoreState()
+    retrain: dict[str, int] = {}
+    if store_dir and state.exists:
+        held = ResumeHeld(Store(store_dir))
+        for cells in expanded:
+            retrain.update(retrain_steps(cells, state.committed, held))
     estimate = plan_cells(names, expanded, [cpus_by_kind(study.spec) for study in studies], state.committed,
-                          state.train_rates, state.replay_rates)
+                          state.train_rates, state.replay_rates, retrain)
     return StudyPlan([study.source for study in studies], estimate, state, name_conflicts(studies, expanded, state))
+
+
+class ResumeHeld:
+    """Whether a store holds a committed train cell's resume state (read on first ask, then kept): a store pruned
+    by `pgsim prune` does not, and the next segment of that run retrains it first."""
+
+    def __init__(self, store: Store) -> None:
+        self.store, self.known = store, dict[str, bool]()
+
+    def __call__(self, cell_id: str) -> bool:
+        if cell_id not in self.known:
+            try:
+                manifest = self.store.read_manifest(cell_id)
+                digest = manifest.resume if manifest is not None else None
+                self.known[cell_id] = digest is not None and self.store.artifact_size(digest) is not None
+            except OSError as exc:
+                raise StoreError(f"store {self.store.paths.root}: {str(exc).splitlines()[0]}") from None
+        return self.known[cell_id]
 
 
 def refuse_repeated_names(studies: Sequence[Study]) -> None:

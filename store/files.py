@@ -372,6 +372,22 @@ class Store:
         says, nothing filled in)."""
         self.write_bytes(self.paths.manifest(manifest.cell_id), manifest_json(manifest).encode())
 
+    def manifests(self) -> list[Manifest]:
+        """Every committed cell's manifest, in cell-id order (one listing, then one read each)."""
+        return [manifest for cell_id in sorted(self.committed_cell_ids())
+                if (manifest := self.read_manifest(cell_id)) is not None]
+
+    def artifact_size(self, digest: str) -> int | None:
+        """The stored size of an artifact in bytes; None when the store does not hold it."""
+        info = self.fs.get_file_info(self._inner(self.paths.artifact(digest)))
+        return None if info.type == pafs.FileType.NotFound else int(info.size or 0)
+
+    def delete_artifact(self, digest: str) -> None:
+        """Remove an artifact (pgsim prune: only ones that can be recomputed); an absent one is left as it is."""
+        path = self._inner(self.paths.artifact(digest))
+        if self.fs.get_file_info(path).type != pafs.FileType.NotFound:
+            self.fs.delete_file(path)
+
     def read_manifest(self, cell_id: str) -> Manifest | None:
         path = self.paths.manifest(cell_id)
         if not self.exists(path):

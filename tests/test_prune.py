@@ -1,0 +1,87 @@
+"""`pgsim prune`: a store without its resume states reads the same numbers, and a later budget of a pruned run
+retrains it from step 0 to the very bytes an unpruned store continues to (the toy, in process)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from conftest import result_rows, write_spec
+from typer.testing import CliRunner
+
+from pgsim.orchestrator.cli import app
+from pgsim.store.files import Store
+
+
+def pgsim(*args: str):
+    result = CliRunner().invoke(app, list(args))
+    return result
+
+
+def run(spec, store) -> None:
+    result = pgsim("run", str(spec), "--store", str(store), "--executor", "inprocess", "--no-progress")
+    assert result.exit_code == 0, result.output
+
+
+def train_manifests(store) -> dict:
+    return {m.cell_id: m for m in Store(str(store)).manifests() if m.kind == "train"}
+
+
+def test_a_pruned_store_reads_the_same_and_retrains_a_longer_budget_to_the_same_bytes(tmp_path):
+    short = write_spec(tmp_path, "short", methods="[pg]", seeds="[0, 1]", budgets="[512]")
+    longer = write_spec(tmp_path, "longer", methods="[pg]", seeds="[0, 1]", budgets="[512, 1024]")
+    pruned, kept = tmp_path / "pruned", tmp_path / "kept"
+    run(short, pruned)
+    shutil.copytree(pruned, kept)
+    before = pgsim("tables", "--store", str(pruned), "--only", "VII", "--format", "csv")
+    assert before.exit_code == 0, before.output
+
+    states = {m.resume for m in train_manifests(pruned).values()}
+    assert len(states) == 2 and all(Store(str(pruned)).artifact_size(d) for d in states)
+    dry = pgsim("prune", "--store", str(pruned), "--dry-run")
+    assert dry.exit_code == 0, dry.output
+    assert "would remove 2 resume states" in dry.output and "of 2 train cells" in dry.output
+    assert all(Store(str(pruned)).artifact_size(d) for d in states)  # a dry run removes nothing
+
+    done = pgsim("prune", "--store", str(pruned))
+    assert done.exit_code == 0, done.output
+    assert "removed 2 resume states" in done.output, done.output
+    store = Store(str(pruned))
+    assert all(store.artifact_size(d) is None for d in states)
+    checkpoints = {d for m in train_manifests(pruned).values() for d in m.checkpoints.values()}
+    assert len(checkpoints) == 2 and all(store.artifact_size(d) for d in checkpoints)  # what replays load stays
+    after = pgsim("tables", "--store", str(pruned), "--only", "VII", "--format", "csv")
+    assert after.exit_code == 0 and after.stdout == before.stdout
+    again = pgsim("prune", "--store", str(pruned))
+    assert "removed 0 resume states" in again.output and "2 already absent" in again.output, again.output
+
+    # The 1024 segment of each run: the pruned store retrains 0 -> 512 first, the kept one resumes at 512, and the
+    # plan says so in its env steps.
+    planned = {name: json.loads(pgsim("plan", str(longer), "--store", str(store), "--format", "json").stdout)
+               ["distinct"] for name, store in (("pruned", pruned), ("kept", kept))}
+    assert (planned["kept"]["steps_to_train"], planned["kept"]["retrained_cells"]) == (2 * 512, 0)
+    assert (planned["pruned"]["steps_to_train"], planned["pruned"]["retrained_cells"],
+            planned["pruned"]["retrained_steps"]) == (2 * 1024, 2, 2 * 512)
+    assert planned["pruned"]["core_hours"] > planned["kept"]["core_hours"]
+    text = pgsim("plan", str(longer), "--store", str(pruned)).stdout
+    assert "2 train segments follow a resume state the store no longer holds" in " ".join(text.split())
+    run(longer, pruned)
+    run(longer, kept)
+    grown, continued = train_manifests(pruned), train_manifests(kept)
+    assert set(grown) == set(continued) and len(grown) == 4
+    for cell_id, manifest in grown.items():
+        assert manifest.checkpoints == continued[cell_id].checkpoints and manifest.resume == continued[cell_id].resume
+    retrained = [m for m in grown.values() if "1024" in m.checkpoints]
+    assert len(retrained) == 2 and all(any("retrained the run from step 0" in n for n in m.notes) for m in retrained)
+    assert not any(m.notes for m in continued.values())
+    assert result_rows(pruned, "episodes") == result_rows(kept, "episodes")
+    status = pgsim("status", "--store", str(pruned), "--study", "longer")
+    assert status.exit_code == 0 and "retrained the run from step 0" in status.output
+
+
+def test_pruning_a_missing_store_is_one_line(tmp_path):
+    result = pgsim("prune", "--store", str(tmp_path / "nowhere"))
+    assert result.exit_code == 2
+    assert result.stderr.strip().splitlines() == [
+        f"error: store {str(tmp_path / 'nowhere')!r} does not exist; run `pgsim run SPEC --store "
+        f"{tmp_path / 'nowhere'}` first"], result.stderr
