@@ -12,6 +12,9 @@ tables). The docs are README.md, results/README.md and docs/*.md.
 
     python scripts/readme_outputs.py --check   # exit 1 naming each quoted output that differs (tests run this)
     python scripts/readme_outputs.py --write   # rerun every command and rewrite what the docs quote
+    python scripts/readme_outputs.py --write docs/paper.md   # one doc only
+
+The commands run two (or as many as the machine has cores) at a time.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import re
 import shlex
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,19 +55,28 @@ def quotes(doc: str) -> list[Quote]:
     return [_quote(doc, text, m) for m in BLOCK.finditer(text)]
 
 
-def refreshed(doc: str) -> tuple[str, list[Quote]]:
-    """The doc's text with every quoted output as its command prints it now, and the quotes that differed."""
+def refreshed(doc: str, rendered: dict[tuple[str, bool], str] | None = None) -> tuple[str, list[Quote]]:
+    """The doc's text with every quoted output as its command prints it now, and the quotes that differed
+    (`rendered`: outputs already rendered, by (command, raw))."""
     text = (ROOT / doc).read_text()
     stale: list[Quote] = []
 
     def fresh(match: re.Match) -> str:
         quote = _quote(doc, text, match)
-        want = render(quote)
+        want = (rendered or {}).get((quote.command, quote.raw)) or render(quote)
         if want != quote.body:
             stale.append(quote)
         return f"{match['head']}{want}<!-- /output -->\n"
 
     return BLOCK.sub(fresh, text), stale
+
+
+def render_all(docs: list[str]) -> dict[tuple[str, bool], str]:
+    """Every quoted command of `docs` rendered once, as many at a time as the machine has cores (each is its own
+    process, mostly one core's work)."""
+    unique = {(q.command, q.raw): q for doc in docs for q in quotes(doc)}
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
+        return dict(zip(unique, pool.map(render, unique.values())))
 
 
 def render(quote: Quote) -> str:
@@ -85,10 +98,16 @@ def main(argv: list[str] | None = None) -> int:
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--check", action="store_true")
     mode.add_argument("--write", action="store_true")
+    parser.add_argument("docs", nargs="*", help=f"only these docs (default: all of {', '.join(DOCS)})")
     args = parser.parse_args(argv)
+    unknown = sorted(set(args.docs) - set(DOCS))
+    if unknown:
+        parser.error(f"not a doc this script keeps: {', '.join(unknown)}")
+    docs = args.docs or list(DOCS)
+    rendered = render_all(docs)
     stale = []
-    for doc in DOCS:
-        text, differing = refreshed(doc)
+    for doc in docs:
+        text, differing = refreshed(doc, rendered)
         stale += [f"{doc}:{q.line}: the quoted output of `{q.command}` is not what it prints now" for q in differing]
         if args.write and differing:
             (ROOT / doc).write_text(text)

@@ -410,8 +410,11 @@ def test_table_iii_counts_wins_over_six_strict_families(synthetic):
             f"{wins['pg']}/6", f"{wins['energy']}/6", f"{wins['l1']}/6", f"{ties}/6"]
         top = [m for m in methods if wins[m] == max(wins.values())]
         label = {"pg": "PG norm", "energy": "Energy", "l1": "L1"}
-        if len(top) == 1:
+        if len(top) == 1 and 2 * wins[top[0]] > 6:
             assert row["Main strict-replay takeaway"] == f"{label[top[0]]} strongest over strict replay"
+        elif len(top) == 1:  # the most wins, but not most families: PokeCube's 1 win beside 5 all-zero ties
+            assert row["Main strict-replay takeaway"] == (
+                f"{label[top[0]]} wins {wins[top[0]]}/6, {ties}/6 tie: no form dominates")
         else:
             assert row["Main strict-replay takeaway"].endswith("no form dominates")
 

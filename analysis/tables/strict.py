@@ -43,8 +43,10 @@ def table_iii(con: duckdb.DuckDBPyConnection, study: str | None = None, budget: 
         leaders = [COST_FORM_LABELS[m] for m, w in zip(methods, counts.wins) if w == top]
         if top == 0:
             takeaway = "no form wins a family"
-        elif len(leaders) == 1:
+        elif len(leaders) == 1 and 2 * top > n:  # a majority of the families, not just the most wins
             takeaway = f"{leaders[0]} strongest over strict replay"
+        elif len(leaders) == 1:
+            takeaway = f"{leaders[0]} wins {top}/{n}, {counts.ties}/{n} tie: no form dominates"
         else:
             takeaway = f"{join_and(leaders)} tie, no form dominates"
         body_rows.append((slot, [slot.task, *[f"{w}/{n}" for w in counts.wins], f"{counts.ties}/{n}", takeaway]))
