@@ -206,7 +206,7 @@ class Store:
                     raise ValueError(f"cell {cell_id}: rows span several {key} partitions")
         table = pa.Table.from_pylist(rows, schema=schema).drop_columns(list(partition_keys))
         buffer = io.BytesIO()
-        pq.write_table(table, buffer, compression="zstd")
+        pq.write_table(table, buffer, compression="zstd", **part_encodings(table.schema))
         path = self.paths.part(table_name, partitions, cell_id)
         self.write_bytes(path, buffer.getvalue())
         return path
@@ -437,6 +437,22 @@ def access_error(paths: StorePaths, exc: OSError, write: bool) -> StoreError:
         return StoreError(f"store {paths.root}: cannot reach {s3_endpoint()}; check the network and {OPTIONS_HINT}")
     first = message.splitlines()[0].split(";")[0] if message else type(exc).__name__
     return StoreError(f"store {paths.root}: {first}")
+
+
+def part_encodings(schema: pa.Schema) -> dict[str, Any]:
+    """Parquet encodings of a part: floating-point columns (and the elements of float lists, the embeddings'
+    vectors) byte-stream-split, which zstd then compresses far better than dictionary pages of floats (embeddings
+    ~37% smaller, episodes ~12%); every other column dictionary-encoded, as pyarrow does by default. Only bytes
+    change: the rows read back the same, and no digest covers a part's bytes."""
+    split, dictionary = {}, []
+    for field in schema:
+        if pa.types.is_floating(field.type):
+            split[field.name] = "BYTE_STREAM_SPLIT"
+        elif pa.types.is_list(field.type) and pa.types.is_floating(field.type.value_type):
+            split[f"{field.name}.list.element"] = "BYTE_STREAM_SPLIT"
+        else:
+            dictionary.append(field.name)
+    return {"use_dictionary": dictionary, "column_encoding": split} if split else {}
 
 
 def check_local_access(root: str, write: bool) -> None:

@@ -284,7 +284,10 @@ def test_toy_study_in_s3_reads_like_local_and_leaks_no_secret(s3, tmp_path):
     again = check(cli(server, "run", spec, "--store", uri, "--ledger", f"sqlite:///{ledger}", "--executor",
                       "inprocess", "--no-progress"), 0)
     assert "6 already done" in again.stdout and "0 ran" in again.stdout
-    outputs += [cells, report, figures, status, again]
+    pruned = check(cli(server, "prune", "--store", uri), 0)  # an S3 store without its resume states reads the same
+    assert "removed 2 resume states" in " ".join(pruned.stdout.split()), pruned.stdout
+    assert cli(server, "tables", "--store", uri).stdout == cli(server, "tables", "--store", local).stdout
+    outputs += [cells, report, figures, status, again, pruned]
     assert_secret_nowhere(server, bucket, server.secret_key, ledger, outputs)
 
 

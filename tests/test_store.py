@@ -68,6 +68,39 @@ def test_part_is_atomic_partitioned_and_replaced_not_duplicated(awkward_dir):
         store.write_part("episodes", [episode_row(), episode_row(family="action_shift")], "c2")
 
 
+def test_float_columns_are_stored_byte_stream_split_and_read_back_the_same(tmp_path):
+    """Store.write_part's encodings (part_encodings): floats and float-list elements byte-stream-split, the rest
+    dictionary-encoded; the rows read back equal through pyarrow and DuckDB, in fewer bytes than pyarrow's
+    default dictionary pages of floats on embedding-like vectors (non-negative, many zeros)."""
+    import io
+
+    import numpy as np
+
+    store = in_study(Store(str(tmp_path)))
+    rng = np.random.default_rng(0)
+    vectors = np.maximum(rng.normal(size=(64, 256)), 0).astype(np.float32)
+    rows = [{"cell_id": "c1", "task": "PushCube-v1", "method": "pg", "seed": 0, "budget": 512,
+             "family": "nominal", "variant": "nominal", "episode": i // 8, "step": i % 8 * 10,
+             "encoder": "efficientnet_lite0", "vector": vectors[i].tolist()} for i in range(64)]
+    path = store.write_part("embeddings", rows, "c1")
+    meta = pq.ParquetFile(path).metadata.row_group(0)
+    encodings = {meta.column(i).path_in_schema: meta.column(i).encodings for i in range(meta.num_columns)}
+    assert "BYTE_STREAM_SPLIT" in encodings["vector.list.element"]
+    assert "RLE_DICTIONARY" in encodings["method"]
+    stored = pq.read_table(path, partitioning=None)
+    assert np.array_equal(np.array(stored.column("vector").to_pylist(), dtype=np.float32), vectors)
+    default = io.BytesIO()
+    pq.write_table(stored, default, compression="zstd")
+    assert Path(path).stat().st_size < len(default.getvalue())
+    episodes = store.write_part("episodes", [episode_row(episode=i, task_return=i / 3) for i in range(3)], "c2")
+    meta = pq.ParquetFile(episodes).metadata.row_group(0)
+    columns = {meta.column(i).path_in_schema: meta.column(i) for i in range(meta.num_columns)}
+    assert "BYTE_STREAM_SPLIT" in columns["task_return"].encodings
+    assert pq.read_table(episodes, partitioning=None).column("task_return").to_pylist() == [0.0, 1 / 3, 2 / 3]
+    assert run_query(connect(store), "SELECT count(*) AS n, sum(len(vector)) AS v FROM embeddings").to_pylist() == [
+        {"n": 64, "v": 64 * 256}]
+
+
 def test_empty_store_has_typed_empty_views(tmp_path):
     con = connect(Store(str(tmp_path)))
     result = run_query(con, "SELECT * FROM episodes")
