@@ -142,15 +142,20 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
 
 @app.command()
 def prune(store: str = typer.Option(..., "--store", help=STORE_HELP),
+          ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
           dry_run: bool = typer.Option(False, "--dry-run", help="Say what would be removed; remove nothing.")) -> None:
     """Remove the resume states of the store's committed train cells, for a store to publish or commit.
 
     Checkpoints, rows, manifests and the ledger stay, so every reading command reads the same numbers. A later
     budget of a pruned run retrains it from step 0 (the same bytes on the same arithmetic): prune when the store's
-    runs have stopped and no longer budget is planned.
+    runs have stopped and no longer budget is planned (a run holding live leases is refused).
     """
     the_store = open_store(store, must_exist=True, writable=not dry_run)
-    pruned = prune_resume_states(the_store, dry_run=dry_run)
+    # A run going on this store would retrain what it needs: refused (a ledger is there to ask when the store has
+    # its own SQLite file or --ledger names one).
+    has_ledger = ledger is not None or (the_store.paths.is_local and the_store.paths.ledger_path.exists())
+    pruned = prune_resume_states(the_store, dry_run=dry_run,
+                                 ledger=open_ledger(the_store, ledger) if has_ledger else None)
     verb = "would remove" if dry_run else "removed"
     absent = f"; {pruned.absent} already absent" if pruned.absent else ""
     console.print(f"{the_store.paths.root}: {verb} {pruned.states} resume states ({pruned.bytes / 1e6:.1f} MB) of "

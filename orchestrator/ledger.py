@@ -414,6 +414,15 @@ class Ledger:
                                                   session.execute(select(ClaimRecord.cell_id, ClaimRecord.driver,
                                                                          ClaimRecord.lease_expires_at))})
 
+    def active_leases(self) -> int:
+        """How many cells a driver holds under a lease that has not lapsed (by the database's clock): a run going."""
+        def work(session: Session) -> int:
+            now = self._now(session)
+            return sum(1 for driver, expires in session.execute(select(ClaimRecord.driver,
+                                                                       ClaimRecord.lease_expires_at))
+                       if driver is not None and expires > now)
+        return self._transaction(work)
+
     # -- reading ---------------------------------------------------------------------------------------------
     def manifests(self, cell_ids: Iterable[str]) -> dict[str, Manifest]:
         ids = list(cell_ids)

@@ -192,7 +192,7 @@ class Pruned:
     dry_run: bool
 
 
-def prune_resume_states(store: Store, *, dry_run: bool = False) -> Pruned:
+def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger | None = None) -> Pruned:
     """Remove the resume states of a store's committed train cells: what a published store does not need to read.
 
     A resume state is only what the next segment of a run starts from. Checkpoints (what replays load and what the
@@ -200,7 +200,12 @@ def prune_resume_states(store: Store, *, dry_run: bool = False) -> Pruned:
     later segment of a pruned run finds it absent and retrains the run from its last held state, here step 0
     (workers.run._resume_point: training is deterministic, the same bytes on the same arithmetic): pruning costs
     compute later, never a wrong or lost result. An artifact any manifest also names as a checkpoint is kept.
+    With `ledger`, a run that holds live leases on the store's cells is refused: it would retrain what it needs.
     """
+    running = ledger.active_leases() if ledger is not None else 0
+    if running and not dry_run:
+        raise StoreError(f"store {store.paths.root}: a run holds {running} cells under live leases (pgsim status); "
+                         "prune once it has stopped: its next segments would retrain from step 0")
     try:
         return _prune(store, dry_run)
     except OSError as exc:

@@ -85,3 +85,24 @@ def test_pruning_a_missing_store_is_one_line(tmp_path):
     assert result.stderr.strip().splitlines() == [
         f"error: store {str(tmp_path / 'nowhere')!r} does not exist; run `pgsim run SPEC --store "
         f"{tmp_path / 'nowhere'}` first"], result.stderr
+
+
+def test_a_run_holding_live_leases_on_the_store_is_not_pruned_under(tmp_path):
+    from pgsim.orchestrator.ledger import Ledger, sqlite_url
+    from pgsim.schema.cells import Cell
+
+    store = tmp_path / "store"
+    run(write_spec(tmp_path, "short", methods="[pg]", seeds="[0]", budgets="[512]"), store)
+    ledger = Ledger(sqlite_url(Store(str(store)).paths.ledger_path))
+    ledger.ensure_cells([Cell("a-cell-running-now", "train", {})])
+    claimed = ledger.claim(["a-cell-running-now"], "another-driver", ttl_s=600, limit=1, failed_before={})
+    assert claimed.won == ["a-cell-running-now"] and ledger.active_leases() == 1
+    refused = pgsim("prune", "--store", str(store))
+    assert refused.exit_code == 2
+    assert refused.stderr.strip().splitlines() == [
+        f"error: store {store}: a run holds 1 cells under live leases (pgsim status); prune once it has stopped: "
+        "its next segments would retrain from step 0"], refused.stderr
+    assert pgsim("prune", "--store", str(store), "--dry-run").exit_code == 0  # saying what would go is fine
+    ledger.release("another-driver")
+    assert ledger.active_leases() == 0
+    assert "removed 1 resume states" in pgsim("prune", "--store", str(store)).output
