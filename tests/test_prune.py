@@ -6,11 +6,14 @@ from __future__ import annotations
 import json
 import shutil
 
+import pytest
 from conftest import result_rows, write_spec
 from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
 from pgsim.store.files import Store
+
+pytestmark = [pytest.mark.slow]  # toy training, in process: ~20 s
 
 
 def pgsim(*args: str):
