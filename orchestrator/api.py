@@ -39,6 +39,7 @@ from pgsim.orchestrator.driver import RunSummary
 from pgsim.orchestrator.ledger import Ledger
 from pgsim.orchestrator.progress import maybe_progress
 from pgsim.orchestrator.service import (
+    Pruned,
     Study,
     StudyPlan,
     checked_store,
@@ -46,6 +47,7 @@ from pgsim.orchestrator.service import (
     load_study,
     open_ledger,
     plan_studies,
+    prune_store,
     recorded_spec,
     recorded_study,
     resolve_study,
@@ -53,7 +55,7 @@ from pgsim.orchestrator.service import (
 )
 from pgsim.store.files import Store
 
-__all__ = ["PgsimStore", "open_store", "plan", "resume", "run", "validate"]
+__all__ = ["PgsimStore", "open_store", "plan", "prune", "resume", "run", "validate"]
 
 
 def validate(spec: str | Path, *, resources: Sequence[str] = ()) -> Study:
@@ -89,6 +91,12 @@ def resume(store: str, *, study: str | None = None, ledger: str | None = None, a
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
     recorded = recorded_spec(the_store, the_ledger, recorded_study(the_store, study), resources)
     return _run(recorded, the_store, the_ledger, executor, address, num_cpus, progress)
+
+
+def prune(store: str, *, ledger: str | None = None, dry_run: bool = False) -> Pruned:
+    """`pgsim prune --store S`: remove the resume states of the store's committed train cells (service.Pruned
+    says how many and their bytes); refused while a run holds live leases on the store."""
+    return prune_store(str(store), ledger, dry_run=dry_run)
 
 
 def _run(study: Study, store: Store, ledger: Ledger, executor: str, address: str | None, num_cpus: int,

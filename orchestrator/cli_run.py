@@ -30,7 +30,7 @@ from pgsim.orchestrator.cli_common import (
 )
 from pgsim.orchestrator.ledger import Ledger
 from pgsim.orchestrator.progress import maybe_progress
-from pgsim.orchestrator.service import Study, prune_resume_states, recorded_spec, recorded_study, run_study
+from pgsim.orchestrator.service import Study, prune_store, recorded_spec, recorded_study, run_study
 from pgsim.schema.cells import count_by_kind, expand_cells
 from pgsim.store.files import Store
 
@@ -150,15 +150,10 @@ def prune(store: str = typer.Option(..., "--store", help=STORE_HELP),
     budget of a pruned run retrains it from step 0 (the same bytes on the same arithmetic): prune when the store's
     runs have stopped and no longer budget is planned (a run holding live leases is refused).
     """
-    the_store = open_store(store, must_exist=True, writable=not dry_run)
-    # A run going on this store would retrain what it needs: refused (a ledger is there to ask when the store has
-    # its own SQLite file or --ledger names one).
-    has_ledger = ledger is not None or (the_store.paths.is_local and the_store.paths.ledger_path.exists())
-    pruned = prune_resume_states(the_store, dry_run=dry_run,
-                                 ledger=open_ledger(the_store, ledger) if has_ledger else None)
+    pruned = prune_store(store, ledger, dry_run=dry_run)
     verb = "would remove" if dry_run else "removed"
     absent = f"; {pruned.absent} already absent" if pruned.absent else ""
-    console.print(f"{the_store.paths.root}: {verb} {pruned.states} resume states ({pruned.bytes / 1e6:.1f} MB) of "
+    console.print(f"{pruned.root}: {verb} {pruned.states} resume states ({pruned.bytes / 1e6:.1f} MB) of "
                   f"{pruned.train_cells} train cells{absent}; checkpoints, rows and manifests are kept, and a later "
                   "segment of these runs retrains from step 0", highlight=False)
 

@@ -185,6 +185,7 @@ class Pruned:
     """What `prune_resume_states` removed (or, dry, would remove): resume states by digest and their bytes, of how
     many committed train cells; `absent`: states the manifests name that the store no longer holds."""
 
+    root: str
     states: int
     bytes: int
     train_cells: int
@@ -212,6 +213,14 @@ def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger |
         raise StoreError(f"store {store.paths.root}: cannot prune: {str(exc).splitlines()[0]}") from None
 
 
+def prune_store(store_dir: str, ledger_url: str | None = None, *, dry_run: bool = False) -> Pruned:
+    """`pgsim prune`: the store opened for what it will do, its ledger asked for live leases where there is one
+    (the store's own SQLite file, or `ledger_url`), then prune_resume_states."""
+    store = checked_store(store_dir, must_exist=True, writable=not dry_run)
+    has_ledger = ledger_url is not None or (store.paths.is_local and store.paths.ledger_path.exists())
+    return prune_resume_states(store, dry_run=dry_run, ledger=open_ledger(store, ledger_url) if has_ledger else None)
+
+
 def _prune(store: Store, dry_run: bool) -> Pruned:
     every = store.manifests()
     kept = {digest for manifest in every for digest in (*manifest.checkpoints.values(), manifest.checkpoint) if digest}
@@ -221,7 +230,7 @@ def _prune(store: Store, dry_run: bool) -> Pruned:
     if not dry_run:
         for digest in sorted(held):
             store.delete_artifact(digest)
-    return Pruned(states=len(held), bytes=sum(sizes[digest] or 0 for digest in held),
+    return Pruned(root=store.paths.root, states=len(held), bytes=sum(sizes[digest] or 0 for digest in held),
                   train_cells=sum(1 for manifest in trains if manifest.resume in held),
                   absent=len(sizes) - len(held), dry_run=dry_run)
 

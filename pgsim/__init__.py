@@ -2,7 +2,8 @@
 
 From Python (pgsim.orchestrator.api, loaded on first use, so `import pgsim` stays light: no DuckDB, Arrow, numpy or
 torch): `pgsim.validate(spec)`, `pgsim.plan(specs, store=...)`, `pgsim.run(spec, store=...)`,
-`pgsim.resume(store)` run studies as the CLI does; `pgsim.open_store(uri, study=None)` reads a store."""
+`pgsim.resume(store)` run studies as the CLI does, `pgsim.prune(store)` drops its resume states;
+`pgsim.open_store(uri, study=None)` reads a store."""
 
 from typing import Any
 
@@ -11,7 +12,7 @@ from pgsim.arithmetic import pin_kernels
 pin_kernels()  # before numpy or torch load their kernels: see pgsim/arithmetic.py
 
 __version__ = "0.1.0"
-__all__ = ["open_store", "plan", "resume", "run", "validate"]
+__all__ = ["open_store", "plan", "prune", "resume", "run", "validate"]
 
 
 def __getattr__(name: str) -> Any:

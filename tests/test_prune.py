@@ -106,6 +106,12 @@ def test_a_run_holding_live_leases_on_the_store_is_not_pruned_under(tmp_path):
         f"error: store {store}: a run holds 1 cells under live leases (pgsim status); prune once it has stopped: "
         "its next segments would retrain from step 0"], refused.stderr
     assert pgsim("prune", "--store", str(store), "--dry-run").exit_code == 0  # saying what would go is fine
+    import pgsim as api
+    from pgsim.errors import StoreError
+
+    with pytest.raises(StoreError, match="live leases"):  # the Python API: the same check, raised
+        api.prune(str(store))
+    assert api.prune(str(store), dry_run=True).states == 1
     ledger.release("another-driver")
     assert ledger.active_leases() == 0
     assert "removed 1 resume states" in pgsim("prune", "--store", str(store)).output
