@@ -161,7 +161,7 @@ def test_import_pgsim_stays_light_and_open_store_loads_on_use():
     assert out.returncode == 0, out.stderr
     before, after, exported, missing = out.stdout.splitlines()
     assert before == "[]" and {"duckdb", "pyarrow"} <= set(eval(after))
-    assert eval(exported) == ["open_store", "plan", "resume", "run", "validate"]
+    assert eval(exported) == ["open_store", "plan", "prune", "resume", "run", "validate"]
     assert missing == "module 'pgsim' has no attribute 'nothing'"
 
 
