@@ -151,6 +151,7 @@ def test_query_refuses_writes_and_outside_reads(awkward_dir, sql):
     assert run_query(con, "SELECT count(*) AS n FROM episodes").to_pylist() == [{"n": 1}]
 
 
+@pytest.mark.slow  # ~10 s: pgsim query as a subprocess, once per format
 def test_query_cli_formats_and_refusal_message(awkward_dir):
     store = in_study(Store(str(awkward_dir)))
     store.write_part("episodes", [episode_row(episode=i, seed=i % 2) for i in range(4)], "c1")

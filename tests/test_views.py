@@ -42,6 +42,7 @@ def test_aggregate_sql_builders_exactly():
             in AGGREGATE_SELECTS["seed_summary"])
 
 
+@pytest.mark.slow  # ~15 s: a store of many parts read over fresh connections
 def test_aggregates_are_bit_identical_across_connections(tmp_path):
     """Float means are summed in a fixed order: DuckDB's parallel avg() differed in the last bit between runs on
     the same files (seen as a flaky verdict), which can move a bootstrap interval's end across zero."""
