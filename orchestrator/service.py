@@ -224,14 +224,14 @@ def prune_store(store_dir: str, ledger_url: str | None = None, *, dry_run: bool 
 def _prune(store: Store, dry_run: bool) -> Pruned:
     every = store.manifests()
     kept = {digest for manifest in every for digest in (*manifest.checkpoints.values(), manifest.checkpoint) if digest}
-    trains = [manifest for manifest in every if manifest.kind == "train" and manifest.resume]
-    sizes = {digest: store.artifact_size(digest) for digest in sorted({m.resume for m in trains if m.resume} - kept)}
+    resumes = {m.cell_id: m.resume for m in every if m.kind == "train" and m.resume}  # train cell -> its state
+    sizes = {digest: store.artifact_size(digest) for digest in sorted(set(resumes.values()) - kept)}
     held = {digest for digest, size in sizes.items() if size is not None}
     if not dry_run:
         for digest in sorted(held):
             store.delete_artifact(digest)
     return Pruned(root=store.paths.root, states=len(held), bytes=sum(sizes[digest] or 0 for digest in held),
-                  train_cells=sum(1 for manifest in trains if manifest.resume in held),
+                  train_cells=sum(1 for digest in resumes.values() if digest in held),
                   absent=len(sizes) - len(held), dry_run=dry_run)
 
 

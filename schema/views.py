@@ -19,10 +19,6 @@ def sql_string_literal(text: str) -> str:
     return "'" + text.replace("'", "''") + "'"
 
 
-def column_list(schema: pa.Schema) -> str:
-    return ", ".join(f'"{field.name}"' for field in schema)
-
-
 def parquet_view_sql(view: str, glob: str, schema: pa.Schema, added: dict[str, str] | None = None) -> str:
     """A view over a hive-partitioned Parquet dataset, columns in schema order and types. `added` (ADDED_COLUMNS of
     the table): columns that parts written before them lack, read there as the expression given; they are there

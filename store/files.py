@@ -384,9 +384,9 @@ class Store:
 
     def delete_artifact(self, digest: str) -> None:
         """Remove an artifact (pgsim prune: only ones that can be recomputed); an absent one is left as it is."""
-        path = self._inner(self.paths.artifact(digest))
-        if self.fs.get_file_info(path).type != pafs.FileType.NotFound:
-            self.fs.delete_file(path)
+        path = self.paths.artifact(digest)
+        if self.exists(path):
+            self.fs.delete_file(self._inner(path))
 
     def read_manifest(self, cell_id: str) -> Manifest | None:
         path = self.paths.manifest(cell_id)
