@@ -78,6 +78,7 @@ bench: install
 	$(BIN)/python benchmarks/tables_s3.py
 	$(BIN)/python benchmarks/extend_run.py
 	$(BIN)/python benchmarks/kernel_pins.py
+	$(BIN)/python benchmarks/finished_run.py
 
 clean:
 	rm -rf $(VENV) runs build dist *.egg-info

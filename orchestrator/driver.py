@@ -244,9 +244,11 @@ def run_cells(cells: list[Cell], store: Store, ledger: Ledger, executor: Executo
               resources: Mapping[CellKind, ResourceRequest], on_progress: ProgressCallback | None = None, *,
               lease_ttl_s: float | None = None, max_in_flight: int = MAX_IN_FLIGHT,
               driver: str | None = None) -> RunSummary:
-    """Run every cell the ledger does not have as done. `resources` maps a cell kind (train, replay, noop) to what
-    each of its cells asks the executor for (num_cpus, num_gpus, memory, max_retries). `max_in_flight` bounds
-    both what is submitted at once and what this driver claims, so drivers sharing a ledger share the work."""
+    """Run every cell the ledger does not have as done, once the executor has confirmed that each kind left to run
+    fits a node of its cluster (ExecutorError otherwise, before any cell). `resources` maps a cell kind (train,
+    replay, noop) to what each of its cells asks the executor for (num_cpus, num_gpus, memory, max_retries).
+    `max_in_flight` bounds both what is submitted at once and what this driver claims, so drivers sharing a ledger
+    share the work."""
     started = time.time()
     missing = sorted({cell.kind for cell in cells} - set(resources))
     if missing:
@@ -271,6 +273,9 @@ def run_cells(cells: list[Cell], store: Store, ledger: Ledger, executor: Executo
                               if record.status == "failed"},
                summary=summary, counts={"total": len(cells), "done": len(done), "failed": 0, "running": 0},
                manifests=manifests, on_progress=on_progress)
+    if run.plan.remaining:  # only then is a cluster needed (RayExecutor starts or joins one here)
+        left = {run.plan.cells[cell_id].kind for cell_id in run.plan.waiting_on}
+        executor.check_resources({kind: resources[kind] for kind in sorted(left)})
     run.report()
     with LeaseKeeper(ledger, run.driver, run.ttl_s):
         while run.plan.remaining:

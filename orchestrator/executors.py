@@ -168,16 +168,21 @@ def start_local_ray(num_cpus: int | None) -> None:
             os.environ[_LOOPBACK_ONLY] = saved_variable
 
 
-def connect_ray(address: str) -> None:
-    """Join an existing cluster: `auto`, `HOST:PORT` or `ray://HOST:PORT`; ExecutorError when that fails."""
-    import ray
-
+def check_address(address: str) -> None:
+    """ExecutorError unless `address` is auto or names a cluster's GCS (or Ray Client) port that answers."""
     if address.startswith(("http://", "https://")):
         raise ExecutorError(f"--address {address}: that is a dashboard (Jobs API) address; `pgsim run` joins a "
                             "cluster by its GCS address (HOST:6379, auto or ray://HOST:10001), `pgsim submit` "
                             "takes the dashboard's")
     if address != "auto":
         check_reachable(address)
+
+
+def connect_ray(address: str) -> None:
+    """Join an existing cluster: `auto`, `HOST:PORT` or `ray://HOST:PORT`; ExecutorError when that fails."""
+    import ray
+
+    check_address(address)
     attempts = CLIENT_INIT_ATTEMPTS if address.startswith("ray://") else 1
     for attempt in range(1, attempts + 1):
         try:
@@ -221,6 +226,11 @@ def check_requests_fit(requests: Mapping[str, ResourceRequest], nodes: list[dict
 
 
 class RayExecutor:
+    """Cells as Ray tasks. The cluster is started or joined when a cell first needs it (`check_resources`, which
+    the driver calls once it knows cells are left to run, or `submit`): a run of a study whose cells are all done
+    starts no Ray (a local cluster costs ~10 s to start and stop on two cores). An explicit HOST:PORT or ray://
+    address is still checked at once, so a wrong one is refused even then."""
+
     name = "ray"
 
     def __init__(self, store_root: str, address: str | None = None, num_cpus: int | None = 2):
@@ -229,16 +239,26 @@ class RayExecutor:
         self.ray = ray
         self.store_root = store_root
         self.address = address
+        self.num_cpus = num_cpus
         self.started_cluster = False
-        if not ray.is_initialized():
-            if address:
-                connect_ray(address)
-            else:
-                start_local_ray(num_cpus)
-                self.started_cluster = True
-        self._remote = ray.remote(_remote_run_cell)
+        self._remote: Any = None
+        if address and not ray.is_initialized():
+            check_address(address)
+
+    def _connected(self) -> Any:
+        """The remote cell function, once this process is on a cluster (started or joined here if need be)."""
+        if self._remote is None:
+            if not self.ray.is_initialized():
+                if self.address:
+                    connect_ray(self.address)
+                else:
+                    start_local_ray(self.num_cpus)
+                    self.started_cluster = True
+            self._remote = self.ray.remote(_remote_run_cell)
+        return self._remote
 
     def check_resources(self, requests: Mapping[str, ResourceRequest]) -> None:
+        self._connected()
         cluster_nodes = cast(Callable[[], list[dict[str, Any]]], self.ray.nodes)  # ray leaves it unannotated
         nodes = [node["Resources"] for node in cluster_nodes() if node.get("Alive")]
         where = f"the Ray cluster at {self.address}" if self.address else "the local Ray cluster"
@@ -251,7 +271,8 @@ class RayExecutor:
             options["num_gpus"] = resources.num_gpus
         if resources.memory:
             options["memory"] = resources.memory
-        return self._remote.options(**options).remote(payload, self.store_root, inputs)
+        handle: Hashable = self._connected().options(**options).remote(payload, self.store_root, inputs)
+        return handle
 
     def wait(self, handles: list[Any], timeout: float) -> list[tuple[Any, Outcome]]:
         if not handles:

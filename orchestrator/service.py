@@ -21,7 +21,7 @@ from pgsim.orchestrator.driver import MAX_IN_FLIGHT, ProgressCallback, RunSummar
 from pgsim.orchestrator.estimate import Estimate, Measured, cpus_by_kind, median, plan_cells, retrain_steps
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.base import read_source
-from pgsim.schema.cells import Cell, count_by_kind, expand_cells
+from pgsim.schema.cells import Cell, expand_cells
 from pgsim.schema.spec import StudySpec, parse_spec_text, with_resource_overrides
 from pgsim.store.files import Store, cell_ids_digest, resolve_study
 
@@ -156,10 +156,11 @@ def record_study(study: Study, cells: list[Cell], store: Store, ledger: Ledger) 
 
 def run_study(study: Study, store: Store, ledger: Ledger, *, executor: str = "ray", address: str | None = None,
               num_cpus: int | None = 2, on_progress: ProgressCallback | None = None) -> RunSummary:
-    """Run every cell of `study` the ledger does not have as done (`pgsim run` / `resume`): record it, start or
-    join the Ray cluster (`address`; `executor="inprocess"` runs cells one by one here), check every cell kind's
-    request fits a node, run. The store must have been opened writable (checked_store). ClusterError when the
-    cluster cannot run the grid, LedgerError when the ledger goes away mid-run (what was committed stays)."""
+    """Run every cell of `study` the ledger does not have as done (`pgsim run` / `resume`): record it; where cells
+    are left to run, start or join the Ray cluster (`address`; `executor="inprocess"` runs cells one by one here),
+    check that the request of every kind left fits a node, and run them. The store must have been opened writable
+    (checked_store). ClusterError when the cluster cannot run the grid, LedgerError when the ledger goes away
+    mid-run (what was committed stays)."""
     from pgsim.orchestrator.executors import make_executor
 
     cells = study.cells
@@ -167,7 +168,6 @@ def run_study(study: Study, store: Store, ledger: Ledger, *, executor: str = "ra
     resources = study.spec.resources.by_kind()
     runner = make_executor(executor, store.paths.root, address=address, num_cpus=num_cpus)
     try:
-        runner.check_resources({kind: resources[kind] for kind in count_by_kind(cells)})
         # The in-process executor runs one cell at a time, so it claims one at a time: drivers sharing a ledger
         # then share the work instead of the first claiming every ready cell.
         max_in_flight = 1 if runner.name == "inprocess" else MAX_IN_FLIGHT

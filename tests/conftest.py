@@ -9,6 +9,7 @@ import pgsim  # noqa: F401 - first: it pins numpy's and torch's CPU kernels befo
 
 # isort: split
 
+import image_build
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -99,6 +100,21 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         for fixture in set(item.fixturenames) & set(FIXTURE_MARKS):
             item.add_marker(FIXTURE_MARKS[fixture])
+
+
+@pytest.hookimpl(trylast=True)  # after -m and -k have deselected
+def pytest_collection_finish(session):
+    # The image build (minutes on a fresh machine, mostly unpacking wheels and writing layers) starts now, niced,
+    # beside the rest of the suite, and the container tests run last: tests/image_build.py.
+    config, items = session.config, session.items
+    container_tests = [item for item in items if item.get_closest_marker("container")]
+    if container_tests and not config.option.collectonly:
+        items[:] = [item for item in items if not item.get_closest_marker("container")] + container_tests
+        image_build.start(config)
+
+
+def pytest_unconfigure(config):
+    image_build.stop(config)
 
 
 @pytest.fixture(scope="session")

@@ -2,10 +2,13 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import pytest
 from conftest import result_rows, write_spec
@@ -15,8 +18,9 @@ pytestmark = [pytest.mark.cluster]
 PGSIM = [sys.executable, "-m", "pgsim.orchestrator"]
 
 
-def pgsim(*args, check_rc=None, timeout=600):
-    out = subprocess.run(PGSIM + [str(a) for a in args], capture_output=True, text=True, timeout=timeout)
+def pgsim(*args, check_rc=None, timeout=600, env=None):
+    out = subprocess.run(PGSIM + [str(a) for a in args], capture_output=True, text=True, timeout=timeout,
+                         env=None if env is None else {**os.environ, **env})
     if check_rc is not None:
         assert out.returncode == check_rc, (out.stdout, out.stderr)
     return out
@@ -38,8 +42,10 @@ def test_sigkill_driver_mid_grid_then_resume_gives_exactly_the_clean_rows(tmp_pa
     assert committed_at_kill < 32  # killed mid-grid: 4 runs x 4 train segments + 16 replay cells in all
     status = pgsim("status", "--store", store, check_rc=0)
     assert "study tiny (32 cells)" in status.stdout
-    resumed = pgsim("resume", "--store", store, "--no-progress", check_rc=0)
+    ray_dirs = [Path(tempfile.mkdtemp(prefix="pgsim-ray-")) for _ in range(2)]  # short: Ray's socket paths
+    resumed = pgsim("resume", "--store", store, "--no-progress", check_rc=0, env={"RAY_TMPDIR": ray_dirs[0]})
     assert "0 failed" in resumed.stdout
+    assert list(ray_dirs[0].glob("ray/session_*")), "the resume ran cells on a local Ray cluster of its own"
     clean = tmp_path / "clean"
     pgsim("run", spec, "--store", clean, "--executor", "inprocess", "--no-progress", check_rc=0)
     for table in ("episodes", "train_log"):
@@ -47,9 +53,12 @@ def test_sigkill_driver_mid_grid_then_resume_gives_exactly_the_clean_rows(tmp_pa
         assert rows == result_rows(clean, table)
         assert len(rows) == len(set(rows))
     assert len(result_rows(store, "episodes")) == 4 * 2 * (1 + 5) * 4  # trains x budgets x variants x episodes
-    # a third run finds everything done and runs nothing
-    again = pgsim("run", spec, "--store", store, "--no-progress", check_rc=0)
+    # a third run finds everything done and runs nothing, without starting a Ray cluster
+    again = pgsim("run", spec, "--store", store, "--no-progress", check_rc=0, env={"RAY_TMPDIR": ray_dirs[1]})
     assert "32 already done" in again.stdout and "0 ran" in again.stdout
+    assert not list(ray_dirs[1].iterdir())
+    for folder in ray_dirs:
+        shutil.rmtree(folder, ignore_errors=True)
     counts = json.loads(pgsim("query", "SELECT status, count(*) AS n FROM cells GROUP BY status", "--store", store,
                               "--format", "json", check_rc=0).stdout)
     assert counts == [{"status": "done", "n": 32}]

@@ -90,6 +90,16 @@ def test_a_wrong_address_is_one_line_and_exit_2_before_anything_runs(tmp_path, a
     assert not list((tmp_path / "store").glob("manifests/*.json"))
 
 
+def test_a_wrong_address_is_refused_even_when_every_cell_is_done(tmp_path):
+    """A run with nothing left to do starts or joins no cluster, but the address it names is still checked."""
+    spec = write_spec(tmp_path, methods="[vanilla]", seeds="[0]", budgets="[512]")
+    store = tmp_path / "store"
+    assert pgsim("run", spec, "--store", store, "--executor", "inprocess", "--no-progress").returncode == 0
+    out = pgsim("run", spec, "--store", store, "--address", f"127.0.0.1:{free_port()}", "--no-progress", timeout=60)
+    assert out.returncode == 2 and "no Ray cluster answers there" in out.stderr, (out.stdout, out.stderr)
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
 def test_a_request_no_node_can_hold_is_refused_before_any_cell(tmp_path):
     spec = write_spec(tmp_path)
     out = pgsim("run", spec, "--store", tmp_path / "store", "--resource", "train.num_gpus=1", "--no-progress",

@@ -26,6 +26,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import image_build
 import pytest
 from conftest import read_part, result_rows, rows_without_timing, run_in_process, write_spec
 from pg_server import postgres_server
@@ -53,14 +54,15 @@ def podman(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="session")
-def image() -> str:
+def image(request) -> str:
     problem = image_tool.podman_problem()
     if problem:  # make test does not select this marker here; a direct pytest run says why it cannot
         pytest.fail(problem)
-    out = subprocess.run([sys.executable, str(ROOT / "scripts" / "image.py"), "build"], capture_output=True,
-                         text=True, timeout=BUILD_TIMEOUT_S)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    assert re.search(r"built localhost/pgsim/cpu:\S+ in \d+ s: [\d.]+ GB", out.stdout), out.stdout
+    build = image_build.started(request.config)  # begun when the suite was collected (tests/image_build.py)
+    assert build is not None, "conftest starts the image build for every selection with a container test"
+    returncode, output = build.wait(timeout=BUILD_TIMEOUT_S)
+    assert returncode == 0, output[-6000:]
+    assert re.search(r"built localhost/pgsim/cpu:\S+ in \d+ s: [\d.]+ GB", output), output[-3000:]
     return image_tool.CPU_TAG
 
 
