@@ -93,10 +93,11 @@ def resume(store: str, *, study: str | None = None, ledger: str | None = None, a
     return _run(recorded, the_store, the_ledger, executor, address, num_cpus, progress)
 
 
-def prune(store: str, *, ledger: str | None = None, dry_run: bool = False) -> Pruned:
-    """`pgsim prune --store S`: remove the resume states of the store's committed train cells (service.Pruned
-    says how many and their bytes); refused while a run holds live leases on the store."""
-    return prune_store(str(store), ledger, dry_run=dry_run)
+def prune(store: str, *, ledger: str | None = None, dry_run: bool = False, checkpoints: bool = False) -> Pruned:
+    """`pgsim prune --store S [--checkpoints]`: remove the resume states of the store's committed train cells, and
+    with `checkpoints` the checkpoints no committed replay loaded (service.Pruned says how many and their bytes);
+    refused while a run holds live leases on the store."""
+    return prune_store(str(store), ledger, dry_run=dry_run, checkpoints=checkpoints)
 
 
 def _run(study: Study, store: Store, ledger: Ledger, executor: str, address: str | None, num_cpus: int,

@@ -72,9 +72,9 @@ def print_plan(plan_: StudyPlan) -> None:
             say(f"{study.study} shares {study.shared:,} of its {study.cost.total:,} cells: " + shared_list(study))
     say(store_line(result, store_state))
     if result.distinct.retrained_cells:
-        say(f"{result.distinct.retrained_cells:,} train segments follow a resume state the store no longer holds "
-            f"(pgsim prune): each retrains its run from an earlier step first, {result.distinct.retrained_steps:,} "
-            "env steps in all, counted above")
+        say(f"{result.distinct.retrained_cells:,} cells follow a resume state or checkpoint the store no longer "
+            f"holds (pgsim prune): each retrains its run from an earlier step first, "
+            f"{result.distinct.retrained_steps:,} env steps in all, counted above")
     for conflict in conflicts:
         say(f"pgsim run would refuse {conflict.spec}: study {conflict.study!r} is in the store with other cells "
             f"(recorded from {conflict.recorded_from or 'an unrecorded spec'}: {conflict.recorded_cells:,} cells, "

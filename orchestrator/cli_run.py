@@ -143,19 +143,28 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
 @app.command()
 def prune(store: str = typer.Option(..., "--store", help=STORE_HELP),
           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
-          dry_run: bool = typer.Option(False, "--dry-run", help="Say what would be removed; remove nothing.")) -> None:
+          dry_run: bool = typer.Option(False, "--dry-run", help="Say what would be removed; remove nothing."),
+          checkpoints: bool = typer.Option(False, "--checkpoints", help="Also remove the checkpoints no committed "
+                                           "replay loaded (a run's intermediate budgets).")) -> None:
     """Remove the resume states of the store's committed train cells, for a store to publish or commit.
 
     Checkpoints, rows, manifests and the ledger stay, so every reading command reads the same numbers. A later
     budget of a pruned run retrains it from step 0 (the same bytes on the same arithmetic): prune when the store's
-    runs have stopped and no longer budget is planned (a run holding live leases is refused).
+    runs have stopped and no longer budget is planned (a run holding live leases is refused). With --checkpoints,
+    only the checkpoints replays loaded stay; a replay added later retrains its checkpoint first, checked against
+    the digest its train cell committed.
     """
-    pruned = prune_store(store, ledger, dry_run=dry_run)
+    pruned = prune_store(store, ledger, dry_run=dry_run, checkpoints=checkpoints)
     verb = "would remove" if dry_run else "removed"
     absent = f"; {pruned.absent} already absent" if pruned.absent else ""
+    if checkpoints:
+        kept = (f" and {pruned.checkpoints} checkpoints no replay loaded ({pruned.checkpoint_bytes / 1e6:.1f} MB); "
+                "the loaded checkpoints, rows and manifests are kept, and a later segment or replay of these runs "
+                "retrains first")
+    else:
+        kept = "; checkpoints, rows and manifests are kept, and a later segment of these runs retrains from step 0"
     console.print(f"{pruned.root}: {verb} {pruned.states} resume states ({pruned.bytes / 1e6:.1f} MB) of "
-                  f"{pruned.train_cells} train cells{absent}; checkpoints, rows and manifests are kept, and a later "
-                  "segment of these runs retrains from step 0", highlight=False)
+                  f"{pruned.train_cells} train cells{absent}{kept}", highlight=False)
 
 
 @app.command()

@@ -104,7 +104,7 @@ class Cost:
     episodes_to_replay: int = 0
     core_seconds: float = 0.0
     unestimated_cells: int = 0  # cells to run whose task has neither a measured nor a default rate
-    retrained_cells: int = 0  # train cells to run that retrain their run first (a pruned resume state before them)
+    retrained_cells: int = 0  # cells to run that retrain their run first (a pruned resume state or checkpoint)
     retrained_steps: int = 0  # the env steps they retrain, within steps_to_train
 
     @property
@@ -112,8 +112,7 @@ class Cost:
         return sum(self.cells.values())
 
     def add(self, cell: Cell, committed: bool, seconds: float | None, retrain_steps: int = 0) -> None:
-        """Count a cell; `retrain_steps`: env steps a train cell retrains before its segment (the run's resume
-        state before it was pruned: it starts from an earlier step)."""
+        """Count a cell; `retrain_steps`: env steps it retrains first (retrain_steps: what `pgsim prune` removed)."""
         self.cells[cell.kind] = self.cells.get(cell.kind, 0) + 1
         self.train_steps += cell.steps
         if committed:
@@ -217,8 +216,9 @@ def replay_episodes(cell: Cell) -> int:
 
 
 def cell_seconds(cell: Cell, rate: TaskRate | None, retrain_steps: int = 0) -> float | None:
-    """Seconds one cell computes on the rates of its task (a train cell: `retrain_steps` more env steps where it
-    first retrains its run from an earlier step); None when the task has no rate for its kind."""
+    """Seconds one cell computes on the rates of its task (`retrain_steps` more env steps where it first retrains
+    its run from an earlier step: a train cell after a pruned resume state, a replay of a pruned checkpoint); None
+    when the task has no rate for its kind."""
     if cell.kind == "audit":
         return len(cell.identity["scored"]) * DEFAULT_AUDIT_S_PER_REPLAY
     if cell.kind == "train":
@@ -228,7 +228,12 @@ def cell_seconds(cell: Cell, rate: TaskRate | None, retrain_steps: int = 0) -> f
     if cell.kind == "replay":
         if rate is None or rate.replay_s_per_episode is None:
             return None
-        return replay_episodes(cell) * rate.replay_s_per_episode
+        retrain_s = 0.0
+        if retrain_steps:
+            if rate.train_steps_per_s is None:
+                return None
+            retrain_s = rate.train_start_s + retrain_steps / rate.train_steps_per_s
+        return replay_episodes(cell) * rate.replay_s_per_episode + retrain_s
     return 0.0
 
 
@@ -315,23 +320,43 @@ def plan_cells(names: list[str], expanded: list[list[Cell]], cpus: list[dict[str
     return Estimate(studies, distinct, separately, [rates[key] for key in keys])
 
 
-def retrain_steps(cells: list[Cell], committed: set[str], resume_held: Callable[[str], bool]) -> dict[str, int]:
-    """Train cell id -> the env steps it retrains before its own segment: for a cell to run whose earlier segments
-    are committed, from the last of them whose resume state the store holds (`resume_held(committed train cell
-    id)`) or from step 0 (workers.run._resume_point walks back the same way). Cells whose
-    segment before is not committed are left out: it runs first and commits its resume state."""
+def retrain_steps(cells: list[Cell], committed: set[str], resume_held: Callable[[str], bool],
+                  checkpoint_held: Callable[[str], bool] | None = None) -> dict[str, int]:
+    """Cell id -> the env steps it retrains before its own work, on a store `pgsim prune` thinned.
+
+    A train cell to run whose earlier segments are committed retrains from the last of them whose resume state the
+    store holds (`resume_held(committed train cell id)`) or from step 0 (workers.run._resume_point walks back the
+    same way); cells whose segment before is not committed are left out: it runs first and commits its state. A
+    replay cell to run whose committed train cell's checkpoint the store no longer holds (`checkpoint_held`)
+    retrains that segment, and the ones before it back to a held state (workers.run._recomputed_checkpoint): counted
+    on the first such replay of each checkpoint, which puts it back for the others."""
     by_id = {cell.cell_id: cell for cell in cells if cell.kind == "train"}
-    retrain = {}
-    for cell in by_id.values():
-        if cell.cell_id in committed or not cell.deps or cell.deps[0] not in committed:
-            continue
-        previous: Cell | None = by_id.get(cell.deps[0])
+
+    def walk_back(previous: Cell | None) -> int:
         walked = 0
         while previous is not None and previous.cell_id in committed and not resume_held(previous.cell_id):
             walked += previous.steps
             previous = by_id.get(previous.deps[0]) if previous.deps else None
-        if walked:
+        return walked
+
+    retrain = {}
+    for cell in by_id.values():
+        if cell.cell_id in committed or not cell.deps or cell.deps[0] not in committed:
+            continue
+        if walked := walk_back(by_id.get(cell.deps[0])):
             retrain[cell.cell_id] = walked
+    if checkpoint_held is None:
+        return retrain
+    recomputed: set[str] = set()
+    for cell in cells:
+        if cell.kind != "replay" or cell.cell_id in committed or not cell.deps:
+            continue
+        train = by_id.get(cell.deps[0])
+        if train is None or train.cell_id not in committed or train.cell_id in recomputed:
+            continue
+        if not checkpoint_held(train.cell_id):
+            recomputed.add(train.cell_id)
+            retrain[cell.cell_id] = train.steps + walk_back(by_id.get(train.deps[0]) if train.deps else None)
     return retrain
 
 

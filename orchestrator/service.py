@@ -183,7 +183,8 @@ def run_study(study: Study, store: Store, ledger: Ledger, *, executor: str = "ra
 @dataclass(frozen=True)
 class Pruned:
     """What `prune_resume_states` removed (or, dry, would remove): resume states by digest and their bytes, of how
-    many committed train cells; `absent`: states the manifests name that the store no longer holds."""
+    many committed train cells; `absent`: states the manifests name that the store no longer holds; with
+    `checkpoints`, the checkpoints no committed replay loaded, and their bytes."""
 
     root: str
     states: int
@@ -191,9 +192,12 @@ class Pruned:
     train_cells: int
     absent: int
     dry_run: bool
+    checkpoints: int = 0
+    checkpoint_bytes: int = 0
 
 
-def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger | None = None) -> Pruned:
+def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger | None = None,
+                        checkpoints: bool = False) -> Pruned:
     """Remove the resume states of a store's committed train cells: what a published store does not need to read.
 
     A resume state is only what the next segment of a run starts from. Checkpoints (what replays load and what the
@@ -201,6 +205,10 @@ def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger |
     later segment of a pruned run finds it absent and retrains the run from its last held state, here step 0
     (workers.run._resume_point: training is deterministic, the same bytes on the same arithmetic): pruning costs
     compute later, never a wrong or lost result. An artifact any manifest also names as a checkpoint is kept.
+    With `checkpoints`, so are only the checkpoints a committed replay loaded (what the tables read): the others
+    (a run's intermediate budgets) go too, and a replay added later retrains its checkpoint first and checks it
+    against the digest its train cell committed (workers.run._recomputed_checkpoint). A visual method's checkpoints
+    are kept (their retraining needs the encoder and manifold inputs).
     With `ledger`, a run that holds live leases on the store's cells is refused: it would retrain what it needs.
     """
     running = ledger.active_leases() if ledger is not None else 0
@@ -208,31 +216,38 @@ def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger |
         raise StoreError(f"store {store.paths.root}: a run holds {running} cells under live leases (pgsim status); "
                          "prune once it has stopped: its next segments would retrain from step 0")
     try:
-        return _prune(store, dry_run)
+        return _prune(store, dry_run, checkpoints)
     except OSError as exc:
         raise StoreError(f"store {store.paths.root}: cannot prune: {str(exc).splitlines()[0]}") from None
 
 
-def prune_store(store_dir: str, ledger_url: str | None = None, *, dry_run: bool = False) -> Pruned:
+def prune_store(store_dir: str, ledger_url: str | None = None, *, dry_run: bool = False,
+                checkpoints: bool = False) -> Pruned:
     """`pgsim prune`: the store opened for what it will do, its ledger asked for live leases where there is one
     (the store's own SQLite file, or `ledger_url`), then prune_resume_states."""
     store = checked_store(store_dir, must_exist=True, writable=not dry_run)
     has_ledger = ledger_url is not None or (store.paths.is_local and store.paths.ledger_path.exists())
-    return prune_resume_states(store, dry_run=dry_run, ledger=open_ledger(store, ledger_url) if has_ledger else None)
+    return prune_resume_states(store, dry_run=dry_run, ledger=open_ledger(store, ledger_url) if has_ledger else None,
+                               checkpoints=checkpoints)
 
 
-def _prune(store: Store, dry_run: bool) -> Pruned:
+def _prune(store: Store, dry_run: bool, checkpoints: bool) -> Pruned:
     every = store.manifests()
-    kept = {digest for manifest in every for digest in (*manifest.checkpoints.values(), manifest.checkpoint) if digest}
+    loaded = {manifest.checkpoint for manifest in every if manifest.checkpoint}  # what replays evaluated
+    kept = loaded | {digest for manifest in every for digest in manifest.checkpoints.values()
+                     if not checkpoints or manifest.visual is not None}
     resumes = {m.cell_id: m.resume for m in every if m.kind == "train" and m.resume}  # train cell -> its state
-    sizes = {digest: store.artifact_size(digest) for digest in sorted(set(resumes.values()) - kept)}
+    unloaded = {digest for m in every if m.kind == "train" for digest in m.checkpoints.values()} - kept
+    sizes = {digest: store.artifact_size(digest) for digest in sorted((set(resumes.values()) | unloaded) - kept)}
     held = {digest for digest, size in sizes.items() if size is not None}
     if not dry_run:
         for digest in sorted(held):
             store.delete_artifact(digest)
-    return Pruned(root=store.paths.root, states=len(held), bytes=sum(sizes[digest] or 0 for digest in held),
-                  train_cells=sum(1 for digest in resumes.values() if digest in held),
-                  absent=len(sizes) - len(held), dry_run=dry_run)
+    states, dropped = held - unloaded, held & unloaded
+    return Pruned(root=store.paths.root, states=len(states), bytes=sum(sizes[digest] or 0 for digest in states),
+                  train_cells=sum(1 for digest in resumes.values() if digest in states),
+                  absent=sum(1 for digest in set(resumes.values()) - kept if sizes[digest] is None), dry_run=dry_run,
+                  checkpoints=len(dropped), checkpoint_bytes=sum(sizes[digest] or 0 for digest in dropped))
 
 
 # -- plans ---------------------------------------------------------------------------------------------------------
@@ -289,27 +304,36 @@ def plan_studies(specs: Sequence[Study | str | Path], store_dir: str | None = No
     state = read_store(store_dir, names) if store_dir else StoreState()
     retrain: dict[str, int] = {}
     if store_dir and state.exists:
-        held = ResumeHeld(Store(store_dir))
-        for cells in expanded:
-            retrain.update(retrain_steps(cells, state.committed, held))
+        held = HeldArtifacts(Store(store_dir))
+        every = list({cell.cell_id: cell for cells in expanded for cell in cells}.values())  # the pool, once
+        retrain = retrain_steps(every, state.committed, held.resume, held.checkpoint)
     estimate = plan_cells(names, expanded, [cpus_by_kind(study.spec) for study in studies], state.committed,
                           state.train_rates, state.replay_rates, retrain)
     return StudyPlan([study.source for study in studies], estimate, state, name_conflicts(studies, expanded, state))
 
 
-class ResumeHeld:
-    """Whether a store holds a committed train cell's resume state (read on first ask, then kept): a store pruned
-    by `pgsim prune` does not, and the next segment of that run retrains it first."""
+class HeldArtifacts:
+    """Whether a store holds a committed train cell's resume state, or its checkpoint (each manifest read on first
+    ask, then kept): a store thinned by `pgsim prune` does not, and the next segment of that run, or a replay of
+    that checkpoint, retrains it first."""
 
     def __init__(self, store: Store) -> None:
-        self.store, self.known = store, dict[str, bool]()
+        self.store, self.known = store, dict[str, tuple[bool, bool]]()
 
-    def __call__(self, cell_id: str) -> bool:
+    def resume(self, cell_id: str) -> bool:
+        return self._held(cell_id)[0]
+
+    def checkpoint(self, cell_id: str) -> bool:
+        return self._held(cell_id)[1]
+
+    def _held(self, cell_id: str) -> tuple[bool, bool]:
         if cell_id not in self.known:
             try:
                 manifest = self.store.read_manifest(cell_id)
-                digest = manifest.resume if manifest is not None else None
-                self.known[cell_id] = digest is not None and self.store.artifact_size(digest) is not None
+                resume = manifest.resume if manifest is not None else None
+                checkpoints = list(manifest.checkpoints.values()) if manifest is not None else []
+                self.known[cell_id] = (resume is not None and self.store.artifact_size(resume) is not None,
+                                       all(self.store.artifact_size(digest) is not None for digest in checkpoints))
             except OSError as exc:
                 raise StoreError(f"store {self.store.paths.root}: {str(exc).splitlines()[0]}") from None
         return self.known[cell_id]

@@ -67,7 +67,7 @@ def test_a_pruned_store_reads_the_same_and_retrains_a_longer_budget_to_the_same_
             planned["pruned"]["retrained_steps"]) == (2 * 1024, 2, 2 * 512)
     assert planned["pruned"]["core_hours"] > planned["kept"]["core_hours"]
     text = pgsim("plan", str(longer), "--store", str(pruned)).stdout
-    assert "2 train segments follow a resume state the store no longer holds" in " ".join(text.split())
+    assert "2 cells follow a resume state or checkpoint the store no longer holds" in " ".join(text.split())
     run(longer, pruned)
     run(longer, kept)
     grown, continued = train_manifests(pruned), train_manifests(kept)
@@ -115,3 +115,62 @@ def test_a_run_holding_live_leases_on_the_store_is_not_pruned_under(tmp_path):
     ledger.release("another-driver")
     assert ledger.active_leases() == 0
     assert "removed 1 resume states" in pgsim("prune", "--store", str(store)).output
+
+
+def test_pruned_checkpoints_are_retrained_for_a_later_replay_to_the_same_bytes_once_each(tmp_path):
+    """`pgsim prune --checkpoints` keeps only the checkpoints replays loaded; a spec that later replays a run's
+    intermediate budget retrains that checkpoint first (once per checkpoint), puts it back under the digest its
+    train cell committed, and writes the rows an unpruned store writes."""
+    end = write_spec(tmp_path, "end", methods="[pg]", seeds="[0, 1]", budgets="[1024]")  # segments at 512, 1024
+    both = write_spec(tmp_path, "both", methods="[pg]", seeds="[0, 1]", budgets="[512, 1024]")
+    pruned, kept = tmp_path / "pruned", tmp_path / "kept"
+    run(end, pruned)
+    shutil.copytree(pruned, kept)
+    before = pgsim("tables", "--store", str(pruned), "--only", "VII", "--format", "csv")
+    trains = train_manifests(pruned)
+    intermediate = {m.checkpoints["512"] for m in trains.values() if "512" in m.checkpoints}
+    loaded = {m.checkpoints["1024"] for m in trains.values() if "1024" in m.checkpoints}
+    assert len(intermediate) == len(loaded) == 2
+
+    dry = pgsim("prune", "--store", str(pruned), "--checkpoints", "--dry-run")
+    assert dry.exit_code == 0, dry.output
+    assert "would remove 4 resume states" in dry.output and "2 checkpoints no replay loaded" in dry.output, dry.output
+    done = pgsim("prune", "--store", str(pruned), "--checkpoints")
+    assert done.exit_code == 0 and "removed 4 resume states" in done.output, done.output
+    store = Store(str(pruned))
+    assert all(store.artifact_size(d) is None for d in intermediate)
+    assert all(store.artifact_size(d) for d in loaded)  # what the tables read stays
+    after = pgsim("tables", "--store", str(pruned), "--only", "VII", "--format", "csv")
+    assert after.exit_code == 0 and after.stdout == before.stdout
+
+    planned = {name: json.loads(pgsim("plan", str(both), "--store", str(where), "--format", "json").stdout)
+               ["distinct"] for name, where in (("pruned", pruned), ("kept", kept))}
+    assert (planned["kept"]["steps_to_train"], planned["kept"]["retrained_cells"]) == (0, 0)
+    # one replay per checkpoint retrains 0 -> 512 (its run's resume states are gone too); the other finds it back
+    assert (planned["pruned"]["steps_to_train"], planned["pruned"]["retrained_cells"],
+            planned["pruned"]["retrained_steps"]) == (2 * 512, 2, 2 * 512)
+    run(both, pruned)
+    run(both, kept)
+    assert all(store.artifact_size(d) for d in intermediate)  # put back, under the digests the train cells named
+    assert result_rows(pruned, "episodes") == result_rows(kept, "episodes")
+    replays = [m for m in Store(str(pruned)).manifests() if m.kind == "replay" and m.checkpoint in intermediate]
+    noted = [m for m in replays if any("recomputed the checkpoint of train cell" in n for n in m.notes)]
+    assert len(replays) == 4 and len(noted) == 2 and {m.checkpoint for m in noted} == intermediate
+
+
+def test_a_retrained_checkpoint_of_another_digest_fails_its_replay_in_one_line(tmp_path):
+    """The retrained bytes must hash to what the train cell committed: a manifest naming other bytes (here a
+    made-up digest) fails the replay with one line instead of replaying a substitute."""
+    from pgsim.schema.cells import expand_cells
+    from pgsim.schema.spec import load_spec
+    from pgsim.workers.errors import CellError
+    from pgsim.workers.run import run_cell
+
+    spec = load_spec(write_spec(tmp_path, "one", methods="[pg]", seeds="[0]", budgets="[512]"))
+    cells, manifests = expand_cells(spec), {}
+    train = next(cell for cell in cells if cell.kind == "train")
+    manifests[train.cell_id] = run_cell(train.payload(), str(tmp_path / "store"), {})
+    replay = next(cell for cell in cells if cell.kind == "replay")
+    claimed = manifests[train.cell_id].model_copy(update={"checkpoints": {"512": "0" * 64}})
+    with pytest.raises(CellError, match="was retrained to sha256 .* not the 000000000000... it committed"):
+        run_cell(replay.payload(), str(tmp_path / "store"), {train.cell_id: claimed})

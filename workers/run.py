@@ -80,25 +80,15 @@ def committed_manifest(store: Store, inputs: Inputs, cell_id: str) -> Manifest |
 def _train(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any]:
     """One segment of a run: resume from the last good state before it, train to `budget`, commit the checkpoint
     and the resume state there."""
-    from pgsim.workers.train import ResumeState
-
     identity, cell_id = payload.train, payload.cell_id
-    ppo, method = identity.ppo, identity.method
+    method = identity.method
     run_id = run_id_of(identity.canonical())
-    start = identity.start
-    resume, notes = _resume_point(store, identity, cell_id, inputs)
     visual = None
     if method.visual is not None:  # the CLIP-reward baseline: its encoder and its manifold's artifact
         from pgsim.workers.visual_reward import load_visual_inputs
         visual = load_visual_inputs(method, payload, store, inputs)
-    step = 0 if resume is None else resume.step
     stepper = payload.runtime.stepper
-    while step < start:  # a lost or corrupt resume state: recompute the segments since the last good one
-        output = _train_once(identity.model_copy(update={"budget": step + ppo.checkpoint_every}), resume,
-                             lambda row: None, visual, stepper)
-        resume = ResumeState.from_bytes(output.resume)
-        step = resume.step
-        notes.extend(_repair(store, identity, step, output))
+    resume, notes = _state_at_start(store, identity, cell_id, inputs, visual, stepper, repair=True)
 
     log_rows: list[dict[str, Any]] = []
     visual_log: list[dict[str, Any]] = []  # train_log has no visual columns: a visual method's go to the manifest
@@ -145,6 +135,48 @@ def _train_once(segment: TrainIdentity, resume, on_iteration, visual: tuple[Any,
     # a custom method's term (not the code its id names, or a result that is no cost); a visual method's meshes
     except (TermError, MeshError) as exc:
         raise CellError(f"train cell {cell_id_of(segment.canonical())}: {exc}") from None
+
+
+def _state_at_start(store: Store, identity: TrainIdentity, cell_id: str, inputs: Inputs, visual, stepper,
+                    *, repair: bool):
+    """(the resume state at the start of this segment, or None at step 0; notes). Where the state there is lost or
+    corrupt (a kill, a lost object, `pgsim prune`), the segments since the last good one are trained again;
+    `repair` puts back each recomputed state its train cell committed (_repair)."""
+    from pgsim.workers.train import ResumeState
+
+    resume, notes = _resume_point(store, identity, cell_id, inputs)
+    step = 0 if resume is None else resume.step
+    while step < identity.start:
+        output = _train_once(identity.model_copy(update={"budget": step + identity.ppo.checkpoint_every}), resume,
+                             lambda row: None, visual, stepper)
+        resume = ResumeState.from_bytes(output.resume)
+        step = resume.step
+        if repair:
+            notes.extend(_repair(store, identity, step, output))
+    return resume, notes
+
+
+def _recomputed_checkpoint(store: Store, payload: CellPayload, train_cell_id: str, digest: str) -> tuple[bytes, str]:
+    """(the bytes, a note) of a checkpoint its train cell committed and the store no longer holds (`pgsim prune
+    --checkpoints` removes those no replay loaded): the run trained again from its last held resume state up to
+    that cell's budget, and the checkpoint put back once it hashes to `digest`. Training is deterministic (the same
+    bytes on the same arithmetic), so a different hash is a one-line CellError, never a silent substitute."""
+    train = payload.train
+    if train.method.visual is not None:  # prune keeps these: their reward needs the encoder and manifold inputs
+        raise CellError(f"replay cell {payload.cell_id}: checkpoint of train cell {train_cell_id} (a visual method) "
+                        f"is missing from {store.paths.root}; restore it, or rerun the study into a fresh store")
+    stepper = payload.runtime.stepper
+    resume, _ = _state_at_start(store, train, train_cell_id, {}, None, stepper, repair=False)
+    output = _train_once(train, resume, lambda row: None, None, stepper)
+    recomputed = hashlib.sha256(output.checkpoint).hexdigest()
+    if recomputed != digest:
+        raise CellError(f"replay cell {payload.cell_id}: the pruned checkpoint of train cell {train_cell_id} was "
+                        f"retrained to sha256 {recomputed[:12]}..., not the {digest[:12]}... it committed: training "
+                        "is not bit-reproducible here (see docs/architecture.md, Determinism)")
+    store.write_bytes(store.paths.artifact(digest), output.checkpoint)
+    start = 0 if resume is None else resume.step
+    return output.checkpoint, (f"recomputed the checkpoint of train cell {train_cell_id} (steps {start}-"
+                               f"{train.budget}), which the store no longer held, and put it back")
 
 
 def _resume_point(store: Store, identity: TrainIdentity, cell_id: str, inputs: Inputs):
@@ -210,6 +242,10 @@ def _replay(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any
         digest = train_manifest.checkpoint_at(identity.budget)
     except LookupError as exc:
         raise CellError(f"replay cell {cell_id}: {exc}") from None
+    notes: list[str] = []
+    if store.artifact_size(digest) is None:  # pruned (pgsim prune --checkpoints): train it again, checked
+        _, note = _recomputed_checkpoint(store, payload, train_cell_id, digest)
+        notes.append(note)
     agent = _frozen_policy(store, digest, cell_id, train_cell_id)
     # The toy steps episodes as numpy arrays, so wide batches are free; a ManiSkill slot is a whole simulator that
     # is stepped in a loop, so a few slots suffice and each extra one costs a scene build.
@@ -232,6 +268,8 @@ def _replay(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any
     if embedding_rows:  # only audited replays: every other manifest stays as it was
         parts.append(store.write_part("embeddings", embedding_rows, cell_id))
         outputs["embeddings"] = len(embedding_rows)
+    if notes:
+        outputs["notes"] = notes
     return outputs
 
 
