@@ -328,7 +328,7 @@ def retrain_steps(cells: list[Cell], committed: set[str], resume_held: Callable[
     store holds (`resume_held(committed train cell id)`) or from step 0 (workers.run._resume_point walks back the
     same way); cells whose segment before is not committed are left out: it runs first and commits its state. A
     replay cell to run whose committed train cell's checkpoint the store no longer holds (`checkpoint_held`)
-    retrains that segment, and the ones before it back to a held state (workers.run._recomputed_checkpoint): counted
+    retrains that segment, and the ones before it back to a held state (workers.run._recompute_checkpoint): counted
     on the first such replay of each checkpoint, which puts it back for the others."""
     by_id = {cell.cell_id: cell for cell in cells if cell.kind == "train"}
 

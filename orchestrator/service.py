@@ -207,7 +207,7 @@ def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger |
     compute later, never a wrong or lost result. An artifact any manifest also names as a checkpoint is kept.
     With `checkpoints`, so are only the checkpoints a committed replay loaded (what the tables read): the others
     (a run's intermediate budgets) go too, and a replay added later retrains its checkpoint first and checks it
-    against the digest its train cell committed (workers.run._recomputed_checkpoint). A visual method's checkpoints
+    against the digest its train cell committed (workers.run._recompute_checkpoint). A visual method's checkpoints
     are kept (their retraining needs the encoder and manifold inputs).
     With `ledger`, a run that holds live leases on the store's cells is refused: it would retrain what it needs.
     """

@@ -156,11 +156,12 @@ def _state_at_start(store: Store, identity: TrainIdentity, cell_id: str, inputs:
     return resume, notes
 
 
-def _recomputed_checkpoint(store: Store, payload: CellPayload, train_cell_id: str, digest: str) -> tuple[bytes, str]:
-    """(the bytes, a note) of a checkpoint its train cell committed and the store no longer holds (`pgsim prune
+def _recompute_checkpoint(store: Store, payload: CellPayload, train_cell_id: str, digest: str) -> str:
+    """Put back a checkpoint its train cell committed and the store no longer holds (`pgsim prune
     --checkpoints` removes those no replay loaded): the run trained again from its last held resume state up to
-    that cell's budget, and the checkpoint put back once it hashes to `digest`. Training is deterministic (the same
-    bytes on the same arithmetic), so a different hash is a one-line CellError, never a silent substitute."""
+    that cell's budget, and the checkpoint written once it hashes to `digest`; returns the note that says so.
+    Training is deterministic (the same bytes on the same arithmetic), so a different hash is a one-line CellError,
+    never a silent substitute."""
     train = payload.train
     if train.method.visual is not None:  # prune keeps these: their reward needs the encoder and manifold inputs
         raise CellError(f"replay cell {payload.cell_id}: checkpoint of train cell {train_cell_id} (a visual method) "
@@ -175,8 +176,8 @@ def _recomputed_checkpoint(store: Store, payload: CellPayload, train_cell_id: st
                         "is not bit-reproducible here (see docs/architecture.md, Determinism)")
     store.write_bytes(store.paths.artifact(digest), output.checkpoint)
     start = 0 if resume is None else resume.step
-    return output.checkpoint, (f"recomputed the checkpoint of train cell {train_cell_id} (steps {start}-"
-                               f"{train.budget}), which the store no longer held, and put it back")
+    return (f"recomputed the checkpoint of train cell {train_cell_id} (steps {start}-{train.budget}), which the "
+            "store no longer held, and put it back")
 
 
 def _resume_point(store: Store, identity: TrainIdentity, cell_id: str, inputs: Inputs):
@@ -244,8 +245,7 @@ def _replay(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any
         raise CellError(f"replay cell {cell_id}: {exc}") from None
     notes: list[str] = []
     if store.artifact_size(digest) is None:  # pruned (pgsim prune --checkpoints): train it again, checked
-        _, note = _recomputed_checkpoint(store, payload, train_cell_id, digest)
-        notes.append(note)
+        notes.append(_recompute_checkpoint(store, payload, train_cell_id, digest))
     agent = _frozen_policy(store, digest, cell_id, train_cell_id)
     # The toy steps episodes as numpy arrays, so wide batches are free; a ManiSkill slot is a whole simulator that
     # is stepped in a loop, so a few slots suffice and each extra one costs a scene build.
