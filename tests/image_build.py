@@ -3,9 +3,9 @@
 On a fresh machine `scripts/image.py build` takes minutes (debootstrap, apt, a few GB of wheels unpacked and
 written as layers), and little of it competes for the CPU the other tests use. conftest starts it when the
 selection holds a container test (and moves those tests to the end); the `image` fixture of tests/test_image.py
-waits for it. The build runs niced in its own session, so the tests before it keep the CPU, and whatever is left
-of it when pytest stops is killed by its process group. Where podman cannot run containers no build starts and the
-fixture says why, as before.
+waits for it. The build runs at nice 19 in its own session, so the tests before it (and their Ray workers, which
+Ray starts at nice 15) keep the CPU, and whatever is left of it when pytest stops is killed by its process group.
+Where podman cannot run containers no build starts and the fixture says why, as before.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILD = [sys.executable, str(ROOT / "scripts" / "image.py"), "build"]
-NICENESS = 10
+NICENESS = 19  # below Ray's workers (nice 15), so the cluster tests beside it keep the CPU
 
 
 @dataclass

@@ -134,6 +134,11 @@ def test_declared_cpus_reach_ray(ray_cluster, tmp_path, num_cpus, overlap):
     from pgsim.schema.spec import Resources
     from pgsim.store.files import Store
 
+    # Two idle workers first (two short cells side by side), so what is measured is Ray's scheduling, not how fast a
+    # busy machine starts a worker process.
+    warm = [noop_cell(i, sleep_s=1.0, study=f"warm{num_cpus}") for i in range(2)]
+    assert run_cells(warm, Store(str(tmp_path / "warm")), Ledger(sqlite_url(tmp_path / "warm.sqlite")),
+                     RayExecutor(str(tmp_path / "warm")), Resources(num_cpus=1.0).by_kind()).ok
     store = Store(str(tmp_path))
     cells = [noop_cell(i, sleep_s=3.0, study=f"cpus{num_cpus}") for i in range(2)]
     resources = Resources(num_cpus=num_cpus).by_kind()

@@ -5,7 +5,8 @@ that `pgsim submit` sends from the host, into an S3 store (moto) with a PostgreS
 Marker `container`: `make test` runs these where podman can run containers (scripts/image.py check) and prints
 why not otherwise. The build is scripts/image.py's own, so the layers it caches make a second run take seconds
 unless the Dockerfile, pyproject.toml or pgsim's sources changed; the first build on a fresh machine takes minutes
-(docker/README.md gives the figures).
+(docker/README.md gives the figures), so conftest starts it when the suite is collected and runs these tests last
+(tests/image_build.py): from nothing, base included, it took 611 s beside the first 40 minutes of the suite.
 
 Every container runs in a private network namespace with only `lo` (tests/ray_nodes.py), with the host network of
 that namespace: Ray's ports, moto and PostgreSQL are on its 127.0.0.1 and nowhere else, and every container is
