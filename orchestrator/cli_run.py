@@ -105,22 +105,30 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
            ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
            study: str | None = typer.Option(None, "--study", help="Study to show (default: the store's only "
                                                "study).")) -> None:
-    """Counts by state of the study's cells, and each failed cell with its error."""
+    """Counts by state of the study's cells, and each failed cell with its error.
+
+    running: a driver holds the cell under a live lease; stopped: marked running, but no live lease holds it (its
+    driver was stopped or killed: `pgsim resume` runs it again); missing: not in the ledger yet."""
     the_store = open_store(store, must_exist=True)
     the_ledger = open_ledger(the_store, ledger, must_exist=True)
     name = recorded_study(the_store, study)
     note_semantics(the_store, name)
     cell_ids = the_store.study_cells(name)  # the study's expanded cells, recorded before any of them ran
     rows = the_ledger.rows(cell_ids)
-    counts = {state: 0 for state in ("done", "failed", "running", "pending")}
+    leased = the_ledger.leased()
+    counts = {state: 0 for state in ("done", "failed", "running", "stopped", "pending")}
     for row in rows:
-        counts[row["status"]] = counts.get(row["status"], 0) + 1
+        state = "stopped" if row["status"] == "running" and row["cell_id"] not in leased else row["status"]
+        counts[state] = counts.get(state, 0) + 1
     counts["missing"] = len(cell_ids) - len(rows)
     table = Table(title=f"study {name} ({len(cell_ids)} cells)")
     for state in counts:
         table.add_column(state, justify="right")
     table.add_row(*(str(count) for count in counts.values()))
     console.print(table)
+    if counts["stopped"]:
+        console.print(f"{counts['stopped']} cells were running when their driver stopped (no live lease holds them): "
+                      f"`pgsim resume --store {the_store.paths.root} --study {name}` runs them again", highlight=False)
     for row in rows:
         if row["status"] == "failed":
             console.print(f"[red]failed[/red] {row['kind']} {row['cell_id']} (attempts {row['attempts']}, "

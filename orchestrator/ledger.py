@@ -414,14 +414,17 @@ class Ledger:
                                                   session.execute(select(ClaimRecord.cell_id, ClaimRecord.driver,
                                                                          ClaimRecord.lease_expires_at))})
 
-    def active_leases(self) -> int:
-        """How many cells a driver holds under a lease that has not lapsed (by the database's clock): a run going."""
-        def work(session: Session) -> int:
+    def leased(self) -> set[str]:
+        """The cells a driver holds under a lease that has not lapsed (by the database's clock): a run going."""
+        def work(session: Session) -> set[str]:
             now = self._now(session)
-            return sum(1 for driver, expires in session.execute(select(ClaimRecord.driver,
-                                                                       ClaimRecord.lease_expires_at))
-                       if driver is not None and expires > now)
+            rows = session.execute(select(ClaimRecord.cell_id, ClaimRecord.driver, ClaimRecord.lease_expires_at))
+            return {cell_id for cell_id, driver, expires in rows if driver is not None and expires > now}
         return self._transaction(work)
+
+    def active_leases(self) -> int:
+        """How many cells are leased (`leased`)."""
+        return len(self.leased())
 
     # -- reading ---------------------------------------------------------------------------------------------
     def manifests(self, cell_ids: Iterable[str]) -> dict[str, Manifest]:

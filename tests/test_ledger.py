@@ -403,3 +403,30 @@ def test_drivers_opening_a_new_sqlite_ledger_at_once_all_open_it(tmp_path):
         for thread in threads:
             thread.join(timeout=60)
         assert not failures, failures[0]
+
+
+def test_status_tells_cells_under_a_live_lease_from_those_a_stopped_driver_left(tmp_path):
+    """`pgsim status`: a cell marked running counts as running only while a driver's lease on it is live; one whose
+    lease lapsed (its driver was killed or stopped, as in a committed store) is `stopped`, with the resume command."""
+    from typer.testing import CliRunner
+
+    from pgsim.orchestrator import service
+    from pgsim.orchestrator.cli import app
+
+    study = service.load_study(write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[512]"))
+    store = service.checked_store(str(tmp_path / "store"), writable=True)
+    ledger = service.open_ledger(store, None)
+    service.record_study(study, study.cells, store, ledger)
+    ledger.ensure_cells(study.cells)
+    first, second, _ = (cell.cell_id for cell in study.cells)
+    assert ledger.claim([first], "live-driver", 300.0, 1, {}).won == [first]
+    assert ledger.claim([second], "killed-driver", 0.05, 1, {}).won == [second]
+    time.sleep(0.2)
+    out = CliRunner().invoke(app, ["status", "--store", store.paths.root])
+    assert out.exit_code == 0, out.output
+    header, counts = (line for line in out.output.splitlines() if "done" in line or "│" in line)
+    assert header.split("┃")[1:-1] == [f" {state} " for state in
+                                        ("done", "failed", "running", "stopped", "pending", "missing")], header
+    assert [int(n) for n in counts.split("│")[1:-1]] == [0, 0, 1, 1, 1, 0], counts
+    assert "1 cells were running when their driver stopped" in " ".join(out.output.split())
+    assert ledger.leased() == {first} and ledger.active_leases() == 1
