@@ -20,21 +20,10 @@ import tempfile
 import time
 from pathlib import Path
 
-SPEC = """\
-study: finished
-tasks: [PointMass1D-v0]
-methods: [vanilla, pg]
-seeds: [0, 1]
-budgets: [512]
-replay:
-  families: [nominal]
-  episodes: 4
-ppo:
-  num_envs: 8
-  num_steps: 32
-  update_epochs: 2
-  checkpoint_every: 512
-"""
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from conftest import tiny_spec  # noqa: E402  (tests/conftest.py: the tiny toy study the tests run)
+
+SPEC = tiny_spec("finished", methods=["vanilla", "pg"], budgets=[512], replay={"families": ["nominal"]})
 
 # Both sides: the study read from the store, the driver over the ledger, every cell found done.
 SIDE = """\
