@@ -10,20 +10,23 @@ API's is orchestrator/progress.py's bar).
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from pgsim.errors import LedgerError, SpecError, StoreError
 from pgsim.orchestrator.driver import MAX_IN_FLIGHT, ProgressCallback, RunSummary, run_cells
 from pgsim.orchestrator.estimate import Estimate, Measured, cpus_by_kind, median, plan_cells, retrain_steps
 from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.base import read_source
+from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import Cell, expand_cells
 from pgsim.schema.spec import StudySpec, parse_spec_text, with_resource_overrides
 from pgsim.store.files import Store, cell_ids_digest, resolve_study
+
+T = TypeVar("T")
 
 # Parts read per task for a measured rate: enough for a stable median (a part holds a cell's PPO iterations or
 # episodes), few enough that planning against a store of thousands of cells stays well under a second. They are
@@ -237,16 +240,17 @@ def _prune(store: Store, dry_run: bool, checkpoints: bool) -> Pruned:
     kept = loaded | {digest for manifest in every for digest in manifest.checkpoints.values()
                      if not checkpoints or manifest.visual is not None}
     resumes = {m.cell_id: m.resume for m in every if m.kind == "train" and m.resume}  # train cell -> its state
+    named_states = set(resumes.values()) - kept
     unloaded = {digest for m in every if m.kind == "train" for digest in m.checkpoints.values()} - kept
-    sizes = {digest: store.artifact_size(digest) for digest in sorted((set(resumes.values()) | unloaded) - kept)}
+    sizes = {digest: store.artifact_size(digest) for digest in sorted(named_states | unloaded)}
     held = {digest for digest, size in sizes.items() if size is not None}
     if not dry_run:
         for digest in sorted(held):
             store.delete_artifact(digest)
-    states, dropped = held - unloaded, held & unloaded
+    states, dropped = held & named_states, held & unloaded
     return Pruned(root=store.paths.root, states=len(states), bytes=sum(sizes[digest] or 0 for digest in states),
                   train_cells=sum(1 for digest in resumes.values() if digest in states),
-                  absent=sum(1 for digest in set(resumes.values()) - kept if sizes[digest] is None), dry_run=dry_run,
+                  absent=len(named_states) - len(states), dry_run=dry_run,
                   checkpoints=len(dropped), checkpoint_bytes=sum(sizes[digest] or 0 for digest in dropped))
 
 
@@ -313,30 +317,38 @@ def plan_studies(specs: Sequence[Study | str | Path], store_dir: str | None = No
 
 
 class HeldArtifacts:
-    """Whether a store holds a committed train cell's resume state, or its checkpoint (each manifest read on first
-    ask, then kept): a store thinned by `pgsim prune` does not, and the next segment of that run, or a replay of
-    that checkpoint, retrains it first."""
+    """Whether a store holds a committed train cell's resume state, or its checkpoint (each manifest and each
+    artifact's presence read on first ask, then kept): a store thinned by `pgsim prune` does not, and the next
+    segment of that run, or a replay of that checkpoint, retrains it first."""
 
     def __init__(self, store: Store) -> None:
-        self.store, self.known = store, dict[str, tuple[bool, bool]]()
+        self.store = store
+        self.manifests: dict[str, Manifest | None] = {}
+        self.present: dict[str, bool] = {}
 
     def resume(self, cell_id: str) -> bool:
-        return self._held(cell_id)[0]
+        manifest = self._manifest(cell_id)
+        return manifest is not None and manifest.resume is not None and self._holds(manifest.resume)
 
     def checkpoint(self, cell_id: str) -> bool:
-        return self._held(cell_id)[1]
+        manifest = self._manifest(cell_id)
+        return manifest is None or all(self._holds(digest) for digest in manifest.checkpoints.values())
 
-    def _held(self, cell_id: str) -> tuple[bool, bool]:
-        if cell_id not in self.known:
-            try:
-                manifest = self.store.read_manifest(cell_id)
-                resume = manifest.resume if manifest is not None else None
-                checkpoints = list(manifest.checkpoints.values()) if manifest is not None else []
-                self.known[cell_id] = (resume is not None and self.store.artifact_size(resume) is not None,
-                                       all(self.store.artifact_size(digest) is not None for digest in checkpoints))
-            except OSError as exc:
-                raise StoreError(f"store {self.store.paths.root}: {str(exc).splitlines()[0]}") from None
-        return self.known[cell_id]
+    def _manifest(self, cell_id: str) -> Manifest | None:
+        if cell_id not in self.manifests:
+            self.manifests[cell_id] = self._read(lambda: self.store.read_manifest(cell_id))
+        return self.manifests[cell_id]
+
+    def _holds(self, digest: str) -> bool:
+        if digest not in self.present:
+            self.present[digest] = self._read(lambda: self.store.artifact_size(digest)) is not None
+        return self.present[digest]
+
+    def _read(self, read: Callable[[], T]) -> T:
+        try:
+            return read()
+        except OSError as exc:
+            raise StoreError(f"store {self.store.paths.root}: {str(exc).splitlines()[0]}") from None
 
 
 def refuse_repeated_names(studies: Sequence[Study]) -> None:

@@ -37,6 +37,10 @@ class ArtifactError(StoreError):
     """An artifact that is missing or whose bytes no longer match its digest."""
 
 
+class ArtifactMissing(ArtifactError):
+    """An artifact the store does not hold (removed by `pgsim prune`, or lost), as against one that changed."""
+
+
 def resolve_study(store: Store, requested: str | None, *, flag: str = "--study") -> str | None:
     """The study a reader shows: `requested` if given (it must be one the store records), else the store's only
     study; None when the store records none yet. Several and none requested is a one-line StoreError naming the
@@ -360,7 +364,7 @@ class Store:
         try:
             data = self.read_bytes(self.paths.artifact(digest))
         except FileNotFoundError:
-            raise ArtifactError(f"artifact sha256 {digest} is missing from {self.paths.root}") from None
+            raise ArtifactMissing(f"artifact sha256 {digest} is missing from {self.paths.root}") from None
         if hashlib.sha256(data).hexdigest() != digest:
             raise ArtifactError(f"artifact sha256 {digest} in {self.paths.root} is corrupt: its content hash "
                                 f"differs ({hashlib.sha256(data).hexdigest()[:12]}...)")

@@ -22,6 +22,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import image as image_tool  # noqa: E402  (scripts/image.py: podman's settings and whether it can run here)
+
 BUILD = [sys.executable, str(ROOT / "scripts" / "image.py"), "build"]
 NICENESS = 19  # below Ray's workers (nice 15), so the cluster tests beside it keep the CPU
 
@@ -42,22 +45,15 @@ class Build:
 KEY = pytest.StashKey[Build]()
 
 
-def image_tool():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    import image  # scripts/image.py
-
-    return image
-
-
 def working_containers() -> set[str]:
     """Ids of the build-step containers podman holds (`podman ps --external`), of this build or any other."""
     out = subprocess.run(["podman", "ps", "--all", "--external", "--format", "{{.ID}} {{.Names}}"],
-                         env=image_tool().podman_env(), capture_output=True, text=True, timeout=60)
+                         env=image_tool.podman_env(), capture_output=True, text=True, timeout=60)
     return {line.split()[0] for line in out.stdout.splitlines() if line.endswith("-working-container")}
 
 
 def start(config: pytest.Config) -> None:
-    if KEY in config.stash or image_tool().podman_problem():
+    if KEY in config.stash or image_tool.podman_problem():
         return
     before = working_containers()
     log = Path(tempfile.mkstemp(prefix="pgsim-image-build-", suffix=".log")[1])
@@ -86,6 +82,6 @@ def stop(config: pytest.Config) -> None:
                 continue
         left = sorted(working_containers() - build.containers_before)  # an interrupted podman build keeps them
         if left:
-            subprocess.run(["podman", "rm", "--force", *left], env=image_tool().podman_env(), capture_output=True,
+            subprocess.run(["podman", "rm", "--force", *left], env=image_tool.podman_env(), capture_output=True,
                            timeout=120)
     build.log.unlink(missing_ok=True)

@@ -21,7 +21,7 @@ from pgsim.schema.cell_models import CellPayload, Manifest, NoopIdentity, Replay
 from pgsim.schema.cells import cell_id_of, previous_budgets, run_id_of, segment_identity
 from pgsim.schema.custom_term import TermError
 from pgsim.schema.registry import known_task
-from pgsim.store.files import ArtifactError, Store
+from pgsim.store.files import ArtifactError, ArtifactMissing, Store
 from pgsim.workers.envs.light_meshes import MeshError
 from pgsim.workers.errors import CellError
 
@@ -244,9 +244,11 @@ def _replay(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any
     except LookupError as exc:
         raise CellError(f"replay cell {cell_id}: {exc}") from None
     notes: list[str] = []
-    if store.artifact_size(digest) is None:  # pruned (pgsim prune --checkpoints): train it again, checked
+    try:
+        agent = _frozen_policy(store, digest, cell_id, train_cell_id)
+    except ArtifactMissing:  # pruned (pgsim prune --checkpoints): train it again, checked, then load what it wrote
         notes.append(_recompute_checkpoint(store, payload, train_cell_id, digest))
-    agent = _frozen_policy(store, digest, cell_id, train_cell_id)
+        agent = _frozen_policy(store, digest, cell_id, train_cell_id)
     # The toy steps episodes as numpy arrays, so wide batches are free; a ManiSkill slot is a whole simulator that
     # is stepped in a loop, so a few slots suffice and each extra one costs a scene build.
     max_slots = 4 if known_task(train_identity.task).kind == "maniskill" else 64
@@ -275,11 +277,14 @@ def _replay(payload: CellPayload, store: Store, inputs: Inputs) -> dict[str, Any
 
 def _frozen_policy(store: Store, digest: str, cell_id: str, train_cell_id: str):
     """The checkpoint a replay evaluates, or a one-line CellError: its bytes must match the digest its train cell
-    recorded, and they must load as plain weights (torch.load(weights_only=True) runs no pickled code)."""
+    recorded, and they must load as plain weights (torch.load(weights_only=True) runs no pickled code). One the
+    store does not hold is ArtifactMissing, for the caller to recompute (_recompute_checkpoint)."""
     from pgsim.workers.train import load_checkpoint
 
     try:
         data = store.get_artifact(digest)
+    except ArtifactMissing:
+        raise
     except ArtifactError as exc:
         raise CellError(f"replay cell {cell_id}: checkpoint of train cell {train_cell_id} not loaded: {exc}; "
                         "it changed after it was written: restore it, or rerun the study into a fresh store") from None
