@@ -1,15 +1,15 @@
 """The lean stepper vs ManiSkill's env.step(), each ratio measured side by side in one run (alternated rounds).
 
-1. step(): lean vs ManiSkill on the same actions, each task (pd_joint_delta_pos), 4 slots, no autoreset (seeded
-   resets outside the timers): goal >= 3x.
+1. step(): lean vs ManiSkill on the same actions, each task (pd_joint_delta_pos, or --control-mode
+   pd_ee_delta_pos), 4 slots, no autoreset (seeded resets outside the timers): goal >= 3x.
 2. lean step() vs the bare physics floor (the time the same lean steps spend in `scene.px.step()` x sim/control):
    goal >= 0.6.
 3. PPO training env steps/s (train_segment, the default 16 x 64 batch), lean vs ManiSkill: goal >= 2.5x.
 4. Replay episodes/s (rollout_episodes, 4 slots, 50-step episodes), lean vs ManiSkill: goal >= 2.5x.
-5. `pgsim plan` of the paper's studies: core-hours with every task on ManiSkill's step vs the lean stepper where it
-   covers the task, from the rates measured in 3 and 4 (ManiSkill's stepper keeps the end-effector grid).
+5. `pgsim plan` of the paper's studies under that controller: core-hours with every task on ManiSkill's step vs
+   the lean stepper, from the rates measured in 3 and 4 (the joint-control studies, or paper-131k-ee).
 
-    .venv/bin/python benchmarks/lean_stepper.py [--steps 400] [--train-steps 4096] [--rounds 2]
+    .venv/bin/python benchmarks/lean_stepper.py [--control-mode pd_ee_delta_pos] [--steps 400] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ SETTINGS = ResolvedEnv(max_episode_steps=50, control_mode="pd_joint_delta_pos", 
 ENVS = {"maniskill": ManiSkillBatchEnv, "lean": LeanManiSkillBatchEnv}
 METHOD = ResolvedMethod.model_validate({"name": "energy", "cost": "energy", "lambda": 0.05, "dr": None})
 PAPER = ("paper-131k", "budget-262k", "selection-65k", "energy-sweep", "dr-tuning")
+STUDIES = {"pd_joint_delta_pos": PAPER, "pd_ee_delta_pos": ("paper-131k-ee",)}
 
 
 class FloorTimed(LeanManiSkillBatchEnv):
@@ -83,7 +84,7 @@ def replay_seconds(kind: str, task: str, episodes: int) -> float:
     return (time.perf_counter() - started) / episodes
 
 
-def core_hours(stepper: str, train: dict, replay: dict, studies: tuple[str, ...] = PAPER) -> tuple[float, int]:
+def core_hours(stepper: str, train: dict, replay: dict, studies: tuple[str, ...]) -> tuple[float, int]:
     dags = Path(__file__).resolve().parents[1] / "dags"
     specs = []
     for name in studies:
@@ -103,7 +104,10 @@ def main() -> None:
     parser.add_argument("--train-steps", type=int, default=4096)
     parser.add_argument("--episodes", type=int, default=16)
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--control-mode", choices=sorted(STUDIES), default="pd_joint_delta_pos")
     args = parser.parse_args()
+    global SETTINGS
+    SETTINGS = SETTINGS.model_copy(update={"control_mode": args.control_mode})
     torch.set_num_threads(1)
     rates: dict[str, dict[str, dict[str, float]]] = {"train": {"maniskill": {}, "lean": {}},
                                                       "replay": {"maniskill": {}, "lean": {}}}
@@ -137,11 +141,11 @@ def main() -> None:
         print(f"  replay: ManiSkill {1 / rates['replay']['maniskill'][task]:.1f}, lean "
               f"{1 / rates['replay']['lean'][task]:.1f} episodes/s: "
               f"{rates['replay']['maniskill'][task] / rates['replay']['lean'][task]:.2f}x (goal >= 2.5)")
-    # The end-effector grid keeps ManiSkill's step, and a plan's rates are per task, not per stepper: only the
-    # joint-control studies are planned here, where every ManiSkill cell is lean.
-    before, cells = core_hours("maniskill", rates["train"]["maniskill"], rates["replay"]["maniskill"])
-    after, _ = core_hours("lean", rates["train"]["lean"], rates["replay"]["lean"])
-    print(f"pgsim plan of {', '.join(PAPER)} ({cells:,} distinct cells): {before:.1f} core-hours on ManiSkill's "
+    # A plan's rates are per task, not per controller: each controller's own studies are planned at its rates.
+    studies = STUDIES[args.control_mode]
+    before, cells = core_hours("maniskill", rates["train"]["maniskill"], rates["replay"]["maniskill"], studies)
+    after, _ = core_hours("lean", rates["train"]["lean"], rates["replay"]["lean"], studies)
+    print(f"pgsim plan of {', '.join(studies)} ({cells:,} distinct cells): {before:.1f} core-hours on ManiSkill's "
           f"step, {after:.1f} on the lean stepper ({before / after:.2f}x), at the rates measured above")
 
 

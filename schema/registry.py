@@ -138,7 +138,7 @@ MANISKILL_ENV_DEFAULTS: dict[str, Any] = {
 # `env.stepper` defaults to it where it covers the task and controller, and to ManiSkill's own env.step() elsewhere;
 # which one ran is not part of a cell id (it changes how fast a cell runs, not what it computes).
 LEAN_TASKS = ("PushCube-v1", "PullCube-v1", "PokeCube-v1")
-LEAN_CONTROL_MODES = ("pd_joint_delta_pos",)
+LEAN_CONTROL_MODES = ("pd_joint_delta_pos", "pd_ee_delta_pos")
 LEAN_MANISKILL_VERSION = "3.0.1"
 
 

@@ -48,9 +48,9 @@ GOLDEN_SPECS = {
 }
 
 
-def golden_spec(task: str):
+def golden_spec(task: str, env: dict | None = None):
     return parse_spec({"study": f"golden-{task}", "tasks": [task], "methods": ["energy"], "seeds": [7],
-                       **GOLDEN_SPECS[task]})
+                       **GOLDEN_SPECS[task], **({"env": env} if env else {})})
 
 
 def _rows_digest(files: list[Path], table: str) -> str:
@@ -62,11 +62,12 @@ def _rows_digest(files: list[Path], table: str) -> str:
     return hashlib.sha256("\n".join(sorted(rows)).encode()).hexdigest()
 
 
-def task_digests(task: str) -> dict[str, str]:
-    """Run the golden cells of one task into a fresh store; digests of what they committed."""
+def task_digests(task: str, env: dict | None = None) -> dict[str, str]:
+    """Run the golden cells of one task (with `env` settings over the golden spec's) into a fresh store; digests of
+    what they committed."""
     from pgsim.workers.run import run_cell
 
-    cells, manifests = expand_cells(golden_spec(task)), {}
+    cells, manifests = expand_cells(golden_spec(task, env)), {}
     with tempfile.TemporaryDirectory() as root:
         for cell in cells:
             manifests[cell.cell_id] = run_cell(cell.payload(), root, {dep: manifests[dep] for dep in cell.deps})

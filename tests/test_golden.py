@@ -103,3 +103,28 @@ def test_the_maniskill_goldens_run_on_the_lean_stepper():
 
     for task in ("PushCube-v1", "PullCube-v1", "PokeCube-v1"):
         assert {cell.payload().runtime.stepper for cell in expand_cells(golden_spec(task))} == {"lean"}
+
+
+def test_the_end_effector_goldens_are_the_same_on_either_stepper(monkeypatch):
+    """The golden PushCube cells under pd_ee_delta_pos: ManiSkill's own env.step() and the lean stepper commit the
+    same checkpoint, resume state, train_log and episodes rows; a step counter shows each run stepped its own way."""
+    from pgsim.workers.envs.lean import LeanManiSkillBatchEnv
+    from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
+
+    steps = {"lean": 0, "maniskill": 0}
+    lean_step, maniskill_step = LeanManiSkillBatchEnv.step, ManiSkillBatchEnv.step
+
+    def counted(kind, step):
+        def wrapper(self, actions):
+            steps[kind] += 1
+            return step(self, actions)
+        return wrapper
+
+    monkeypatch.setattr(LeanManiSkillBatchEnv, "step", counted("lean", lean_step))
+    monkeypatch.setattr(ManiSkillBatchEnv, "step", counted("maniskill", maniskill_step))
+    lean = task_digests("PushCube-v1", {"control_mode": "pd_ee_delta_pos", "stepper": "lean"})
+    assert steps["lean"] > 0 and steps["maniskill"] == 0, steps
+    maniskill = task_digests("PushCube-v1", {"control_mode": "pd_ee_delta_pos", "stepper": "maniskill"})
+    assert steps["maniskill"] > 0, steps
+    assert lean == maniskill
+    assert lean["cell_ids"] != RECORDED["digests"]["PushCube-v1"]["cell_ids"]  # the controller is in the ids

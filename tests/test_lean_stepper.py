@@ -78,13 +78,15 @@ def teleport_into_goal(env, slot: int) -> None:
     entity.set_pose(sapien.Pose(p=[float(x), float(y), float(unwrapped.cube_half_size)]))
 
 
-def compare(task: str, steps: int, physics: dict | None = None, wrap=None, autoreset: bool = True) -> dict:
+def compare(task: str, steps: int, physics: dict | None = None, wrap=None, autoreset: bool = True,
+            settings: ResolvedEnv = SETTINGS) -> dict:
     from pgsim.workers.envs.lean import LeanManiSkillBatchEnv
     from pgsim.workers.envs.maniskill import ManiSkillBatchEnv
 
     options = {"base_seed": 11, "autoreset": autoreset, "physics": physics, "record_effort": True}
-    reference = ManiSkillBatchEnv(task, 2, SETTINGS, **options)
-    lean = LeanManiSkillBatchEnv(task, 2, SETTINGS, **options)
+    reference = ManiSkillBatchEnv(task, 2, settings, **options)
+    lean = LeanManiSkillBatchEnv(task, 2, settings, **options)
+    unwrapped = lean
     if wrap is not None:
         reference, lean = wrap(reference), wrap(lean)
     seeds = np.array([3, 4])
@@ -108,7 +110,8 @@ def compare(task: str, steps: int, physics: dict | None = None, wrap=None, autor
         if not autoreset and (want[2] | want[3]).any():
             seeds = seeds + 2
             assert np.array_equal(reference.reset(seeds), lean.reset(seeds))
-    return {"resets": resets, "successes": successes}
+    ends = [drive.end_effector for drive in unwrapped._drives if drive is not None and drive.end_effector]
+    return {"resets": resets, "successes": successes, "ik_failures": sum(end.failures for end in ends)}
 
 
 @pytest.mark.parametrize("task", ["PushCube-v1", "PullCube-v1", "PokeCube-v1"])
@@ -131,6 +134,27 @@ def test_lean_step_is_maniskills_step(task):
 def test_lean_step_under_physics_families(task, physics):
     """Replay's conditions: no autoreset (the caller resets from seeds), every physics family."""
     compare(task, 200, physics=physics, autoreset=False)
+
+
+EE_SETTINGS = SETTINGS.model_copy(update={"control_mode": "pd_ee_delta_pos"})
+
+
+@pytest.mark.parametrize("task", ["PushCube-v1", "PullCube-v1", "PokeCube-v1"])
+def test_lean_end_effector_step_is_maniskills_step(task):
+    """pd_ee_delta_pos: 2,000 slot-steps per task (2 slots x 1,000). The arm's targets are ManiSkill's
+    PDEEPosController's (the base-frame pose, the delta, the same CLIK solve), and the solve's failure path
+    (target = the arm's own qpos) is taken and counted: out-of-range actions drive the arm to where IK fails."""
+    seen = compare(task, 1000, settings=EE_SETTINGS)
+    assert seen["resets"] >= 35, seen
+    assert seen["ik_failures"] > 0, seen  # the failure branch ran, and matched ManiSkill's there too
+    print(f"\n{task} (pd_ee_delta_pos): {seen}")
+
+
+@pytest.mark.parametrize("physics", [{"size_scale": 1.5}, {"static_friction": 0.1, "dynamic_friction": 0.1}],
+                         ids=["geometry", "true_friction"])
+def test_lean_end_effector_step_under_physics_families(physics):
+    """A replay's conditions under the end-effector controller: a rebuilt scene (geometry), no autoreset."""
+    compare("PokeCube-v1", 200, physics=physics, autoreset=False, settings=EE_SETTINGS)
 
 
 def test_lean_step_under_the_action_families():
@@ -176,8 +200,9 @@ def test_refuses_other_maniskill_versions_tasks_and_controllers(monkeypatch):
     from pgsim.workers.envs import lean
 
     with pytest.raises(lean.LeanStepperError, match="covers PushCube-v1, PullCube-v1, PokeCube-v1 under "
-                                                    "pd_joint_delta_pos, not PushCube-v1 under pd_ee_delta_pos"):
-        lean.LeanManiSkillBatchEnv("PushCube-v1", 1, SETTINGS.model_copy(update={"control_mode": "pd_ee_delta_pos"}))
+                                                    "pd_joint_delta_pos, pd_ee_delta_pos, not PushCube-v1 under "
+                                                    "pd_ee_delta_pose"):
+        lean.LeanManiSkillBatchEnv("PushCube-v1", 1, SETTINGS.model_copy(update={"control_mode": "pd_ee_delta_pose"}))
     monkeypatch.setattr(lean.metadata, "version", lambda name: "3.0.0b21")
     with pytest.raises(lean.LeanStepperError) as refused:
         lean.LeanManiSkillBatchEnv("PushCube-v1", 1, SETTINGS)
@@ -187,8 +212,8 @@ def test_refuses_other_maniskill_versions_tasks_and_controllers(monkeypatch):
 
 
 @pytest.mark.parametrize("env, message", [
-    ("{stepper: lean, control_mode: pd_ee_delta_pos}", "the lean stepper does not cover PushCube-v1 under "
-                                                        "pd_ee_delta_pos"),
+    ("{stepper: lean, control_mode: pd_ee_delta_pose}", "the lean stepper does not cover PushCube-v1 under "
+                                                         "pd_ee_delta_pose"),
     ("{stepper: fast}", "env.stepper"),
 ])
 def test_validate_refuses_a_lean_stepper_it_does_not_cover(tmp_path, env, message):
@@ -215,8 +240,10 @@ def test_the_stepper_is_a_runtime_choice_outside_the_cell_id():
     assert all(c.payload().runtime.stepper == "lean" for c in default + lean)
     assert all(c.payload().runtime.stepper == "maniskill" for c in maniskill)
     assert all("stepper" not in c.identity.get("env", {}) for c in default)
-    ee = cells({"control_mode": "pd_ee_delta_pos"})  # not covered: ManiSkill's step by default
-    assert all(c.payload().runtime.stepper == "maniskill" for c in ee)
+    ee = cells({"control_mode": "pd_ee_delta_pos"})  # covered (the position controller): lean by default
+    assert all(c.payload().runtime.stepper == "lean" for c in ee)
+    pose = cells({"control_mode": "pd_ee_delta_pose"})  # not covered: ManiSkill's step by default
+    assert all(c.payload().runtime.stepper == "maniskill" for c in pose)
     assert all(c.payload().runtime.stepper == "maniskill" for c in cells({}, "maniskill:PickCube-v1"))
     assert all(c.payload().runtime.stepper is None for c in cells({}, "PointMass1D-v0"))
 

@@ -7,8 +7,11 @@ and drives), and replaces only what one control step does:
 
   1. the action: clipped to [-1, 1] and scaled to each sub-controller's range, in float32 with torch's operation
      order (`gym_utils.clip_and_scale_action`: 0.5 (high + low) + (0.5 (high - low)) a);
-  2. the `pd_joint_delta_pos` drive targets: arm = its joints' qpos + the scaled delta; gripper = the scaled
-     position, its mimic joint = that target x multiplier + offset (ManiSkill's `PDJointPosMimicController`);
+  2. the drive targets: under `pd_joint_delta_pos` arm = its joints' qpos + the scaled delta; under
+     `pd_ee_delta_pos` arm = the controller's CLIK solution for (scaled delta) x (end effector in the base frame),
+     the poses in float32 numpy with ManiSkill's `Pose` arithmetic, the solve the controller's own pinocchio call
+     (`_ee_targets`); gripper = the scaled position, its mimic joint = that target x multiplier + offset
+     (ManiSkill's `PDJointPosMimicController`);
   3. the substeps: `scene.px.step()` x sim_freq / control_freq (these tasks hook nothing around a substep);
   4. the readout, for all slots at once in numpy over SAPIEN's float32 objects: the observation (qpos, qvel,
      tcp pose, goal, object pose), the `normalized_dense` reward, success, termination (= success) and truncation
@@ -216,14 +219,101 @@ def _pushes_within(strong, finger_q, forces, sign: float, max_angle: float = 85)
 READOUTS = {"PushCube-v1": _push_cube, "PullCube-v1": _pull_cube}
 
 
+def _quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """rotation_conversions.quaternion_raw_multiply over (slots, 4) float32 rows, in its operation order."""
+    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=1)
+
+
+_CONJUGATE = np.array([1, -1, -1, -1], dtype=F32)
+
+
+def _rotate(q: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """rotation_conversions.quaternion_apply: q (0, p) q*, two raw products, the conjugate as a product with
+    [1, -1, -1, -1] (so a zero's sign comes out as torch's)."""
+    as_quaternion = np.concatenate([np.zeros((len(points), 1), dtype=F32), points], axis=1)
+    return _quaternion_product(_quaternion_product(q, as_quaternion), q * _CONJUGATE)[:, 1:]
+
+
+def _compose(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ManiSkill's `Pose.__mul__`: q = standardize(q1 q2), p = p1 + rotate(q1, p2)."""
+    product = _quaternion_product(q1, q2)
+    return p1 + _rotate(q1, p2), np.where(product[:, :1] < 0, -product, product)
+
+
+def _invert(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ManiSkill's `Pose.inv`: the vector part of q negated, p = rotate(that, -p)."""
+    inverse = q.copy()
+    inverse[:, 1:] = -inverse[:, 1:]
+    return _rotate(inverse, -p), inverse
+
+
+class _EndEffector:
+    """One slot's `pd_ee_delta_pos` arm (ManiSkill's `PDEEPosController`, root_translation frame, no virtual
+    target): its root and end-effector links and its own CLIK solver (SAPIEN's pinocchio model, which the
+    controller's `Kinematics` built), with the index maps the controller's `compute_ik` applies. `failures`
+    counts the solves that did not converge (where the arm's target is its own qpos, as ManiSkill's)."""
+
+    def __init__(self, part):
+        if part.config.use_target or part.config.interpolate:
+            raise LeanStepperError("the end-effector controller keeps a target or interpolates: the lean stepper "
+                                   "mirrors pd_ee_delta_pos only")
+        kinematics = part.kinematics
+        self.root, self.link = part.root_link._objs[0], part.ee_link._objs[0]
+        self.model, self.end_link = kinematics.pmodel, int(kinematics.end_link_idx)
+        self.mask = kinematics.qmask  # passed on as the controller passes it
+        self.active = kinematics.pmodel_active_joint_indices.numpy().astype(np.int64)
+        self.controlled = kinematics.pmodel_controlled_joint_indices.numpy().astype(np.int64)
+        self.arm = part.active_joint_indices.numpy().astype(np.int64)
+        self.law = (self.active, self.controlled, self.arm, kinematics.qmask.numpy(), np.int64(self.end_link),
+                    np.frombuffer(kinematics.urdf_path.encode(), dtype=np.uint8))
+        self.failures = 0
+
+    def solve(self, position: np.ndarray, rotation: np.ndarray, qpos: np.ndarray) -> np.ndarray:
+        """Kinematics.compute_ik on the CPU: the same pinocchio call with the same inputs (the target as the
+        sapien.Pose that `Pose.sp` makes, q0 in the model's joint order); float32 as `common.to_tensor` casts."""
+        import sapien
+
+        result, success, _ = self.model.compute_inverse_kinematics(
+            self.end_link, sapien.Pose(position, rotation), initial_qpos=qpos[self.active],
+            active_qmask=self.mask, max_iterations=100)
+        if success:
+            return np.asarray(result)[self.controlled].astype(F32)
+        self.failures += 1
+        return qpos[self.arm]
+
+
+def _ee_targets(end_effectors: list, deltas: np.ndarray, qpos: np.ndarray, arm: np.ndarray) -> np.ndarray:
+    """PDEEPosController.set_action for every slot: the end effector's pose in the base frame (root.inv() * ee)
+    and the target pose delta * that, for all slots at once in float32 with ManiSkill's operation order; then
+    each slot's own IK solve. (slots, arm joints) float32."""
+    count = len(deltas)
+    roots = [end.root.entity_pose for end in end_effectors]
+    links = [end.link.entity_pose for end in end_effectors]
+    inverse_p, inverse_q = _invert(np.stack([pose.p for pose in roots]), np.stack([pose.q for pose in roots]))
+    base_p, base_q = _compose(inverse_p, inverse_q, np.stack([pose.p for pose in links]),
+                              np.stack([pose.q for pose in links]))
+    identity = np.zeros((count, 4), dtype=F32)
+    identity[:, 0] = 1
+    target_p, target_q = _compose(deltas, identity, base_p, base_q)
+    out = np.empty((count, len(arm)), dtype=F32)
+    for index, end in enumerate(end_effectors):
+        out[index] = end.solve(target_p[index], target_q[index], qpos[index])
+    return out
+
+
 class _Drive:
     """One slot's `pd_joint_delta_pos` controller as numpy: which action columns drive which joints, how."""
 
     def __init__(self, env):
+        from mani_skill.agents.controllers.pd_ee_pose import PDEEPosController
         from mani_skill.agents.controllers.pd_joint_pos import PDJointPosController, PDJointPosMimicController
 
         controller = env.agent.controller
         self.parts = []
+        self.end_effector: _EndEffector | None = None
         for uid, part in controller.controllers.items():
             start, end = controller.action_mapping[uid]
             config = part.config
@@ -243,20 +333,30 @@ class _Drive:
             elif type(part) is PDJointPosController and config.use_delta:
                 self.parts.append(("delta", start, end, F32(0.5) * (high + low), F32(0.5) * (high - low), joints,
                                    indices, None))
+            elif type(part) is PDEEPosController and config.use_delta and config.frame == "root_translation":
+                self.end_effector = _EndEffector(part)
+                self.parts.append(("ee", start, end, F32(0.5) * (high + low), F32(0.5) * (high - low), joints,
+                                   indices, self.end_effector.law))
             else:
                 raise LeanStepperError(f"controller {uid} ({type(part).__name__}) of {env.spec.id} is not one the "
-                                       "lean stepper mirrors (pd_joint_delta_pos: a delta arm and a mimic gripper)")
+                                       "lean stepper mirrors (pd_joint_delta_pos or pd_ee_delta_pos: a delta arm "
+                                       "and a mimic gripper)")
         self.joints = [joint for part in self.parts for joint in part[5]]
 
-    def targets(self, actions: np.ndarray, qpos: np.ndarray) -> np.ndarray:
+    def targets(self, actions: np.ndarray, qpos: np.ndarray,
+                end_effectors: list[_EndEffector | None] | None = None) -> np.ndarray:
         """The drive target of every driven joint (float32), in `self.joints` order, for (slots, act_dim) actions
-        and (slots, dof) joint positions: elementwise, so a slot's row is what it would be alone."""
+        and (slots, dof) joint positions: elementwise, so a slot's row is what it would be alone. An end-effector
+        arm also takes each slot's own `_EndEffector` (its links' poses and its IK solver)."""
         clipped = np.clip(actions, F32(-1), F32(1))
         out = []
         for kind, start, end, center, half_range, _, indices, mimic in self.parts:
             scaled = center + half_range * clipped[:, start:end]
             if kind == "delta":
                 out.append(qpos[:, indices] + scaled)
+            elif kind == "ee":
+                assert end_effectors is not None  # the env passes every slot's, built at its reset
+                out.append(_ee_targets(end_effectors, scaled, qpos, indices))
             else:
                 mimic_index, mimic_control, multiplier, offset, control = mimic
                 target = np.zeros((len(actions), len(indices)), dtype=F32)
@@ -269,7 +369,7 @@ class _Drive:
         """Whether another slot's controller maps actions to targets exactly as this one (same ranges, joints)."""
         def law(drive):
             return [(kind, start, end, center.tobytes(), half.tobytes(), indices.tobytes(),
-                     None if mimic is None else tuple(part.tobytes() for part in mimic))
+                     None if mimic is None else tuple(np.asarray(part).tobytes() for part in mimic))
                     for kind, start, end, center, half, _, indices, mimic in drive.parts]
         return law(self) == law(other)
 
@@ -318,7 +418,7 @@ class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
         qpos = np.stack([self._sapien_handles(index)[0].qpos for index in range(self.num_envs)])
         first = self._drives[0]
         assert first is not None  # every slot's drive is built at its reset, before any step
-        targets = first.targets(actions, qpos)
+        targets = first.targets(actions, qpos, [drive.end_effector if drive else None for drive in self._drives])
         for index in range(self.num_envs):
             drive = self._drives[index]
             assert drive is not None
