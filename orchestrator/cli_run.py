@@ -157,8 +157,9 @@ def prune(store: str = typer.Option(..., "--store", help=STORE_HELP),
     """Remove the resume states of the store's committed train cells, for a store to publish or commit.
 
     Checkpoints, rows, manifests and the ledger stay, so every reading command reads the same numbers. A later
-    budget of a pruned run retrains it from step 0 (the same bytes on the same arithmetic): prune when the store's
-    runs have stopped and no longer budget is planned (a run holding live leases is refused). With --checkpoints,
+    budget of a pruned run retrains it from step 0 (the same bytes on the same arithmetic); what a recorded study
+    that is not whole still continues from (or, with --checkpoints, loads) is kept, so a study stopped mid-way goes
+    on without retraining. A run holding live leases is refused. With --checkpoints,
     only the checkpoints replays loaded stay; a replay added later retrains its checkpoint first, checked against
     the digest its train cell committed.
     """
@@ -173,6 +174,13 @@ def prune(store: str = typer.Option(..., "--store", help=STORE_HELP),
         kept = "; checkpoints, rows and manifests are kept, and a later segment of these runs retrains from step 0"
     console.print(f"{pruned.root}: {verb} {pruned.states} resume states ({pruned.bytes / 1e6:.1f} MB) of "
                   f"{pruned.train_cells} train cells{absent}{kept}", highlight=False)
+    if pruned.kept_states or pruned.kept_checkpoints:
+        also = f" and {pruned.kept_checkpoints} checkpoints" if checkpoints else ""
+        console.print(f"kept {pruned.kept_states} resume states{also} that the store's unfinished studies still "
+                      "continue from or load", highlight=False)
+    for name in pruned.unexpanded:
+        console.print(f"[yellow]note[/yellow] study {name}: its recorded spec does not expand with this pgsim, so "
+                      "nothing it may still need was kept for it", highlight=False)
 
 
 @app.command()

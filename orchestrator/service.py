@@ -23,7 +23,7 @@ from pgsim.orchestrator.ledger import Ledger, sqlite_url
 from pgsim.schema.base import read_source
 from pgsim.schema.cell_models import Manifest
 from pgsim.schema.cells import Cell, expand_cells
-from pgsim.schema.spec import StudySpec, parse_spec_text, with_resource_overrides
+from pgsim.schema.spec import StudySpec, parse_spec, parse_spec_text, with_resource_overrides
 from pgsim.store.files import Store, cell_ids_digest, resolve_study
 
 T = TypeVar("T")
@@ -197,6 +197,12 @@ class Pruned:
     dry_run: bool
     checkpoints: int = 0
     checkpoint_bytes: int = 0
+    # kept because a recorded study the store does not hold whole still needs them: the resume states its next
+    # train segments continue from and (with `checkpoints`) the checkpoints its replays left will load; and the
+    # recorded studies whose spec no longer expands here (nothing could be kept for them)
+    kept_states: int = 0
+    kept_checkpoints: int = 0
+    unexpanded: tuple[str, ...] = ()
 
 
 def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger | None = None,
@@ -212,6 +218,9 @@ def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger |
     (a run's intermediate budgets) go too, and a replay added later retrains its checkpoint first and checks it
     against the digest its train cell committed (workers.run._recompute_checkpoint). A visual method's checkpoints
     are kept (their retraining needs the encoder and manifold inputs).
+    What a recorded study that is not whole still needs is kept (`_still_needed`): the resume state each of its
+    train segments left continues from and, with `checkpoints`, the checkpoints its replays left will load, so a
+    store can be pruned mid-study and the study goes on without retraining.
     With `ledger`, a run that holds live leases on the store's cells is refused: it would retrain what it needs.
     """
     running = ledger.active_leases() if ledger is not None else 0
@@ -234,13 +243,46 @@ def prune_store(store_dir: str, ledger_url: str | None = None, *, dry_run: bool 
                                checkpoints=checkpoints)
 
 
+def _still_needed(store: Store, every: list[Manifest]) -> tuple[set[str], set[str], tuple[str, ...]]:
+    """What the store's recorded studies that it does not hold whole still read: (the resume states their missing
+    train segments continue from, the checkpoints their missing replays load, the studies whose recorded spec no
+    longer expands here). Each recorded spec is expanded again; a missing cell's train dependency names them."""
+    by_id = {manifest.cell_id: manifest for manifest in every}
+    states: set[str] = set()
+    loads: set[str] = set()
+    unexpanded = []
+    for name in store.studies():
+        data = store.study_spec_data(name)
+        try:
+            cells = expand_cells(parse_spec(data, f"study {name} as the store records it"))
+        except (SpecError, ValueError, OSError):
+            unexpanded.append(name)
+            continue
+        for cell in cells:
+            if cell.cell_id in by_id:
+                continue
+            for dep in cell.deps:
+                manifest = by_id.get(dep)
+                if manifest is None or manifest.kind != "train":
+                    continue
+                if cell.kind == "train" and manifest.resume:
+                    states.add(manifest.resume)
+                elif cell.kind == "replay":
+                    loads.update(manifest.checkpoints.values())
+    return states, loads, tuple(unexpanded)
+
+
 def _prune(store: Store, dry_run: bool, checkpoints: bool) -> Pruned:
     every = store.manifests()
     loaded = {manifest.checkpoint for manifest in every if manifest.checkpoint}  # what replays evaluated
     kept = loaded | {digest for manifest in every for digest in manifest.checkpoints.values()
                      if not checkpoints or manifest.visual is not None}
+    needed_states, needed_loads, unexpanded = _still_needed(store, every)
     resumes = {m.cell_id: m.resume for m in every if m.kind == "train" and m.resume}  # train cell -> its state
-    named_states = set(resumes.values()) - kept
+    prunable_states = set(resumes.values()) - kept
+    named_states = prunable_states - needed_states
+    kept_checkpoints = needed_loads - kept if checkpoints else set()
+    kept |= kept_checkpoints
     unloaded = {digest for m in every if m.kind == "train" for digest in m.checkpoints.values()} - kept
     sizes = {digest: store.artifact_size(digest) for digest in sorted(named_states | unloaded)}
     held = {digest for digest, size in sizes.items() if size is not None}
@@ -251,7 +293,9 @@ def _prune(store: Store, dry_run: bool, checkpoints: bool) -> Pruned:
     return Pruned(root=store.paths.root, states=len(states), bytes=sum(sizes[digest] or 0 for digest in states),
                   train_cells=sum(1 for digest in resumes.values() if digest in states),
                   absent=len(named_states) - len(states), dry_run=dry_run,
-                  checkpoints=len(dropped), checkpoint_bytes=sum(sizes[digest] or 0 for digest in dropped))
+                  checkpoints=len(dropped), checkpoint_bytes=sum(sizes[digest] or 0 for digest in dropped),
+                  kept_states=len(prunable_states & needed_states), kept_checkpoints=len(kept_checkpoints),
+                  unexpanded=unexpanded)
 
 
 # -- plans ---------------------------------------------------------------------------------------------------------

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 from conftest import result_rows, write_spec
@@ -174,3 +175,57 @@ def test_a_retrained_checkpoint_of_another_digest_fails_its_replay_in_one_line(t
     claimed = manifests[train.cell_id].model_copy(update={"checkpoints": {"512": "0" * 64}})
     with pytest.raises(CellError, match="was retrained to sha256 .* not the 000000000000... it committed"):
         run_cell(replay.payload(), str(tmp_path / "store"), {train.cell_id: claimed})
+
+
+def record_only(spec, store) -> None:
+    """Record a study in the store and its ledger as `pgsim run` does first, without running a cell: a study
+    whose run stopped before any of its new cells (the state a session's end leaves a long study in)."""
+    from pgsim.orchestrator.service import load_study, open_ledger, record_study
+
+    study = load_study(spec)
+    the_store = Store(str(store))
+    record_study(study, study.cells, the_store, open_ledger(the_store, None))
+
+
+def test_pruning_mid_study_keeps_what_the_unfinished_studies_continue_from_or_load(tmp_path):
+    """A store holds a whole 1024 study; two more are recorded but not run: one replays the runs' 512 checkpoints
+    (which no replay loaded yet), one trains them on to 1536. `prune --checkpoints` keeps the two resume states
+    at 1024 and the two 512 checkpoints, removes the rest, and both studies then run without retraining."""
+    store = tmp_path / "store"
+    run(write_spec(tmp_path, "end", methods="[pg]", seeds="[0, 1]", budgets="[1024]"), store)
+    at_512 = write_spec(tmp_path, "at512", methods="[pg]", seeds="[0, 1]", budgets="[512]")
+    on_to_1536 = write_spec(tmp_path, "onward", methods="[pg]", seeds="[0, 1]", budgets="[1536]")
+    record_only(at_512, store)
+    record_only(on_to_1536, store)
+    trains = train_manifests(store)
+    continued = {m.resume for m in trains.values() if "1024" in m.checkpoints}
+    loaded_later = {m.checkpoints["512"] for m in trains.values() if "512" in m.checkpoints}
+    assert len(continued) == len(loaded_later) == 2
+
+    done = pgsim("prune", "--store", str(store), "--checkpoints")
+    assert done.exit_code == 0, done.output
+    lines = " ".join(done.output.split())
+    assert "removed 2 resume states" in lines and "and 0 checkpoints no replay loaded" in lines, done.output
+    assert ("kept 2 resume states and 2 checkpoints that the store's unfinished studies still continue from or "
+            "load") in lines, done.output
+    the_store = Store(str(store))
+    assert all(the_store.artifact_size(digest) for digest in continued | loaded_later)
+    for spec in (at_512, on_to_1536):
+        planned = json.loads(pgsim("plan", str(spec), "--store", str(store), "--format", "json").stdout)
+        assert planned["distinct"]["retrained_cells"] == 0, planned
+        run(spec, store)
+    assert not [m.notes for m in Store(str(store)).manifests() if m.notes]  # nothing retrained or recomputed
+    again = pgsim("prune", "--store", str(store), "--checkpoints")  # every study whole: nothing is kept
+    assert again.exit_code == 0 and "kept" not in again.output.replace("are kept", ""), again.output
+
+
+def test_a_recorded_spec_that_no_longer_expands_is_named(tmp_path):
+    store = tmp_path / "store"
+    run(write_spec(tmp_path, "short", methods="[pg]", seeds="[0]", budgets="[512]"), store)
+    the_store = Store(str(store))
+    path = Path(the_store.paths.root) / the_store.paths.study_spec("short")
+    path.write_text(path.read_text().replace("methods: [pg]", "methods: [no-such-method]"))
+    done = pgsim("prune", "--store", str(store), "--dry-run")
+    assert done.exit_code == 0, done.output
+    assert ("study short: its recorded spec does not expand with this pgsim, so nothing it may still need was "
+            "kept for it") in " ".join(done.output.split()), done.output
