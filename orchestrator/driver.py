@@ -36,6 +36,10 @@ if TYPE_CHECKING:  # the driver only calls the interface; importing it would pul
     from pgsim.orchestrator.executors import Executor
 
 MAX_IN_FLIGHT = 1024  # enough to keep any cluster busy without handing Ray a 100,000-task queue at once
+# In flight at once: what the cluster runs now, twice, and two more, so a worker that finishes finds its next cell
+# queued while the driver records the last one; the rest wait in the driver's depth-first order (CellDag.finished)
+# rather than in the cluster's first-in-first-out queue. Re-read every WINDOW_REFRESH_S (an autoscaled cluster).
+WINDOW_PER_SLOT, WINDOW_EXTRA, WINDOW_REFRESH_S = 2, 2, 30.0
 BATCH_WAIT_S = 0.25  # how long one wait gathers finished cells before the ledger is written in one transaction
 LEASE_TTL_S = 30.0  # a killed driver's cells wait this long for another driver; PGSIM_LEASE_TTL_S overrides it
 log = logging.getLogger(__name__)
@@ -144,6 +148,18 @@ class _Run:
     in_flight: dict[Hashable, Cell] = field(default_factory=dict)  # executor handle -> cell
     held: dict[str, Cell] = field(default_factory=dict)  # cells other live drivers hold
     next_poll: float = 0.0
+    window: int = 0  # in flight at once (the_window); 0 until first read
+    window_read: float = float("-inf")
+
+    def the_window(self) -> int:
+        """max_in_flight, or less: WINDOW_PER_SLOT x the cluster's slots + WINDOW_EXTRA (re-read now and then)."""
+        if time.monotonic() - self.window_read >= WINDOW_REFRESH_S:
+            self.window_read = time.monotonic()
+            slots_of = getattr(self.executor, "slots", None)
+            slots = slots_of(self.resources) if slots_of is not None else None
+            self.window = (self.max_in_flight if not slots else
+                           min(self.max_in_flight, WINDOW_PER_SLOT * slots + WINDOW_EXTRA))
+        return self.window
 
     @property
     def poll_interval_s(self) -> float:
@@ -156,8 +172,9 @@ class _Run:
 
     def claim_and_submit(self) -> None:
         """Claim ready cells until the in-flight window is full or nothing ready is left; submit what was won."""
-        while self.plan.ready and len(self.in_flight) < self.max_in_flight:
-            room = self.max_in_flight - len(self.in_flight)
+        window = self.the_window()
+        while self.plan.ready and len(self.in_flight) < window:
+            room = window - len(self.in_flight)
             candidates = self.plan.take_ready(max(room, 64))  # a few extra: some may be held by another driver
             claimed = self.ledger.claim([cell.cell_id for cell in candidates], self.driver, self.ttl_s, room,
                                         self.failed_before)
@@ -169,7 +186,7 @@ class _Run:
             return
         self.next_poll = time.monotonic() + self.poll_interval_s
         cells, self.held = self.held, {}
-        room = max(self.max_in_flight - len(self.in_flight), 0)
+        room = max(self.the_window() - len(self.in_flight), 0)
         self.apply(self.ledger.claim(list(cells), self.driver, self.ttl_s, room, self.failed_before), cells)
 
     def apply(self, claimed: Claimed, cells: dict[str, Cell]) -> None:
@@ -248,7 +265,8 @@ def run_cells(cells: list[Cell], store: Store, ledger: Ledger, executor: Executo
     fits a node of its cluster (ExecutorError otherwise, before any cell). `resources` maps a cell kind (train,
     replay, noop) to what each of its cells asks the executor for (num_cpus, num_gpus, memory, max_retries).
     `max_in_flight` bounds both what is submitted at once and what this driver claims, so drivers sharing a ledger
-    share the work."""
+    share the work; the executor's slots bound it further (WINDOW_PER_SLOT), so the cells wait in the driver's
+    depth-first order: each run's next segment, then its replays, before a run not yet begun."""
     started = time.time()
     missing = sorted({cell.kind for cell in cells} - set(resources))
     if missing:

@@ -59,6 +59,9 @@ class Executor(Protocol):
     def check_resources(self, requests: Mapping[str, ResourceRequest]) -> None:
         """Raise ExecutorError if some kind's request (num_cpus, num_gpus, memory) fits no node."""
 
+    def slots(self, requests: Mapping[str, ResourceRequest]) -> int | None:
+        """How many cells of the smallest of `requests` the cluster can run at once now (None: no bound known)."""
+
     def submit(self, payload: CellPayload, inputs: Inputs, resources: ResourceRequest) -> Hashable:
         """Start one cell; `inputs` maps each dependency's id to its manifest; returns a handle for `wait`."""
 
@@ -79,6 +82,9 @@ class InProcessExecutor:
 
     def check_resources(self, requests: Mapping[str, ResourceRequest]) -> None:
         pass  # cells run here, one at a time, whatever they declare
+
+    def slots(self, requests: Mapping[str, ResourceRequest]) -> int | None:
+        return 1
 
     def submit(self, payload: CellPayload, inputs: Inputs, resources: ResourceRequest) -> int:
         self._next += 1
@@ -257,12 +263,21 @@ class RayExecutor:
             self._remote = self.ray.remote(_remote_run_cell)
         return self._remote
 
-    def check_resources(self, requests: Mapping[str, ResourceRequest]) -> None:
+    def _nodes(self) -> list[dict[str, float]]:
         self._connected()
         cluster_nodes = cast(Callable[[], list[dict[str, Any]]], self.ray.nodes)  # ray leaves it unannotated
-        nodes = [node["Resources"] for node in cluster_nodes() if node.get("Alive")]
+        return [node["Resources"] for node in cluster_nodes() if node.get("Alive")]
+
+    def check_resources(self, requests: Mapping[str, ResourceRequest]) -> None:
         where = f"the Ray cluster at {self.address}" if self.address else "the local Ray cluster"
-        check_requests_fit(requests, nodes, where)
+        check_requests_fit(requests, self._nodes(), where)
+
+    def slots(self, requests: Mapping[str, ResourceRequest]) -> int | None:
+        """The alive nodes' CPUs over the smallest CPU request (an autoscaler's nodes count once they are up)."""
+        smallest = min((request.num_cpus for request in requests.values() if request.num_cpus > 0), default=0)
+        if not smallest:
+            return None
+        return sum(int(node.get("CPU", 0) // smallest) for node in self._nodes())
 
     def submit(self, payload: CellPayload, inputs: Inputs, resources: ResourceRequest) -> Hashable:
         options: dict[str, Any] = {"num_cpus": resources.num_cpus, "max_retries": resources.max_retries,

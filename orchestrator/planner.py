@@ -49,12 +49,19 @@ class CellDag:
         self.ready.extendleft(cell.cell_id for cell in reversed(cells))
 
     def finished(self, cell_id: str) -> None:
+        """Record a finished cell. What it unblocks goes to the front of the ready queue, a run's next train segment
+        before its replays: the driver then walks the study depth-first, each run on to its last budget and its
+        replays before a run not yet begun, so a study stopped mid-way has whole runs to show (breadth-first, every
+        run's first segment would go before any run's second, and every replay would wait for the last segments)."""
         self.done.add(cell_id)
         self.waiting_on.pop(cell_id, None)
+        unblocked = []
         for child in self.dependents.pop(cell_id, []):
             self.waiting_on[child] -= 1
             if self.waiting_on[child] == 0:
-                self.ready.append(child)
+                unblocked.append(child)
+        unblocked.sort(key=lambda child: self.cells[child].kind != "train")  # stable: the spec's order otherwise
+        self.ready.extendleft(reversed(unblocked))
 
     def failed(self, cell_id: str) -> list[str]:
         """Drop a failed cell; returns the ids of everything downstream that can no longer run."""

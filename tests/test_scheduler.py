@@ -113,3 +113,43 @@ def test_the_private_ray_switch_that_keeps_the_local_cluster_on_loopback_is_ther
             raise AssertionError("a renamed switch was not noticed")
     finally:
         ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR = saved
+
+
+def test_the_dag_walks_a_study_depth_first(tmp_path):
+    """What a finished segment unblocks goes first: the run's next segment, then its replays, then the runs not yet
+    begun (in the spec's order)."""
+    spec = load_spec(write_spec(tmp_path, methods="[pg]", seeds="[0, 1, 2]", budgets="[512, 1024]"))
+    cells = expand_cells(spec)
+    plan = CellDag.build(cells, done=set())
+    first = plan.take_ready(1)[0]
+    assert first.kind == "train" and first.identity["seed"] == 0
+    plan.finished(first.cell_id)
+    order = plan.take_ready(100)
+    assert order[0].kind == "train" and order[0].deps == (first.cell_id,)  # the run's next segment
+    assert [cell.kind for cell in order[1:3]] == ["replay", "replay"] and all(
+        cell.deps == (first.cell_id,) for cell in order[1:3])  # its replays at 512
+    assert [(cell.kind, cell.identity["seed"]) for cell in order[3:]] == [("train", 1), ("train", 2)]
+
+
+def test_the_driver_runs_each_run_on_before_starting_the_last(ray_cluster, tmp_path):
+    """Ten runs of three segments on two CPUs: the window (2 x 2 slots + 2) keeps the rest in the driver's
+    depth-first order, so the first run's last segment starts before the last run's first one (breadth-first,
+    Ray's queue would start every first segment before any second)."""
+    spec = load_spec(write_spec(tmp_path, methods="[pg]", seeds=str(list(range(10))), budgets="[1536]"))
+    cells = expand_cells(spec)
+    store_root = tmp_path / "store"
+    store = Store(str(store_root))
+    summary = run_cells(cells, store, ledger_for(store_root), RayExecutor(store.paths.root), RESOURCES)
+    assert summary.ok and summary.done == len(cells)
+    started = {cell.cell_id: store.attempts(cell.cell_id)[0]["started_at"] for cell in cells}
+    trains = [cell for cell in cells if cell.kind == "train"]
+    segment = {cell.cell_id: int(cell.identity["ppo"]["checkpoint_every"]) for cell in trains}
+    assert set(segment.values()) == {512}
+    by_run: dict = {}
+    for cell in trains:
+        by_run.setdefault(cell.run_id, []).append(cell)
+    ordered = sorted(by_run.values(), key=lambda run: min(started[cell.cell_id] for cell in run))
+    assert all(len(run) == 3 for run in ordered)
+    first_run_last_start = max(started[cell.cell_id] for cell in ordered[0])
+    last_run_first_start = min(started[cell.cell_id] for cell in ordered[-1])
+    assert first_run_last_start < last_run_first_start, (first_run_last_start, last_run_first_start)
