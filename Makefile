@@ -68,6 +68,8 @@ bench: install
 	$(BIN)/python benchmarks/scheduler_vs_tune.py
 	$(BIN)/python benchmarks/toy_end_to_end.py
 	$(BIN)/python benchmarks/maniskill_speed.py --steps 32768 --episodes 80
+	$(BIN)/python benchmarks/lean_stepper.py
+	$(BIN)/python benchmarks/lean_stepper.py --control-mode pd_ee_delta_pos
 	$(BIN)/python benchmarks/smoke_study.py
 	$(BIN)/python benchmarks/bootstrap_vs_scipy.py
 	$(BIN)/python benchmarks/tables_1m.py
