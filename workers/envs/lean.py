@@ -38,6 +38,7 @@ other version.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from importlib import metadata
 
 import numpy as np
@@ -304,44 +305,64 @@ def _ee_targets(end_effectors: list, deltas: np.ndarray, qpos: np.ndarray, arm: 
     return out
 
 
+@dataclass(frozen=True)
+class _Part:
+    """One sub-controller of a slot's controller: the action columns it reads, its action scaling, the joints it
+    drives (and their indices in qpos), and its law's constants: a mimic gripper's index maps, multiplier and
+    offset; an end-effector arm's IK index maps and model (`_EndEffector.law`); nothing for a joint-delta arm."""
+
+    kind: str  # "delta" (PDJointPosController, use_delta), "mimic" (PDJointPosMimicController), "ee" (PDEEPos)
+    start: int
+    end: int
+    center: np.ndarray  # 0.5 (high + low), float32
+    half_range: np.ndarray  # 0.5 (high - low), float32
+    joints: list
+    indices: np.ndarray
+    law: tuple = ()
+
+    def key(self) -> tuple:
+        """Everything that decides the targets, as bytes: two parts with one key map actions alike."""
+        return (self.kind, self.start, self.end, self.center.tobytes(), self.half_range.tobytes(),
+                self.indices.tobytes(), tuple(np.asarray(constant).tobytes() for constant in self.law))
+
+
 class _Drive:
-    """One slot's `pd_joint_delta_pos` controller as numpy: which action columns drive which joints, how."""
+    """One slot's controller as numpy (`pd_joint_delta_pos` or `pd_ee_delta_pos`): which action columns drive which
+    joints, how."""
 
     def __init__(self, env):
         from mani_skill.agents.controllers.pd_ee_pose import PDEEPosController
         from mani_skill.agents.controllers.pd_joint_pos import PDJointPosController, PDJointPosMimicController
 
         controller = env.agent.controller
-        self.parts = []
+        self.parts: list[_Part] = []
         self.end_effector: _EndEffector | None = None
         for uid, part in controller.controllers.items():
             start, end = controller.action_mapping[uid]
             config = part.config
             if config.interpolate or config.use_target or not config.normalize_action:
                 raise LeanStepperError(f"controller {uid} of {env.spec.id} interpolates, keeps a target or takes "
-                                       "raw actions: the lean stepper mirrors pd_joint_delta_pos only")
+                                       "raw actions: the lean stepper mirrors pd_joint_delta_pos and "
+                                       "pd_ee_delta_pos only")
             low = part.action_space_low.numpy().astype(F32)
             high = part.action_space_high.numpy().astype(F32)
-            joints = [joint._objs[0] for joint in part.joints]
-            indices = part.active_joint_indices.numpy().astype(np.int64)
+            common = (start, end, F32(0.5) * (high + low), F32(0.5) * (high - low),
+                      [joint._objs[0] for joint in part.joints], part.active_joint_indices.numpy().astype(np.int64))
             if type(part) is PDJointPosMimicController and not config.use_delta:
                 mimic = (part.mimic_joint_indices.numpy().reshape(-1), part.mimic_control_joint_indices.numpy()
                          .reshape(-1), part._multiplier.numpy().astype(F32), part._offset.numpy().astype(F32),
                          part.control_joint_indices.numpy().reshape(-1))
-                self.parts.append(("mimic", start, end, F32(0.5) * (high + low), F32(0.5) * (high - low), joints,
-                                   indices, mimic))
+                self.parts.append(_Part("mimic", *common, law=mimic))
             elif type(part) is PDJointPosController and config.use_delta:
-                self.parts.append(("delta", start, end, F32(0.5) * (high + low), F32(0.5) * (high - low), joints,
-                                   indices, None))
+                self.parts.append(_Part("delta", *common))
             elif type(part) is PDEEPosController and config.use_delta and config.frame == "root_translation":
                 self.end_effector = _EndEffector(part)
-                self.parts.append(("ee", start, end, F32(0.5) * (high + low), F32(0.5) * (high - low), joints,
-                                   indices, self.end_effector.law))
+                self.parts.append(_Part("ee", *common, law=self.end_effector.law))
             else:
                 raise LeanStepperError(f"controller {uid} ({type(part).__name__}) of {env.spec.id} is not one the "
                                        "lean stepper mirrors (pd_joint_delta_pos or pd_ee_delta_pos: a delta arm "
                                        "and a mimic gripper)")
-        self.joints = [joint for part in self.parts for joint in part[5]]
+        self.joints = [joint for part in self.parts for joint in part.joints]
 
     def targets(self, actions: np.ndarray, qpos: np.ndarray,
                 end_effectors: list[_EndEffector | None] | None = None) -> np.ndarray:
@@ -350,16 +371,16 @@ class _Drive:
         arm also takes each slot's own `_EndEffector` (its links' poses and its IK solver)."""
         clipped = np.clip(actions, F32(-1), F32(1))
         out = []
-        for kind, start, end, center, half_range, _, indices, mimic in self.parts:
-            scaled = center + half_range * clipped[:, start:end]
-            if kind == "delta":
-                out.append(qpos[:, indices] + scaled)
-            elif kind == "ee":
+        for part in self.parts:
+            scaled = part.center + part.half_range * clipped[:, part.start:part.end]
+            if part.kind == "delta":
+                out.append(qpos[:, part.indices] + scaled)
+            elif part.kind == "ee":
                 assert end_effectors is not None  # the env passes every slot's, built at its reset
-                out.append(_ee_targets(end_effectors, scaled, qpos, indices))
+                out.append(_ee_targets(end_effectors, scaled, qpos, part.indices))
             else:
-                mimic_index, mimic_control, multiplier, offset, control = mimic
-                target = np.zeros((len(actions), len(indices)), dtype=F32)
+                mimic_index, mimic_control, multiplier, offset, control = part.law
+                target = np.zeros((len(actions), len(part.indices)), dtype=F32)
                 target[:, control] = scaled
                 target[:, mimic_index] = target[:, mimic_control] * multiplier + offset
                 out.append(target)
@@ -367,11 +388,7 @@ class _Drive:
 
     def same_law(self, other: _Drive) -> bool:
         """Whether another slot's controller maps actions to targets exactly as this one (same ranges, joints)."""
-        def law(drive):
-            return [(kind, start, end, center.tobytes(), half.tobytes(), indices.tobytes(),
-                     None if mimic is None else tuple(np.asarray(part).tobytes() for part in mimic))
-                    for kind, start, end, center, half, _, indices, mimic in drive.parts]
-        return law(self) == law(other)
+        return [part.key() for part in self.parts] == [part.key() for part in other.parts]
 
 
 class LeanManiSkillBatchEnv(ManiSkillBatchEnv):
