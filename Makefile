@@ -67,6 +67,7 @@ bench: install
 	$(BIN)/python benchmarks/plan_speed.py
 	$(BIN)/python benchmarks/scheduler_vs_tune.py
 	$(BIN)/python benchmarks/toy_end_to_end.py
+	$(BIN)/python benchmarks/driver_window.py
 	$(BIN)/python benchmarks/maniskill_speed.py --steps 32768 --episodes 80
 	$(BIN)/python benchmarks/lean_stepper.py
 	$(BIN)/python benchmarks/lean_stepper.py --control-mode pd_ee_delta_pos
