@@ -164,11 +164,7 @@ def _poke_cube(reads: dict[str, np.ndarray], env) -> tuple[np.ndarray, np.ndarra
     extras = np.concatenate([tcp_p, reads["tcp_q"], cube_p, reads["obj_q"], peg_p, peg_q, peg_p, peg_p - tcp_p,
                              cube_p - peg_p, goal_p - cube_p, peg_head_pos - cube_p], axis=1)
     is_cube_placed = _norm(cube_p[:, :2] - goal_p[:, :2]) < F32(env.goal_radius)
-    aw, ax, ay, az = peg_q[:, 0], peg_q[:, 1], peg_q[:, 2], peg_q[:, 3]
-    bw, bx, by, bz = offsets_q
-    head_q = np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                       aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=1)
-    head_q = np.where(head_q[:, :1] < 0, -head_q, head_q)
+    head_q = _standardized(_quaternion_product(peg_q, offsets_q.reshape(1, 4)))
     angle_diff = np.abs(_yaw(head_q) - _yaw(reads["obj_q"]))
     head_to_cube_dist = _norm(peg_head_pos[:, :2] - cube_p[:, :2])
     is_peg_cube_fit = (angle_diff < F32(0.05)) & (head_to_cube_dist <= F32(env.cube_half_size + 0.005))
@@ -221,7 +217,8 @@ READOUTS = {"PushCube-v1": _push_cube, "PullCube-v1": _pull_cube}
 
 
 def _quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """rotation_conversions.quaternion_raw_multiply over (slots, 4) float32 rows, in its operation order."""
+    """rotation_conversions.quaternion_raw_multiply over (slots, 4) float32 rows (or one row, broadcast), in its
+    operation order."""
     aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
     bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
     return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
@@ -238,10 +235,14 @@ def _rotate(q: np.ndarray, points: np.ndarray) -> np.ndarray:
     return _quaternion_product(_quaternion_product(q, as_quaternion), q * _CONJUGATE)[:, 1:]
 
 
+def _standardized(q: np.ndarray) -> np.ndarray:
+    """rotation_conversions.standardize_quaternion: each row with a negative real part negated."""
+    return np.where(q[:, :1] < 0, -q, q)
+
+
 def _compose(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """ManiSkill's `Pose.__mul__`: q = standardize(q1 q2), p = p1 + rotate(q1, p2)."""
-    product = _quaternion_product(q1, q2)
-    return p1 + _rotate(q1, p2), np.where(product[:, :1] < 0, -product, product)
+    return p1 + _rotate(q1, p2), _standardized(_quaternion_product(q1, q2))
 
 
 def _invert(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -257,10 +258,7 @@ class _EndEffector:
     controller's `Kinematics` built), with the index maps the controller's `compute_ik` applies. `failures`
     counts the solves that did not converge (where the arm's target is its own qpos, as ManiSkill's)."""
 
-    def __init__(self, part):
-        if part.config.use_target or part.config.interpolate:
-            raise LeanStepperError("the end-effector controller keeps a target or interpolates: the lean stepper "
-                                   "mirrors pd_ee_delta_pos only")
+    def __init__(self, part):  # _Drive has refused a controller that interpolates or keeps a target
         kinematics = part.kinematics
         self.root, self.link = part.root_link._objs[0], part.ee_link._objs[0]
         self.model, self.end_link = kinematics.pmodel, int(kinematics.end_link_idx)
