@@ -93,12 +93,14 @@ def resume(store: str, *, study: str | None = None, ledger: str | None = None, a
     return _run(recorded, the_store, the_ledger, executor, address, num_cpus, progress)
 
 
-def prune(store: str, *, ledger: str | None = None, dry_run: bool = False, checkpoints: bool = False) -> Pruned:
-    """`pgsim prune --store S [--checkpoints]`: remove the resume states of the store's committed train cells, and
-    with `checkpoints` the checkpoints no committed replay loaded (service.Pruned says how many and their bytes),
-    keeping what the store's recorded studies that are not whole still continue from or load (Pruned.kept_states,
-    kept_checkpoints); refused while a run holds live leases on the store."""
-    return prune_store(str(store), ledger, dry_run=dry_run, checkpoints=checkpoints)
+def prune(store: str, *, ledger: str | None = None, dry_run: bool = False, checkpoints: bool = False,
+          studies: tuple[str, ...] = ()) -> Pruned:
+    """`pgsim prune --store S [--checkpoints] [--study NAME ...]`: remove the resume states of the store's committed
+    train cells (only the named studies' with `studies`), and with `checkpoints` the checkpoints no committed
+    replay loaded (service.Pruned says how many and their bytes), keeping what the store's recorded studies that
+    are not whole still continue from or load (Pruned.kept_states, kept_checkpoints); refused while a run holds
+    live leases on the store."""
+    return prune_store(str(store), ledger, dry_run=dry_run, checkpoints=checkpoints, studies=tuple(studies))
 
 
 def _run(study: Study, store: Store, ledger: Ledger, executor: str, address: str | None, num_cpus: int,

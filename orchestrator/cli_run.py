@@ -153,7 +153,9 @@ def prune(store: str = typer.Option(..., "--store", help=STORE_HELP),
           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
           dry_run: bool = typer.Option(False, "--dry-run", help="Say what would be removed; remove nothing."),
           checkpoints: bool = typer.Option(False, "--checkpoints", help="Also remove the checkpoints no committed "
-                                           "replay loaded (a run's intermediate budgets).")) -> None:
+                                           "replay loaded (a run's intermediate budgets)."),
+          study: list[str] = typer.Option([], "--study", help="Prune only this recorded study's train cells "
+                                          "(repeat for more); every cell of the store if omitted.")) -> None:
     """Remove the resume states of the store's committed train cells, for a store to publish or commit.
 
     Checkpoints, rows, manifests and the ledger stay, so every reading command reads the same numbers. A later
@@ -161,9 +163,10 @@ def prune(store: str = typer.Option(..., "--store", help=STORE_HELP),
     that is not whole still continues from (or, with --checkpoints, loads) is kept, so a study stopped mid-way goes
     on without retraining. A run holding live leases is refused. With --checkpoints,
     only the checkpoints replays loaded stay; a replay added later retrains its checkpoint first, checked against
-    the digest its train cell committed.
+    the digest its train cell committed. With --study, only the named studies' train cells are pruned (a store
+    pruned a few studies at a time, or one keeping the resume states of a study it will extend).
     """
-    pruned = prune_store(store, ledger, dry_run=dry_run, checkpoints=checkpoints)
+    pruned = prune_store(store, ledger, dry_run=dry_run, checkpoints=checkpoints, studies=tuple(study))
     verb = "would remove" if dry_run else "removed"
     absent = f"; {pruned.absent} already absent" if pruned.absent else ""
     if checkpoints:
@@ -172,8 +175,9 @@ def prune(store: str = typer.Option(..., "--store", help=STORE_HELP),
                 "retrains first")
     else:
         kept = "; checkpoints, rows and manifests are kept, and a later segment of these runs retrains from step 0"
+    of = f" of study {', '.join(pruned.studies)}" if pruned.studies else ""
     console.print(f"{pruned.root}: {verb} {pruned.states} resume states ({pruned.bytes / 1e6:.1f} MB) of "
-                  f"{pruned.train_cells} train cells{absent}{kept}", highlight=False)
+                  f"{pruned.train_cells} train cells{of}{absent}{kept}", highlight=False)
     if pruned.kept_states or pruned.kept_checkpoints:
         also = f" and {pruned.kept_checkpoints} checkpoints" if checkpoints else ""
         console.print(f"kept {pruned.kept_states} resume states{also} that the store's unfinished studies still "

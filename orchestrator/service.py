@@ -203,10 +203,11 @@ class Pruned:
     kept_states: int = 0
     kept_checkpoints: int = 0
     unexpanded: tuple[str, ...] = ()
+    studies: tuple[str, ...] = ()  # the studies whose train cells were pruned; () for every cell of the store
 
 
 def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger | None = None,
-                        checkpoints: bool = False) -> Pruned:
+                        checkpoints: bool = False, studies: tuple[str, ...] = ()) -> Pruned:
     """Remove the resume states of a store's committed train cells: what a published store does not need to read.
 
     A resume state is only what the next segment of a run starts from. Checkpoints (what replays load and what the
@@ -221,26 +222,34 @@ def prune_resume_states(store: Store, *, dry_run: bool = False, ledger: Ledger |
     What a recorded study that is not whole still needs is kept (`_still_needed`): the resume state each of its
     train segments left continues from and, with `checkpoints`, the checkpoints its replays left will load, so a
     store can be pruned mid-study and the study goes on without retraining.
+    With `studies`, only the artifacts of those recorded studies' train cells go (a cell shared with another
+    study is theirs too), so a store can be pruned a few studies at a time, or keep the resume states of a study
+    it will extend; an unknown name is a StoreError naming the recorded ones.
     With `ledger`, a run that holds live leases on the store's cells is refused: it would retrain what it needs.
     """
+    recorded = store.studies()
+    unknown = [name for name in studies if name not in recorded]
+    if unknown:
+        raise StoreError(f"store {store.paths.root}: no recorded study {unknown[0]!r} to prune (it records "
+                         f"{', '.join(recorded) or 'none'}): name one of them with --study")
     running = ledger.active_leases() if ledger is not None else 0
     if running and not dry_run:
         raise StoreError(f"store {store.paths.root}: a run holds {running} cells under live leases (pgsim status); "
                          "prune once it has stopped: its next segments would retrain from step 0")
     try:
-        return _prune(store, dry_run, checkpoints)
+        return _prune(store, dry_run, checkpoints, tuple(dict.fromkeys(studies)))
     except OSError as exc:
         raise StoreError(f"store {store.paths.root}: cannot prune: {str(exc).splitlines()[0]}") from None
 
 
 def prune_store(store_dir: str, ledger_url: str | None = None, *, dry_run: bool = False,
-                checkpoints: bool = False) -> Pruned:
+                checkpoints: bool = False, studies: tuple[str, ...] = ()) -> Pruned:
     """`pgsim prune`: the store opened for what it will do, its ledger asked for live leases where there is one
     (the store's own SQLite file, or `ledger_url`), then prune_resume_states."""
     store = checked_store(store_dir, must_exist=True, writable=not dry_run)
     has_ledger = ledger_url is not None or (store.paths.is_local and store.paths.ledger_path.exists())
     return prune_resume_states(store, dry_run=dry_run, ledger=open_ledger(store, ledger_url) if has_ledger else None,
-                               checkpoints=checkpoints)
+                               checkpoints=checkpoints, studies=studies)
 
 
 def _still_needed(store: Store, every: list[Manifest]) -> tuple[set[str], set[str], tuple[str, ...]]:
@@ -272,18 +281,21 @@ def _still_needed(store: Store, every: list[Manifest]) -> tuple[set[str], set[st
     return states, loads, tuple(unexpanded)
 
 
-def _prune(store: Store, dry_run: bool, checkpoints: bool) -> Pruned:
+def _prune(store: Store, dry_run: bool, checkpoints: bool, studies: tuple[str, ...]) -> Pruned:
     every = store.manifests()
+    # the train cells whose artifacts may go: the named studies' (shared cells included), or every one
+    scope = set().union(*(store.study_cell_ids(name) for name in studies)) if studies else None
+    trains = [m for m in every if m.kind == "train" and (scope is None or m.cell_id in scope)]
     loaded = {manifest.checkpoint for manifest in every if manifest.checkpoint}  # what replays evaluated
     kept = loaded | {digest for manifest in every for digest in manifest.checkpoints.values()
                      if not checkpoints or manifest.visual is not None}
     needed_states, needed_loads, unexpanded = _still_needed(store, every)
-    resumes = {m.cell_id: m.resume for m in every if m.kind == "train" and m.resume}  # train cell -> its state
+    resumes = {m.cell_id: m.resume for m in trains if m.resume}  # train cell -> its state
     prunable_states = set(resumes.values()) - kept
     named_states = prunable_states - needed_states
-    kept_checkpoints = needed_loads - kept if checkpoints else set()
-    kept |= kept_checkpoints
-    unloaded = {digest for m in every if m.kind == "train" for digest in m.checkpoints.values()} - kept
+    scoped = {digest for m in trains for digest in m.checkpoints.values()}
+    kept_checkpoints = (needed_loads & scoped) - kept if checkpoints else set()
+    unloaded = scoped - kept - kept_checkpoints
     sizes = {digest: store.artifact_size(digest) for digest in sorted(named_states | unloaded)}
     held = {digest for digest, size in sizes.items() if size is not None}
     if not dry_run:
@@ -295,7 +307,7 @@ def _prune(store: Store, dry_run: bool, checkpoints: bool) -> Pruned:
                   absent=len(named_states) - len(states), dry_run=dry_run,
                   checkpoints=len(dropped), checkpoint_bytes=sum(sizes[digest] or 0 for digest in dropped),
                   kept_states=len(prunable_states & needed_states), kept_checkpoints=len(kept_checkpoints),
-                  unexpanded=unexpanded)
+                  unexpanded=unexpanded, studies=studies)
 
 
 # -- plans ---------------------------------------------------------------------------------------------------------

@@ -229,3 +229,45 @@ def test_a_recorded_spec_that_no_longer_expands_is_named(tmp_path):
     assert done.exit_code == 0, done.output
     assert ("study short: its recorded spec does not expand with this pgsim, so nothing it may still need was "
             "kept for it") in " ".join(done.output.split()), done.output
+
+
+def test_pruning_named_studies_removes_only_their_train_cells_artifacts(tmp_path):
+    """Two whole studies of one run each (pg to 1024 in two segments, seed 0 and seed 1; the 512 checkpoint no
+    replay loads) and a third of both runs' cells. `prune --study one --checkpoints` removes seed 0's resume
+    states and 512 checkpoint and leaves seed 1's; `--study both` then prunes seed 1's states too; an unknown name
+    is one line naming the recorded studies, and removes nothing."""
+    store = tmp_path / "store"
+    for name, seeds in (("one", "[0]"), ("two", "[1]"), ("both", "[0, 1]")):
+        run(write_spec(tmp_path, name, methods="[pg]", seeds=seeds, budgets="[1024]"), store)
+    the_store = Store(str(store))
+    trains = train_manifests(store)
+    ones = the_store.study_cell_ids("one")
+    assert len(trains) == 4 and len(ones & set(trains)) == 2  # "both" ran nothing new
+    mine = [m for m in trains.values() if m.cell_id in ones]
+    others = [m for m in trains.values() if m.cell_id not in ones]
+
+    def held(manifests, what: str) -> list[bool]:
+        found = [m.resume for m in manifests] if what == "states" else [m.checkpoints.get("512") for m in manifests]
+        return [bool(the_store.artifact_size(digest)) for digest in found if digest]
+
+    assert held(mine + others, "states") == [True] * 4 and held(mine + others, "512") == [True] * 2
+
+    wrong = pgsim("prune", "--store", str(store), "--study", "three")
+    assert wrong.exit_code != 0
+    assert "no recorded study 'three' to prune (it records both, one, two): name one of them with --study" in \
+        " ".join(wrong.output.split()), wrong.output
+    assert held(mine + others, "states") == [True] * 4
+
+    done = pgsim("prune", "--store", str(store), "--study", "one", "--checkpoints")
+    assert done.exit_code == 0, done.output
+    lines = " ".join(done.output.split())
+    assert "removed 2 resume states" in lines and "of 2 train cells of study one" in lines, done.output
+    assert "and 1 checkpoints no replay loaded" in lines, done.output  # the 512 one: the replays loaded 1024's
+    assert held(mine, "states") == [False] * 2 and held(mine, "512") == [False]
+    assert held(others, "states") == [True] * 2 and held(others, "512") == [True]
+
+    rest = pgsim("prune", "--store", str(store), "--study", "both", "--study", "one")
+    assert rest.exit_code == 0, rest.output
+    lines = " ".join(rest.output.split())
+    assert "removed 2 resume states" in lines and "of study both, one; 2 already absent" in lines, rest.output
+    assert held(others, "states") == [False] * 2 and held(others, "512") == [True]  # no --checkpoints: they stay
