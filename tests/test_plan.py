@@ -274,3 +274,21 @@ print("ok")
 """
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stdout[-1500:] + out.stderr[-1500:]
+
+
+# -- the committed store -------------------------------------------------------------------------------------------
+def test_a_replay_family_added_to_paper_131k_trains_nothing_on_the_committed_store(tmp_path):
+    """Issue 19's promise of results/paper, pruned or not: paper-131k plus a held-out nominal replay family plans
+    only the 105 new replay cells, against the committed 131k checkpoints, with nothing to train or retrain."""
+    text = (DAGS / "paper-131k.yaml").read_text()
+    grown = text.replace("study: paper-131k", "study: paper-131k-heldout").replace(
+        "families: [nominal,", "families: [nominal, nominal_heldout,")
+    assert grown.count("nominal_heldout") == 1
+    spec = tmp_path / "paper-131k-heldout.yaml"
+    spec.write_text(grown)
+    result = invoke(spec, "--store", DAGS.parent / "results" / "paper", "--format", "json")
+    assert result.exit_code == 0, result.output
+    planned = json.loads(result.stdout)["distinct"]
+    assert planned["cells"] == {"train": 420, "replay": 840} and planned["committed"] == 1155, planned
+    assert (planned["steps_to_train"], planned["retrained_cells"], planned["retrained_steps"]) == (0, 0, 0), planned
+    assert planned["episodes_to_replay"] == 105 * 32, planned  # one nominal variant per run, 32 episodes
