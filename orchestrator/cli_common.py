@@ -3,6 +3,7 @@ and a ledger with errors a user can act on."""
 
 from __future__ import annotations
 
+import shlex
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
@@ -82,7 +83,29 @@ def select_study(store: Store, requested: str | None) -> str | None:
         fail(str(exc).splitlines()[0])
     if selected is not None:
         note_semantics(store, selected)
+        note_unfinished(store, selected)
     return selected
+
+
+def resume_command(store: Store, study: str) -> str:
+    """`pgsim resume` of `study` in `store`, quoted for a shell (a store path may hold spaces or quotes)."""
+    return shlex.join(["pgsim", "resume", "--store", store.paths.root, "--study", study])
+
+
+def note_unfinished(store: Store, study: str) -> None:
+    """The one-line note on stderr when the store holds `study` in part (some of its recorded cells have a
+    manifest, not all): how far it is, that what follows reads the cells done, and the `pgsim resume` that runs
+    the rest. A study none of whose cells has a manifest says nothing: a reader finds no rows of it, or the rows
+    were written without cells (store.synthetic)."""
+    try:
+        cells = store.study_cell_ids(study)
+        done = len(cells & store.committed_cell_ids())
+    except (StoreError, OSError) as exc:
+        fail(str(exc).splitlines()[0])
+    if 0 < done < len(cells):
+        command = resume_command(store, study)
+        errors.print(f"note: study {study} is not whole in this store ({done:,} of {len(cells):,} cells done): what "
+                     f"follows reads the cells done; `{command}` runs the rest", markup=False, highlight=False)
 
 
 def note_semantics(store: Store, study: str) -> None:

@@ -27,6 +27,7 @@ from pgsim.orchestrator.cli_common import (
     note_semantics,
     open_ledger,
     open_store,
+    resume_command,
 )
 from pgsim.orchestrator.ledger import Ledger
 from pgsim.orchestrator.progress import maybe_progress
@@ -128,7 +129,7 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
     console.print(table)
     if counts["stopped"]:
         console.print(f"{counts['stopped']} cells were running when their driver stopped (no live lease holds them): "
-                      f"`pgsim resume --store {the_store.paths.root} --study {name}` runs them again", highlight=False)
+                      f"`{resume_command(the_store, name)}` runs them again", highlight=False, markup=False)
     for row in rows:
         if row["status"] == "failed":
             console.print(f"[red]failed[/red] {row['kind']} {row['cell_id']} (attempts {row['attempts']}, "

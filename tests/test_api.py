@@ -128,7 +128,7 @@ def test_the_claims_are_data_and_equal_the_clis(root, tmp_path):
     report = store.claims()
     assert report.studies == ("synthetic",) and {c.id for c in report.claims} >= {"energy-beats-pg-pushcube"}
     out = CliRunner().invoke(app, ["claims", "--store", str(root), "--format", "json"])
-    assert json.loads(out.output) == json.loads(json.dumps(report.to_dict())) and out.exit_code == report.exit_code
+    assert json.loads(out.stdout) == json.loads(json.dumps(report.to_dict())) and out.exit_code == report.exit_code
     bad = tmp_path / "bad.yaml"
     bad.write_text("claims: [{id: x}]\n")
     with pytest.raises(SpecError, match=r"bad.yaml: claims\[0\] \(x\)\.text: required"):

@@ -2,6 +2,8 @@
 
 import json
 import os
+import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -42,6 +44,12 @@ def test_sigkill_driver_mid_grid_then_resume_gives_exactly_the_clean_rows(tmp_pa
     assert committed_at_kill < 32  # killed mid-grid: 4 runs x 4 train segments + 16 replay cells in all
     status = pgsim("status", "--store", store, check_rc=0)
     assert "study tiny (32 cells)" in status.stdout
+    partial = pgsim("query", "SELECT count(*) AS n FROM episodes", "--store", store, check_rc=0)  # says it's partial
+    note = re.search(r"note: study tiny is not whole in this store \((\d+) of 32 cells done\): what follows reads "
+                     r"the cells done; `(.*)` runs the rest", partial.stderr)
+    assert note, partial.stderr  # a cell its worker was running may have committed since the kill
+    assert committed_at_kill <= int(note.group(1)) < 32, partial.stderr
+    assert shlex.split(note.group(2)) == ["pgsim", "resume", "--store", str(store), "--study", "tiny"]
     ray_dirs = [Path(tempfile.mkdtemp(prefix="pgsim-ray-")) for _ in range(2)]  # short: Ray's socket paths
     resumed = pgsim("resume", "--store", store, "--no-progress", check_rc=0, env={"RAY_TMPDIR": ray_dirs[0]})
     assert "0 failed" in resumed.stdout
@@ -53,6 +61,8 @@ def test_sigkill_driver_mid_grid_then_resume_gives_exactly_the_clean_rows(tmp_pa
         assert rows == result_rows(clean, table)
         assert len(rows) == len(set(rows))
     assert len(result_rows(store, "episodes")) == 4 * 2 * (1 + 5) * 4  # trains x budgets x variants x episodes
+    whole = pgsim("tables", "--store", store, "--only", "VII", check_rc=0)  # whole: no note
+    assert "not whole" not in whole.stderr, whole.stderr
     # a third run finds everything done and runs nothing, without starting a Ray cluster
     again = pgsim("run", spec, "--store", store, "--no-progress", check_rc=0, env={"RAY_TMPDIR": ray_dirs[1]})
     assert "32 already done" in again.stdout and "0 ran" in again.stdout
