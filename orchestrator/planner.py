@@ -20,7 +20,12 @@ class CellDag:
 
     @classmethod
     def build(cls, cells: list[Cell], done: set[str]) -> CellDag:
+        """The DAG of the cells not in `done`. Depth-first from the start too: what is ready because a cell it
+        depends on is done (a run under way when an earlier run of the study stopped: its next segment, then its
+        replays) goes before what depends on nothing (the first segment of a run not begun), so a resumed study
+        finishes the runs it has begun first; the spec's order otherwise."""
         plan = cls({cell.cell_id: cell for cell in cells}, set(done))
+        ready = []
         for cell in cells:
             if cell.cell_id in plan.done:
                 continue
@@ -31,7 +36,9 @@ class CellDag:
                 plan.dependents.setdefault(dep, []).append(cell.cell_id)
             plan.waiting_on[cell.cell_id] = len(unmet)
             if not unmet:
-                plan.ready.append(cell.cell_id)
+                ready.append(cell)
+        ready.sort(key=lambda cell: (not cell.deps, cell.kind != "train"))  # stable: the spec's order otherwise
+        plan.ready.extend(cell.cell_id for cell in ready)
         return plan
 
     @property

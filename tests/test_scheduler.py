@@ -131,6 +131,20 @@ def test_the_dag_walks_a_study_depth_first(tmp_path):
     assert [(cell.kind, cell.identity["seed"]) for cell in order[3:]] == [("train", 1), ("train", 2)]
 
 
+def test_a_resumed_dag_finishes_the_runs_under_way_before_beginning_the_others(tmp_path):
+    """A study stopped with seed 1's first segment done (seeds 0 and 2 not begun) resumes with seed 1's next
+    segment and its 512 replays, then the first segments of seeds 0 and 2: the runs nearest whole go first."""
+    spec = load_spec(write_spec(tmp_path, methods="[pg]", seeds="[0, 1, 2]", budgets="[512, 1024]"))
+    cells = expand_cells(spec)
+    begun = next(c for c in cells if c.kind == "train" and c.identity["seed"] == 1 and not c.deps)
+    order = CellDag.build(cells, done={begun.cell_id}).take_ready(100)
+    assert order[0].kind == "train" and order[0].deps == (begun.cell_id,), order[0]  # seed 1's next segment
+    assert [cell.kind for cell in order[1:3]] == ["replay", "replay"] and all(
+        cell.deps == (begun.cell_id,) for cell in order[1:3])  # its replays at 512
+    assert [(cell.kind, cell.identity["seed"], cell.deps) for cell in order[3:]] == [("train", 0, ()),
+                                                                                      ("train", 2, ())]
+
+
 def test_the_driver_runs_each_run_on_before_starting_the_last(ray_cluster, tmp_path):
     """Ten runs of three segments on two CPUs: the window (2 x 2 slots + 2) keeps the rest in the driver's
     depth-first order, so the first run's last segment starts before the last run's first one (breadth-first,
