@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import signal
 import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
@@ -36,12 +40,37 @@ from pgsim.schema.cells import count_by_kind, expand_cells
 from pgsim.store.files import Store
 
 
+@contextmanager
+def stopped_by_sigterm() -> Iterator[None]:
+    """SIGTERM (`kill`, a batch scheduler's or a container's stop) stops a run as Ctrl-C does: KeyboardInterrupt
+    in the main thread, so the driver releases its leases and shuts down the Ray cluster it started, and what was
+    committed stays. The previous handler is put back after."""
+    def interrupt(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def execute(study: Study, store: Store, ledger: Ledger, executor: str, address: str | None, num_cpus: int,
             show_progress: bool) -> None:
-    """Run a study's cells (service.run_study) with a progress bar; print what ran; exit 1 when a cell failed."""
-    with maybe_progress(study.name, len(study.cells), show_progress, console) as on_progress:
-        summary = run_study(study, store, ledger, executor=executor, address=address, num_cpus=num_cpus,
-                            on_progress=on_progress)
+    """Run a study's cells (service.run_study) with a progress bar; print what ran; exit 1 when a cell failed,
+    130 when it was stopped (Ctrl-C or SIGTERM), saying how to go on."""
+    try:
+        with stopped_by_sigterm(), maybe_progress(study.name, len(study.cells), show_progress,
+                                                  console) as on_progress:
+            summary = run_study(study, store, ledger, executor=executor, address=address, num_cpus=num_cpus,
+                                on_progress=on_progress)
+    except KeyboardInterrupt:
+        errors.print(f"stopped: the cells committed so far stay in {store.paths.root}; the ones under way run again "
+                     f"with `{resume_command(store, study.name)}`", markup=False, highlight=False)
+        raise typer.Exit(130) from None
     others = f", {summary.by_others} finished by another driver" if summary.by_others else ""
     console.print(f"{study.name}: {summary.total} cells — {summary.skipped} already done, {summary.adopted} "
                   f"recovered from the store, {summary.done} ran{others}, {len(summary.failed)} failed, "

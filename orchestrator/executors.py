@@ -20,9 +20,12 @@ from __future__ import annotations
 import logging
 import os
 import re
+import signal
 import socket
+import threading
 import time
-from collections.abc import Callable, Hashable, Mapping
+from collections.abc import Callable, Hashable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Protocol, cast
 
@@ -152,6 +155,22 @@ def loopback_switch() -> Any:  # the module, Any: pgsim sets one of its constant
     return ray_constants
 
 
+@contextmanager
+def _signal_handlers_kept() -> Iterator[None]:
+    """ray.init takes over the driver's SIGTERM (and SIGINT) handlers; put back the ones this process had, so a
+    `pgsim run` stopped by SIGTERM stops as the CLI says (cli_run.stopped_by_sigterm), not with Ray's exit."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    kept = {signum: signal.getsignal(signum) for signum in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for signum, handler in kept.items():
+            if handler is not None:
+                signal.signal(signum, handler)
+
+
 def start_local_ray(num_cpus: int | None) -> None:
     """A private Ray cluster for this process, every port on 127.0.0.1, no dashboard."""
     import ray
@@ -255,11 +274,12 @@ class RayExecutor:
         """The remote cell function, once this process is on a cluster (started or joined here if need be)."""
         if self._remote is None:
             if not self.ray.is_initialized():
-                if self.address:
-                    connect_ray(self.address)
-                else:
-                    start_local_ray(self.num_cpus)
-                    self.started_cluster = True
+                with _signal_handlers_kept():
+                    if self.address:
+                        connect_ray(self.address)
+                    else:
+                        start_local_ray(self.num_cpus)
+                        self.started_cluster = True
             self._remote = self.ray.remote(_remote_run_cell)
         return self._remote
 

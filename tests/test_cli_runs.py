@@ -74,6 +74,45 @@ def test_sigkill_driver_mid_grid_then_resume_gives_exactly_the_clean_rows(tmp_pa
     assert counts == [{"status": "done", "n": 32}]
 
 
+def test_sigterm_stops_a_run_cleanly_and_resume_finishes_it(tmp_path):
+    """`kill PID` (SIGTERM: a batch scheduler's or a container's stop) stops `pgsim run` as Ctrl-C does: exit 130
+    with one line saying how to go on, its leases released, the Ray cluster it started gone with it (nothing left
+    in its process group), and `pgsim resume` then runs the rest."""
+    from pgsim.orchestrator.ledger import Ledger, sqlite_url
+
+    spec = write_spec(tmp_path, methods="[vanilla, pg]", seeds="[0, 1]", budgets="[1024, 2048]")
+    store = tmp_path / "store"
+    driver = subprocess.Popen(PGSIM + ["run", str(spec), "--store", str(store), "--no-progress"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while len(list((store / "manifests").glob("*.json"))) < 4:
+        assert driver.poll() is None, driver.communicate()
+        assert time.time() < deadline
+        time.sleep(0.05)
+    driver.terminate()
+    out, err = driver.communicate(timeout=120)
+    assert driver.returncode == 130, (out, err)
+    assert (f"stopped: the cells committed so far stay in {store}; the ones under way run again with "
+            f"`pgsim resume --store {store} --study tiny`") in " ".join(err.split()), err
+    deadline = time.time() + 30
+    while True:  # the local Ray cluster's processes were the driver's; they go with it
+        try:
+            os.killpg(driver.pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.time() < deadline, "processes of the stopped run's group outlived it"
+        time.sleep(0.2)
+    claims = Ledger(sqlite_url(str(store / "ledger.sqlite"))).claims()
+    assert not [cell for cell, (holder, _) in claims.items() if holder is not None], claims
+    committed = len(list((store / "manifests").glob("*.json")))
+    assert 4 <= committed < 32
+    resumed = pgsim("resume", "--store", store, "--no-progress", check_rc=0)
+    counts = re.search(r"(\d+) already done, (\d+) recovered from the store, (\d+) ran, 0 failed", resumed.stdout)
+    assert counts, resumed.stdout  # recovered: committed by a worker before the stopped driver recorded it
+    assert int(counts[1]) + int(counts[2]) == committed and int(counts[3]) == 32 - committed, resumed.stdout
+    assert len(list((store / "manifests").glob("*.json"))) == 32
+
+
 def test_failing_cells_are_reported_by_run_status_and_retried_by_resume(tmp_path, awkward_dir):
     spec = write_spec(tmp_path, methods="[pg]", seeds="[0]", budgets="[512]")
     text = spec.read_text().replace("tasks: [PointMass1D-v0]", "tasks: [PointMass1D-v0, 'gym:NoSuchEnv-v0']")
