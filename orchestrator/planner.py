@@ -8,6 +8,12 @@ from dataclasses import dataclass, field
 from pgsim.schema.cells import Cell
 
 
+def _depth_first(cell: Cell) -> tuple[bool, bool]:
+    """The ready queue's order among cells that become ready together (a stable sort: the spec's order otherwise):
+    what continues a run (a cell with a dependency done) before what begins one, a train segment before a replay."""
+    return not cell.deps, cell.kind != "train"
+
+
 @dataclass
 class CellDag:
     """Cells still to run, with their dependency bookkeeping; `done` holds ids already committed."""
@@ -37,8 +43,7 @@ class CellDag:
             plan.waiting_on[cell.cell_id] = len(unmet)
             if not unmet:
                 ready.append(cell)
-        ready.sort(key=lambda cell: (not cell.deps, cell.kind != "train"))  # stable: the spec's order otherwise
-        plan.ready.extend(cell.cell_id for cell in ready)
+        plan.ready.extend(cell.cell_id for cell in sorted(ready, key=_depth_first))
         return plan
 
     @property
@@ -66,9 +71,8 @@ class CellDag:
         for child in self.dependents.pop(cell_id, []):
             self.waiting_on[child] -= 1
             if self.waiting_on[child] == 0:
-                unblocked.append(child)
-        unblocked.sort(key=lambda child: self.cells[child].kind != "train")  # stable: the spec's order otherwise
-        self.ready.extendleft(reversed(unblocked))
+                unblocked.append(self.cells[child])
+        self.ready.extendleft(child.cell_id for child in reversed(sorted(unblocked, key=_depth_first)))
 
     def failed(self, cell_id: str) -> list[str]:
         """Drop a failed cell; returns the ids of everything downstream that can no longer run."""
