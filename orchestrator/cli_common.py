@@ -3,6 +3,7 @@ and a ledger with errors a user can act on."""
 
 from __future__ import annotations
 
+import inspect
 import shlex
 from importlib import resources
 from pathlib import Path
@@ -32,9 +33,22 @@ def print_error(message: str) -> None:
     errors.print(f"[red]error:[/red] {escape(message)}", highlight=False, markup=True, soft_wrap=True)
 
 
+def reflowed(text: str) -> str:
+    """Each paragraph of a docstring on one line, paragraphs still apart (the terminal wraps them to its width)."""
+    return "\n\n".join(" ".join(paragraph.split()) for paragraph in inspect.cleandoc(text).split("\n\n"))
+
+
 class Commands(TyperGroup):
     """pgsim's command group: whatever PgsimError a command raises is printed here, once, one line per problem,
     with exit 2 (a command need not catch the errors of the layers it calls)."""
+
+    def get_command(self, ctx: ClickContext, cmd_name: str) -> Any:
+        """The command, its help's paragraphs each one line: typer keeps a docstring's single line breaks after
+        the first paragraph, which the terminal then wraps again into ragged lines."""
+        command = super().get_command(ctx, cmd_name)
+        if command is not None and command.help:
+            command.help = reflowed(command.help)
+        return command
 
     def invoke(self, ctx: ClickContext) -> Any:
         try:

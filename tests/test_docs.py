@@ -4,6 +4,7 @@ take the values given."""
 
 from __future__ import annotations
 
+import inspect
 import re
 import shlex
 from pathlib import Path
@@ -13,6 +14,7 @@ import typer
 from typer import _click as click  # typer's own click, whose exceptions its commands raise
 from typer._click import exceptions as errors
 from typer.main import get_command
+from typer.testing import CliRunner
 
 from pgsim.orchestrator.cli import app
 
@@ -84,3 +86,18 @@ def test_every_module_is_on_the_architecture_page():
                if p.name not in ("__init__.py", "__main__.py") and "__pycache__" not in p.parts]
     missing = [m for m in modules if f"`{m}`" not in page]
     assert not missing, f"docs/architecture.md does not list {', '.join(missing)}"
+
+
+def test_each_paragraph_of_a_commands_help_wraps_to_the_terminal_not_to_the_docstring():
+    """A docstring's paragraphs are written in lines of ~115 characters; the help shows each paragraph whole, so
+    on a wide terminal it is one line, not the docstring's breaks wrapped again (typer keeps them after the
+    first paragraph)."""
+    group = get_command(app)
+    ctx = click.Context(group, info_name="pgsim")
+    many = [name for name in group.list_commands(ctx) if "\n\n" in (group.get_command(ctx, name).help or "")]
+    assert {"prune", "status"} <= set(many)
+    for name in many:
+        shown = CliRunner().invoke(app, [name, "--help"], env={"COLUMNS": "2000"}, terminal_width=2000).output
+        lines = [" ".join(line.split()) for line in shown.splitlines()]
+        for paragraph in inspect.cleandoc(group.get_command(ctx, name).help).split("\n\n"):
+            assert " ".join(paragraph.split()) in lines, f"pgsim {name} --help breaks: {paragraph[:60]}..."
