@@ -25,6 +25,8 @@ from pgsim.orchestrator.cli_common import (
     select_study,
     store_views,
 )
+from pgsim.schema.tables import TABLES
+from pgsim.schema.views import AGGREGATE_VIEWS
 
 if TYPE_CHECKING:  # for annotations only: DuckDB loads when a command first reads the store
     import duckdb
@@ -33,9 +35,13 @@ if TYPE_CHECKING:  # for annotations only: DuckDB loads when a command first rea
     from pgsim.store.files import Store
 
 
+# The views named from the schema, so a new worker table is listed here when it is stored.
+QUERY_HELP = (f"One read-only SQL statement over the views {', '.join(TABLES)}, cells, study_cells and the "
+              f"per-seed {', '.join(AGGREGATE_VIEWS)}.")
+
+
 @app.command()
-def query(sql: str = typer.Argument(..., help="One read-only SQL statement over episodes, train_log, frames, "
-                                    "trajectories, cells, study_cells and the per-seed views."),
+def query(sql: str = typer.Argument(..., help=QUERY_HELP),
           store: str = typer.Option(..., "--store", help=STORE_HELP),
           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
           study: str | None = typer.Option(None, "--study", help=STUDY_HELP),

@@ -206,3 +206,16 @@ def test_a_study_that_holds_every_part_needs_no_join(tmp_path):
     con = connect(store, study="s")
     assert "study_cells" in view_sql(con, "episodes")
     assert rows(con, "SELECT study, cell_id FROM episodes") == [{"study": "s", "cell_id": "c-0-nominal"}]
+
+
+def test_pgsim_query_help_names_every_public_view(tmp_path):
+    """`pgsim query --help` lists what SQL can name: every view a store connection makes but the internal ones
+    (a leading underscore), so a view added to the store is not left out of the help."""
+    from pgsim.orchestrator.cli_results import QUERY_HELP
+
+    con = connect(Store(str(tmp_path)), [])
+    views = [name for (name,) in con.execute("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()
+             if not name.startswith("_")]
+    assert {"episodes", "visual_costs", "embeddings", "manifolds", "cells", "study_cells", "seed_effort"} <= set(views)
+    named = set(QUERY_HELP.rstrip(".").replace(",", " ").split())
+    assert [view for view in views if view not in named] == []
