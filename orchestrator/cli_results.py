@@ -45,12 +45,13 @@ def query(sql: str = typer.Argument(..., help=QUERY_HELP),
           store: str = typer.Option(..., "--store", help=STORE_HELP),
           ledger: str | None = typer.Option(None, "--ledger", help=LEDGER_HELP),
           study: str | None = typer.Option(None, "--study", help=STUDY_HELP),
-          output_format: str = typer.Option("table", "--format", help="table, csv or json")) -> None:
+          output_format: str = typer.Option("table", "--format", help="table, csv, json or md (a pipe table to "
+                                            "paste into notes or docs).")) -> None:
     """Run read-only SQL over one study of the store (DuckDB); study_cells lists every study's cells."""
     from pgsim.store.duck import run_query
 
-    if output_format not in {"table", "csv", "json"}:
-        fail(f"--format {output_format!r}: expected table, csv or json")
+    if output_format not in {"table", "csv", "json", "md"}:
+        fail(f"--format {output_format!r}: expected table, csv, json or md")
     the_store = open_store(store, must_exist=True)
     selected = select_study(the_store, study)
     con = store_views(the_store, existing_ledger_rows(the_store, ledger), study=selected)
@@ -74,6 +75,14 @@ def print_arrow(result: pa.Table, output_format: str) -> None:
         writer.writerow(result.column_names)
         for row in rows:
             writer.writerow([row[name] for name in result.column_names])
+    elif output_format == "md":
+        def cell(value: Any) -> str:  # every value as str() gives it, unrounded; a | inside escaped
+            return "" if value is None else str(value).replace("|", "\\|")
+
+        lines = ["| " + " | ".join(map(cell, result.column_names)) + " |",
+                 "|" + "|".join("---" for _ in result.column_names) + "|"]
+        lines += ["| " + " | ".join(cell(row[name]) for name in result.column_names) + " |" for row in rows]
+        sys.stdout.write("\n".join(lines) + "\n")
     else:
         table = Table()
         for name in result.column_names:

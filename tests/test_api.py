@@ -54,6 +54,11 @@ def test_sql_gives_arrow_rows_equal_to_pgsim_query(root):
     # \n line ends, as tail and [[ ]] expect (csv's default is \r\n)
     assert "\r" not in csv_out.stdout and csv_out.stdout.count("\n") == 10
     assert csv_out.stdout.split("\n")[0] == "method,seed,shift_avg"
+    md_out = pgsim_cli("query", PER_SEED, "--store", root, "--format", "md")
+    md_lines = md_out.stdout.splitlines()
+    assert md_lines[:2] == ["| method | seed | shift_avg |", "|---|---|---|"] and len(md_lines) == 11
+    first = result.to_pylist()[0]  # unrounded, as json gives it
+    assert md_lines[2] == f"| {first['method']} | {first['seed']} | {first['shift_avg']} |"
     relation = store.relation(PER_SEED)
     assert isinstance(relation, duckdb.DuckDBPyRelation)
     means = dict(relation.aggregate("method, avg(shift_avg)", "method").fetchall())
