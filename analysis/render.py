@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import csv
 import io
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 
 def _text(value) -> str:
@@ -41,6 +43,17 @@ def tex_escape(text: str) -> str:
     return "".join(out)
 
 
+def pipe_table(columns: Iterable, rows: Iterable[Iterable], text: Callable[[Any], str]) -> list[str]:
+    """A Markdown pipe table's lines: the header, the rule, a line per row; each value written by `text`, a | in
+    it escaped."""
+    def cell(value: Any) -> str:
+        return text(value).replace("|", "\\|")
+
+    columns = list(columns)
+    return ["| " + " | ".join(map(cell, columns)) + " |", "|" + "|".join("---" for _ in columns) + "|",
+            *("| " + " | ".join(map(cell, row)) + " |" for row in rows)]
+
+
 @dataclass
 class TableResult:
     title: str
@@ -71,12 +84,7 @@ class TableResult:
         if output_format != "md":
             raise ValueError(f"unknown table format {output_format!r}; expected md, csv or tex")
 
-        def cell(value) -> str:
-            return _text(value).replace("|", "\\|")
-
-        lines = [f"**{self.title}**", "", "| " + " | ".join(cell(c) for c in self.columns) + " |",
-                 "|" + "|".join("---" for _ in self.columns) + "|"]
-        lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in self.rows]
+        lines = [f"**{self.title}**", "", *pipe_table(self.columns, self.rows, _text)]
         if self.notes:
             lines += [""] + [f"Note: {note}" for note in self.notes]
         return "\n".join(lines)

@@ -76,12 +76,10 @@ def print_arrow(result: pa.Table, output_format: str) -> None:
         for row in rows:
             writer.writerow([row[name] for name in result.column_names])
     elif output_format == "md":
-        def cell(value: Any) -> str:  # every value as str() gives it, unrounded; a | inside escaped
-            return "" if value is None else str(value).replace("|", "\\|")
+        from pgsim.analysis.render import pipe_table
 
-        lines = ["| " + " | ".join(map(cell, result.column_names)) + " |",
-                 "|" + "|".join("---" for _ in result.column_names) + "|"]
-        lines += ["| " + " | ".join(cell(row[name]) for name in result.column_names) + " |" for row in rows]
+        lines = pipe_table(result.column_names, ([row[name] for name in result.column_names] for row in rows),
+                           lambda value: "" if value is None else str(value))  # unrounded, unlike the tables
         sys.stdout.write("\n".join(lines) + "\n")
     else:
         table = Table()
