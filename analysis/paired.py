@@ -9,7 +9,7 @@ depend on which other comparisons ran. All values are percentages (0-100), delta
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import duckdb
@@ -21,26 +21,16 @@ from pgsim.errors import AnalysisError
 RATES = {"success_once": "success", "stable_success": "stable_success"}
 """success criterion -> its per-variant rate column in `variant_success`"""
 
-# seed_summary's SELECT (schema/views.py) over one per-variant rate: one row per train cell, means summed in
-# variant order, so success_once gives seed_summary's numbers bit for bit.
-SEEDS_SQL = """
-SELECT task, method, budget, seed, study,
-       100 * list_avg(list({rate} ORDER BY variant) FILTER (WHERE family = 'nominal')),
-       100 * list_avg(list({rate} ORDER BY variant) FILTER (WHERE family = 'action_shift')),
-       100 * min({rate}) FILTER (WHERE family = 'action_shift'),
-       count({rate}) FILTER (WHERE family = 'action_shift')
-FROM variant_success
-WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
-GROUP BY study, task, method, cost, "lambda", dr, seed, budget, train_cell_id, run_id
-ORDER BY task, method, budget, seed
-"""
-
-# Each replay family's rate per train cell (the mean over the family's variants).
+# Per train cell and replay family, over one per-variant rate: the family's mean (summed in variant order, so
+# success_once gives seed_summary's source and shift_avg bit for bit: schema/views.py), its worst variant, how
+# many variants and episodes. One row per study that records the cells.
 FAMILY_SEEDS_SQL = """
-SELECT task, method, budget, seed, study, family, 100 * avg({rate})
+SELECT task, method, budget, seed, study, train_cell_id, run_id, family,
+       100 * list_avg(list({rate} ORDER BY variant)), 100 * min({rate}), count({rate}), sum(episodes)
 FROM variant_success
 WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
-GROUP BY study, task, method, budget, seed, family
+GROUP BY study, task, method, budget, seed, train_cell_id, run_id, family
+ORDER BY task, method, budget, seed, train_cell_id, family, study
 """
 
 
@@ -56,16 +46,48 @@ class SeedValues:
 
 
 Key = tuple[str, str, int]  # (task, method, budget)
+SeedKey = tuple[str, str, int, int]  # (task, method, budget, seed)
+
+
+@dataclass(frozen=True)
+class SeedCell:
+    """One train cell's metrics: the run it is a segment of, and the studies that record it."""
+    train_cell_id: str
+    run_id: str | None
+    values: SeedValues
+    studies: tuple[str, ...]
 
 
 @dataclass(frozen=True)
 class SeedMetrics:
-    values: dict[Key, dict[int, SeedValues]]
-    studies: dict[tuple[str, str, int, int], list[str]]
-    """(task, method, budget, seed) -> the studies whose train cells gave it (more than one: ambiguous)"""
+    cells: dict[SeedKey, tuple[SeedCell, ...]]
+    """(task, method, budget, seed) -> its train cells (more than one: pairing on the seed is ambiguous). A cell
+    that several studies record is one cell here, whichever studies' rows the connection shows."""
 
-    def ambiguous(self) -> list[tuple[str, str, int, int]]:
-        return sorted(key for key, names in self.studies.items() if len(names) > 1)
+    @property
+    def values(self) -> dict[Key, dict[int, SeedValues]]:
+        """(task, method, budget) -> {seed: SeedValues} (of the first train cell where there are several)."""
+        out: dict[Key, dict[int, SeedValues]] = {}
+        for (task, method, budget, seed), cells in sorted(self.cells.items()):
+            out.setdefault((task, method, budget), {})[seed] = cells[0].values
+        return out
+
+    @property
+    def studies(self) -> dict[SeedKey, list[str]]:
+        """(task, method, budget, seed) -> the studies whose train cells gave it."""
+        return {key: sorted({name for cell in cells for name in cell.studies}) for key, cells in self.cells.items()}
+
+    def ambiguous(self) -> list[SeedKey]:
+        return sorted(key for key, cells in self.cells.items() if len(cells) > 1)
+
+    def restricted(self, keep: Callable[[str | None], bool]) -> SeedMetrics:
+        """The train cells of the runs `keep(run_id)` accepts (one setting's, analysis/settings.py)."""
+        cells = {key: kept for key, found in self.cells.items()
+                 if (kept := tuple(cell for cell in found if keep(cell.run_id)))}
+        return SeedMetrics(cells)
+
+    def run_ids(self) -> set[str | None]:
+        return {cell.run_id for cells in self.cells.values() for cell in cells}
 
     def series(self, key: Key, metric: str) -> dict[int, float]:
         """{seed: value} of one metric: 'source', 'shift', 'worst' or 'family:<name>'."""
@@ -79,25 +101,35 @@ class SeedMetrics:
 
 def seed_metrics(con: duckdb.DuckDBPyConnection, methods: Iterable[str], *, study: str | None = None,
                  success: str = "success_once", families: bool = False) -> SeedMetrics:
-    """Per train cell of `methods` (in `study`, or every study), its SeedValues on `success` (RATES)."""
+    """Per train cell of `methods` (in `study`, or every study), its SeedValues on `success` (RATES): source is
+    the nominal family's rate, shift and worst the action_shift family's mean and lowest variant. A train cell
+    that several studies record is one cell; where their replays of a family differ (another study replayed it
+    with more episodes, or audited it), the family is read from the replay with the most episodes (then the first
+    study by name)."""
     if success not in RATES:
         raise AnalysisError(f"success criterion {success!r}: expected {' or '.join(RATES)}")
     params = {"study": study, "methods": sorted(set(methods))}
-    rate = RATES[success]
-    per_family: dict[tuple, dict[str, float]] = {}
-    if families:
-        for task, name, budget, seed, study_name, family, value in con.execute(
-                FAMILY_SEEDS_SQL.format(rate=rate), params).fetchall():
-            if value is not None:
-                per_family.setdefault((task, name, budget, seed, study_name), {})[family] = value
-    values: dict[Key, dict[int, SeedValues]] = {}
-    studies: dict[tuple[str, str, int, int], list[str]] = {}
-    for task, name, budget, seed, study_name, source, shift, worst, variants in con.execute(
-            SEEDS_SQL.format(rate=rate), params).fetchall():
-        values.setdefault((task, name, budget), {})[seed] = SeedValues(
-            source, shift, worst, variants, per_family.get((task, name, budget, seed, study_name), {}))
-        studies.setdefault((task, name, budget, seed), []).append(study_name)
-    return SeedMetrics(values, studies)
+    found: dict[SeedKey, dict[str, tuple[str | None, dict[str, tuple], list[str]]]] = {}
+    for task, name, budget, seed, study_name, train_cell, run_id, family, mean, worst, variants, episodes in \
+            con.execute(FAMILY_SEEDS_SQL.format(rate=RATES[success]), params).fetchall():
+        cells = found.setdefault((task, name, budget, seed), {})
+        _run, by_family, studies = cells.setdefault(train_cell, (run_id, {}, []))
+        if study_name not in studies:
+            studies.append(study_name)
+        known = by_family.get(family)
+        if known is None or episodes > known[3]:
+            by_family[family] = (mean, worst, variants, episodes)
+    out: dict[SeedKey, tuple[SeedCell, ...]] = {}
+    for key, cells in found.items():
+        seeds = []
+        for train_cell, (run_id, by_family, studies) in cells.items():
+            nominal, shift = by_family.get("nominal"), by_family.get("action_shift")
+            values = SeedValues(None if nominal is None else nominal[0], None if shift is None else shift[0],
+                                None if shift is None else shift[1], 0 if shift is None else shift[2],
+                                {f: v[0] for f, v in by_family.items() if v[0] is not None} if families else {})
+            seeds.append(SeedCell(train_cell, run_id, values, tuple(studies)))
+        out[key] = tuple(seeds)
+    return SeedMetrics(out)
 
 
 @dataclass(frozen=True)

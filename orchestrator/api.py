@@ -223,10 +223,12 @@ class PgsimStore:
         """`pgsim claims [FILE]` of the study as data (analysis.claims.ClaimsReport): the seed paper's claims when
         no file is given. A bad file raises SpecError with one line per problem, before any query."""
         from pgsim.analysis.claims import evaluate_claims
+        from pgsim.analysis.settings import run_settings
         from pgsim.schema.claims import load_claims, packaged_claims
 
         parsed = load_claims(path or packaged_claims())
-        return evaluate_claims(self._con, parsed, [self.study] if self.study else None, seed=seed)
+        return evaluate_claims(self._con, parsed, [self.study] if self.study else None, seed=seed,
+                               runs=run_settings(self.store))
 
     def close(self) -> None:
         self._con.close()

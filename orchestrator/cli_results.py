@@ -286,14 +286,19 @@ def claims(claims_file: Path = typer.Argument(None, help="A claims file (YAML); 
                                                "(claims/paper.yaml, packaged) if omitted."),
            store: str = typer.Option(..., "--store", help=STORE_HELP),
            study: list[str] | None = typer.Option(
-               None, "--study", help=STUDY_HELP + " Repeat it (--study A --study B) for a column per study, marking "
-               "FLIPS where a claim's answer changes between them."),
+               None, "--study", help="Judge only this study's cells (default: the whole store, whichever study ran "
+               "them). Repeat it (--study A --study B) for answers per study, marked FLIPS where they differ."),
            seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resampling."),
            output_format: str = typer.Option("text", "--format", help="text, md or json")) -> None:
-    """Check a paper's claims against the store: per claim holds, fails, undecided (the paired-seed CI straddles
-    the boundary, or fewer than 2 shared seeds) or missing (the study that supplies it is not in the store), with
-    the paper's figure beside pgsim's. Exit 0 if every claim holds, 1 if not."""
+    """Check a paper's claims against the whole store: each claim is answered on the cells that meet its
+    conditions, whichever study ran them, under each setting the store's runs differ in (the controller, a PPO
+    preset): holds, fails, undecided (the paired-seed CI straddles the boundary, or fewer than 2 shared seeds),
+    untestable (every compared method below the claim's floor: the task did not learn there) or missing (the
+    evidence is not in the store), and across settings robust, flips or single setting, with the paper's figure
+    beside pgsim's. Exit 0 if every claim holds, 1 if one fails, flips or is undecided, 3 if none does but some
+    are untestable or missing."""
     from pgsim.analysis.claims import evaluate_claims, render_markdown, render_text
+    from pgsim.analysis.settings import run_settings
     from pgsim.schema.claims import load_claims, packaged_claims
 
     if output_format not in {"text", "md", "json"}:
@@ -301,8 +306,9 @@ def claims(claims_file: Path = typer.Argument(None, help="A claims file (YAML); 
     parsed = load_claims(claims_file or packaged_claims())  # a bad file: its one-line errors, exit 2, no query
     the_store = open_store(store, must_exist=True)
     requested = list(dict.fromkeys(study or []))
-    scopes = [select_study(the_store, name) for name in requested] or [select_study(the_store, None)]
-    report = evaluate_claims(lambda name: analysis_views(the_store, name), parsed, scopes, seed=seed)
+    scopes = [select_study(the_store, name) for name in requested]
+    report = evaluate_claims(lambda name: analysis_views(the_store, name), parsed, scopes or None, seed=seed,
+                             runs=run_settings(the_store))
     if output_format == "json":
         sys.stdout.write(json.dumps(report.to_dict()) + "\n")
     elif output_format == "md":

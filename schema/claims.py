@@ -14,6 +14,12 @@
         success: success_once                 # or stable_success (the goal held over the final 5 steps)
         evidence: ci                          # ci: the paired-seed CI decides; central: the mean delta does
         needs: dags/paper-131k.yaml           # the study that supplies the evidence, named when it is missing
+        floor: 5                              # optional: below it (%) for every compared method, untestable
+        encoder: clip                         # optional: the visual encoder the sentence is about
+    floor: 5                                  # the file's floor for claims that set none (default 5%)
+
+A claim names the conditions of its evidence (tasks, methods, budget, metric, families, encoder), never a study:
+`pgsim claims` answers it on whichever cells of the store meet them, under each setting the store's runs differ in.
 
 Validated before any query: every problem is one line naming the file, the claim and the field (SpecError).
 """
@@ -49,12 +55,21 @@ RELATIONS = {
             "the strict targets over the tasks (Table XVIII)",
     "all_zero": "the metric is zero for every method of a (default: every method present) on every task",
     "same_top": "the top method among a by the metric is the same at both `budgets`, per task",
+    "rank_agreement": "the Spearman rank correlation over the methods of a between the metric and `against` is at "
+                      "least `value`, per task (Table XVI)",
+    "oracle_pick": "the method of a with the top metric is also the top on each metric of `against` (regret 0, "
+                   "within the tie tolerance), per task (Table XVII)",
+    "rank_changes": "the rank among b of a's variants (e.g. one cost at several coefficients) is not the same for "
+                    "every variant, per task (Table VIII)",
 }
 SELECTORS = ("source", "combined", "visual")  # analysis/selection.py SELECTORS (a test keeps them equal)
 EVIDENCE = ("ci", "central")
 SUCCESS = ("success_once", "stable_success")
 FIELDS = ("id", "text", "where", "paper", "metric", "relation", "tasks", "a", "b", "value", "budget", "budgets",
-          "families", "k", "success", "evidence", "needs")
+          "families", "k", "success", "evidence", "needs", "floor", "encoder", "against")
+DEFAULT_FLOOR = 5.0
+"""percent: a comparison whose every method sits below it did not learn the task there (untestable)"""
+RANKED = ("source", "shift_avg", "worst_shift")
 
 
 @dataclass(frozen=True)
@@ -76,6 +91,11 @@ class Claim:
     evidence: str = "ci"
     paper: str | None = None
     needs: str | None = None
+    floor: float = DEFAULT_FLOOR
+    encoder: str | None = None
+    """the encoder the sentence is about (the paper's CLIP): evidence from another is answered as a stand-in"""
+    against: tuple[str, ...] = ()
+    """rank_agreement, oracle_pick: the metric(s) the claim's metric is ranked against"""
 
     @property
     def family(self) -> str | None:
@@ -90,6 +110,7 @@ class Claim:
 class ClaimsFile:
     source: str
     claims: tuple[Claim, ...]
+    floor: float = DEFAULT_FLOOR
 
     @property
     def label(self) -> str:
@@ -127,7 +148,7 @@ def _names(value: Any) -> tuple[str, ...] | None:
     return None
 
 
-def _claim(raw: Any, index: int, seen: set[str], problems: _Problems) -> Claim | None:
+def _claim(raw: Any, index: int, seen: set[str], problems: _Problems, floor: float = DEFAULT_FLOOR) -> Claim | None:
     where = f"claims[{index}]"
     if not isinstance(raw, dict):
         problems.add(where, f"expected a mapping of claim fields, got {type(raw).__name__}")
@@ -207,7 +228,18 @@ def _claim(raw: Any, index: int, seen: set[str], problems: _Problems) -> Claim |
     for key in ("paper", "needs"):
         if key in raw and not isinstance(raw[key], str | int | float):
             problems.add(f"{where}.{key}", "expected a string")
-    if len(problems.lines) > before or a is None or b is None or tasks is None:
+    if "floor" in raw and not _percent(raw["floor"]):
+        problems.add(f"{where}.floor", f"expected a percentage from 0 to 100, got {raw['floor']!r}")
+    if "encoder" in raw and raw["encoder"] not in ENCODERS:
+        problems.add(f"{where}.encoder", f"unknown encoder {raw['encoder']!r}; expected one of {', '.join(ENCODERS)}")
+    against = _names(raw.get("against")) if "against" in raw else ()
+    if against is None:
+        problems.add(f"{where}.against", "expected a metric name or a list of them")
+    for name in against or ():
+        if name not in RANKED and not (name.startswith(FAMILY_METRIC) and name[len(FAMILY_METRIC):] in FAMILIES):
+            problems.add(f"{where}.against", f"{name!r} is not a ranked metric; expected one of {', '.join(RANKED)} "
+                                             f"or {FAMILY_METRIC}<family>")
+    if len(problems.lines) > before or a is None or b is None or tasks is None or against is None:
         return None
     assert isinstance(claim_id, str) and isinstance(relation, str) and isinstance(metric, str)
     # What each relation needs, once the fields themselves are well-formed.
@@ -236,13 +268,34 @@ def _claim(raw: Any, index: int, seen: set[str], problems: _Problems) -> Claim |
                                           "greater or at_least, with value")
     if metric == "selector_regret" and relation != "wins":
         problems.add(f"{where}.relation", "metric selector_regret is read by relation wins (a's regret below b's)")
+    if relation in ("rank_agreement", "oracle_pick"):
+        if len(a) < 3 or b:
+            problems.add(f"{where}.a", f"relation {relation} ranks the methods of a (at least three), with no b")
+        if not against:
+            problems.add(f"{where}.against", f"relation {relation} needs against: the metric(s) a's ranking by "
+                                             "`metric` is compared with")
+        if metric not in RANKED and not metric.startswith(FAMILY_METRIC):
+            problems.add(f"{where}.metric", f"relation {relation} ranks by one of {', '.join(RANKED)} or "
+                                            f"{FAMILY_METRIC}<family>")
+    elif against:
+        problems.add(f"{where}.against", "only relations rank_agreement and oracle_pick read against")
+    if relation == "rank_agreement" and (value is None or not -1 <= value <= 1):
+        problems.add(f"{where}.value", "relation rank_agreement needs value: the least rank correlation, -1 to 1")
+    if relation == "rank_changes" and (len(a) < 2 or not b):
+        problems.add(f"{where}.a", "relation rank_changes needs two or more variants in a and the methods they "
+                                   "are ranked among in b")
     if len(problems.lines) > before:
         return None
     return Claim(id=claim_id, text=raw["text"].strip(), where=raw["where"].strip(), relation=relation,
                  metric=metric, tasks=tasks, a=a, b=b or (), value=None if value is None else float(value),
                  budget=raw.get("budget"), budgets=tuple(budgets), families=families or (), k=raw.get("k"),
                  success=raw.get("success", "success_once"), evidence=raw.get("evidence", "ci"),
-                 paper=None if raw.get("paper") is None else str(raw["paper"]), needs=raw.get("needs"))
+                 paper=None if raw.get("paper") is None else str(raw["paper"]), needs=raw.get("needs"),
+                 floor=float(raw.get("floor", floor)), encoder=raw.get("encoder"), against=against)
+
+
+def _percent(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int | float) and 0 <= value <= 100
 
 
 def parse_claims(data: Any, source: str) -> ClaimsFile:
@@ -250,13 +303,17 @@ def parse_claims(data: Any, source: str) -> ClaimsFile:
     if not isinstance(data, dict) or not isinstance(data.get("claims"), list) or not data["claims"]:
         raise SpecError([f"{source}: claims: expected a mapping with a non-empty list `claims:`"])
     for key in data:
-        if key != "claims":
-            problems.add(str(key), "unknown top-level field; a claims file has only `claims:`")
+        if key not in ("claims", "floor"):
+            problems.add(str(key), "unknown top-level field; a claims file has `claims:` and optionally `floor:`")
+    floor = data.get("floor", DEFAULT_FLOOR)
+    if not _percent(floor):
+        problems.add("floor", f"expected a percentage from 0 to 100, got {floor!r}")
+        floor = DEFAULT_FLOOR
     seen: set[str] = set()
-    claims = [_claim(raw, index, seen, problems) for index, raw in enumerate(data["claims"])]
+    claims = [_claim(raw, index, seen, problems, float(floor)) for index, raw in enumerate(data["claims"])]
     if problems.lines:
         raise SpecError(problems.lines)
-    return ClaimsFile(source, tuple(claim for claim in claims if claim is not None))
+    return ClaimsFile(source, tuple(claim for claim in claims if claim is not None), float(floor))
 
 
 def packaged_claims(name: str = "paper.yaml") -> Path:

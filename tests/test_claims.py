@@ -13,13 +13,15 @@ import yaml
 from test_verdict import EPISODES, level_counts, shift_pp, write_method
 from typer.testing import CliRunner
 
-from pgsim.analysis.claims import combine, evaluate_claims, render_markdown, render_text
+from pgsim.analysis.claims import Check, combine, evaluate_claims, render_markdown, render_text
 from pgsim.analysis.paired import paired_delta
 from pgsim.analysis.selection import SELECTORS
+from pgsim.analysis.settings import DEFAULT, RunSettings, Setting, run_settings, settings_of
 from pgsim.analysis.stats import paired_bootstrap
-from pgsim.errors import SpecError
+from pgsim.errors import AnalysisError, SpecError
 from pgsim.orchestrator.cli import app
 from pgsim.schema import claims as claims_schema
+from pgsim.schema.cells import Cell
 from pgsim.schema.claims import load_claims, parse_claims
 from pgsim.schema.registry import DEFAULT_VARIANTS
 from pgsim.store.duck import connect
@@ -42,8 +44,21 @@ def parsed(*claims) -> claims_schema.ClaimsFile:
     return parse_claims({"claims": list(claims)}, "claims.yaml")
 
 
-def one(store_root, *claims, studies=None):
-    return evaluate_claims(connect(Store(str(store_root))), parsed(*claims), studies)
+def one(store_root, *claims, studies=None, runs=None):
+    return evaluate_claims(connect(Store(str(store_root))), parsed(*claims), studies, runs=runs)
+
+
+def run_ids(root, study: str) -> set[str]:
+    """The run ids of the train cells tests/test_verdict.py's builder wrote for `study`."""
+    con = connect(Store(str(root)), study=study)
+    return {row[0] for row in con.execute("SELECT DISTINCT run_id FROM episodes").fetchall()}
+
+
+def controllers(root, **studies: str) -> RunSettings:
+    """RunSettings putting each study's runs under a controller (the builder's studies stand for two settings)."""
+    identities = [(run_id, {"task": TASK, "method": {"name": "m"}, "env": {"control_mode": mode}})
+                  for study, mode in studies.items() for run_id in run_ids(root, study)]
+    return settings_of(identities)
 
 
 # -- the file ---------------------------------------------------------------------------------------------------
@@ -103,9 +118,17 @@ def test_the_shipped_claims_files_are_valid_and_cover_the_issue():
     ids = {c.id for c in paper.claims}
     assert {"energy-beats-pg-pushcube", "action-costs-beat-original-baselines", "l1-best-pull-poke",
             "energy-wins-pushcube-strict", "l1-wins-pullcube-strict", "stable-evaluator-all-zero",
-            "ranking-kept-at-262k", "combined-selector-improves-4-of-9", "clip-separates-the-exploit",
-            "clip-reward-does-not-beat-pg"} <= ids
+            "combined-selector-improves-4-of-9", "clip-separates-the-exploit", "clip-reward-does-not-beat-pg",
+            "pg-dr-underperforms-pg", "coefficient-changes-the-ranking", "tuned-dr-does-not-explain-the-gains",
+            "source-ranks-like-shift-262k", "source-pick-is-the-oracle-262k"} <= ids
+    assert "ranking-kept-at-262k" not in ids  # not a sentence of the paper (Tables XVI-XVII are encoded instead)
     assert all(c.paper and c.where and c.needs for c in paper.claims)
+    by_id = {c.id: c for c in paper.claims}
+    assert by_id["stable-evaluator-all-zero"].families == ("nominal",)  # Table XV's nominal replay
+    # One encoder rule: every claim about CLIP names it, so a stand-in's answer is never counted as the paper's.
+    assert {c.id for c in paper.claims if c.encoder == "clip"} == {
+        "combined-selector-improves-4-of-9", "clip-separates-the-exploit", "clip-reward-does-not-beat-pg"}
+    assert paper.floor == 5.0
     assert load_claims(ROOT / "claims" / "toy.yaml").claims
 
 
@@ -199,8 +222,8 @@ def test_several_studies_get_a_column_each_and_a_flip_is_marked(tmp_path):
     report = one(root, claim(), studies=["first", "second"])
     assert [r.answer for r in report.results[0]] == ["holds", "fails"] and report.flips(0)
     table = render_markdown(report)
-    assert "first: answer" in table and "second: answer" in table and "| FLIPS |" in table
-    assert "FLIPS" in render_text(report)
+    assert "*first*: holds<br>*second*: FAILS" in table and "flips: holds under first; fails under second" in table
+    assert "[flips: holds under first; fails under second]" in render_text(report)
     as_json = json.loads(json.dumps(report.to_dict()))
     assert as_json["claims"][0]["flips"] is True and as_json["exit_code"] == 1
     assert [r["answer"] for r in as_json["claims"][0]["results"]] == ["holds", "fails"]
@@ -243,3 +266,178 @@ def test_a_claim_of_many_checks_shows_its_count_and_the_first_that_do_not_hold(t
     assert result.answer == "fails"
     assert result.figure.startswith("3 of 4 checks hold; PushCube l1 vs vanilla fails: ")
     assert "PushCube l1 vs vanilla: CI below 0" in result.reason
+
+
+# -- settings: the store's runs under each choice the paper leaves open ---------------------------------------------
+
+def test_settings_are_the_identity_fields_that_differ_between_runs_of_one_task_and_method():
+    identities = [
+        ("r1", {"task": TASK, "method": {"name": "pg", "lambda": 0.05}, "seed": 0, "budget": 1,
+                "env": {"control_mode": "pd_joint_delta_pos", "horizon": 50}, "ppo": {"gamma": 0.8}}),
+        ("r2", {"task": TASK, "method": {"name": "pg", "lambda": 0.05}, "seed": 1, "budget": 2,
+                "env": {"control_mode": "pd_ee_delta_pos", "horizon": 50}, "ppo": {"gamma": 0.8}}),
+        # another method differs in lambda and another task in horizon: neither is an axis
+        ("r3", {"task": TASK, "method": {"name": "l1", "lambda": 0.1}, "seed": 0, "budget": 1,
+                "env": {"control_mode": "pd_joint_delta_pos", "horizon": 50}, "ppo": {"gamma": 0.8}}),
+        ("r4", {"task": "PullCube-v1", "method": {"name": "pg", "lambda": 0.05}, "seed": 0, "budget": 1,
+                "env": {"control_mode": "pd_joint_delta_pos", "horizon": 80}, "ppo": {"gamma": 0.8}}),
+    ]
+    found = settings_of(identities)
+    assert found.axes == ("env.control_mode",)
+    assert found.of("r1").label == "controller pd_joint_delta_pos" == found.of("r3").label
+    assert found.of("r2").label == "controller pd_ee_delta_pos"
+    assert found.of("unknown") == DEFAULT and DEFAULT.label == ""
+    assert found.of("r2").to_dict() == {"controller": "pd_ee_delta_pos"}
+    assert settings_of(identities[:1] + identities[2:]).axes == ()  # one controller per (task, method): no axis
+
+
+def test_the_committed_store_differs_in_the_controller_only():
+    found = run_settings(Store(str(ROOT / "results" / "paper")))
+    assert found.axes == ("env.control_mode",) and not found.unexpanded
+    assert {s.label for s in found.settings.values()} == {"controller pd_joint_delta_pos",
+                                                            "controller pd_ee_delta_pos"}
+    assert set(found.encoders.values()) == {"efficientnet_lite0"}  # clip_reward's runs: the stand-in encoder
+
+
+def test_a_claim_is_judged_on_the_whole_store_under_each_setting(tmp_path):
+    """No --study: the claim reads every study's cells, answered once per setting: a flip names each setting, a
+    setting without the claim's subject is left out, and a setting-free store answers once, unlabelled."""
+    root = tmp_path / "s"
+    build(root, {"energy": [16, 15, 17], "pg": [5, 6, 4], "l1": [9, 8, 9]}, study="joint")
+    build(root, {"energy": [4, 5, 3], "pg": [15, 16, 17]}, study="ee")
+    runs = controllers(root, joint="pd_joint_delta_pos", ee="pd_ee_delta_pos")
+    report = one(root, claim(id="flip"), claim(id="same", a="pg", b="pg", relation="not_greater"),
+                 claim(id="only-joint", a="l1"), runs=runs)
+    flip, same, only = report.results
+    assert [(r.setting, r.answer) for r in flip] == [("controller pd_ee_delta_pos", "fails"),
+                                                    ("controller pd_joint_delta_pos", "holds")]
+    assert report.across(0) == "flips" and report.answer(0) == "flips"
+    assert report.across_text(0) == ("flips: fails under controller pd_ee_delta_pos; holds under controller "
+                                     "pd_joint_delta_pos")
+    assert report.across(1) == "robust" and {r.answer for r in same} == {"holds"}
+    assert [r.setting for r in only] == ["controller pd_joint_delta_pos"] and report.across(2) == "single setting"
+    assert report.counts()["flips"] == 1 and report.exit_code == 1
+    # Without settings the two studies' runs are one setting, and their seeds collide: one line, --study.
+    with pytest.raises(AnalysisError, match="comes from several train cells .* pass --study"):
+        one(root, claim())
+    # --study narrows to one study's cells, still labelled by setting.
+    narrowed = one(root, claim(), studies=["ee"], runs=runs).results[0]
+    assert [(r.column, r.answer) for r in narrowed] == [("ee, controller pd_ee_delta_pos", "fails")]
+
+
+def test_a_shared_cell_counts_once_and_its_fullest_replay_is_read(tmp_path):
+    """A train cell two studies record is one seed, whichever studies the rows are seen under."""
+    root = build(tmp_path / "s", {"energy": [16, 15, 17], "pg": [5, 6, 4]}, study="first")
+    for cell_id in Store(str(root)).study_cells("first"):
+        Store(str(root)).add_study_cells("second", [Cell(cell_id, "replay", {})])
+    both = one(root, claim()).results[0]
+    assert [r.answer for r in both] == ["holds"]
+    assert both[0].figure == one(root, claim(), studies=["first"]).results[0][0].figure
+
+
+def test_untestable_where_every_compared_method_is_at_the_floor(tmp_path):
+    root = build(tmp_path / "s", {"l1": [0, 0, 0], "pg": [0, 0, 0], "energy": [16, 15, 17]},
+                 extra_families=("action_ood",))
+    report = one(root, claim(id="cmp", a="l1", b="pg"), claim(id="best", relation="best", a="l1", b=["pg"]),
+                 claim(id="learned", a="energy", b="pg"), claim(id="low-floor", a="l1", b="pg", floor=1))
+    cmp_, best, learned, low = (row[0] for row in report.results)
+    assert cmp_.answer == "untestable" and "below the 5% floor (l1 4.0, pg 4.0)" in cmp_.reason
+    assert best.answer == "untestable" and "the task did not learn here" in best.reason
+    assert learned.answer == "holds"  # one side learned: a real comparison
+    assert low.answer == "undecided"  # at a 1% floor the same pair is judged (a tie: the CI straddles 0)
+    assert combine([Check(TASK, "", "holds", ""), Check(TASK, "", "untestable", "")]) == "untestable"
+    only_floor = one(root, claim(id="cmp", a="l1", b="pg"))
+    assert only_floor.exit_code == 3 and only_floor.counts()["untestable"] == 1  # counted apart from fails
+
+
+def test_all_zero_reads_the_families_it_names(tmp_path):
+    root = build(tmp_path / "s", {"pg": [5, 6]}, stable=2, extra_families=("action_ood",))
+    everywhere = claim(id="all", relation="all_zero", metric="stable", a=["pg"], b=[])
+    result = one(root, everywhere, {**everywhere, "id": "nominal", "families": ["nominal"]}).results
+    assert result[0][0].answer == "fails" and "of nominal" not in result[0][0].figure
+    assert result[1][0].answer == "fails"
+    assert result[1][0].figure.startswith(f"{2 * 2} of {2 * EPISODES} episodes of nominal")
+
+
+def test_rank_agreement_oracle_pick_and_rank_changes(tmp_path):
+    """Tables XVI, XVII and VIII: central values over methods, as the paper's tables read them."""
+    levels = {"vanilla": [4, 5, 4], "smooth": [8, 9, 8], "pg": [12, 12, 13], "energy": [17, 16, 17]}
+    root = build(tmp_path / "s", levels)
+    ranked = ["vanilla", "smooth", "pg", "energy"]
+    report = one(root,
+                 claim(id="rho", relation="rank_agreement", metric="source", against=["shift_avg"], a=ranked, b=[],
+                       value=0.8),
+                 claim(id="oracle", relation="oracle_pick", metric="shift_avg", against=["worst_shift"], a=ranked,
+                       b=[]),
+                 claim(id="changes", relation="rank_changes", a=["energy", "vanilla"], b=["pg", "smooth"]),
+                 claim(id="same-rank", relation="rank_changes", a=["energy", "pg"], b=["smooth", "vanilla"]))
+    rho, oracle, changes, same = (row[0] for row in report.results)
+    # Every method's nominal is the builder's 10 of 20: a constant source ranks nothing.
+    assert rho.answer == "untestable" and "constant ranking" in rho.reason
+    assert oracle.answer == "holds" and oracle.figure == "pick energy, oracle energy, regret 0.0 @131k"
+    assert changes.answer == "holds" and "energy 8" in changes.figure and "(#1)" in changes.figure
+    assert same.answer == "fails" and "every variant ranks #1" in same.reason
+    shifted = build(tmp_path / "t", {**levels, "vanilla": [19, 19, 19]})
+    assert one(shifted, claim(id="oracle", relation="oracle_pick", metric="shift_avg", against=["worst_shift"],
+                              a=ranked, b=[])).results[0][0].answer == "holds"
+    reversed_pick = one(shifted, claim(id="rho", relation="rank_agreement", metric="shift_avg",
+                                       against=["worst_shift"], a=ranked, b=[], value=0.8)).results[0][0]
+    assert reversed_pick.answer == "holds" and reversed_pick.figure.startswith("ρ 1.00 over 4 methods")
+
+
+def test_a_claim_about_an_encoder_answers_a_stand_in_apart(tmp_path):
+    root = build(tmp_path / "s", {"clip_reward@0.05": [1, 2, 1], "pg": [5, 6, 4]})
+    runs = run_ids(root, "built")
+    stand_in = RunSettings({r: Setting() for r in runs}, {r: "efficientnet_lite0" for r in runs})
+    about_clip = claim(relation="not_greater", a="clip_reward@0.05", b="pg", encoder="clip")
+    report = one(root, about_clip, runs=stand_in)
+    own, other = report.results[0]
+    assert (own.answer, own.stand_in, own.setting) == ("missing", None, "encoder clip")
+    assert "no evidence with encoder clip" in own.reason
+    assert (other.answer, other.stand_in) == ("holds", "efficientnet_lite0")
+    assert report.answer(0) == "missing" and report.exit_code == 3  # the stand-in's holds is not the paper's
+    assert "*with stand-in efficientnet_lite0*: holds" in render_markdown(report)
+    plain = one(root, {**about_clip, "encoder": "efficientnet_lite0"}, runs=stand_in).results[0]
+    assert [(r.answer, r.stand_in) for r in plain] == [("holds", None)]
+
+
+@pytest.mark.parametrize("fields, expected", [
+    ({"floor": 120}, "claims.yaml: claims[0] (c).floor: expected a percentage from 0 to 100"),
+    ({"encoder": "clipp"}, "claims.yaml: claims[0] (c).encoder: unknown encoder 'clipp'"),
+    ({"relation": "rank_agreement", "a": ["pg", "l1", "energy"], "b": [], "value": 0.8},
+     "claims.yaml: claims[0] (c).against: relation rank_agreement needs against"),
+    ({"relation": "oracle_pick", "a": ["pg", "l1"], "b": [], "against": "shift_avg"},
+     "claims.yaml: claims[0] (c).a: relation oracle_pick ranks the methods of a (at least three)"),
+    ({"against": "shift_avg"}, "claims.yaml: claims[0] (c).against: only relations rank_agreement and oracle_pick"),
+    ({"relation": "rank_changes", "a": ["energy"]}, "claims.yaml: claims[0] (c).a: relation rank_changes needs two"),
+])
+def test_the_new_fields_are_checked_one_line_each(fields, expected):
+    with pytest.raises(SpecError) as error:
+        parsed(claim(**fields))
+    assert len(error.value.lines) == 1 and error.value.lines[0].startswith(expected), error.value.lines
+
+
+def test_the_paper_claims_on_the_whole_committed_store():
+    """Issue 33's done-when: no --study; both controllers where the end-effector grid meets a claim; the flip
+    named; floor effects untestable; Table XV on the nominal replay; nothing missing that a whole study holds."""
+    out = runner.invoke(app, ["claims", "--store", str(ROOT / "results" / "paper"), "--format", "json"])
+    assert out.exit_code == 1, out.output
+    claims = {c["id"]: c for c in json.loads(out.output)["claims"]}
+    joint, ee = "controller pd_joint_delta_pos", "controller pd_ee_delta_pos"
+    energy = claims["energy-beats-pg-pushcube"]
+    assert energy["across"] == "flips"
+    assert {r["setting"]: r["answer"] for r in energy["results"]} == {joint: "fails", ee: "holds"}
+    l1 = {r["setting"]: r for r in claims["l1-best-pull-poke"]["results"]}
+    assert {c["task"]: c["answer"] for c in l1[joint]["checks"]}["PokeCube-v1"] == "untestable"
+    stable = {r["setting"]: r for r in claims["stable-evaluator-all-zero"]["results"]}
+    assert all("of nominal" in check["figure"] for check in stable[joint]["checks"])
+    assert {c["task"]: c["answer"] for c in stable[joint]["checks"]}["PokeCube-v1"] == "holds"  # 0 of 480
+    for claim_id, found in claims.items():
+        own = [r for r in found["results"] if r["stand_in"] is None]
+        if found.get("encoder") != "clip":
+            assert all(r["answer"] != "missing" for r in own), (claim_id, own)
+        else:  # no CLIP weights here: the paper's encoder is missing, the stand-in answers on its own
+            assert own[0]["answer"] == "missing"
+            assert any(r["stand_in"] == "efficientnet_lite0" for r in found["results"]), claim_id
+    single = {c["id"]: c["across"] for c in claims.values()}
+    assert single["source-pick-is-the-oracle-262k"] == "single setting"  # the ee grid has no 262k runs

@@ -50,6 +50,7 @@ from pgsim.analysis.report.verdict import (
     judged_methods,
     verdict_tables,
 )
+from pgsim.analysis.settings import run_settings
 from pgsim.analysis.tables import (
     TABLE_SECTIONS,
     TABLES,
@@ -211,7 +212,8 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
         attempt("verdict", name, "verdict", lambda name=name: verdict_tables(con, study, shown, name, metric))
     claims_file = load_claims(claims or packaged_claims())  # a bad file: SpecError before anything is built
     attempt("claims", Path(claims_file.source).name, "claims",
-            lambda: claims_table(evaluate_claims(con, claims_file, [study] if study else None)))
+            lambda: claims_table(evaluate_claims(con, claims_file, [study] if study else None,
+                                                 runs=run_settings(store))))
     for name, (section, summary) in SUMMARIES.items():
         attempt("summary", name, section, lambda summary=summary: summary(con, study, shown))
     for name, table in TABLES.items():

@@ -94,11 +94,11 @@ def judge(con: duckdb.DuckDBPyConnection, method: str, baselines: list[str] | No
         evidence.setdefault((task, name, run_budget), {})[family] = (episodes, stable_rows, stable, visual)
     metrics = seed_metrics(con, names, study=study, success=metric)
     per_seed, seed_studies = metrics.values, metrics.studies
-    for (task, name, run_budget, seed_number), cell_studies in seed_studies.items():
-        if len(cell_studies) > 1:
-            # Two train cells for one seed: pairing on seed would be ambiguous.
-            raise VerdictError(f"{name} seed {seed_number} on {task} at budget {run_budget} comes from several train "
-                               f"cells (studies {', '.join(sorted(cell_studies))}); pass --study to judge one")
+    for task, name, run_budget, seed_number in metrics.ambiguous()[:1]:
+        # Two train cells for one seed: pairing on seed would be ambiguous.
+        cell_studies = seed_studies[(task, name, run_budget, seed_number)]
+        raise VerdictError(f"{name} seed {seed_number} on {task} at budget {run_budget} comes from several train "
+                           f"cells (studies {', '.join(cell_studies)}); pass --study to judge one")
 
     tasks, not_at_budget = [], {}
     method_tasks = sorted({task for task, name, _ in evidence if name == method})
