@@ -29,7 +29,7 @@ check makes it undecided, then any missing one makes it missing, then any untest
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -628,52 +628,52 @@ def _top(means: dict[str, float]) -> str:
     return max(order, key=lambda m: (means[m], -order.index(m)))
 
 
-def _rank_agreement(ctx: _Context, claim: Claim) -> list[Check]:
-    """Table XVI: the Spearman correlation over methods between the claim's metric and each `against` metric."""
-    checks = []
+def _against(ctx: _Context, claim: Claim, checks: list[Check], subject: Callable[[str], str]
+             ) -> Iterator[tuple[str, str, int, dict[str, float], dict[str, float]]]:
+    """Per task and `against` metric: (task, subject, budget, means by the claim's metric, means by the other),
+    each missing pair appended to `checks` instead."""
     by = _metric_series(claim.metric)
     for task in claim.tasks:
         for other in claim.against:
             versus = _metric_series(other)
-            subject = f"vs {other}" if len(claim.against) > 1 else ""
+            named = subject(other) if len(claim.against) > 1 else ""
             budget, means, missing = _means(ctx, claim, task, claim.a, (by, versus))
-            if missing is not None:
-                checks.append(Check(task, subject, missing.answer, "", missing.reason, missing.lacks))
+            if missing is not None or budget is None:
+                checks.append(Check(task, named, "missing", "", missing.reason if missing else "",
+                                    missing.lacks if missing else ()))
                 continue
-            assert budget is not None
-            methods = list(claim.a)
-            rho = spearman(np.array([means[by][m] for m in methods]), np.array([means[versus][m] for m in methods]))
-            figure = f"ρ {rho:.2f} over {len(methods)} methods @{_k(budget)}"
-            value = claim.value if claim.value is not None else 0.0
-            if floor := at_floor(claim, {m: max(means[by][m], means[versus][m]) for m in methods}):
-                checks.append(Check(task, subject, "untestable", figure, floor))
-            elif np.isnan(rho):
-                checks.append(Check(task, subject, "untestable", figure, "a constant ranking has no correlation"))
-            else:
-                checks.append(_judged(task, figure, "" if rho >= value else f"ρ below {value:g}", "", subject))
+            yield task, named, budget, means[by], means[versus]
+
+
+def _rank_agreement(ctx: _Context, claim: Claim) -> list[Check]:
+    """Table XVI: the Spearman correlation over methods between the claim's metric and each `against` metric."""
+    checks: list[Check] = []
+    value = claim.value if claim.value is not None else 0.0
+    for task, subject, budget, mine, theirs in _against(ctx, claim, checks, lambda other: f"vs {other}"):
+        methods = list(claim.a)
+        rho = spearman(np.array([mine[m] for m in methods]), np.array([theirs[m] for m in methods]))
+        figure = f"ρ {rho:.2f} over {len(methods)} methods @{_k(budget)}"
+        if floor := at_floor(claim, {m: max(mine[m], theirs[m]) for m in methods}):
+            checks.append(Check(task, subject, "untestable", figure, floor))
+        elif np.isnan(rho):
+            checks.append(Check(task, subject, "untestable", figure, "a constant ranking has no correlation"))
+        else:
+            checks.append(_judged(task, figure, "" if rho >= value else f"ρ below {value:g}", "", subject))
     return checks
 
 
 def _oracle_pick(ctx: _Context, claim: Claim) -> list[Check]:
     """Table XVII: the method the claim's metric picks is the oracle of each `against` metric (regret 0)."""
-    checks = []
-    by = _metric_series(claim.metric)
-    for task in claim.tasks:
-        for other in claim.against:
-            versus = _metric_series(other)
-            subject = other if len(claim.against) > 1 else ""
-            budget, means, missing = _means(ctx, claim, task, claim.a, (by, versus))
-            if missing is not None:
-                checks.append(Check(task, subject, missing.answer, "", missing.reason, missing.lacks))
-                continue
-            pick, oracle = _top(means[by]), _top(means[versus])
-            regret = means[versus][oracle] - means[versus][pick]
-            figure = f"pick {pick}, oracle {oracle}, regret {regret:.1f} @{_k(budget or 0)}"
-            if floor := at_floor(claim, {m: max(means[by][m], means[versus][m]) for m in claim.a}):
-                checks.append(Check(task, subject, "untestable", figure, floor))
-            else:
-                checks.append(_judged(task, figure, f"regret {regret:.1f} pp" if regret > TIE_TOLERANCE else "", "",
-                                      subject))
+    checks: list[Check] = []
+    for task, subject, budget, mine, theirs in _against(ctx, claim, checks, lambda other: other):
+        pick, oracle = _top(mine), _top(theirs)
+        regret = theirs[oracle] - theirs[pick]
+        figure = f"pick {pick}, oracle {oracle}, regret {regret:.1f} @{_k(budget)}"
+        if floor := at_floor(claim, {m: max(mine[m], theirs[m]) for m in claim.a}):
+            checks.append(Check(task, subject, "untestable", figure, floor))
+        else:
+            checks.append(_judged(task, figure, f"regret {regret:.1f} pp" if regret > TIE_TOLERANCE else "", "",
+                                  subject))
     return checks
 
 

@@ -14,7 +14,7 @@ import typer
 from rich.table import Table
 from rich.text import Text
 
-from pgsim.arithmetic import environment_mix
+from pgsim.arithmetic import environment_mix, mixed_runs, mixed_runs_text
 from pgsim.orchestrator.cli_common import (
     ADDRESS_HELP,
     DASHBOARD_HELP,
@@ -169,9 +169,12 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
     # cells computed on machines whose arithmetic differs: their numbers are not one draw (docs/spec.md, "Numeric
     # environment")
     done_ids = (row["cell_id"] for row in rows if row["status"] == "done")
-    mix = environment_mix(manifest.numeric_env for manifest in the_ledger.manifests(done_ids).values())
+    manifests = the_ledger.manifests(done_ids)
+    mix = environment_mix(manifest.numeric_env for manifest in manifests.values())
     if mix:
         console.print(Text.assemble(("note", "yellow"), " ", mix), highlight=False, soft_wrap=True)  # no markup
+    if mixed := mixed_runs_text(mixed_runs(manifests.values())):
+        console.print(Text.assemble(("note", "yellow"), " ", mixed), highlight=False, soft_wrap=True)
     for cell_id, notes in sorted(noted.items()):  # e.g. a resume state that was corrupt and what was retrained
         console.print(f"[yellow]note[/yellow] train {cell_id}:", highlight=False)
         for note in notes:

@@ -181,3 +181,33 @@ def environment_mix(environments: Iterable[dict[str, Any] | None]) -> str | None
     listed = "; ".join(f"{label} ({count} cells)" for label, count in sorted(counts.items(), key=lambda kv: -kv[1]))
     return (f"the store mixes {len(counts)} numeric environments, whose bits differ for one cell id: {listed} "
             "(docs/spec.md, \"Numeric environment\")")
+
+
+def mixed_runs(manifests: Iterable[Any]) -> dict[str, dict[str, int]]:
+    """run_id -> {environment label: train segments} of the training runs whose committed segments were computed
+    in more than one numeric environment (`manifests`: train cells' manifests with `run_id` and `numeric_env`). Each
+    segment continues the one before from its resume state, so such a run is one valid computation that a rerun on
+    any one machine does not reproduce: its later segments follow other bits."""
+    runs: dict[str, dict[str, int]] = {}
+    for manifest in manifests:
+        if getattr(manifest, "kind", "train") != "train" or not getattr(manifest, "run_id", None):
+            continue
+        env = manifest.numeric_env
+        label = "not recorded" if env is None else environment_label(env)
+        counts = runs.setdefault(manifest.run_id, {})
+        counts[label] = counts.get(label, 0) + 1
+    return {run_id: counts for run_id, counts in sorted(runs.items()) if len(counts) > 1}
+
+
+def mixed_runs_text(mixed: dict[str, dict[str, int]]) -> str | None:
+    """One line for `pgsim status` and the report: how many runs mix environments, and which."""
+    if not mixed:
+        return None
+    def cpu(label: str) -> str:
+        return label.split(" [", 1)[0]
+
+    shown = "; ".join(run_id + " (" + ", ".join(f"{n} on {cpu(label)}" for label, n in counts.items()) + ")"
+                      for run_id, counts in list(mixed.items())[:5])
+    more = f"; {len(mixed) - 5} more" if len(mixed) > 5 else ""
+    return (f"{len(mixed)} training runs have segments computed in more than one numeric environment (a resume "
+            f"state carried across machines): a rerun on one machine reproduces none of them: {shown}{more}")

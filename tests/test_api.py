@@ -132,7 +132,9 @@ def test_the_claims_are_data_and_equal_the_clis(root, tmp_path):
     store = pgsim.open_store(str(root))
     report = store.claims()
     assert report.studies == ("synthetic",) and {c.id for c in report.claims} >= {"energy-beats-pg-pushcube"}
-    out = CliRunner().invoke(app, ["claims", "--store", str(root), "--format", "json"])
+    # The API's store is opened on one study, so its claims are `pgsim claims --study` of it (the CLI's default is
+    # the whole store, every study's cells).
+    out = CliRunner().invoke(app, ["claims", "--store", str(root), "--study", "synthetic", "--format", "json"])
     assert json.loads(out.stdout) == json.loads(json.dumps(report.to_dict())) and out.exit_code == report.exit_code
     bad = tmp_path / "bad.yaml"
     bad.write_text("claims: [{id: x}]\n")

@@ -101,3 +101,28 @@ def test_each_paragraph_of_a_commands_help_wraps_to_the_terminal_not_to_the_docs
         lines = [" ".join(line.split()) for line in shown.splitlines()]
         for paragraph in inspect.cleandoc(group.get_command(ctx, name).help).split("\n\n"):
             assert " ".join(paragraph.split()) in lines, f"pgsim {name} --help breaks: {paragraph[:60]}..."
+
+
+GENERATED = re.compile(r"<!-- output( md)?: .+? -->\n.*?<!-- /output -->\n", re.DOTALL)
+STALE = {  # issue 33: figures the docs gave that the committed store does not (found by an independent read)
+    "27.0 / 24.4 / 6.0": "pullcube-ee-131k's vanilla (the store's cells give other numbers)",
+    "22.0 / 44.0 / 25.0": "pullcube-ee-131k's l1",
+    "55.0 / 40.0 / 10.0": "PushCube energy called the default (not the store's)",
+    "79.4 / 61.4 / 30.0": "PushCube l1 called the default (not the store's)",
+    "43.1 / 11.5": "controller-joint's energy (a study not in the store)",
+    "24.6 / 1.0": "controller-ee's PullCube energy (a study not in the store)",
+    "+29.6 [+23.8, +34.4]": "a credit that is a tie in the store",
+    "likelier reading": "the ee controller as the paper's, while PushCube's vanilla is far above the paper's",
+    "This traces to the replay horizon": "the horizon study is not in the store",
+    "255 with paper-131k": "the store shares 270 cells between energy-sweep and paper-131k",
+    "on every true-dynamics target": "the paper's PokeCube geometry row is -0.0",
+    "scale, while vanilla, smoothness and L1": "holds only on PushCube",
+}
+
+
+def test_the_stale_figures_are_gone_unless_a_generated_block_gives_them():
+    """Outside the generated output blocks (which a test reruns), none of the figures issue 33 found stale."""
+    for doc in DOCS:
+        prose = GENERATED.sub("", doc.read_text())
+        found = [f"{text!r} ({why})" for text, why in STALE.items() if text in prose]
+        assert not found, f"{doc.relative_to(ROOT)}: {'; '.join(found)}"

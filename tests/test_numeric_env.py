@@ -87,3 +87,27 @@ def test_pgsim_status_and_the_report_say_the_store_mixes_environments(tmp_path):
     assert all(text in lines[0] for text in expected), lines
     header = build_report(store, "tiny").html.split("</table>", 1)[0]
     assert "<td>Numeric environments</td>" in header and "mixes 2 numeric environments" in header
+
+
+def test_runs_whose_segments_span_environments_are_named():
+    """Issue 33: a run resumed on another machine is listed (status, report), one whose segments share an
+    environment is not, and a replay's manifest is no segment."""
+    from types import SimpleNamespace
+
+    from pgsim.arithmetic import mixed_runs, mixed_runs_text
+
+    amd = {"cpu": "AMD EPYC", "cpu_flags": ["avx2"]}
+    intel = {"cpu": "Intel Xeon", "cpu_flags": ["avx512f"]}
+
+    def segment(run_id, env, kind="train"):
+        return SimpleNamespace(kind=kind, run_id=run_id, numeric_env=env)
+
+    manifests = [segment("a", amd), segment("a", intel), segment("a", intel), segment("b", amd), segment("b", amd),
+                 segment("c", None), segment("c", amd), segment("b", intel, kind="replay")]
+    mixed = mixed_runs(manifests)
+    assert set(mixed) == {"a", "c"}
+    assert sorted(mixed["a"].values()) == [1, 2] and "not recorded" in mixed["c"]
+    text = mixed_runs_text(mixed)
+    assert text is not None and text.startswith("2 training runs have segments computed in more than one")
+    assert "a (1 on AMD EPYC, 2 on Intel Xeon)" in text
+    assert mixed_runs_text(mixed_runs(manifests[3:5])) is None

@@ -33,7 +33,7 @@ from pgsim.analysis import figures as figure_module
 from pgsim.analysis.audit_data import attach_audit_settings
 from pgsim.analysis.claims import claims_table, evaluate_claims
 from pgsim.analysis.figures import FIGURES, FigureResult
-from pgsim.analysis.replay_settings import replay_settings_text, study_environment_mix
+from pgsim.analysis.replay_settings import replay_settings_text, study_environment_mix, study_mixed_runs
 from pgsim.analysis.report.markup import (
     CSP,
     CSS,
@@ -227,6 +227,7 @@ def build_report(store: Store, study: str | None = None, ledger_rows: list[dict]
             ("Budget", _budget_text(shown, study_budgets(con, study))),
             ("Replay", replay_settings_text(store, study)),
             *([("Numeric environments", mix)] if (mix := study_environment_mix(store, study)) else []),
+            *([("Runs across environments", mixed)] if (mixed := study_mixed_runs(store, study)) else []),
             ("Rows", ", ".join(f"{view} {count:,}" for view, count in counts.items())),
             ("pgsim version", _version()), ("Generated", generated),
             ("Contents", f"{len(report.tables)} tables, {len(report.figures)} figures, "
