@@ -273,13 +273,9 @@ class _Context:
     def paired(self, a: dict[int, float], b: dict[int, float]):
         return paired_delta(a, b, seed=self.seed, n_resamples=self.n_resamples, confidence=self.confidence)
 
-    def mean(self, task: str, method: str, budget: int, series: str, success: str) -> float | None:
-        values = self.metrics(success).series((task, method, budget), series)
-        return float(np.mean(list(values.values()))) if values else None
-
 
 def _series_name(claim: Claim) -> str:
-    return f"family:{claim.family}" if claim.family else SERIES[claim.metric]
+    return _metric_series(claim.metric)
 
 
 def _budget(claim: Claim, metrics: SeedMetrics, task: str, methods: tuple[str, ...], series: str

@@ -9,6 +9,7 @@ depend on which other comparisons ran. All values are percentages (0-100), delta
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
@@ -64,9 +65,10 @@ class SeedMetrics:
     """(task, method, budget, seed) -> its train cells (more than one: pairing on the seed is ambiguous). A cell
     that several studies record is one cell here, whichever studies' rows the connection shows."""
 
-    @property
+    @functools.cached_property
     def values(self) -> dict[Key, dict[int, SeedValues]]:
-        """(task, method, budget) -> {seed: SeedValues} (of the first train cell where there are several)."""
+        """(task, method, budget) -> {seed: SeedValues} (of the first train cell where there are several); built
+        once, since `series` reads it for every check."""
         out: dict[Key, dict[int, SeedValues]] = {}
         for (task, method, budget, seed), cells in sorted(self.cells.items()):
             out.setdefault((task, method, budget), {})[seed] = cells[0].values
@@ -85,9 +87,6 @@ class SeedMetrics:
         cells = {key: kept for key, found in self.cells.items()
                  if (kept := tuple(cell for cell in found if keep(cell.run_id)))}
         return SeedMetrics(cells)
-
-    def run_ids(self) -> set[str | None]:
-        return {cell.run_id for cells in self.cells.values() for cell in cells}
 
     def series(self, key: Key, metric: str) -> dict[int, float]:
         """{seed: value} of one metric: 'source', 'shift', 'worst' or 'family:<name>'."""
