@@ -31,8 +31,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, field_validator, model_validator
+
 from pgsim.errors import SpecError
-from pgsim.schema.base import read_source, yaml_document
+from pgsim.schema.base import FieldError, read_source, yaml_document
 from pgsim.schema.registry import CUSTOM_METHODS, ENCODERS, FAMILIES, METHODS, VISUAL_METHODS, task_info
 
 METRICS = {
@@ -70,10 +72,35 @@ FIELDS = ("id", "text", "where", "paper", "metric", "relation", "tasks", "a", "b
 DEFAULT_FLOOR = 5.0
 """percent: a comparison whose every method sits below it did not learn the task there (untestable)"""
 RANKED = ("source", "shift_avg", "worst_shift")
+REQUIRED_TEXT = "required: a non-empty string"
 
 
-@dataclass(frozen=True)
-class Claim:
+class _FieldErrors(ValueError):
+    """The cross-field problems of one claim, each against its field (one output line each)."""
+
+    def __init__(self, errors: list[FieldError]):
+        self.errors = errors
+        super().__init__("; ".join(str(error) for error in errors))
+
+
+def _names(value: Any) -> tuple[str, ...] | None:
+    if isinstance(value, str):
+        return (value,)
+    if isinstance(value, list | tuple) and value and all(isinstance(item, str) for item in value):
+        return tuple(value)
+    return None
+
+
+def _is_int(value: Any, least: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
+
+
+class Claim(BaseModel):
+    """One claim of a claims file (the module docstring shows every field). Fields are checked one by one; what
+    each relation needs of the others is checked once they are well-formed."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
     id: str
     text: str
     where: str
@@ -96,6 +123,216 @@ class Claim:
     """the encoder the sentence is about (the paper's CLIP): evidence from another is answered as a stand-in"""
     against: tuple[str, ...] = ()
     """rank_agreement, oracle_pick: the metric(s) the claim's metric is ranked against"""
+
+    @field_validator("id", mode="before")
+    @classmethod
+    def _id(cls, value: Any) -> str:
+        if not isinstance(value, str) or not re.fullmatch(r"[a-z0-9][a-z0-9-]*", value):
+            raise ValueError("expected a name of lower-case letters, digits and '-'")
+        return value
+
+    @field_validator("text", "where", mode="before")
+    @classmethod
+    def _prose(cls, value: Any) -> str:
+        if not isinstance(value, str) or not value.strip():
+            raise ValueError(REQUIRED_TEXT)
+        return value.strip()
+
+    @field_validator("relation", mode="before")
+    @classmethod
+    def _relation(cls, value: Any) -> str:
+        if value not in RELATIONS:
+            raise ValueError(f"{value!r} is not a relation; expected one of {', '.join(RELATIONS)}")
+        return str(value)
+
+    @field_validator("metric", mode="before")
+    @classmethod
+    def _metric(cls, value: Any) -> str:
+        if not isinstance(value, str) or not (value in METRICS or value.startswith(FAMILY_METRIC)):
+            raise ValueError(f"{value!r} is not a metric; expected one of {', '.join(METRICS)} or "
+                             f"{FAMILY_METRIC}<family> ({', '.join(FAMILIES)})")
+        if value.startswith(FAMILY_METRIC) and value[len(FAMILY_METRIC):] not in FAMILIES:
+            raise ValueError(f"unknown replay family {value[len(FAMILY_METRIC):]!r}; expected one of "
+                             f"{', '.join(FAMILIES)}")
+        return value
+
+    @field_validator("tasks", mode="before")
+    @classmethod
+    def _tasks(cls, value: Any) -> tuple[str, ...]:
+        tasks = _names(value)
+        if tasks is None:
+            raise ValueError("required: a task name or a list of them")
+        for task in tasks:
+            if task != "pooled" and task_info(task) is None:
+                raise ValueError(f"unknown task {task!r} (the registry's tasks, gym:ID or maniskill:ID; `pooled` "
+                                 "for an audit over every task)")
+        return tasks
+
+    @field_validator("a", mode="before")
+    @classmethod
+    def _subject(cls, value: Any) -> tuple[str, ...]:
+        names = _names(value)
+        if names is None:
+            raise ValueError("required: a method (or encoder, or selector) name or a list of them")
+        return names
+
+    @field_validator("b", mode="before")
+    @classmethod
+    def _others(cls, value: Any) -> tuple[str, ...]:
+        names = () if value in (None, []) else _names(value)
+        if names is None:
+            raise ValueError("expected a name or a list of them")
+        return names
+
+    @field_validator("value", mode="before")
+    @classmethod
+    def _value(cls, value: Any) -> float | None:
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise ValueError(f"expected a number, got {value!r}")
+        return None if value is None else float(value)
+
+    @field_validator("budget", mode="before")
+    @classmethod
+    def _budget(cls, value: Any) -> int | None:
+        if value is not None and not _is_int(value, 1):
+            raise ValueError(f"expected a positive integer, got {value!r}")
+        return None if value is None else int(value)
+
+    @field_validator("k", mode="before")
+    @classmethod
+    def _k(cls, value: Any) -> int | None:
+        if value is not None and not _is_int(value, 0):
+            raise ValueError(f"expected a non-negative integer, got {value!r}")
+        return None if value is None else int(value)
+
+    @field_validator("budgets", mode="before")
+    @classmethod
+    def _budgets(cls, value: Any) -> tuple[int, ...]:
+        if not isinstance(value, list | tuple) or not all(_is_int(x, 1) for x in value):
+            raise ValueError("expected a list of positive integers")
+        return tuple(value)
+
+    @field_validator("families", mode="before")
+    @classmethod
+    def _families(cls, value: Any) -> tuple[str, ...]:
+        families = _names(value)
+        if families is None:
+            raise ValueError("expected a family name or a list of them")
+        for family in families:
+            if family not in FAMILIES and family != "stable":
+                raise ValueError(f"unknown replay family {family!r}; expected one of {', '.join(FAMILIES)}")
+        return families
+
+    @field_validator("success", "evidence", mode="before")
+    @classmethod
+    def _choice(cls, value: Any, info: ValidationInfo) -> str:
+        allowed = SUCCESS if info.field_name == "success" else EVIDENCE
+        if value not in allowed:
+            raise ValueError(f"{value!r}: expected {' or '.join(allowed)}")
+        return str(value)
+
+    @field_validator("paper", "needs", mode="before")
+    @classmethod
+    def _note(cls, value: Any) -> str | None:
+        if value is not None and (isinstance(value, bool) or not isinstance(value, str | int | float)):
+            raise ValueError("expected a string")
+        return None if value is None else str(value)
+
+    @field_validator("floor", mode="before")
+    @classmethod
+    def _floor(cls, value: Any) -> float:
+        if not _percent(value):
+            raise ValueError(f"expected a percentage from 0 to 100, got {value!r}")
+        return float(value)
+
+    @field_validator("encoder", mode="before")
+    @classmethod
+    def _encoder(cls, value: Any) -> str | None:
+        if value is not None and value not in ENCODERS:
+            raise ValueError(f"unknown encoder {value!r}; expected one of {', '.join(ENCODERS)}")
+        return None if value is None else str(value)
+
+    @field_validator("against", mode="before")
+    @classmethod
+    def _against(cls, value: Any) -> tuple[str, ...]:
+        names = _names(value)
+        if names is None:
+            raise ValueError("expected a metric name or a list of them")
+        for name in names:
+            if name not in RANKED and not (name.startswith(FAMILY_METRIC) and name[len(FAMILY_METRIC):] in FAMILIES):
+                raise ValueError(f"{name!r} is not a ranked metric; expected one of {', '.join(RANKED)} or "
+                                 f"{FAMILY_METRIC}<family>")
+        return names
+
+    @model_validator(mode="after")
+    def _names_known(self) -> Claim:
+        """a and b name encoders, selectors or methods, as the metric reads them."""
+        kind = {"audit_auc": "encoder", "selector_regret": "selector"}.get(self.metric, "method")
+        problems: list[FieldError] = []
+        for field, names in (("a", self.a), ("b", self.b)):
+            for name in names:
+                if kind == "encoder" and name not in ENCODERS:
+                    problems.append(FieldError(field, f"unknown encoder {name!r}; expected one of "
+                                                      f"{', '.join(ENCODERS)}"))
+                elif kind == "selector" and name not in SELECTORS:
+                    problems.append(FieldError(field, f"unknown selector {name!r}; expected one of "
+                                                      f"{', '.join(SELECTORS)}"))
+                elif kind == "method" and not known_method(name):
+                    problems.append(FieldError(field, f"unknown method {name!r}; the registry's methods are "
+                                                      f"{', '.join([*METHODS, *VISUAL_METHODS, *CUSTOM_METHODS])}"))
+        if problems:
+            raise _FieldErrors(problems)
+        needs = self._relation_problems()
+        if needs:
+            raise _FieldErrors([FieldError(field, message) for field, message in needs])
+        return self
+
+    def _relation_problems(self) -> list[tuple[str, str]]:
+        """What each relation needs of the other fields, once those are well-formed: (field, message)."""
+        a, b, relation, metric, value = self.a, self.b, self.relation, self.metric, self.value
+        problems = []
+        if relation in ("greater", "at_least", "not_greater"):
+            if bool(b) == (value is not None):
+                problems.append(("b", f"relation {relation} compares a with exactly one of b (methods) or value"))
+            if relation == "at_least" and value is None:
+                problems.append(("value", "relation at_least needs value: the number a must reach"))
+        if relation in ("best", "wins") and (len(a) != 1 or not b):
+            problems.append(("a", f"relation {relation} needs one method in a and the others in b"))
+        if relation == "wins" and self.k is None:
+            problems.append(("k", "relation wins needs k: how many families (or targets) a must win"))
+        if relation == "wins" and metric not in ("strict", "selector_regret"):
+            problems.append(("metric", "relation wins counts families (metric strict) or selector targets "
+                                       "(metric selector_regret)"))
+        if metric == "strict" and relation != "wins":
+            problems.append(("relation", "metric strict is read by relation wins"))
+        if relation == "same_top" and len(self.budgets) != 2:
+            problems.append(("budgets", "relation same_top needs two budgets, e.g. [131072, 262144]"))
+        if relation == "all_zero" and metric != "stable":
+            problems.append(("metric", "relation all_zero reads the stable-final-state evaluator: metric stable"))
+        if metric == "stable" and relation != "all_zero":
+            problems.append(("relation", "metric stable is only read by relation all_zero"))
+        if metric == "audit_auc" and (relation not in ("greater", "at_least") or b):
+            problems.append(("relation", "metric audit_auc compares an encoder's AUC with a value: relation "
+                                         "greater or at_least, with value"))
+        if metric == "selector_regret" and relation != "wins":
+            problems.append(("relation", "metric selector_regret is read by relation wins (a's regret below b's)"))
+        if relation in ("rank_agreement", "oracle_pick"):
+            if len(a) < 3 or b:
+                problems.append(("a", f"relation {relation} ranks the methods of a (at least three), with no b"))
+            if not self.against:
+                problems.append(("against", f"relation {relation} needs against: the metric(s) a's ranking by "
+                                            "`metric` is compared with"))
+            if metric not in RANKED and not metric.startswith(FAMILY_METRIC):
+                problems.append(("metric", f"relation {relation} ranks by one of {', '.join(RANKED)} or "
+                                           f"{FAMILY_METRIC}<family>"))
+        elif self.against:
+            problems.append(("against", "only relations rank_agreement and oracle_pick read against"))
+        if relation == "rank_agreement" and (value is None or not -1 <= value <= 1):
+            problems.append(("value", "relation rank_agreement needs value: the least rank correlation, -1 to 1"))
+        if relation == "rank_changes" and (len(a) < 2 or not b):
+            problems.append(("a", "relation rank_changes needs two or more variants in a and the methods they are "
+                                  "ranked among in b"))
+        return problems
 
     @property
     def family(self) -> str | None:
@@ -132,188 +369,70 @@ def known_method(name: str) -> bool:
     return base in METHODS or base in VISUAL_METHODS or base in CUSTOM_METHODS or name in METHODS
 
 
-class _Problems:
-    def __init__(self, source: str):
-        self.source, self.lines = source, list[str]()
-
-    def add(self, where: str, message: str) -> None:
-        self.lines.append(f"{self.source}: {where}: {message}")
-
-
-def _names(value: Any) -> tuple[str, ...] | None:
-    if isinstance(value, str):
-        return (value,)
-    if isinstance(value, list) and value and all(isinstance(item, str) for item in value):
-        return tuple(value)
-    return None
-
-
-def _claim(raw: Any, index: int, seen: set[str], problems: _Problems, floor: float = DEFAULT_FLOOR) -> Claim | None:
-    where = f"claims[{index}]"
-    if not isinstance(raw, dict):
-        problems.add(where, f"expected a mapping of claim fields, got {type(raw).__name__}")
-        return None
-    if isinstance(raw.get("id"), str):
-        where = f"claims[{index}] ({raw['id']})"
-    before = len(problems.lines)
-    for key in raw:
-        if key not in FIELDS:
-            problems.add(f"{where}.{key}", f"unknown field; expected one of {', '.join(FIELDS)}")
-    claim_id = raw.get("id")
-    if not isinstance(claim_id, str) or not re.fullmatch(r"[a-z0-9][a-z0-9-]*", claim_id):
-        problems.add(f"{where}.id", "expected a name of lower-case letters, digits and '-'")
-    elif claim_id in seen:
-        problems.add(f"{where}.id", "used by an earlier claim; ids are unique")
-    else:
-        seen.add(claim_id)
-    for key in ("text", "where"):
-        if not isinstance(raw.get(key), str) or not raw[key].strip():
-            problems.add(f"{where}.{key}", "required: a non-empty string")
-    relation = raw.get("relation")
-    if relation not in RELATIONS:
-        problems.add(f"{where}.relation", f"{relation!r} is not a relation; expected one of {', '.join(RELATIONS)}")
-    metric = raw.get("metric")
-    if not isinstance(metric, str) or not (metric in METRICS or metric.startswith(FAMILY_METRIC)):
-        problems.add(f"{where}.metric", f"{metric!r} is not a metric; expected one of {', '.join(METRICS)} or "
-                                        f"{FAMILY_METRIC}<family> ({', '.join(FAMILIES)})")
-    elif metric.startswith(FAMILY_METRIC) and metric[len(FAMILY_METRIC):] not in FAMILIES:
-        problems.add(f"{where}.metric", f"unknown replay family {metric[len(FAMILY_METRIC):]!r}; expected one of "
-                                        f"{', '.join(FAMILIES)}")
-    tasks = _names(raw.get("tasks"))
-    if tasks is None:
-        problems.add(f"{where}.tasks", "required: a task name or a list of them")
-    else:
-        for task in tasks:
-            if task != "pooled" and task_info(task) is None:
-                problems.add(f"{where}.tasks", f"unknown task {task!r} (the registry's tasks, gym:ID or "
-                                               "maniskill:ID; `pooled` for an audit over every task)")
-    a, b = _names(raw.get("a")), () if raw.get("b") in (None, []) else _names(raw["b"])
-    if a is None:
-        problems.add(f"{where}.a", "required: a method (or encoder, or selector) name or a list of them")
-    if b is None:
-        problems.add(f"{where}.b", "expected a name or a list of them")
-    kind = {"audit_auc": "encoder", "selector_regret": "selector"}.get(str(metric), "method")
-    for field, names in (("a", a or ()), ("b", b or ())):
-        for name in names:
-            if kind == "encoder" and name not in ENCODERS:
-                problems.add(f"{where}.{field}", f"unknown encoder {name!r}; expected one of {', '.join(ENCODERS)}")
-            elif kind == "selector" and name not in SELECTORS:
-                problems.add(f"{where}.{field}", f"unknown selector {name!r}; expected one of {', '.join(SELECTORS)}")
-            elif kind == "method" and not known_method(name):
-                problems.add(f"{where}.{field}", f"unknown method {name!r}; the registry's methods are "
-                                                 f"{', '.join([*METHODS, *VISUAL_METHODS, *CUSTOM_METHODS])}")
-    value = raw.get("value")
-    if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
-        problems.add(f"{where}.value", f"expected a number, got {value!r}")
-    for key in ("budget", "k"):
-        if raw.get(key) is not None and (isinstance(raw[key], bool) or not isinstance(raw[key], int)
-                                         or raw[key] < (0 if key == "k" else 1)):
-            problems.add(f"{where}.{key}", f"expected a {'non-negative' if key == 'k' else 'positive'} integer, got "
-                                           f"{raw[key]!r}")
-    budgets = raw.get("budgets", [])
-    if not isinstance(budgets, list) or not all(isinstance(x, int) and not isinstance(x, bool) and x > 0
-                                                for x in budgets):
-        problems.add(f"{where}.budgets", "expected a list of positive integers")
-        budgets = []
-    families = _names(raw.get("families")) if "families" in raw else ()
-    if families is None:
-        problems.add(f"{where}.families", "expected a family name or a list of them")
-    for family in families or ():
-        if family not in FAMILIES and family != "stable":
-            problems.add(f"{where}.families", f"unknown replay family {family!r}; expected one of "
-                                              f"{', '.join(FAMILIES)}")
-    for key, allowed in (("success", SUCCESS), ("evidence", EVIDENCE)):
-        if key in raw and raw[key] not in allowed:
-            problems.add(f"{where}.{key}", f"{raw[key]!r}: expected {' or '.join(allowed)}")
-    for key in ("paper", "needs"):
-        if key in raw and not isinstance(raw[key], str | int | float):
-            problems.add(f"{where}.{key}", "expected a string")
-    if "floor" in raw and not _percent(raw["floor"]):
-        problems.add(f"{where}.floor", f"expected a percentage from 0 to 100, got {raw['floor']!r}")
-    if "encoder" in raw and raw["encoder"] not in ENCODERS:
-        problems.add(f"{where}.encoder", f"unknown encoder {raw['encoder']!r}; expected one of {', '.join(ENCODERS)}")
-    against = _names(raw.get("against")) if "against" in raw else ()
-    if against is None:
-        problems.add(f"{where}.against", "expected a metric name or a list of them")
-    for name in against or ():
-        if name not in RANKED and not (name.startswith(FAMILY_METRIC) and name[len(FAMILY_METRIC):] in FAMILIES):
-            problems.add(f"{where}.against", f"{name!r} is not a ranked metric; expected one of {', '.join(RANKED)} "
-                                             f"or {FAMILY_METRIC}<family>")
-    if len(problems.lines) > before or a is None or b is None or tasks is None or against is None:
-        return None
-    assert isinstance(claim_id, str) and isinstance(relation, str) and isinstance(metric, str)
-    # What each relation needs, once the fields themselves are well-formed.
-    if relation in ("greater", "at_least", "not_greater"):
-        if bool(b) == (value is not None):
-            problems.add(f"{where}.b", f"relation {relation} compares a with exactly one of b (methods) or value")
-        if relation == "at_least" and value is None:
-            problems.add(f"{where}.value", "relation at_least needs value: the number a must reach")
-    if relation in ("best", "wins") and (len(a) != 1 or not b):
-        problems.add(f"{where}.a", f"relation {relation} needs one method in a and the others in b")
-    if relation == "wins" and raw.get("k") is None:
-        problems.add(f"{where}.k", "relation wins needs k: how many families (or targets) a must win")
-    if relation == "wins" and metric not in ("strict", "selector_regret"):
-        problems.add(f"{where}.metric", "relation wins counts families (metric strict) or selector targets "
-                                        "(metric selector_regret)")
-    if metric == "strict" and relation != "wins":
-        problems.add(f"{where}.relation", "metric strict is read by relation wins")
-    if relation == "same_top" and len(budgets) != 2:
-        problems.add(f"{where}.budgets", "relation same_top needs two budgets, e.g. [131072, 262144]")
-    if relation == "all_zero" and metric != "stable":
-        problems.add(f"{where}.metric", "relation all_zero reads the stable-final-state evaluator: metric stable")
-    if metric == "stable" and relation != "all_zero":
-        problems.add(f"{where}.relation", "metric stable is only read by relation all_zero")
-    if metric == "audit_auc" and (relation not in ("greater", "at_least") or b):
-        problems.add(f"{where}.relation", "metric audit_auc compares an encoder's AUC with a value: relation "
-                                          "greater or at_least, with value")
-    if metric == "selector_regret" and relation != "wins":
-        problems.add(f"{where}.relation", "metric selector_regret is read by relation wins (a's regret below b's)")
-    if relation in ("rank_agreement", "oracle_pick"):
-        if len(a) < 3 or b:
-            problems.add(f"{where}.a", f"relation {relation} ranks the methods of a (at least three), with no b")
-        if not against:
-            problems.add(f"{where}.against", f"relation {relation} needs against: the metric(s) a's ranking by "
-                                             "`metric` is compared with")
-        if metric not in RANKED and not metric.startswith(FAMILY_METRIC):
-            problems.add(f"{where}.metric", f"relation {relation} ranks by one of {', '.join(RANKED)} or "
-                                            f"{FAMILY_METRIC}<family>")
-    elif against:
-        problems.add(f"{where}.against", "only relations rank_agreement and oracle_pick read against")
-    if relation == "rank_agreement" and (value is None or not -1 <= value <= 1):
-        problems.add(f"{where}.value", "relation rank_agreement needs value: the least rank correlation, -1 to 1")
-    if relation == "rank_changes" and (len(a) < 2 or not b):
-        problems.add(f"{where}.a", "relation rank_changes needs two or more variants in a and the methods they "
-                                   "are ranked among in b")
-    if len(problems.lines) > before:
-        return None
-    return Claim(id=claim_id, text=raw["text"].strip(), where=raw["where"].strip(), relation=relation,
-                 metric=metric, tasks=tasks, a=a, b=b or (), value=None if value is None else float(value),
-                 budget=raw.get("budget"), budgets=tuple(budgets), families=families or (), k=raw.get("k"),
-                 success=raw.get("success", "success_once"), evidence=raw.get("evidence", "ci"),
-                 paper=None if raw.get("paper") is None else str(raw["paper"]), needs=raw.get("needs"),
-                 floor=float(raw.get("floor", floor)), encoder=raw.get("encoder"), against=against)
-
-
 def _percent(value: Any) -> bool:
     return not isinstance(value, bool) and isinstance(value, int | float) and 0 <= value <= 100
 
 
+def _missing(field: str) -> str:
+    """The message a required field's own before-validator gives when the field is absent (pydantic runs no
+    validator on a missing field)."""
+    check = {"id": Claim._id, "text": Claim._prose, "where": Claim._prose, "relation": Claim._relation,
+             "metric": Claim._metric, "tasks": Claim._tasks, "a": Claim._subject}.get(field)
+    try:
+        if check is not None:
+            check(None)
+    except ValueError as exc:
+        return str(exc)
+    return "required field is missing"
+
+
+def _claim_lines(where: str, exc: ValidationError) -> list[str]:
+    """One `where.field: message` line per problem of one claim."""
+    lines: list[str] = []
+    for error in exc.errors():
+        found = (error.get("ctx") or {}).get("error")
+        if isinstance(found, _FieldErrors):
+            lines.extend(f"{where}.{problem.field}: {problem}" for problem in found.errors)
+            continue
+        field = ".".join(str(part) for part in error["loc"][:1]) or "(claim)"
+        if error["type"] == "extra_forbidden":
+            message = f"unknown field; expected one of {', '.join(FIELDS)}"
+        elif error["type"] == "missing":  # what the field's own check says of nothing
+            message = _missing(field)
+        else:
+            message = str(error["msg"]).removeprefix("Value error, ")
+        lines.append(f"{where}.{field}: {message}")
+    return lines
+
+
 def parse_claims(data: Any, source: str) -> ClaimsFile:
-    problems = _Problems(source)
     if not isinstance(data, dict) or not isinstance(data.get("claims"), list) or not data["claims"]:
         raise SpecError([f"{source}: claims: expected a mapping with a non-empty list `claims:`"])
-    for key in data:
-        if key not in ("claims", "floor"):
-            problems.add(str(key), "unknown top-level field; a claims file has `claims:` and optionally `floor:`")
+    lines = [f"{source}: {key}: unknown top-level field; a claims file has `claims:` and optionally `floor:`"
+             for key in data if key not in ("claims", "floor")]
     floor = data.get("floor", DEFAULT_FLOOR)
     if not _percent(floor):
-        problems.add("floor", f"expected a percentage from 0 to 100, got {floor!r}")
+        lines.append(f"{source}: floor: expected a percentage from 0 to 100, got {floor!r}")
         floor = DEFAULT_FLOOR
-    seen: set[str] = set()
-    claims = [_claim(raw, index, seen, problems, float(floor)) for index, raw in enumerate(data["claims"])]
-    if problems.lines:
-        raise SpecError(problems.lines)
-    return ClaimsFile(source, tuple(claim for claim in claims if claim is not None), float(floor))
+    claims, seen = [], set()
+    for index, raw in enumerate(data["claims"]):
+        where = f"{source}: claims[{index}]"
+        if not isinstance(raw, dict):
+            lines.append(f"{where}: expected a mapping of claim fields, got {type(raw).__name__}")
+            continue
+        if isinstance(raw.get("id"), str):
+            where = f"{where} ({raw['id']})"
+        if raw.get("id") in seen:
+            lines.append(f"{where}.id: used by an earlier claim; ids are unique")
+        elif isinstance(raw.get("id"), str):
+            seen.add(raw["id"])
+        try:
+            claims.append(Claim.model_validate({"floor": floor, **raw}))
+        except ValidationError as exc:
+            lines.extend(_claim_lines(where, exc))
+    if lines:
+        raise SpecError(lines)
+    return ClaimsFile(source, tuple(claims), float(floor))
 
 
 def packaged_claims(name: str = "paper.yaml") -> Path:
