@@ -227,27 +227,41 @@ def at_floor(claim: Claim, means: dict[str, float]) -> str:
 
 
 class _Context:
-    """What the checks of one scope (a study, or the store) read, each query once; `under` gives the same scope
-    restricted to the runs of one setting."""
+    """What the checks of one scope (a study, or the store) read, each query once; `among` gives the same scope
+    read from the replays of some studies only (one replay setting's), `under` restricted to the runs of one
+    setting."""
 
     def __init__(self, con: duckdb.DuckDBPyConnection, study: str | None, seed: int, n_resamples: int,
                  confidence: float, methods: list[str]):
         self.con, self.study, self.methods = con, study, methods
         self.seed, self.n_resamples, self.confidence = seed, n_resamples, confidence
-        self._all: dict[str, SeedMetrics] = {}
+        self._all: dict[tuple[str, tuple[str, ...] | None], SeedMetrics] = {}
         self._metrics: dict[str, SeedMetrics] = {}
         self.keep: Callable[[str | None], bool] | None = None
+        self.studies: list[str] | None = None
+        """the studies whose replays are read (None: every study of the scope)"""
+
+    def _copy(self) -> _Context:
+        scoped = _Context(self.con, self.study, self.seed, self.n_resamples, self.confidence, self.methods)
+        scoped._all, scoped.keep, scoped.studies = self._all, self.keep, self.studies
+        return scoped
 
     def under(self, keep: Callable[[str | None], bool]) -> _Context:
-        scoped = _Context(self.con, self.study, self.seed, self.n_resamples, self.confidence, self.methods)
-        scoped._all, scoped.keep = self._all, keep
+        scoped = self._copy()
+        scoped.keep = keep
+        return scoped
+
+    def among(self, studies: list[str] | None) -> _Context:
+        scoped = self._copy()
+        scoped.studies = studies
         return scoped
 
     def all_metrics(self, success: str) -> SeedMetrics:
-        if success not in self._all:
-            self._all[success] = seed_metrics(self.con, self.methods, study=self.study, success=success,
-                                              families=True)
-        return self._all[success]
+        key = (success, None if self.studies is None else tuple(self.studies))
+        if key not in self._all:
+            self._all[key] = seed_metrics(self.con, self.methods, study=self.study, success=success, families=True,
+                                          studies=self.studies)
+        return self._all[key]
 
     def metrics(self, success: str) -> SeedMetrics:
         if success not in self._metrics:
@@ -263,12 +277,18 @@ class _Context:
         return self._metrics[success]
 
     def study_settings(self, runs: RunSettings) -> dict[str, str]:
-        """Study -> the label of the setting(s) its runs are in (' / ' between several)."""
+        """Study -> the label of the setting(s) its runs are in (' / ' between several), with its replay settings
+        where they are not the defaults."""
         found: dict[str, set[str]] = {}
         for study, run_id in self.con.execute("SELECT DISTINCT study, run_id FROM episodes").fetchall():
             if study is not None:
                 found.setdefault(study, set()).add(runs.of(run_id).label)
-        return {study: " / ".join(sorted(labels)) for study, labels in found.items()}
+        return {study: _joined(" / ".join(sorted(labels)), runs.replays.get(study, ""))
+                for study, labels in found.items()}
+
+    def known_studies(self) -> list[str]:
+        return sorted(row[0] for row in self.con.execute("SELECT DISTINCT study FROM episodes").fetchall()
+                      if row[0] is not None)
 
     def paired(self, a: dict[int, float], b: dict[int, float]):
         return paired_delta(a, b, seed=self.seed, n_resamples=self.n_resamples, confidence=self.confidence)
@@ -517,6 +537,7 @@ SELECT study, task, method, budget, run_id, train_cell_id, family, cell_id, coun
 FROM episodes
 WHERE ($study IS NULL OR study = $study) AND list_contains($tasks, task)
       AND ($families IS NULL OR list_contains($families, family))
+      AND ($studies IS NULL OR list_contains($studies, study))
 GROUP BY ALL
 ORDER BY train_cell_id, family, study, cell_id
 """
@@ -527,7 +548,7 @@ def _all_zero(ctx: _Context, claim: Claim) -> list[Check]:
     train cell's family counted once whichever studies record it (from its replay of the most episodes, then the
     first study by name, as seed_metrics reads it)."""
     found = query_rows(ctx.con, STABLE_SQL, {"study": ctx.study, "tasks": list(claim.tasks),
-                                             "families": list(claim.families) or None})
+                                             "families": list(claim.families) or None, "studies": ctx.studies})
     replays: dict[tuple[str, str], dict[str, Any]] = {}  # (train cell, family): its replay of the most episodes
     for row in found:
         pair = (row["train_cell_id"], row["family"])
@@ -739,21 +760,38 @@ def _in_setting(runs: RunSettings, setting: Setting) -> Callable[[str | None], b
     return lambda run_id: runs.of(run_id) == setting
 
 
+def _joined(*labels: str) -> str:
+    return ", ".join(label for label in labels if label)
+
+
+def _answers_of_replays(ctx: _Context, claim: Claim, runs: RunSettings, replay: str,
+                        fallback: bool) -> list[ClaimResult]:
+    """A method claim under each run setting of the scope's replays at one replay setting (`replay`, its label)
+    that meets it; if none does and `fallback`, once, as missing."""
+    present = sorted({runs.of(cell.run_id) for cells in ctx.all_metrics(claim.success).cells.values()
+                      for cell in cells})
+    scoped = [(setting, ctx.under(_in_setting(runs, setting))) for setting in present]
+    found = []
+    for setting, sub in scoped if len(scoped) > 1 else [(setting, ctx) for setting, _ in scoped]:
+        if len(scoped) == 1 or _meets(sub, claim):
+            found.append(_result(sub, claim, _check(sub, claim), _joined(setting.label, replay),
+                                 _stand_in(sub, claim, runs)))
+    if not found and fallback:  # no setting holds the claim's subject: what is missing, read in the first
+        sub = scoped[0][1] if scoped else ctx
+        found.append(_result(sub, claim, _check(sub, claim)))
+    return found
+
+
 def _answers(ctx: _Context, claim: Claim, runs: RunSettings) -> list[ClaimResult]:
     """The claim under each setting of the scope that meets it (every setting, if none does, as missing)."""
     if claim.metric in AUDIT_METRICS:
         found = _audit_answers(ctx, claim, runs)
     else:
-        present = sorted({runs.of(cell.run_id) for cells in ctx.all_metrics(claim.success).cells.values()
-                          for cell in cells})
-        found = []
-        scoped = [(setting, ctx.under(_in_setting(runs, setting))) for setting in present]
-        for setting, sub in scoped if len(scoped) > 1 else [(setting, ctx) for setting, _ in scoped]:
-            if len(scoped) == 1 or _meets(sub, claim):
-                found.append(_result(sub, claim, _check(sub, claim), setting.label, _stand_in(sub, claim, runs)))
-        if not found:  # no setting holds the claim's subject: what is missing, read in the first
-            sub = scoped[0][1] if scoped else ctx
-            found.append(_result(sub, claim, _check(sub, claim)))
+        groups = list(runs.replay_groups(ctx.known_studies()).items())
+        found = [r for replay, studies in groups for r in _answers_of_replays(ctx.among(studies), claim, runs, replay,
+                                                                               False)]
+        if not found:  # nothing meets the claim: what is missing, read in the first replay setting's studies
+            found = _answers_of_replays(ctx.among(groups[0][1]), claim, runs, groups[0][0], True)
     if claim.encoder and all(r.stand_in for r in found):
         reason = f"no evidence with encoder {claim.encoder}; answered with a stand-in only"
         found.insert(0, _result(ctx, claim, [Check(task, "", "missing", "", reason) for task in claim.tasks],

@@ -10,7 +10,7 @@ depend on which other comparisons ran. All values are percentages (0-100), delta
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import duckdb
@@ -29,7 +29,8 @@ FAMILY_SEEDS_SQL = """
 SELECT task, method, budget, seed, study, train_cell_id, run_id, family,
        100 * list_avg(list({rate} ORDER BY variant)), 100 * min({rate}), count({rate}), sum(episodes)
 FROM variant_success
-WHERE ($study IS NULL OR study = $study) AND list_contains($methods, method)
+WHERE ($study IS NULL OR study = $study) AND ($studies IS NULL OR list_contains($studies, study))
+      AND list_contains($methods, method)
 GROUP BY study, task, method, budget, seed, train_cell_id, run_id, family
 ORDER BY task, method, budget, seed, train_cell_id, family, study
 """
@@ -99,15 +100,17 @@ class SeedMetrics:
 
 
 def seed_metrics(con: duckdb.DuckDBPyConnection, methods: Iterable[str], *, study: str | None = None,
-                 success: str = "success_once", families: bool = False) -> SeedMetrics:
+                 success: str = "success_once", families: bool = False,
+                 studies: Sequence[str] | None = None) -> SeedMetrics:
     """Per train cell of `methods` (in `study`, or every study), its SeedValues on `success` (RATES): source is
     the nominal family's rate, shift and worst the action_shift family's mean and lowest variant. A train cell
     that several studies record is one cell; where their replays of a family differ (another study replayed it
     with more episodes, or audited it), the family is read from the replay with the most episodes (then the first
-    study by name)."""
+    study by name). `studies`: only the rows those studies record (the studies of one replay setting)."""
     if success not in RATES:
         raise AnalysisError(f"success criterion {success!r}: expected {' or '.join(RATES)}")
-    params = {"study": study, "methods": sorted(set(methods))}
+    params = {"study": study, "studies": None if studies is None else list(studies),
+              "methods": sorted(set(methods))}
     found: dict[SeedKey, dict[str, tuple[str | None, dict[str, tuple], list[str]]]] = {}
     for task, name, budget, seed, study_name, train_cell, run_id, family, mean, worst, variants, episodes in \
             con.execute(FAMILY_SEEDS_SQL.format(rate=RATES[success]), params).fetchall():

@@ -5,7 +5,9 @@ method and seed that differ elsewhere (the controller, a PPO preset, the cost sc
 another of the choices the paper leaves open. `run_settings` expands every study the store records and finds, per
 (task, method name), the identity fields whose values differ between its runs: those fields are the store's
 setting axes, and each run's setting is its value on each axis (`controller pd_ee_delta_pos`). A store whose runs
-differ only in task, method and seed has one setting, the empty one.
+differ only in task, method and seed has one setting, the empty one. A study that replays at other replay settings
+(`replay.horizon: until_success`, `replay.policy: sample`) gives its success rates another meaning, so its replays
+are a setting of their own too (`RunSettings.replays`), whatever runs they replay.
 
 Nothing here reads rows: the identities come from the recorded specs alone (expanding the paper's seven studies
 takes ~0.2 s). A run no recorded spec expands to (rows written by hand, a spec that no longer validates) is in the
@@ -60,9 +62,22 @@ class RunSettings:
     axes: tuple[str, ...] = ()
     unexpanded: tuple[str, ...] = ()
     """recorded studies whose spec no longer validates (their runs are in the empty setting)"""
+    replays: Mapping[str, str] = field(default_factory=dict)
+    """study -> its replay settings where they are not the defaults (`replay horizon until_success`): a success
+    rate replayed so means something else, so its studies' replays are evidence of a setting of their own"""
 
     def of(self, run_id: str | None) -> Setting:
         return self.settings.get(run_id or "", DEFAULT)
+
+    def replay_groups(self, studies: Iterable[str]) -> dict[str, list[str] | None]:
+        """Replay-settings label -> the studies whose replays it is ('' the defaults); {'': None} (no study
+        filter) when every study replays at the defaults."""
+        groups: dict[str, list[str]] = {}
+        for study in sorted(studies):
+            groups.setdefault(self.replays.get(study, ""), []).append(study)
+        if set(groups) <= {""}:
+            return {"": None}
+        return dict(sorted(groups.items()))
 
 
 def _flat(value: Any, prefix: str = "") -> dict[str, str]:
@@ -107,6 +122,7 @@ def run_settings(store: Store) -> RunSettings:
 
     identities: list[tuple[str, dict[str, Any]]] = []
     unexpanded = []
+    replays = {}
     for name in store.studies():
         recorded = store.study_spec(name)
         if recorded is None:
@@ -118,5 +134,8 @@ def run_settings(store: Store) -> RunSettings:
             continue
         identities.extend((cell.run_id, cell.identity) for cell in expand_cells(spec)
                           if cell.kind == "train" and cell.run_id)
+        extras = spec.replay.identity_extras()
+        if extras.get("policy") or extras.get("horizon"):
+            replays[name] = ", ".join(f"replay {key} {extras[key]}" for key in ("policy", "horizon") if key in extras)
     found = settings_of(identities)
-    return RunSettings(found.settings, found.encoders, found.axes, tuple(unexpanded))
+    return RunSettings(found.settings, found.encoders, found.axes, tuple(unexpanded), replays)

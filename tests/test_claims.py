@@ -441,3 +441,36 @@ def test_the_paper_claims_on_the_whole_committed_store():
             assert any(r["stand_in"] == "efficientnet_lite0" for r in found["results"]), claim_id
     single = {c["id"]: c["across"] for c in claims.values()}
     assert single["source-pick-is-the-oracle-262k"] == "single setting"  # the ee grid has no 262k runs
+
+
+def test_replays_at_other_replay_settings_are_a_setting_of_their_own(tmp_path):
+    """A study replayed until the first success (or with sampled actions) means another success rate: its replays
+    answer apart, never merged with the defaults' as 'the replay with the most episodes'."""
+    root = tmp_path / "s"
+    build(root, {"energy": [16, 15, 17], "pg": [5, 6, 4]}, study="full")
+    build(root, {"energy": [4, 5, 3], "pg": [15, 16, 17]}, study="stop")
+    runs = RunSettings(replays={"stop": "replay horizon until_success"})
+    assert runs.replay_groups(["full", "stop"]) == {"": ["full"], "replay horizon until_success": ["stop"]}
+    assert RunSettings().replay_groups(["full", "stop"]) == {"": None}
+    report = one(root, claim(), runs=runs)
+    assert [(r.setting, r.answer) for r in report.results[0]] == [("", "holds"),
+                                                                  ("replay horizon until_success", "fails")]
+    assert report.across(0) == "flips"
+    assert report.results[0][0].figure == one(root, claim(), studies=["full"]).results[0][0].figure
+    zero = one(root, claim(id="z", relation="all_zero", metric="stable", a=["pg"], b=[]), runs=runs).results[0]
+    assert [r.setting for r in zero] == ["", "replay horizon until_success"]
+
+
+def test_run_settings_reads_the_replay_settings_of_each_recorded_spec(tmp_path):
+    from pgsim.schema.cells import expand_cells
+    from pgsim.schema.spec import parse_spec_text
+
+    store = Store(str(tmp_path / "s"))
+    toy = (ROOT / "dags" / "toy.yaml").read_text()
+    stop = toy.replace("study: toy", "study: toy-stop").replace("  episodes: 20\n",
+                                                                 "  episodes: 20\n  horizon: until_success\n")
+    for name, text in (("toy", toy), ("toy-stop", stop)):
+        store.record_study(name, text, f"{name}.yaml", expand_cells(parse_spec_text(text, f"{name}.yaml")))
+    found = run_settings(store)
+    assert found.replays == {"toy-stop": "replay horizon until_success"}
+    assert found.axes == ()  # the same runs: the replay setting is not a run setting
