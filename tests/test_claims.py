@@ -474,3 +474,11 @@ def test_run_settings_reads_the_replay_settings_of_each_recorded_spec(tmp_path):
     found = run_settings(store)
     assert found.replays == {"toy-stop": "replay horizon until_success"}
     assert found.axes == ()  # the same runs: the replay setting is not a run setting
+
+
+def test_the_toy_claims_hold_on_the_committed_toy_store():
+    out = runner.invoke(app, ["claims", str(ROOT / "claims" / "toy.yaml"), "--store", str(ROOT / "results" / "toy"),
+                              "--format", "json"])
+    assert out.exit_code == 0, out.output
+    found = json.loads(out.output)
+    assert found["counts"]["holds"] == len(found["claims"]) == 3
