@@ -51,9 +51,11 @@ def study_environment_mix(store: Store, study: str | None) -> str | None:
 def study_mixed_runs(store: Store, study: str | None) -> str | None:
     """pgsim.arithmetic.mixed_runs_text over the study's committed train cells: the report's line naming the runs
     whose segments were computed in more than one numeric environment."""
+    from pgsim.analysis.settings import run_settings
     from pgsim.arithmetic import mixed_runs, mixed_runs_text
 
     if study is None:
         return None
     manifests = (store.read_manifest(cell_id) for cell_id, kind in store.study_cells(study).items() if kind == "train")
-    return mixed_runs_text(mixed_runs(manifest for manifest in manifests if manifest is not None))
+    mixed = mixed_runs(manifest for manifest in manifests if manifest is not None)
+    return mixed_runs_text(mixed, run_settings(store).names) if mixed else None

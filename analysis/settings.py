@@ -62,6 +62,8 @@ class RunSettings:
     axes: tuple[str, ...] = ()
     unexpanded: tuple[str, ...] = ()
     """recorded studies whose spec no longer validates (their runs are in the empty setting)"""
+    names: Mapping[str, tuple[str, int]] = field(default_factory=dict)
+    """run_id -> ('TASK METHOD', seed): how a reader names a run (`pgsim status`, the report)"""
     replays: Mapping[str, str] = field(default_factory=dict)
     """study -> its replay settings where they are not the defaults (`replay horizon until_success`): a success
     rate replayed so means something else, so its studies' replays are evidence of a setting of their own"""
@@ -138,4 +140,6 @@ def run_settings(store: Store) -> RunSettings:
         if extras.get("policy") or extras.get("horizon"):
             replays[name] = ", ".join(f"replay {key} {extras[key]}" for key in ("policy", "horizon") if key in extras)
     found = settings_of(identities)
-    return RunSettings(found.settings, found.encoders, found.axes, tuple(unexpanded), replays)
+    names = {run_id: (f"{identity['task']} {identity['method']['name']}", int(identity["seed"]))
+             for run_id, identity in identities}
+    return RunSettings(found.settings, found.encoders, found.axes, tuple(unexpanded), names, replays)

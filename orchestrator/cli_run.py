@@ -14,6 +14,7 @@ import typer
 from rich.table import Table
 from rich.text import Text
 
+from pgsim.analysis.settings import run_settings
 from pgsim.arithmetic import environment_mix, mixed_runs, mixed_runs_text
 from pgsim.orchestrator.cli_common import (
     ADDRESS_HELP,
@@ -173,8 +174,8 @@ def status(store: str = typer.Option(..., "--store", help=STORE_HELP),
     mix = environment_mix(manifest.numeric_env for manifest in manifests.values())
     if mix:
         console.print(Text.assemble(("note", "yellow"), " ", mix), highlight=False, soft_wrap=True)  # no markup
-    if mixed := mixed_runs_text(mixed_runs(manifests.values())):
-        console.print(Text.assemble(("note", "yellow"), " ", mixed), highlight=False, soft_wrap=True)
+    if (mixed := mixed_runs(manifests.values())) and (text := mixed_runs_text(mixed, run_settings(the_store).names)):
+        console.print(Text.assemble(("note", "yellow"), " ", text), highlight=False, soft_wrap=True)
     for cell_id, notes in sorted(noted.items()):  # e.g. a resume state that was corrupt and what was retrained
         console.print(f"[yellow]note[/yellow] train {cell_id}:", highlight=False)
         for note in notes:

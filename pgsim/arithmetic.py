@@ -18,7 +18,7 @@ from __future__ import annotations
 import functools
 import os
 import platform
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any, cast
 
 PINS = {
@@ -199,15 +199,18 @@ def mixed_runs(manifests: Iterable[Any]) -> dict[str, dict[str, int]]:
     return {run_id: counts for run_id, counts in sorted(runs.items()) if len(counts) > 1}
 
 
-def mixed_runs_text(mixed: dict[str, dict[str, int]]) -> str | None:
-    """One line for `pgsim status` and the report: how many runs mix environments, and which."""
+def mixed_runs_text(mixed: dict[str, dict[str, int]], names: Mapping[str, tuple[str, int]] | None = None
+                    ) -> str | None:
+    """One line for `pgsim status` and the report: how many runs mix environments, and which: by `names`
+    (run_id -> (its task and method, its seed)) grouped per task and method, else by run id."""
     if not mixed:
         return None
-    def cpu(label: str) -> str:
-        return label.split(" [", 1)[0]
-
-    shown = "; ".join(run_id + " (" + ", ".join(f"{n} on {cpu(label)}" for label, n in counts.items()) + ")"
-                      for run_id, counts in list(mixed.items())[:5])
-    more = f"; {len(mixed) - 5} more" if len(mixed) > 5 else ""
+    named = names or {}
+    groups: dict[str, list[str]] = {}
+    for run_id in mixed:
+        what, seed = named.get(run_id, (run_id, -1))
+        groups.setdefault(what, []).append("" if seed < 0 else str(seed))
+    shown = "; ".join(what + (f" seeds {', '.join(sorted(seeds, key=int))}" if all(seeds) else "")
+                      for what, seeds in sorted(groups.items()))
     return (f"{len(mixed)} training runs have segments computed in more than one numeric environment (a resume "
-            f"state carried across machines): a rerun on one machine reproduces none of them: {shown}{more}")
+            f"state carried across machines), so a rerun on one machine reproduces none of them: {shown}")

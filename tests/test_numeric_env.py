@@ -109,5 +109,7 @@ def test_runs_whose_segments_span_environments_are_named():
     assert sorted(mixed["a"].values()) == [1, 2] and "not recorded" in mixed["c"]
     text = mixed_runs_text(mixed)
     assert text is not None and text.startswith("2 training runs have segments computed in more than one")
-    assert "a (1 on AMD EPYC, 2 on Intel Xeon)" in text
+    assert text.endswith(": a; c")  # named by id without names
+    named = mixed_runs_text(mixed, {"a": ("PushCube-v1 pg", 3), "c": ("PushCube-v1 pg", 1)})
+    assert named is not None and named.endswith(": PushCube-v1 pg seeds 1, 3")
     assert mixed_runs_text(mixed_runs(manifests[3:5])) is None
