@@ -40,7 +40,7 @@ from pgsim.analysis.aggregates import TIE_TOLERANCE, query_rows
 from pgsim.analysis.evidence import MissingEvidence
 from pgsim.analysis.paired import SeedMetrics, interval_text, paired_delta, seed_metrics
 from pgsim.analysis.render import TableResult
-from pgsim.analysis.settings import RunSettings, Setting
+from pgsim.analysis.settings import DEFAULT, RunSettings, Setting
 from pgsim.analysis.stats import spearman, win_counts
 from pgsim.analysis.vocabulary import STRICT_FAMILIES, method_order, task_rank
 from pgsim.errors import AnalysisError
@@ -764,34 +764,29 @@ def _joined(*labels: str) -> str:
     return ", ".join(label for label in labels if label)
 
 
-def _answers_of_replays(ctx: _Context, claim: Claim, runs: RunSettings, replay: str,
-                        fallback: bool) -> list[ClaimResult]:
-    """A method claim under each run setting of the scope's replays at one replay setting (`replay`, its label)
-    that meets it; if none does and `fallback`, once, as missing."""
+def _by_setting(ctx: _Context, claim: Claim, runs: RunSettings) -> list[tuple[Setting, _Context]]:
+    """The run settings of the scope's evidence, each with the scope restricted to its runs (the scope itself where
+    there is one)."""
     present = sorted({runs.of(cell.run_id) for cells in ctx.all_metrics(claim.success).cells.values()
                       for cell in cells})
-    scoped = [(setting, ctx.under(_in_setting(runs, setting))) for setting in present]
-    found = []
-    for setting, sub in scoped if len(scoped) > 1 else [(setting, ctx) for setting, _ in scoped]:
-        if len(scoped) == 1 or _meets(sub, claim):
-            found.append(_result(sub, claim, _check(sub, claim), _joined(setting.label, replay),
-                                 _stand_in(sub, claim, runs)))
-    if not found and fallback:  # no setting holds the claim's subject: what is missing, read in the first
-        sub = scoped[0][1] if scoped else ctx
-        found.append(_result(sub, claim, _check(sub, claim)))
-    return found
+    if len(present) <= 1:
+        return [(setting, ctx) for setting in present or [DEFAULT]]
+    return [(setting, ctx.under(_in_setting(runs, setting))) for setting in present]
 
 
 def _answers(ctx: _Context, claim: Claim, runs: RunSettings) -> list[ClaimResult]:
-    """The claim under each setting of the scope that meets it (every setting, if none does, as missing)."""
+    """The claim under each setting of the scope (run setting, and replay setting) that meets it; if none does,
+    once, as missing, read in the first."""
     if claim.metric in AUDIT_METRICS:
         found = _audit_answers(ctx, claim, runs)
     else:
-        groups = list(runs.replay_groups(ctx.known_studies()).items())
-        found = [r for replay, studies in groups for r in _answers_of_replays(ctx.among(studies), claim, runs, replay,
-                                                                               False)]
-        if not found:  # nothing meets the claim: what is missing, read in the first replay setting's studies
-            found = _answers_of_replays(ctx.among(groups[0][1]), claim, runs, groups[0][0], True)
+        groups = [(replay, _by_setting(ctx.among(studies), claim, runs))
+                  for replay, studies in runs.replay_groups(ctx.known_studies()).items()]
+        found = [_result(sub, claim, _check(sub, claim), _joined(setting.label, replay), _stand_in(sub, claim, runs))
+                 for replay, settings in groups for setting, sub in settings if _meets(sub, claim)]
+        if not found:  # no setting holds the claim's subject: what is missing, read in the first
+            first = groups[0][1][0][1]
+            found = [_result(first, claim, _check(first, claim))]
     if claim.encoder and all(r.stand_in for r in found):
         reason = f"no evidence with encoder {claim.encoder}; answered with a stand-in only"
         found.insert(0, _result(ctx, claim, [Check(task, "", "missing", "", reason) for task in claim.tasks],
