@@ -126,3 +126,69 @@ def test_the_stale_figures_are_gone_unless_a_generated_block_gives_them():
         prose = GENERATED.sub("", doc.read_text())
         found = [f"{text!r} ({why})" for text, why in STALE.items() if text in prose]
         assert not found, f"{doc.relative_to(ROOT)}: {'; '.join(found)}"
+
+
+RESULT_DOCS = [ROOT / "README.md", ROOT / "results" / "README.md",
+               *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "benchmarks.md")]
+"""The pages whose figures are results; docs/benchmarks.md is the speed page, every figure a benchmark's output."""
+FENCED = re.compile(r"```.*?```", re.DOTALL)
+DECIMAL = re.compile(r"(?<![\w.])[+\-−]?\d+\.\d+(?![\w.])")
+SETTING_VALUE = re.compile(
+    r"(?:[λγα]|learning rate|noise sd|noise|bias ±|scale|clip|Mesa|Ray|Python|PostgreSQL|torch|Debian 12's Mesa)"
+    r"\s*(?:=|≥|>=|∈|from)?"
+    r"\s*[\[{]?[+\-−]?\d+\.\d+(?:\s*[-,/]\s*[+\-−]?\d+\.\d+)*[\]}]?|\d+\.\d+\s*m/s")
+"""a setting or version, not a result: `λ = 0.05`, `Mesa ≥ 24.3`, `scale from [0.8, 1.2]`, `0.6 m/s`"""
+SOURCE = re.compile(r"paper|generated|benchmarks/|docs/benchmarks\.md"
+                    r"|(?:Tables?|Fig\.|query|block|output)\b[^.;]{0,80}?\b(?:above|below)\b", re.IGNORECASE)
+"""how a paragraph names where its figures come from: the paper, a generated block of the page, a benchmark"""
+
+
+def prose_paragraphs(text: str) -> list[tuple[int, str]]:
+    """(first line, text) of each paragraph outside generated blocks and code fences: a list item starts one, a
+    heading is one, and a table is one together with the paragraph just before it (its caption)."""
+    blank = lambda match: "\n" * match.group(0).count("\n")  # noqa: E731 - keeps line numbers
+    lines = FENCED.sub(blank, GENERATED.sub(blank, text)).split("\n")
+    paragraphs: list[tuple[int, list[str]]] = []
+    gap = True
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            gap = True
+            continue
+        item = line.startswith("#") or bool(re.match(r"\s*(?:[-*]|\d+\.)\s", line))
+        caption = line.startswith("|") and gap and paragraphs and not paragraphs[-1][1][-1].startswith(("#", "|"))
+        if paragraphs and ((not gap and not item) or caption):
+            paragraphs[-1][1].append(line)
+        else:
+            paragraphs.append((number, [line]))
+        gap = False
+    return [(number, " ".join(body)) for number, body in paragraphs]
+
+
+def test_every_result_figure_in_the_docs_is_generated_or_cites_its_source():
+    """Issue 33: a figure with a decimal point in README.md, results/README.md or docs/ sits in a generated output
+    block (which test_readme_outputs reruns), or its paragraph names where it comes from: the paper, a generated
+    block of the page ("above", "below", "generated") or a benchmark script. Settings and versions are not results.
+    A figure typed by hand from a store goes stale the day the store changes; this keeps it out."""
+    unsourced = []
+    for doc in RESULT_DOCS:
+        for number, paragraph in prose_paragraphs(doc.read_text()):
+            figures = DECIMAL.findall(SETTING_VALUE.sub("", re.sub(r"`[^`]*`", "", paragraph)))
+            if figures and not SOURCE.search(paragraph):
+                unsourced.append(f"{doc.relative_to(ROOT)}:{number}: {', '.join(figures[:4])} in "
+                                 f"{paragraph[:90]!r}")
+    assert not unsourced, "\n".join(unsourced)
+
+
+def test_the_paragraph_rule_sees_what_it_should():
+    text = ("Intro 12.5 from the store, shown below.\n\n- **The paper:** 37.6 [+5.2, +68.6]\n  continued 14.0\n\n"
+            "<!-- output md: pgsim x -->\n| a | 99.9 |\n<!-- /output -->\n\nCaption (generated below):\n\n"
+            "| m | 3.4 |\n| n | 5.6 |\n\nAt λ = 0.05 and Mesa ≥ 24.3, `2.5` in code.\n")
+    paragraphs = prose_paragraphs(text)
+    assert [n for n, _ in paragraphs] == [1, 3, 10, 15]
+    assert "continued 14.0" in paragraphs[1][1]  # a list item's continuation line is its paragraph
+    assert paragraphs[2][1] == "Caption (generated below): | m | 3.4 | | n | 5.6 |"  # a table with its caption
+    assert "99.9" not in " ".join(p for _, p in paragraphs)  # a generated block is not prose
+    sourced = [bool(SOURCE.search(p)) for _, p in paragraphs]
+    figures = [DECIMAL.findall(SETTING_VALUE.sub("", re.sub(r"`[^`]*`", "", p))) for _, p in paragraphs]
+    assert figures[0] == ["12.5"] and not sourced[0]  # a bare store figure ("below" names no block): refused
+    assert sourced[1] and sourced[2] and figures[3] == []  # settings, versions and code are not results
