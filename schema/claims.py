@@ -191,18 +191,13 @@ class Claim(BaseModel):
             raise ValueError(f"expected a number, got {value!r}")
         return None if value is None else float(value)
 
-    @field_validator("budget", mode="before")
+    @field_validator("budget", "k", mode="before")
     @classmethod
-    def _budget(cls, value: Any) -> int | None:
-        if value is not None and not _is_int(value, 1):
-            raise ValueError(f"expected a positive integer, got {value!r}")
-        return None if value is None else int(value)
-
-    @field_validator("k", mode="before")
-    @classmethod
-    def _k(cls, value: Any) -> int | None:
-        if value is not None and not _is_int(value, 0):
-            raise ValueError(f"expected a non-negative integer, got {value!r}")
+    def _count(cls, value: Any, info: ValidationInfo) -> int | None:
+        """budget: a positive integer; k: a non-negative one."""
+        least, what = (1, "positive") if info.field_name == "budget" else (0, "non-negative")
+        if value is not None and not _is_int(value, least):
+            raise ValueError(f"expected a {what} integer, got {value!r}")
         return None if value is None else int(value)
 
     @field_validator("budgets", mode="before")
