@@ -36,7 +36,7 @@ demo: install
 	# high-impulse exploit enters the goal too. On stable success (goal held over the final 5 steps) it does.
 	-$(BIN)/pgsim verdict --store $(STORE) --method pg --metric success_once
 	$(BIN)/pgsim verdict --store $(STORE) --method pg --metric stable_success
-	# The toy's claims (claims/toy.yaml): exit 1 if any does not hold, shown rather than stopping the demo.
+	# The toy's claims (claims/toy.yaml): exit 1 if one fails, 3 if one cannot be tested here, shown rather than stopping the demo.
 	-$(BIN)/pgsim claims claims/toy.yaml --store $(STORE)
 	$(BIN)/pgsim report --store $(STORE) --out $(STORE)/report.html
 
